@@ -1,0 +1,41 @@
+# oed: reproducible pipeline. `make all` runs the reference study, `make test` the tests.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+OED    := $(VENV)/bin/oed
+STAMP  := $(VENV)/.installed
+STUDY  ?= studies/priess2015.yaml
+NAME   := $(basename $(notdir $(STUDY)))
+OUT    := results/$(NAME)
+MODEL  := models/seated_balance.yaml
+SRC    := $(shell find oed -name '*.py')
+
+.PHONY: all test bench clean model fim
+
+all: model fim
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	MPLBACKEND=Agg $(PY) -m pytest -q
+
+bench: $(STAMP)
+	MPLBACKEND=Agg $(PY) benchmarks/run.py
+
+model: $(OUT)/model.json
+$(OUT)/model.json: $(STAMP) $(MODEL) $(SRC)
+	mkdir -p $(OUT)
+	$(OED) model $(MODEL) --json --out $@
+
+fim: $(OUT)/fim_prbs.json
+$(OUT)/fim_prbs.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
+	mkdir -p $(OUT)
+	$(OED) fim $(STUDY) --json --out $@
+
+clean:
+	rm -rf $(VENV) .pytest_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
