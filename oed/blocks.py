@@ -1,0 +1,202 @@
+"""Symbolic state-space blocks with named signals, and :func:`connect`.
+
+A :class:`Block` is ``x' = A x + B w, y = C x + D w`` with CasADi SX matrices
+(possibly depending on the parameter symbol) and names for its inputs ``w``,
+outputs ``y`` and states.  :func:`connect` wires blocks by signal name, in the
+spirit of MATLAB's ``connect``: every block input is either an external input
+or the output of exactly one block; the result is one :class:`Block` from the
+chosen external inputs to the chosen outputs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import factorial
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+
+__all__ = ["Block", "connect", "static_gain", "first_order_lag", "pade_coefficients", "pade",
+           "robot", "from_plant"]
+
+
+@dataclass
+class Block:
+    """A named continuous-time state-space block (CasADi SX matrices)."""
+
+    name: str
+    A: ca.SX
+    B: ca.SX
+    C: ca.SX
+    D: ca.SX
+    inputs: list
+    outputs: list
+    states: list
+
+    def __post_init__(self):
+        # explicit zeros become structural zeros, so that connect() sees the loop structure
+        self.A, self.B, self.C, self.D = (ca.sparsify(ca.SX(m)) for m in (self.A, self.B, self.C, self.D))
+        n, m, p = len(self.states), len(self.inputs), len(self.outputs)
+        want = {"A": (n, n), "B": (n, m), "C": (p, n), "D": (p, m)}
+        for key, shape in want.items():
+            got = getattr(self, key).shape
+            if n == 0 and key in "ABC":
+                continue
+            if got != shape:
+                raise ValueError(f"block {self.name!r}: {key} has shape {got}, expected {shape}")
+        if n == 0:
+            self.A, self.B, self.C = ca.SX(0, 0), ca.SX(0, m), ca.SX(p, 0)
+
+
+def static_gain(name, inputs, outputs, D) -> Block:
+    """A memoryless block ``y = D w``."""
+    return Block(name, ca.SX(0, 0), ca.SX(0, len(inputs)), ca.SX(len(outputs), 0), D,
+                 list(inputs), list(outputs), [])
+
+
+def first_order_lag(name, inp, out, time_constant) -> Block:
+    """``1 / (T s + 1)`` from ``inp`` to ``out``; its state is the output itself."""
+    return Block(name, -1 / time_constant, 1 / time_constant, 1, 0, [inp], [out], [out])
+
+
+def pade_coefficients(order: int):
+    """Numerator and denominator of the [n/n] Pade approximant of exp(-x), x = tau s.
+
+    Returns coefficient arrays in ascending powers of x, normalized so that the
+    constant term is 1 (the same polynomial as python-control's ``pade(tau, n)``
+    after substituting s = x / tau).
+    """
+    n = order
+    den = np.array([factorial(2 * n - k) * factorial(n) / (factorial(2 * n) * factorial(k)
+                    * factorial(n - k)) for k in range(n + 1)])
+    num = den * (-1.0) ** np.arange(n + 1)
+    return num, den
+
+
+def _balanced_unit_pade(order: int):
+    """A balanced real realization (A1, B1, C1, D1) of the Pade approximant at tau = 1.
+
+    The companion form is badly conditioned (cond(A) ~ 1e10 for n = 5 at
+    tau = 0.08), so the realization is balanced once, numerically; the delay
+    enters as A = A1 / tau, B = B1 / tau (time scaling), which keeps the
+    realization equally well conditioned for every tau.
+    """
+    num, den = pade_coefficients(order)
+    # controllable canonical form of num(x)/den(x), descending powers, monic denominator
+    a = den[::-1] / den[-1]
+    b = num[::-1] / den[-1]
+    n = order
+    D1 = b[0]
+    bb = b[1:] - D1 * a[1:]
+    A1 = np.zeros((n, n))
+    A1[0, :] = -a[1:]
+    A1[1:, :-1] = np.eye(n - 1)
+    B1 = np.zeros((n, 1))
+    B1[0, 0] = 1.0
+    C1 = bb.reshape(1, n)
+    Wc = sla.solve_continuous_lyapunov(A1, -B1 @ B1.T)
+    Wo = sla.solve_continuous_lyapunov(A1.T, -C1.T @ C1)
+    Lc = sla.cholesky((Wc + Wc.T) / 2, lower=True)
+    Lo = sla.cholesky((Wo + Wo.T) / 2, lower=True)
+    U, s, Vt = sla.svd(Lo.T @ Lc)
+    Tinv = np.diag(s ** -0.5) @ U.T @ Lo.T   # z = Tinv x
+    T = Lc @ Vt.T @ np.diag(s ** -0.5)
+    return Tinv @ A1 @ T, Tinv @ B1, C1 @ T, np.array([[D1]])
+
+
+def pade(name, inp, out, tau, order: int = 5) -> Block:
+    """The [n/n] Pade approximant of the delay exp(-tau s), well-scaled realization."""
+    A1, B1, C1, D1 = _balanced_unit_pade(order)
+    states = [f"{name}{i + 1}" for i in range(order)]
+    return Block(name, ca.SX(ca.DM(A1)) / tau, ca.SX(ca.DM(B1)) / tau, ca.DM(C1), ca.DM(D1),
+                 [inp], [out], states)
+
+
+def robot(k_r, c_r) -> Block:
+    """The robot's virtual spring-damper: ``u_r = u - k_r a1 - c_r a1'``."""
+    return static_gain("robot", ["u", "a1", "da1"], ["u_r"], ca.DM([[1.0, -k_r, -c_r]]))
+
+
+def from_plant(plant) -> Block:
+    """The linearized plant as a block: inputs (u_r, u_h), outputs the full state z."""
+    names = ["a1", "a2", "da1", "da2"]
+    return Block("plant", plant.A, plant.B, ca.DM.eye(4), ca.DM.zeros(4, 2), ["u_r", "u_h"], names,
+                 names)
+
+
+def connect(blocks, inputs, outputs, name="closed_loop") -> Block:
+    """Interconnect blocks by signal name into one block.
+
+    Parameters
+    ----------
+    blocks : sequence of Block
+    inputs : sequence of str
+        External inputs of the result; every block input that no block
+        outputs must be one of these.
+    outputs : sequence of str
+        Signals (block outputs or external inputs) that the result outputs.
+
+    Returns
+    -------
+    Block
+        States are the blocks' states in order.  Algebraic loops (a loop of
+        direct feedthrough) are rejected.
+    """
+    producer = {}
+    for bi, blk in enumerate(blocks):
+        for oi, sig in enumerate(blk.outputs):
+            if sig in producer or sig in inputs:
+                raise ValueError(f"connect: signal {sig!r} is produced more than once")
+            producer[sig] = (bi, oi)
+    # stacked block matrices: xdot = Ab x + Bb w, yall = Cb x + Db w
+    Ab = ca.diagcat(*[b.A for b in blocks])
+    Bb = ca.diagcat(*[b.B for b in blocks])
+    Cb = ca.diagcat(*[b.C for b in blocks])
+    Db = ca.diagcat(*[b.D for b in blocks])
+    yoff = np.cumsum([0] + [len(b.outputs) for b in blocks])
+    ny_all, nw = int(yoff[-1]), int(sum(len(b.inputs) for b in blocks))
+    S = np.zeros((nw, ny_all))      # w = S yall + E uext
+    E = np.zeros((nw, len(inputs)))
+    row = 0
+    for blk in blocks:
+        for sig in blk.inputs:
+            if sig in producer:
+                bi, oi = producer[sig]
+                S[row, yoff[bi] + oi] = 1.0
+            elif sig in inputs:
+                E[row, list(inputs).index(sig)] = 1.0
+            else:
+                raise ValueError(f"connect: input {sig!r} of block {blk.name!r} is neither an "
+                                 "external input nor any block's output")
+            row += 1
+    # (I - S Db) w = S Cb x + E uext; S Db is nilpotent without algebraic loops,
+    # so the inverse is the finite Neumann series (exact, no symbolic division).
+    N = ca.mtimes(ca.DM(S), Db)
+    inv = ca.SX.eye(nw)
+    power = ca.SX.eye(nw)
+    for _ in range(nw):
+        power = ca.mtimes(power, N)
+        if ca.sparsify(power).nnz() == 0:
+            break
+        inv = inv + power
+    else:
+        raise ValueError("connect: algebraic loop (a loop of direct feedthrough) is not supported")
+    Wx = ca.mtimes(inv, ca.mtimes(ca.DM(S), Cb))
+    Wu = ca.mtimes(inv, ca.DM(E))
+    sel = np.zeros((len(outputs), ny_all))
+    selu = np.zeros((len(outputs), len(inputs)))
+    for i, sig in enumerate(outputs):
+        if sig in producer:
+            bi, oi = producer[sig]
+            sel[i, yoff[bi] + oi] = 1.0
+        elif sig in inputs:
+            selu[i, list(inputs).index(sig)] = 1.0
+        else:
+            raise ValueError(f"connect: output {sig!r} is not a signal of the interconnection")
+    A = Ab + ca.mtimes(Bb, Wx)
+    B = ca.mtimes(Bb, Wu)
+    C = ca.mtimes(ca.DM(sel), Cb + ca.mtimes(Db, Wx))
+    D = ca.mtimes(ca.DM(sel), ca.mtimes(Db, Wu)) + ca.DM(selu)
+    states = [s for b in blocks for s in b.states]
+    return Block(name, ca.simplify(A), ca.simplify(B), ca.simplify(C), ca.simplify(D),
+                 list(inputs), list(outputs), states)

@@ -1,0 +1,282 @@
+"""Experiment maps: Y = G(theta) U, the sensitivity maps H_i = dG/dtheta_i and Q.
+
+For an experiment of N samples, ``U = [x0; u_0 .. u_{N-1}]`` and
+``Y = [y_1; ..; y_N]`` (the paper's indexing, ``y_k`` stacked sample by
+sample).  ``G = [O | T]`` with observability rows ``O_k = C Ad^k`` and the
+block lower-triangular Toeplitz ``T`` of the Markov parameters
+``h_m = C Ad^(m-1) Bd``.  The Markov parameters and the observability rows are
+one CasADi function of theta (built once per N, by repeated doubling, no loop
+over samples); their derivatives come from CasADi's algorithmic
+differentiation of that function, so ``H_i`` is exact.
+
+Everything numeric after :meth:`ExperimentMaps.at` is numpy: the Toeplitz
+structure is exploited (convolutions, and a diagonal cumulative sum for Q), so
+no explicit ``H_i`` is formed unless asked for.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+
+from .discretize import zoh_function
+from .model import OUTPUTS, SeatedBalanceModel
+
+__all__ = ["ExperimentMaps", "MapsAt", "GROUPS", "SCALINGS"]
+
+log = logging.getLogger(__name__)
+
+#: Output groups: name -> indices into the model outputs (a1, a2, delta, u_h).
+GROUPS = {"measured": (0, 1), "a1": (0,), "a2": (1,), "delta": (2,), "u_h": (3,), "all": (0, 1, 2, 3)}
+SCALINGS = ("relative", "none")
+
+
+def _noise_whitener(sigma, ny: int) -> np.ndarray:
+    """Return W with W^T W = Sigma^-1 for Sigma = sigma^2 I (float) or a (ny, ny) matrix."""
+    s = np.asarray(sigma, dtype=float)
+    if s.ndim == 0:
+        if not (np.isfinite(s) and s > 0):
+            raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+        return np.eye(ny) / float(s)
+    if s.shape != (ny, ny) or not np.allclose(s, s.T):
+        raise ValueError(f"Sigma must be a symmetric ({ny}, {ny}) matrix")
+    L = np.linalg.cholesky(s)            # Sigma = L L^T
+    return sla.solve_triangular(L, np.eye(ny), lower=True)   # W = L^-1
+
+
+def _lower_toeplitz(col: np.ndarray) -> np.ndarray:
+    """Lower-triangular Toeplitz matrix (N, N) with first column ``col`` (N,)."""
+    N = col.shape[0]
+    idx = np.arange(N)[:, None] - np.arange(N)[None, :]
+    return np.where(idx >= 0, col[np.clip(idx, 0, None)], 0.0)
+
+
+def _correlate_adjoint(h: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """g[a] = sum_c sum_{K >= a} r[K, c] h[K - a, c]: the adjoint of causal convolution.
+
+    ``h``: (N, c) kernels, ``r``: (N, c) or (N, c, k). Returns (N,) or (N, k). FFT based.
+    """
+    N = h.shape[0]
+    nfft = 1 << int(np.ceil(np.log2(2 * N)))
+    rr = r[::-1]
+    Fh = np.fft.rfft(h, nfft, axis=0)
+    Fr = np.fft.rfft(rr, nfft, axis=0)
+    if r.ndim == 3:
+        prod = np.einsum("fc,fck->fk", Fh, Fr)
+    else:
+        prod = np.einsum("fc,fc->f", Fh, Fr)
+    conv = np.fft.irfft(prod, nfft, axis=0)[:N]
+    return conv[::-1]
+
+
+class ExperimentMaps:
+    """The maps G(theta), H_i(theta), Q(theta) of an N-sample experiment.
+
+    Parameters
+    ----------
+    model : SeatedBalanceModel
+    N : int, number of samples
+    T : float, sample time (s)
+    sigma : float or (2, 2) array
+        Sensor noise: Sigma = sigma^2 I for a float, else Sigma itself (rad^2).
+    scaling : {'relative', 'none'}
+        ``relative``: sensitivities with respect to ln(theta) (columns times theta_i).
+
+    Notes
+    -----
+    The CasADi functions (ZOH, Markov parameters and their Jacobian) are built
+    in the constructor, once; :meth:`at` only evaluates them.
+    """
+
+    def __init__(self, model: SeatedBalanceModel, N: int, T: float, sigma=1.0,
+                 scaling: str = "relative"):
+        if scaling not in SCALINGS:
+            raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
+        if int(N) != N or N < 1:
+            raise ValueError(f"N must be a positive integer, got {N!r}")
+        self.model, self.N, self.T, self.scaling = model, int(N), float(T), scaling
+        self.sigma = sigma
+        self.whitener = _noise_whitener(sigma, len(GROUPS["measured"]))
+        self.n = model.n_states
+        self.p = model.n_params
+        self.ny = len(OUTPUTS)
+        self.zoh = zoh_function(model, self.T)
+        self._build()
+
+    def _build(self):
+        th = ca.MX.sym("theta", self.p)
+        Ad, Bd = self.zoh(th)
+        C = self.model.ss(th)[2]
+        K, P, L = Bd, Ad, 1            # K = [Bd, Ad Bd, ..., Ad^(L-1) Bd]
+        W = ca.mtimes(C, Ad)           # W = [C Ad; C Ad^2; ...; C Ad^L]
+        while L < self.N:
+            K = ca.horzcat(K, ca.mtimes(P, K))
+            W = ca.vertcat(W, ca.mtimes(W, P))
+            P = ca.mtimes(P, P)
+            L *= 2
+        h = ca.mtimes(C, K[:, :self.N])                  # (ny, N)
+        O = W[: self.ny * self.N, :]                     # (ny N, n)
+        hv, Ov = ca.vec(h), ca.vec(O)
+        self.markov = ca.Function("markov", [th], [hv, Ov, Ad, Bd], ["theta"], ["h", "O", "Ad", "Bd"])
+        self.markov_jac = ca.Function("markov_jac", [th],
+                                      [hv, Ov, ca.jacobian(hv, th), ca.jacobian(Ov, th)],
+                                      ["theta"], ["h", "O", "dh", "dO"])
+
+    def at(self, theta, derivatives: bool = True) -> "MapsAt":
+        """Evaluate the maps at theta (p,). Returns a :class:`MapsAt` (numpy only)."""
+        theta = np.asarray(theta, dtype=float).reshape(-1)
+        if theta.shape != (self.p,):
+            raise ValueError(f"theta must have {self.p} entries, got {theta.size}")
+        N, ny, n, p = self.N, self.ny, self.n, self.p
+        if derivatives:
+            hv, Ov, dh, dO = (np.array(x) for x in self.markov_jac(theta))
+            # vec is column-major: h[j, m] -> index j + ny m ; O[r, s] -> r + ny N s
+            dh = dh.reshape(N, ny, p)                                    # (N, ny, p)
+            dO = dO.reshape(n, N, ny, p).transpose(1, 2, 0, 3)            # (N, ny, n, p)
+            if self.scaling == "relative":
+                dh = dh * theta
+                dO = dO * theta
+        else:
+            hv, Ov = (np.array(x) for x in self.markov(theta)[:2])
+            dh = dO = None
+        h = hv.reshape(N, ny)
+        O = Ov.reshape(n, N, ny).transpose(1, 2, 0)
+        return MapsAt(self, theta, h, O, dh, dO)
+
+
+@dataclass
+class MapsAt:
+    """The experiment maps evaluated at one theta (numpy arrays).
+
+    Attributes
+    ----------
+    h : (N, 4)  Markov parameters h_m, m = 1..N, of outputs (a1, a2, delta, u_h)
+    O : (N, 4, n)  observability rows C Ad^k, k = 1..N
+    dh : (N, 4, p)  d h / d theta (times theta_i under relative scaling)
+    dO : (N, 4, n, p)  d O / d theta (likewise)
+    """
+
+    maps: ExperimentMaps
+    theta: np.ndarray
+    h: np.ndarray
+    O: np.ndarray
+    dh: np.ndarray | None
+    dO: np.ndarray | None
+
+    # ------------------------------------------------------------------ helpers
+    def _x0(self, x0):
+        n = self.maps.n
+        return np.zeros(n) if x0 is None else np.asarray(x0, dtype=float).reshape(n)
+
+    def _u(self, u):
+        u = np.asarray(u, dtype=float).reshape(-1)
+        if u.shape != (self.maps.N,):
+            raise ValueError(f"input must have N = {self.maps.N} samples, got {u.size}")
+        return u
+
+    def _need_derivatives(self):
+        if self.dh is None:
+            raise ValueError("these maps were evaluated without derivatives")
+
+    def _whitened(self):
+        """Measured-output sensitivities whitened by Sigma^-1/2: (N, 2, p) and (N, 2, n, p)."""
+        self._need_derivatives()
+        W = self.maps.whitener
+        idx = list(GROUPS["measured"])
+        dh = np.einsum("ij,kjp->kip", W, self.dh[:, idx, :])
+        dO = np.einsum("ij,kjsp->kisp", W, self.dO[:, idx, :, :])
+        return dh, dO
+
+    # ------------------------------------------------------------------ linear maps
+    def G(self, group: str = "measured") -> np.ndarray:
+        """Explicit G for an output group: (N * ny_g, n + N), rows sample-major."""
+        idx = list(GROUPS[group])
+        return self._explicit(self.h[:, idx], self.O[:, idx, :])
+
+    def H(self, i: int, group: str = "measured") -> np.ndarray:
+        """Explicit H_i = dG/dtheta_i (scaled as the maps say): (N * ny_g, n + N)."""
+        self._need_derivatives()
+        idx = list(GROUPS[group])
+        return self._explicit(self.dh[:, idx, i], self.dO[..., i][:, idx, :])
+
+    def _explicit(self, h, O):
+        N, nyg = h.shape
+        blocks = np.stack([_lower_toeplitz(h[:, j]) for j in range(nyg)], axis=1)   # (N, nyg, N)
+        return np.hstack([O.reshape(N * nyg, -1), blocks.reshape(N * nyg, N)])
+
+    def toeplitz(self, group: str) -> np.ndarray:
+        """The input part of G for a single-output group: (N, N) lower Toeplitz."""
+        idx = GROUPS[group]
+        if len(idx) != 1:
+            raise ValueError(f"group {group!r} has {len(idx)} outputs; pick one of a1, a2, delta, u_h")
+        return _lower_toeplitz(self.h[:, idx[0]])
+
+    def outputs(self, u, x0=None) -> np.ndarray:
+        """Noise-free outputs y_1..y_N of all four signals for input u (N,): (N, 4)."""
+        u = self._u(u)
+        Tu = _lower_toeplitz(u)                          # Tu[k, j] = u[k - j]
+        return Tu @ self.h + np.einsum("kjs,s->kj", self.O, self._x0(x0))
+
+    def sensitivity(self, u, x0=None, whiten: bool = False) -> np.ndarray:
+        """Measured-output sensitivities dy_k/dtheta (scaled): (N, 2, p).
+
+        With ``whiten=True`` they are premultiplied by Sigma^-1/2, so that
+        F = S^T S.
+        """
+        u = self._u(u)
+        if whiten:
+            dh, dO = self._whitened()
+        else:
+            self._need_derivatives()
+            idx = list(GROUPS["measured"])
+            dh, dO = self.dh[:, idx, :], self.dO[:, idx, :, :]
+        Tu = _lower_toeplitz(u)
+        N, m, p = dh.shape
+        S = (Tu @ dh.reshape(N, m * p)).reshape(N, m, p)
+        return S + np.einsum("kjsp,s->kjp", dO, self._x0(x0))
+
+    # ------------------------------------------------------------------ information
+    def fim(self, u, x0=None) -> np.ndarray:
+        """Fisher information F(u) = sum_k S_k^T Sigma^-1 S_k: (p, p)."""
+        S = self.sensitivity(u, x0, whiten=True)
+        S2 = S.reshape(-1, S.shape[-1])
+        return S2.T @ S2
+
+    def fim_gradient(self, u, weight, x0=None) -> np.ndarray:
+        """Gradient of sum_ij W_ij F_ij(u) with respect to u: (N,).
+
+        ``weight`` W is (p, p) (symmetrized here). This is the chain-rule
+        building block of every criterion: dc/du = fim_gradient(u, dc/dF).
+        """
+        W = np.asarray(weight, dtype=float)
+        W = 0.5 * (W + W.T)
+        S = self.sensitivity(u, x0, whiten=True)            # (N, 2, p)
+        R = S @ W                                           # (N, 2, p): sum_i W_ij S_i
+        dh, _ = self._whitened()
+        N = dh.shape[0]
+        return 2.0 * _correlate_adjoint(dh.reshape(N, -1), R.reshape(N, -1))
+
+    def Q(self) -> np.ndarray:
+        """Q = sum_i H_i^T Sigma^-1 H_i, (n + N, n + N), so that trace F = U^T Q U."""
+        dh, dO = self._whitened()
+        N, m, p = dh.shape
+        n = dO.shape[2]
+        D = dh.reshape(N, m * p)
+        # input block: Q[a, b] = sum_{k >= max(a,b)} <D[k - a], D[k - b]>
+        #             = sum_{m=0}^{N-1-b} M[m + r, m],  r = b - a >= 0, M = D D^T
+        M = D @ D.T
+        r = np.arange(N)[:, None]
+        mm = np.arange(N)[None, :]
+        diag = np.where(mm + r < N, M[np.minimum(mm + r, N - 1), mm], 0.0)
+        cs = np.cumsum(diag, axis=1)                      # cs[r, L-1] = sum_{m < L}
+        a = np.arange(N)[:, None]
+        b = np.arange(N)[None, :]
+        Quu = cs[np.abs(a - b), N - 1 - np.maximum(a, b)]
+        # initial-state blocks
+        Dx = dO.reshape(N, m, n, p).transpose(0, 1, 3, 2).reshape(N, m * p, n)   # (N, c, n)
+        Qxx = np.einsum("kcs,kct->st", Dx, Dx)
+        Qxu = _correlate_adjoint(D, Dx).T                 # (n, N)
+        return np.block([[Qxx, Qxu], [Qxu.T, Quu]])
