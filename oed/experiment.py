@@ -1,0 +1,80 @@
+"""A study made concrete: model, experiment maps and the baseline input.
+
+``Experiment.from_study(study)`` is the one entry point from a validated
+:class:`oed.config.StudyConfig` to everything numeric; the stages, the CLI and
+Python users start here.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import StudyConfig
+from .information import cramer_rao, criterion
+from .maps import ExperimentMaps
+from .model import SeatedBalanceModel, build_model
+from .signals import prbs
+
+__all__ = ["Experiment"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Experiment:
+    """The study's model and maps (built once) and its baseline PRBS."""
+
+    study: StudyConfig
+    model: SeatedBalanceModel
+    maps: ExperimentMaps
+    build_seconds: float = field(default=0.0)
+
+    @classmethod
+    def from_study(cls, study: StudyConfig) -> "Experiment":
+        t0 = time.perf_counter()
+        model = build_model(study.model)
+        maps = ExperimentMaps(model, study.N, study.T, sigma=study.sigma, scaling=study.scaling)
+        dt = time.perf_counter() - t0
+        log.info("built model and maps for N = %d, T = %g s in %.2f s", study.N, study.T, dt)
+        return cls(study, model, maps, dt)
+
+    @property
+    def times(self) -> np.ndarray:
+        """Input sample times t_k = k T, k = 0..N-1 (s)."""
+        return np.arange(self.study.N) * self.study.T
+
+    def baseline(self) -> np.ndarray:
+        """The study's baseline PRBS (N,), Nm; identical on every run."""
+        p = self.study.prbs
+        return prbs(self.study.N, p.amplitude, p.clock_period, p.register_bits, p.seed)
+
+    def fim_report(self, u, theta) -> dict:
+        """F(u) at theta with the study's scaling and Sigma, its criteria and Cramer-Rao std."""
+        theta = self.study.model.check_theta(theta)
+        F = self.maps.at(theta).fim(u)
+        sign, logdet = np.linalg.slogdet(F)
+        crb = cramer_rao(F, theta, self.study.scaling)
+        return {
+            "parameters": self.study.model.names,
+            "theta": theta,
+            "scaling": self.study.scaling,
+            "sigma": self.study.sigma,
+            "N": self.study.N,
+            "T": self.study.T,
+            "fim": F,
+            "trace": float(np.trace(F)),
+            "logdet": float(logdet) if sign > 0 else float("-inf"),
+            "criteria": {name: _safe(criterion(name).value, F) for name in ("T", "D", "A", "E")},
+            "crb_std": dict(zip(self.study.model.names, crb.std)),
+            "crb_relative_std": dict(zip(self.study.model.names, crb.relative_std)),
+        }
+
+
+def _safe(fn, F):
+    try:
+        return fn(F)
+    except np.linalg.LinAlgError:
+        return None

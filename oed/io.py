@@ -1,0 +1,104 @@
+"""File input/output shared by the stages: atomic writes and validated input CSVs.
+
+Library modules never touch paths; the stages and the CLI call these.  Every
+write goes to a temporary file in the target directory and is renamed into
+place, so a crash never leaves a half-written file and an existing file is
+only replaced by a complete one.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["atomic_path", "write_json", "write_csv", "read_input_csv", "write_input_csv",
+           "DataError", "to_jsonable"]
+
+
+class DataError(ValueError):
+    """A data file (CSV) is invalid; the message names the file and the problem."""
+
+
+@contextmanager
+def atomic_path(path, suffix=None):
+    """Yield a temporary path next to ``path``; rename it onto ``path`` on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix,
+                               dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def to_jsonable(obj):
+    """Convert numpy scalars/arrays (recursively) to plain Python for JSON."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def write_json(path, data) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(to_jsonable(data), indent=2) + "\n")
+
+
+def write_csv(path, frame: pd.DataFrame) -> None:
+    with atomic_path(path) as tmp:
+        frame.to_csv(tmp, index=False, float_format="%.17g")
+
+
+def write_input_csv(path, u, T: float) -> None:
+    """Write an input sequence as columns ``t, u`` with t_k = k T (s), u in Nm."""
+    u = np.asarray(u, dtype=float)
+    write_csv(path, pd.DataFrame({"t": np.arange(u.size) * T, "u": u}))
+
+
+def read_input_csv(path, N: int, T: float) -> np.ndarray:
+    """Read an input CSV (columns ``t``, ``u``) and validate it against the study.
+
+    Raises
+    ------
+    DataError
+        Missing column, wrong number of rows (must be N), a NaN or non-number,
+        or sample times that are not 0, T, 2T, ...
+    """
+    path = Path(path)
+    try:
+        df = pd.read_csv(path)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: cannot read CSV: {exc}") from exc
+    for col in ("t", "u"):
+        if col not in df.columns:
+            raise DataError(f"{path}: missing column '{col}' (columns found: {list(df.columns)})")
+    if len(df) != N:
+        raise DataError(f"{path}: has {len(df)} rows, the study needs N = {N} samples")
+    for col in ("t", "u"):
+        vals = pd.to_numeric(df[col], errors="coerce").to_numpy(dtype=float)
+        bad = np.flatnonzero(~np.isfinite(vals))
+        if bad.size:
+            raise DataError(f"{path}: column '{col}' row {bad[0] + 2} is not a finite number "
+                            f"({df[col].iloc[bad[0]]!r})")
+    t = df["t"].to_numpy(dtype=float)
+    expected = np.arange(N) * T
+    k = np.flatnonzero(np.abs(t - expected) > 1e-6 * max(T, 1.0))
+    if k.size:
+        raise DataError(f"{path}: column 't' row {k[0] + 2} is {t[k[0]]:g} s, expected "
+                        f"{expected[k[0]]:g} s (t_k = k T with T = {T:g} s)")
+    return df["u"].to_numpy(dtype=float)
