@@ -237,7 +237,8 @@ def load_model(path) -> ModelConfig:
         params.append(ParamSpec(key, nominal, lower, upper, unit))
     pr.done(allowed_extra=tuple(PARAMETER_ORDER))
     lp = r.sub("loop", default={})
-    pade_order = lp.integer("pade_order", default=5, lo=1, hi=10)
+    # orders above 8 make the Gramians of the balanced realization numerically singular
+    pade_order = lp.integer("pade_order", default=5, lo=1, hi=8)
     lp.done()
     r.done()
     return ModelConfig(name=name, fixed=fixed, params=tuple(params), pade_order=pade_order,
@@ -327,10 +328,6 @@ class StudyConfig:
     design: DesignConfig
     trials: TrialsConfig
     source: str = "<memory>"
-
-    @property
-    def x0(self) -> np.ndarray:
-        return np.zeros(0)
 
 
 def load_study(path) -> StudyConfig:

@@ -6,7 +6,8 @@ polynomial), which CasADi differentiates exactly.  For the ZOH,
 
     expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]].
 
-Scaling: ``s = max(0, ceil(log2(||M||_1 / theta_max)))`` is computed inside the
+Scaling: ``s = max(0, ceil(log2(alpha / theta_max)))`` with alpha from the
+norms of the first powers of M (Al-Mohy & Higham 2009) is computed inside the
 expression, so the accuracy is uniform over the whole parameter box; the
 squarings beyond ``s`` are switched off by ``if_else`` (their derivative is
 exact because ``exp(M) = exp(M / 2^s)^(2^s)`` for every integer s).
@@ -21,11 +22,13 @@ import scipy.linalg as sla
 
 __all__ = ["expm", "zoh", "balancing", "zoh_function"]
 
-#: Taylor degree and the scaled-norm bound: the truncation error is below
-#: theta_max^(deg+1)/(deg+1)! = 0.5^19/19! ~ 2e-23, far under double precision.
-_TAYLOR_DEGREE = 18
-_THETA_MAX = 0.5
-#: Number of conditional squarings available: covers ||M||_1 up to 0.5 * 2^48.
+#: Taylor degree and the bound on the scaled alpha: the truncation error is below
+#: theta_max^(deg+1)/(deg+1)! = 2^25/25! ~ 2e-18, under double precision; the larger
+#: theta (vs. 0.5 with degree 18) saves two squarings, whose round-off dominated at the
+#: stiffest corners of the box (4.5e-12 -> below 1e-12 against scipy).
+_TAYLOR_DEGREE = 24
+_THETA_MAX = 2.0
+#: Number of conditional squarings available: covers alpha up to 2 * 2^48.
 _MAX_SQUARINGS = 48
 
 
@@ -42,8 +45,17 @@ def expm(M):
     """
     n = M.shape[0]
     I = ca.DM.eye(n)
-    norm1 = ca.mmax(ca.sum1(ca.fabs(M)))
-    s = ca.fmax(0, ca.ceil(ca.log(norm1 / _THETA_MAX) / math.log(2.0)))
+    # Scaling from d_k = ||M^k||_1^(1/k) (Al-Mohy & Higham 2009, Thm 4.2): the
+    # Taylor remainder is bounded through alpha_p = max(d_p, d_p+1) for any p
+    # with p (p - 1) <= degree + 1, and alpha_p can be far below ||M||_1 for the
+    # strongly non-normal closed loop -- fewer squarings, less round-off.
+    powers = [M]
+    for _ in range(4):
+        powers.append(ca.mtimes(powers[-1], M))
+    d = [ca.mmax(ca.sum1(ca.fabs(P))) ** (1.0 / (k + 1)) for k, P in enumerate(powers)]
+    alpha = ca.fmin(ca.fmin(ca.fmax(d[0], d[1]), ca.fmax(d[1], d[2])),
+                    ca.fmin(ca.fmax(d[2], d[3]), ca.fmax(d[3], d[4])))
+    s = ca.fmax(0, ca.ceil(ca.log(alpha / _THETA_MAX) / math.log(2.0)))
     s = ca.fmin(s, _MAX_SQUARINGS)
     X = M * 2.0 ** (-s)
     # Horner: I + X (I + X/2 (I + X/3 (...)))

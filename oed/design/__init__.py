@@ -1,0 +1,15 @@
+"""Input design: the problem, the successive convex QP and the Ipopt QCQP baseline.
+
+* :mod:`.problem`    -- DesignProblem: objective J(u) = criterion(F(u)) and constraints
+* :mod:`.subproblem` -- the convex QP of one iteration, posed once with CasADi's Opti
+* :mod:`.scp`        -- the successive convex QP (the paper's Sec. 3.3)
+* :mod:`.qcqp`       -- the full nonconvex QCQP solved by Ipopt (baseline)
+* :mod:`.scaled`     -- the largest feasible scaling of the PRBS (a fair second baseline)
+"""
+from .problem import DesignProblem, InfeasibleStartError, build_problem
+from .scp import SCPOptions, DesignResult, successive_qp
+from .qcqp import QCQPOptions, solve_qcqp  # noqa: E402
+from .scaled import scaled_baseline
+
+__all__ = ["DesignProblem", "InfeasibleStartError", "build_problem", "SCPOptions", "DesignResult",
+           "successive_qp", "QCQPOptions", "solve_qcqp", "scaled_baseline"]

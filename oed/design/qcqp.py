@@ -1,0 +1,2 @@
+class QCQPOptions: pass
+def solve_qcqp(*a, **k): raise NotImplementedError

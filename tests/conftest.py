@@ -1,0 +1,49 @@
+"""Shared fixtures: the nominal model file, its closed loop and a few points of the box."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oed.config import load_model
+from oed.model import build_model
+
+REPO = Path(__file__).resolve().parents[1]
+MODEL_FILE = REPO / "models" / "seated_balance.yaml"
+STUDY_FILE = REPO / "studies" / "priess2015.yaml"
+
+
+@pytest.fixture(scope="session")
+def model_cfg():
+    """The validated nominal model file (models/seated_balance.yaml)."""
+    return load_model(MODEL_FILE)
+
+
+@pytest.fixture(scope="session")
+def model(model_cfg):
+    """The symbolic closed loop built from the nominal model file."""
+    return build_model(model_cfg)
+
+
+@pytest.fixture(scope="session")
+def box_points(model_cfg):
+    """Nominal theta followed by 5 uniform random points of the box (seed 0): (6, p)."""
+    rng = np.random.default_rng(0)
+    lo, hi = model_cfg.lower, model_cfg.upper
+    pts = lo + (hi - lo) * rng.random((5, lo.size))
+    return np.vstack([model_cfg.nominal, pts])
+
+
+@pytest.fixture(scope="session")
+def stable_points(model_cfg, model):
+    """Nominal theta followed by 5 uniform random points of the box (seed 0) whose
+    closed loop is asymptotically stable (rejection sampling; about 1 % of the box is): (6, p)."""
+    rng = np.random.default_rng(0)
+    lo, hi = model_cfg.lower, model_cfg.upper
+    pts = [model_cfg.nominal]
+    while len(pts) < 6:
+        th = lo + (hi - lo) * rng.random(lo.size)
+        if np.linalg.eigvals(model.matrices(th)[0]).real.max() < -0.05:
+            pts.append(th)
+    return np.vstack(pts)

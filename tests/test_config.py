@@ -1,0 +1,315 @@
+"""Tests of oed.config: the shipped files load with the spec's values, and every kind of
+bad file is a ConfigError that names the file and the field."""
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from oed.config import (FIXED_NAMES, PARAMETER_ORDER, ConfigError, load_model, load_study,
+                        load_theta)
+
+REPO = Path(__file__).resolve().parents[1]
+MODEL_FILE = REPO / "models" / "seated_balance.yaml"
+STUDY_FILE = REPO / "studies" / "priess2015.yaml"
+
+SPEC_TABLE = {  # name: (nominal, lower, upper), seated-balance-model.md
+    "K1": (-330, -1000, -50), "K2": (-430, -1500, -50), "K3": (-85, -400, -5),
+    "K4": (-125, -500, -5), "J1": (2.5, 0.5, 8), "J2": (2.0, 0.5, 8), "l1": (0.10, 0.02, 0.30),
+    "l12": (0.25, 0.10, 0.50), "l2": (0.30, 0.10, 0.60), "tau": (0.08, 0.02, 0.20),
+    "T_w": (0.10, 0.02, 0.40),
+}
+SPEC_FIXED = {"g": 9.81, "M1": 40.0, "M2": 40.0, "k_h": 100.0, "c_h": 10.0, "k_r": 100.0, "c_r": 20.0}
+
+
+# --------------------------------------------------------------------------- helpers
+def base_model():
+    return yaml.safe_load(MODEL_FILE.read_text())
+
+
+def base_study():
+    d = yaml.safe_load(STUDY_FILE.read_text())
+    d["model"] = str(MODEL_FILE)
+    return d
+
+
+def write(tmp_path, data, name="bad.yaml"):
+    p = tmp_path / name
+    p.write_text(data if isinstance(data, str) else yaml.safe_dump(data, sort_keys=False))
+    return p
+
+
+def expect_error(loader, path, *fragments):
+    with pytest.raises(ConfigError) as exc:
+        loader(path)
+    msg = str(exc.value)
+    assert str(path) in msg, msg
+    for f in fragments:
+        assert f in msg, f"{f!r} not in {msg!r}"
+    return msg
+
+
+# --------------------------------------------------------------------------- shipped files
+def test_model_file_matches_spec(model_cfg):
+    assert model_cfg.names == list(PARAMETER_ORDER)
+    assert list(PARAMETER_ORDER) == ["K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w"]
+    for i, n in enumerate(PARAMETER_ORDER):
+        nom, lo, hi = SPEC_TABLE[n]
+        assert model_cfg.nominal[i] == nom and model_cfg.lower[i] == lo and model_cfg.upper[i] == hi
+    assert model_cfg.fixed == SPEC_FIXED
+    assert set(FIXED_NAMES) == set(SPEC_FIXED)
+    assert model_cfg.pade_order == 5
+    assert np.all(model_cfg.lower < model_cfg.nominal) and np.all(model_cfg.nominal < model_cfg.upper)
+
+
+def test_study_file_loads():
+    s = load_study(STUDY_FILE)
+    assert (s.N, s.T, s.sigma, s.scaling) == (300, 0.1, 0.003, "relative")
+    assert s.model.names == list(PARAMETER_ORDER)
+    assert (s.prbs.amplitude, s.prbs.clock_period, s.prbs.register_bits, s.prbs.seed) == (6.0, 5, 6, 1)
+    d = s.design
+    assert d.criterion == "T" and d.solver == "qpoases" and d.input_limit == 8.0
+    assert d.output_limits == {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0}
+    assert (d.beta, d.gamma, d.max_lag) == (0.1, 0.01, 150)
+    assert (d.step_bound, d.stop_tolerance) == (0.5, 1e-3)
+    assert s.trials.prelim_trials == 10 and s.trials.paper_trials == 10
+
+
+def test_roundtrip_of_base_dicts(tmp_path):
+    """The helpers' unmodified dicts load (so every failure below is due to its mutation)."""
+    load_model(write(tmp_path, base_model(), "m.yaml"))
+    load_study(write(tmp_path, base_study(), "s.yaml"))
+
+
+# --------------------------------------------------------------------------- bad model files
+def _mut(f):
+    d = base_model()
+    f(d)
+    return d
+
+
+BAD_MODELS = [
+    ("missing fixed value", lambda d: d["fixed"]["g"].pop("value"), ["fixed.g.value", "missing"]),
+    ("missing fixed entry", lambda d: d["fixed"].pop("M2"), ["fixed.M2", "missing"]),
+    ("missing nominal", lambda d: d["parameters"]["K1"].pop("nominal"), ["parameters.K1.nominal", "missing"]),
+    ("missing parameter", lambda d: d["parameters"].pop("tau"), ["parameters.tau", "missing"]),
+    ("missing section", lambda d: d.pop("parameters"), ["'parameters'", "missing"]),
+    ("misspelt field", lambda d: d["parameters"]["J1"].update(nomnal=d["parameters"]["J1"]["nominal"]),
+     ["parameters.J1.nomnal", "unknown"]),
+    ("misspelt fixed field", lambda d: d["fixed"]["c_h"].update(vaule=1.0), ["fixed.c_h.vaule"]),
+    ("extra parameter", lambda d: d["parameters"].update(K5={"nominal": -1, "lower": -2, "upper": -0.5}),
+     ["parameters.K5"]),
+    ("misspelt top level", lambda d: d.update(lop=d.pop("loop")), ["'lop'", "unknown"]),
+    ("misspelt loop field", lambda d: d["loop"].update(pade_ordr=5), ["loop.pade_ordr"]),
+    ("out-of-range nominal", lambda d: d["parameters"]["K1"].update(nominal=-2000.0),
+     ["parameters.K1.nominal", "-2000", "outside the allowed range", "[-1000, -50]"]),
+    ("out-of-range nominal high", lambda d: d["parameters"]["tau"].update(nominal=0.5),
+     ["parameters.tau.nominal", "[0.02, 0.2]"]),
+    ("lower > upper", lambda d: d["parameters"]["J1"].update(lower=8.0, upper=0.5), ["parameters.J1.lower"]),
+    ("lower == upper", lambda d: d["parameters"]["l2"].update(lower=0.3, upper=0.3), ["parameters.l2.lower"]),
+    ("positive gain bound", lambda d: d["parameters"]["K3"].update(upper=5.0), ["parameters.K3.upper"]),
+    ("nonpositive physical lower", lambda d: d["parameters"]["l1"].update(lower=0.0), ["parameters.l1.lower"]),
+    ("negative mass", lambda d: d["fixed"]["M1"].update(value=-40.0), ["fixed.M1.value", "outside"]),
+    ("zero gravity", lambda d: d["fixed"]["g"].update(value=0.0), ["fixed.g.value"]),
+    ("negative spring", lambda d: d["fixed"]["k_h"].update(value=-1.0), ["fixed.k_h.value"]),
+    ("string number", lambda d: d["parameters"]["J2"].update(nominal="two"), ["parameters.J2.nominal", "number"]),
+    ("bool number", lambda d: d["parameters"]["J2"].update(nominal=True), ["parameters.J2.nominal", "number"]),
+    ("nan", lambda d: d["parameters"]["J2"].update(nominal=float("nan")), ["parameters.J2.nominal"]),
+    ("wrong order", lambda d: d.update(parameters=dict(
+        [(k, d["parameters"][k]) for k in ["K1", "K2", "K3", "K4", "J2", "J1", "l1", "l12", "l2", "tau", "T_w"]])),
+     ["'parameters'", "order"]),
+    ("entry not a mapping", lambda d: d["parameters"].update(K1=5), ["parameters.K1", "mapping"]),
+    ("fixed not a mapping", lambda d: d.update(fixed=[1, 2, 3]), ["'fixed'", "mapping"]),
+    ("pade order zero", lambda d: d["loop"].update(pade_order=0), ["loop.pade_order"]),
+    ("pade order too high", lambda d: d["loop"].update(pade_order=11), ["loop.pade_order"]),
+    ("pade order float", lambda d: d["loop"].update(pade_order=2.5), ["loop.pade_order", "integer"]),
+    ("unit not a string", lambda d: d["parameters"]["K1"].update(unit=3), ["parameters.K1.unit"]),
+]
+
+
+@pytest.mark.parametrize("label,mutate,fragments", BAD_MODELS, ids=[b[0] for b in BAD_MODELS])
+def test_bad_model_file(tmp_path, label, mutate, fragments):
+    path = write(tmp_path, _mut(mutate))
+    expect_error(load_model, path, *fragments)
+
+
+def test_misspelt_parameter_name(tmp_path):
+    """A misspelt parameter (J3 for J2) is reported: as missing J2 or unknown J3."""
+    d = base_model()
+    d["parameters"] = {("J3" if k == "J2" else k): v for k, v in d["parameters"].items()}
+    msg = expect_error(load_model, write(tmp_path, d))
+    assert "parameters.J2" in msg or "parameters.J3" in msg
+
+
+def test_model_not_a_mapping(tmp_path):
+    expect_error(load_model, write(tmp_path, "- 1\n- 2\n"), "top level", "mapping")
+    expect_error(load_model, write(tmp_path, "", "empty.yaml"), "mapping")
+
+
+def test_model_invalid_yaml(tmp_path):
+    path = write(tmp_path, "name: x\nfixed: {g: {value: 9.81\nparameters: [\n")
+    expect_error(load_model, path, "invalid YAML")
+
+
+def test_model_missing_file(tmp_path):
+    expect_error(load_model, tmp_path / "nope.yaml", "cannot read")
+
+
+def test_defaults(tmp_path):
+    d = base_model()
+    d.pop("loop")
+    d.pop("name")
+    for k in d["parameters"]:
+        d["parameters"][k].pop("unit")
+    cfg = load_model(write(tmp_path, d, "plain.yaml"))
+    assert cfg.pade_order == 5 and cfg.name == "plain"
+
+
+# --------------------------------------------------------------------------- check_theta, load_theta
+def test_check_theta(model_cfg):
+    th = model_cfg.check_theta(model_cfg.nominal.tolist())
+    np.testing.assert_array_equal(th, model_cfg.nominal)
+    model_cfg.check_theta(model_cfg.lower)                    # the bounds are inside
+    model_cfg.check_theta(model_cfg.upper)
+    bad = model_cfg.nominal.copy()
+    bad[PARAMETER_ORDER.index("l12")] = 0.7
+    with pytest.raises(ConfigError, match=r"field 'l12'.*0\.7.*\[0\.1, 0\.5\]"):
+        model_cfg.check_theta(bad, where="probe")
+    with pytest.raises(ConfigError, match="expected 11"):
+        model_cfg.check_theta(model_cfg.nominal[:10])
+    bad[PARAMETER_ORDER.index("l12")] = np.inf
+    with pytest.raises(ConfigError):
+        model_cfg.check_theta(bad)
+
+
+def _theta_dict(cfg):
+    return dict(zip(cfg.names, cfg.nominal.tolist()))
+
+
+def test_load_theta_good(tmp_path, model_cfg):
+    np.testing.assert_array_equal(load_theta("nominal", model_cfg), model_cfg.nominal)
+    np.testing.assert_array_equal(load_theta(None, model_cfg), model_cfg.nominal)
+    d = _theta_dict(model_cfg)
+    d["J1"] = 3.0
+    p = tmp_path / "t.json"
+    p.write_text(json.dumps(d))
+    th = load_theta(str(p), model_cfg)
+    assert th[PARAMETER_ORDER.index("J1")] == 3.0
+    p2 = tmp_path / "t2.json"
+    p2.write_text(json.dumps({"theta": d, "cost": 1.0}))
+    np.testing.assert_array_equal(load_theta(p2, model_cfg), th)
+
+
+def _bad_theta(tmp_path, model_cfg, content, *fragments):
+    p = tmp_path / "theta.json"
+    p.write_text(content if isinstance(content, str) else json.dumps(content))
+    with pytest.raises(ConfigError) as exc:
+        load_theta(str(p), model_cfg)
+    msg = str(exc.value)
+    assert str(p) in msg, msg
+    for f in fragments:
+        assert f in msg, (f, msg)
+
+
+def test_load_theta_bad(tmp_path, model_cfg):
+    d = _theta_dict(model_cfg)
+    _bad_theta(tmp_path, model_cfg, "{not json", "JSON")
+    _bad_theta(tmp_path, model_cfg, [1, 2, 3], "JSON object")
+    _bad_theta(tmp_path, model_cfg, {k: v for k, v in d.items() if k != "tau"}, "'tau'", "missing")
+    _bad_theta(tmp_path, model_cfg, {**d, "K9": 1.0}, "'K9'", "unknown")
+    _bad_theta(tmp_path, model_cfg, {**d, "J1": "big"}, "'J1'", "number")
+    _bad_theta(tmp_path, model_cfg, {**d, "J1": True}, "'J1'", "number")
+    _bad_theta(tmp_path, model_cfg, {**d, "K2": 10.0}, "'K2'", "outside the allowed range")
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_theta(str(tmp_path / "absent.json"), model_cfg)
+
+
+# --------------------------------------------------------------------------- bad study files
+def _smut(f):
+    d = base_study()
+    f(d)
+    return d
+
+
+BAD_STUDIES = [
+    ("gamma == beta", lambda d: d["design"]["autocorrelation"].update(gamma=0.1),
+     ["design.autocorrelation.gamma"]),
+    ("gamma > beta", lambda d: d["design"]["autocorrelation"].update(gamma=0.5),
+     ["design.autocorrelation.gamma", "outside"]),
+    ("gamma zero", lambda d: d["design"]["autocorrelation"].update(gamma=0.0),
+     ["design.autocorrelation.gamma"]),
+    ("unknown solver", lambda d: d["design"].update(solver="cplex"), ["design.solver", "cplex"]),
+    ("unknown scaling", lambda d: d["information"].update(scaling="log"), ["information.scaling"]),
+    ("unknown criterion", lambda d: d["information"].update(criterion="X"), ["information.criterion"]),
+    ("missing model", lambda d: d.pop("model"), ["'model'", "missing"]),
+    ("model file absent", lambda d: d.update(model="../nowhere/model.yaml"), ["'model'", "does not exist"]),
+    ("missing N", lambda d: d["experiment"].pop("N"), ["experiment.N", "missing"]),
+    ("N too small", lambda d: d["experiment"].update(N=3), ["experiment.N"]),
+    ("N not an integer", lambda d: d["experiment"].update(N=30.5), ["experiment.N", "integer"]),
+    ("T zero", lambda d: d["experiment"].update(T=0.0), ["experiment.T"]),
+    ("sigma negative", lambda d: d["experiment"].update(sigma=-0.003), ["experiment.sigma"]),
+    ("misspelt experiment field", lambda d: d["experiment"].update(sigmaa=1.0), ["experiment.sigmaa"]),
+    ("x0 other", lambda d: d["experiment"].update(x0="random"), ["experiment.x0"]),
+    ("amplitude above input limit", lambda d: d["baseline"].update(amplitude=9.0), ["baseline.amplitude"]),
+    ("prbs seed zero", lambda d: d["baseline"].update(seed=0), ["baseline.seed"]),
+    ("prbs seed too large", lambda d: d["baseline"].update(seed=64), ["baseline.seed"]),
+    ("clock period above N", lambda d: d["baseline"].update(clock_period=301), ["baseline.clock_period"]),
+    ("baseline type", lambda d: d["baseline"].update(type="chirp"), ["baseline.type"]),
+    ("missing output limit", lambda d: d["design"]["output_limits"].pop("u_h"),
+     ["design.output_limits.u_h", "missing"]),
+    ("extra output limit", lambda d: d["design"]["output_limits"].update(a3=1.0), ["design.output_limits.a3"]),
+    ("max_lag >= N", lambda d: d["design"]["autocorrelation"].update(max_lag=300),
+     ["design.autocorrelation.max_lag"]),
+    ("step bound zero", lambda d: d["design"].update(step_bound=0.0), ["design.step_bound"]),
+    ("stop tolerance above one", lambda d: d["design"].update(stop_tolerance=2.0), ["design.stop_tolerance"]),
+    ("qcqp not bool", lambda d: d["design"].update(qcqp_baseline="yes"), ["design.qcqp_baseline"]),
+    ("paper trials one", lambda d: d["trials"].update(paper_trials=1), ["trials.paper_trials"]),
+    ("misspelt top level", lambda d: d.update(trails=d.pop("trials")), ["'trails'"]),
+    ("section not a mapping", lambda d: d.update(design=[1, 2]), ["'design'", "mapping"]),
+]
+
+
+@pytest.mark.parametrize("label,mutate,fragments", BAD_STUDIES, ids=[b[0] for b in BAD_STUDIES])
+def test_bad_study_file(tmp_path, label, mutate, fragments):
+    path = write(tmp_path, _smut(mutate))
+    expect_error(load_study, path, *fragments)
+
+
+def test_study_invalid_yaml(tmp_path):
+    expect_error(load_study, write(tmp_path, "experiment: {N: 300\n  T: ]\n"), "invalid YAML")
+
+
+def test_study_model_relative_to_study_file(tmp_path):
+    (tmp_path / "models").mkdir()
+    (tmp_path / "studies").mkdir()
+    (tmp_path / "models" / "m.yaml").write_text(MODEL_FILE.read_text())
+    d = base_study()
+    d["model"] = "../models/m.yaml"
+    s = load_study(write(tmp_path / "studies", d, "s.yaml"))
+    assert s.model.source == str(tmp_path / "studies" / ".." / "models" / "m.yaml")
+
+
+def test_study_reports_errors_of_its_model_file(tmp_path):
+    """An invalid model file referenced by a study is reported with the model file's name."""
+    bad = write(tmp_path, _mut(lambda d: d["parameters"]["K1"].update(nominal=1.0)), "model.yaml")
+    d = base_study()
+    d["model"] = str(bad)
+    path = write(tmp_path, d, "study.yaml")
+    with pytest.raises(ConfigError) as exc:
+        load_study(path)
+    assert str(bad) in str(exc.value) and "parameters.K1.nominal" in str(exc.value)
+
+
+def test_study_defaults(tmp_path):
+    d = base_study()
+    d.pop("information")
+    d.pop("trials")
+    d["design"]["autocorrelation"].pop("max_lag")
+    s = load_study(write(tmp_path, d, "s.yaml"))
+    assert s.scaling == "relative" and s.design.criterion == "T"
+    assert s.design.max_lag == s.N // 2
+    assert s.trials.seed == 2015
