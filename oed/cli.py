@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, load_model, load_study, load_theta
+from .design.problem import InfeasibleStartError
 from .io import DataError, read_input_csv, to_jsonable, write_json
 
 log = logging.getLogger("oed")
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         args.func(args)
-    except (ConfigError, DataError) as exc:
+    except (ConfigError, DataError, InfeasibleStartError) as exc:
         print(f"oed: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -26,10 +26,12 @@ Method
   sensitivities of the maps (CasADi AD, no finite differences).
 * Optimizer (``method='lm'``, default): a projected Levenberg-Marquardt on the
   box in z. Each step solves the p x p damped normal equations
-  ``(J_F^T J_F + lam D^2) s = -J_F^T r`` on the free coordinates (not at a
-  bound with the gradient pushing out), Marquardt scaling ``D^2 = diag(J^T J)``
-  (running maximum), Nielsen's damping update, the step clipped into the box
-  and accepted on the gain ratio of the clipped step. The Gauss-Newton
+  ``(J_F^T J_F + lam d I) s = -J_F^T r`` on the free coordinates (not at a
+  bound with the gradient pushing out), ``d`` = running maximum of
+  ``max diag(J^T J)`` (Levenberg damping in the already scaled z: a ball in
+  log-parameter space, which converged in fewer steps than Marquardt's
+  ``diag(J^T J)`` here), Nielsen's damping update, the step clipped into the
+  box and accepted on the gain ratio of the clipped step. The Gauss-Newton
   quantities ``J^T J``, ``J^T r`` are accumulated per *distinct* input (trials
   repeating one input share their sensitivities), so the tall Jacobian is
   never factorized: only p x p linear algebra (robust to BLAS thread
@@ -314,7 +316,7 @@ def _lm(prob: OutputErrorProblem, z0, ftol, xtol, gtol, max_iterations, max_nfev
     f = 0.5 * float(r @ r)
     H, g = prob.normal_equations(z, r)
     njev += 1
-    D2 = np.maximum(np.diag(H), 1e-300)
+    D2 = np.full(z.size, max(float(np.max(np.diag(H))), 1e-300))
     lam, nu = _LM_LAMBDA0, 2.0
     it = 0
     while True:
@@ -329,7 +331,7 @@ def _lm(prob: OutputErrorProblem, z0, ftol, xtol, gtol, max_iterations, max_nfev
         if it >= max_iterations:
             return _Opt(z, r, H, g, 0, f"max_iterations = {max_iterations} reached", nfev, njev,
                         it)
-        D2 = np.maximum(D2, np.diag(H)) if not _LM_IDENTITY else np.full_like(D2, np.max(D2))
+        D2 = np.full(z.size, max(float(D2[0]), float(np.max(np.diag(H)))))
         Hf, gf, Df = H[np.ix_(free, free)], g[free], D2[free]
         while True:
             if nfev >= max_nfev:
@@ -384,9 +386,9 @@ def _trf(prob: OutputErrorProblem, z0, ftol, xtol, gtol, max_iterations, max_nfe
 
 
 _OPTIMIZERS = {"lm": _lm, "trf": _trf}
+#: LM damping: initial lam (relative to max diag J^T J) and its largest shrink per step.
 _LM_LAMBDA0 = 1e-3
 _LM_SHRINK = 1.0 / 3.0
-_LM_IDENTITY = False
 
 
 # --------------------------------------------------------------------------- results

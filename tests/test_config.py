@@ -125,7 +125,7 @@ BAD_MODELS = [
     ("entry not a mapping", lambda d: d["parameters"].update(K1=5), ["parameters.K1", "mapping"]),
     ("fixed not a mapping", lambda d: d.update(fixed=[1, 2, 3]), ["'fixed'", "mapping"]),
     ("pade order zero", lambda d: d["loop"].update(pade_order=0), ["loop.pade_order"]),
-    ("pade order too high", lambda d: d["loop"].update(pade_order=11), ["loop.pade_order"]),
+    ("pade order too high", lambda d: d["loop"].update(pade_order=9), ["loop.pade_order"]),
     ("pade order float", lambda d: d["loop"].update(pade_order=2.5), ["loop.pade_order", "integer"]),
     ("unit not a string", lambda d: d["parameters"]["K1"].update(unit=3), ["parameters.K1.unit"]),
 ]

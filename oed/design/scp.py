@@ -92,8 +92,8 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     ----------
     problem : DesignProblem
     options : SCPOptions
-    progress : callable(dict) or None
-        Called after every accepted iterate with the history row.
+    progress : callable(row: dict, u: ndarray) or None
+        Called after every accepted iterate with its history row and input.
 
     Returns
     -------
@@ -160,7 +160,7 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
         log.info("iteration %d: J = %.6g, trace F = %.6g, step %.3g, rel. change %.2e",
                  it, J, row["trace_F"], row["step"], rel)
         if progress is not None:
-            progress(row)
+            progress(row, u)
         if rel < opt.stop_tolerance:
             status = "converged"
             break

@@ -17,6 +17,7 @@ with ``Opti.to_function`` and reused across iterations (see
 """
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import sys
@@ -84,10 +85,20 @@ def _quiet_stdout():
     try:
         with open(os.devnull, "w") as null:
             os.dup2(null.fileno(), fd)
-            yield
+            try:
+                yield
+            finally:
+                _libc_fflush()      # C stdio buffers must drain into /dev/null, not later
     finally:
         os.dup2(saved, fd)
         os.close(saved)
+
+
+def _libc_fflush():
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # pragma: no cover - non-POSIX
+        pass
 
 
 class SubproblemSolver:
@@ -152,7 +163,8 @@ class SubproblemSolver:
         opti.solver(self.backend.plugin, dict(self.backend.options))
         log.debug("built %s QP: N = %d, %d constant rows, %d parameter rows", self.backend.plugin,
                   N, 0 if A_const is None else A_const.shape[0], m_param)
-        return opti.to_function("scp_qp", params, [d])
+        with _quiet_stdout():
+            return opti.to_function("scp_qp", params, [d])
 
     def _args_screened(self, g, rho, lbd, ubd, fixed_bounds, var_rows):
         mats, los, his = [], [], []

@@ -1,0 +1,543 @@
+"""Report figures: the paper's Figs. 4 and 5 and the parameter-variance figure.
+
+* :func:`figure4` -- the optimal input ``u*`` over time and the cost ``J``
+  against the design iteration (Priess et al. 2015, Fig. 4).
+* :func:`figure5` -- the simulated response to ``u*`` (angles, differential
+  angle, human torque) with their bounds and the normalized autocorrelation
+  of ``u*`` inside its band around the PRBS autocorrelation (Fig. 5).
+* :func:`variance_figure` -- the spread of the parameter estimates under the
+  PRBS and the optimal input, one panel per parameter (the data behind the
+  paper's Table 1), with the Cramer-Rao interval when it is known.
+
+The functions take plain numpy / pandas inputs and write one PNG each.  They
+build a :class:`matplotlib.figure.Figure` directly (no ``pyplot``, no global
+backend switch, no display needed) and write it atomically through
+:func:`oed.io.atomic_path`: a failing write leaves neither a temporary file
+nor a clobbered target behind.
+
+Units: time in s, torques in Nm, angles in rad; ``J``, ``trace F`` and the
+autocorrelation ``rho`` as delivered by the design (dimensionless for the
+relative scaling).
+"""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+
+from oed.io import atomic_path
+
+__all__ = ["figure4", "figure5", "variance_figure", "COLORS"]
+
+log = logging.getLogger(__name__)
+
+#: Colours shared by all report figures.
+COLORS = {
+    "prbs": "#8a8a8a",      # grey: the baseline PRBS
+    "optimal": "#1450b4",   # strong blue: the optimal input u*
+    "a2": "#d9600c",        # orange: the second angle / second series
+    "bound": "#b22222",     # dark red: constraint bounds
+    "true": "#111111",      # black: true values
+    "band": "#9a9a9a",      # grey fill: autocorrelation band
+}
+_EXTRA_COLORS = ["#2a9d58", "#8e44ad", "#c0392b", "#16a0b5"]
+
+_STYLE = {
+    "font.size": 10,
+    "axes.titlesize": 11,
+    "axes.labelsize": 10,
+    "legend.fontsize": 8.5,
+    "xtick.labelsize": 9,
+    "ytick.labelsize": 9,
+    "axes.grid": True,
+    "grid.alpha": 0.35,
+    "grid.linewidth": 0.6,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "legend.framealpha": 0.9,
+}
+_DPI = 150
+_INPUT_ORDER = ("prbs", "optimal")
+_INPUT_LABELS = {"prbs": "PRBS", "optimal": "optimal u*"}
+
+
+# --------------------------------------------------------------------------- validation
+def _vector(name: str, x, n: int | None = None, min_len: int = 1) -> np.ndarray:
+    """``x`` as a finite float vector (of length ``n`` if given), else ValueError."""
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array: {exc}") from None
+    if a.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
+    if n is not None and a.size != n:
+        raise ValueError(f"{name} must have length {n}, got {a.size}")
+    if a.size < min_len:
+        raise ValueError(f"{name} needs at least {min_len} values, got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return a
+
+
+def _matrix(name: str, x, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array: {exc}") from None
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return a
+
+
+def _positive(name: str, x) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {x!r}") from None
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name} must be a finite number > 0, got {x!r}")
+    return v
+
+
+def _times(name: str, t, n: int | None = None) -> np.ndarray:
+    t = _vector(name, t, n, min_len=2)
+    if np.any(np.diff(t) <= 0.0):
+        raise ValueError(f"{name} must be strictly increasing")
+    return t
+
+
+def _history_frame(history) -> pd.DataFrame:
+    """The design history as a DataFrame with finite columns iteration, J, trace_F."""
+    if isinstance(history, pd.DataFrame):
+        h = history
+    else:
+        try:
+            rows = list(history)
+        except TypeError:
+            raise ValueError("history must be a list of dicts or a DataFrame") from None
+        if not all(isinstance(r, dict) for r in rows):
+            raise ValueError("history must be a list of dicts or a DataFrame")
+        h = pd.DataFrame(rows)
+    missing = [k for k in ("iteration", "J", "trace_F") if k not in h.columns]
+    if missing:
+        raise ValueError(f"history lacks the column(s) {missing}")
+    if len(h) == 0:
+        raise ValueError("history is empty")
+    out = pd.DataFrame({k: _vector(f"history[{k!r}]", h[k].to_numpy())
+                        for k in ("iteration", "J", "trace_F")})
+    return out
+
+
+# --------------------------------------------------------------------------- helpers
+def _save(fig: Figure, out_path) -> Path:
+    """Write ``fig`` as PNG atomically; return the target path."""
+    out = Path(out_path)
+    with atomic_path(out, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=_DPI)
+    log.debug("wrote %s", out)
+    return out
+
+
+def _step_xy(t: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Extend a zero-order-hold signal by one sample so its last step is drawn."""
+    return np.append(t, t[-1] + (t[-1] - t[-2])), np.append(u, u[-1])
+
+
+def _bounds(ax, limit: float, color: str = COLORS["bound"], label: str | None = "bounds",
+            lw: float = 1.1) -> None:
+    ax.axhline(limit, color=color, ls="--", lw=lw, label=label)
+    ax.axhline(-limit, color=color, ls="--", lw=lw)
+
+
+def _symmetric_ylim(ax, data_max: float, limit: float | None) -> None:
+    """Symmetric y range covering the data and the bound with a little head room."""
+    top = max(data_max, limit or 0.0)
+    if top > 0.0:
+        ax.set_ylim(-1.12 * top, 1.12 * top)
+
+
+def _input_color(name: str, others: list[str]) -> str:
+    if name in COLORS and name in _INPUT_ORDER:
+        return COLORS[name]
+    return _EXTRA_COLORS[others.index(name) % len(_EXTRA_COLORS)]
+
+
+# --------------------------------------------------------------------------- Fig. 4
+def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
+    """Fig. 4 of the paper: the optimal input and the cost against the iteration.
+
+    Parameters
+    ----------
+    t : array_like, shape (N,)
+        Sample times ``t_k = k T`` (s), strictly increasing, N >= 2.
+    u_opt : array_like, shape (N,)
+        The optimal input ``u*`` (Nm), held constant over each sample period.
+    u_start : array_like, shape (N,)
+        The start input of the design (the baseline PRBS, Nm), drawn faintly
+        behind ``u*``.
+    history : list of dict or pandas.DataFrame
+        One row per accepted iterate with at least the keys/columns
+        ``iteration``, ``J`` (the cost, ``-trace F`` for T-optimal) and
+        ``trace_F``; row 0 is the start input.
+    out_path : str or os.PathLike
+        Target PNG file; its parent directory is created if needed.
+    input_limit : float, optional
+        Input bound ``|u_k| <= input_limit`` (Nm), drawn as dashed lines.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        On arrays of the wrong shape or with non-finite values, times that
+        are not increasing, a history without the required columns, or a
+        non-positive ``input_limit``.
+    """
+    t = _times("t", t)
+    n = t.size
+    u_opt = _vector("u_opt", u_opt, n)
+    u_start = _vector("u_start", u_start, n)
+    h = _history_frame(history)
+    limit = None if input_limit is None else _positive("input_limit", input_limit)
+
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(9, 6.5), layout="constrained")
+        ax_u, ax_j = fig.subplots(2, 1, gridspec_kw={"height_ratios": [3, 2]})
+
+        # top: the inputs
+        ts, us = _step_xy(t, u_start)
+        ax_u.plot(ts, us, drawstyle="steps-post", color=COLORS["prbs"], lw=1.0, alpha=0.65,
+                  label="start (PRBS)")
+        ts, uo = _step_xy(t, u_opt)
+        ax_u.plot(ts, uo, drawstyle="steps-post", color=COLORS["optimal"], lw=1.3,
+                  label="optimal u*")
+        if limit is not None:
+            _bounds(ax_u, limit, label=f"input limit ±{limit:g} Nm")
+        _symmetric_ylim(ax_u, float(max(np.abs(u_opt).max(), np.abs(u_start).max())), limit)
+        ax_u.set_xlim(ts[0], ts[-1])
+        ax_u.set_xlabel("time t (s)")
+        ax_u.set_ylabel("input torque u (Nm)")
+        ax_u.set_title("Optimal input sequence u*")
+        ax_u.legend(loc="upper right", ncols=3)
+
+        # bottom: the cost per iteration
+        it, J, trF = h["iteration"].to_numpy(), h["J"].to_numpy(), h["trace_F"].to_numpy()
+        ax_j.plot(it, J, "o-", color=COLORS["optimal"], ms=4, lw=1.0, mfc="white", mew=1.2)
+        ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label="start (PRBS)")
+        ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label="final u*")
+        t_opt = bool(np.allclose(J, -trF, rtol=1e-9, atol=0.0))
+        ax_j.set_ylabel("cost J = −trace F" if t_opt else "cost J")
+        ax_j.set_xlabel("iteration i")
+        ax_j.set_title("Objective against iteration")
+        if it.size > 1:
+            ax_j.set_xlim(it[0] - 0.03 * (it[-1] - it[0]) - 0.5,
+                          it[-1] + 0.03 * (it[-1] - it[0]) + 0.5)
+        if trF[0] != 0.0:
+            ratio = trF[-1] / trF[0]
+            ax_j.text(0.98, 0.93,
+                      f"trace F(u*) / trace F(PRBS) = {ratio:.3g}\n"
+                      f"{int(it[-1]) if float(it[-1]).is_integer() else it[-1]:g} iterations",
+                      transform=ax_j.transAxes, ha="right", va="top",
+                      bbox={"boxstyle": "round,pad=0.35", "fc": "white", "ec": "0.7"})
+        ax_j.legend(loc="lower left")
+        fig.suptitle("Time-domain optimal input design (cf. Priess et al. 2015, Fig. 4)",
+                     fontsize=12)
+        return _save(fig, out_path)
+
+
+# --------------------------------------------------------------------------- Fig. 5
+def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
+            y_prbs=None) -> Path:
+    """Fig. 5 of the paper: the simulated response to ``u*`` and its autocorrelation.
+
+    Panels, top to bottom: the angles ``a1``, ``a2`` with their bounds; the
+    differential angle ``delta = a2 - a1`` with its bounds; the human torque
+    ``u_h`` with its bounds (the paper reports it inactive); the normalized
+    autocorrelation ``rho_j`` of ``u*`` against the lag ``j`` inside the band
+    ``rho_prbs -+ beta`` of Eq. (7).
+
+    Parameters
+    ----------
+    t_out : array_like, shape (N,)
+        Output times (s), strictly increasing, N >= 2.
+    y_opt : array_like, shape (N, 4)
+        Model outputs under ``u*``: columns ``a1`` (rad), ``a2`` (rad),
+        ``delta`` (rad), ``u_h`` (Nm).
+    limits : dict
+        Output bounds ``|y| <= limits[key]`` for the keys ``a1``, ``a2``,
+        ``delta`` (rad) and, optionally, ``u_h`` (Nm; without it the
+        ``u_h`` panel has no bounds).
+    lags : array_like, shape (M,)
+        Lags ``j`` (samples) of the autocorrelation, strictly increasing.
+    rho_opt, rho_prbs : array_like, shape (M,)
+        Normalized autocorrelation ``rho_j`` of ``u*`` and of the PRBS.
+    beta : float
+        Half width of the autocorrelation band (> 0).
+    out_path : str or os.PathLike
+        Target PNG file; its parent directory is created if needed.
+    y_prbs : array_like, shape (N, 4), optional
+        The same outputs under the PRBS, drawn faintly for comparison.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        On arrays of the wrong shape or with non-finite values, a missing or
+        non-positive limit, or a non-positive ``beta``.
+    """
+    t_out = _times("t_out", t_out)
+    n = t_out.size
+    y_opt = _matrix("y_opt", y_opt, (n, 4))
+    y_prbs = None if y_prbs is None else _matrix("y_prbs", y_prbs, (n, 4))
+    if not isinstance(limits, dict):
+        raise ValueError("limits must be a dict with the keys a1, a2, delta (and u_h)")
+    missing = [k for k in ("a1", "a2", "delta") if k not in limits]
+    if missing:
+        raise ValueError(f"limits lacks the key(s) {missing}")
+    lim = {k: _positive(f"limits[{k!r}]", limits[k]) for k in ("a1", "a2", "delta")}
+    lim["u_h"] = None if limits.get("u_h") is None else _positive("limits['u_h']",
+                                                                  limits["u_h"])
+    lags = _times("lags", lags) if np.size(lags) > 1 else _vector("lags", lags)
+    m = lags.size
+    rho_opt = _vector("rho_opt", rho_opt, m)
+    rho_prbs = _vector("rho_prbs", rho_prbs, m)
+    beta = _positive("beta", beta)
+
+    c_opt, c_a2, c_prbs = COLORS["optimal"], COLORS["a2"], COLORS["prbs"]
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(10, 8.5), layout="constrained")
+        ax_a, ax_d, ax_h, ax_r = fig.subplots(
+            4, 1, gridspec_kw={"height_ratios": [3, 2, 1.4, 2.6]})
+        for ax in (ax_d, ax_h):
+            ax.sharex(ax_a)
+
+        # angles
+        if y_prbs is not None:
+            ax_a.plot(t_out, y_prbs[:, 0], color=c_prbs, lw=0.9, alpha=0.55,
+                      label="α1 (PRBS)")
+            ax_a.plot(t_out, y_prbs[:, 1], color=c_prbs, lw=0.9, alpha=0.55, ls=":",
+                      label="α2 (PRBS)")
+        ax_a.plot(t_out, y_opt[:, 0], color=c_opt, lw=1.4, label="α1 (u*)")
+        ax_a.plot(t_out, y_opt[:, 1], color=c_a2, lw=1.4, label="α2 (u*)")
+        if math.isclose(lim["a1"], lim["a2"]):
+            _bounds(ax_a, lim["a1"], label=f"bounds ±{lim['a1']:g} rad")
+        else:
+            _bounds(ax_a, lim["a1"], color=c_opt, label=f"α1 bound ±{lim['a1']:g} rad")
+            _bounds(ax_a, lim["a2"], color=c_a2, label=f"α2 bound ±{lim['a2']:g} rad")
+        ang = [y_opt[:, :2]] + ([y_prbs[:, :2]] if y_prbs is not None else [])
+        _symmetric_ylim(ax_a, float(max(np.abs(a).max() for a in ang)),
+                        max(lim["a1"], lim["a2"]))
+        ax_a.set_ylabel("angle (rad)")
+        ax_a.set_title("Simulated angles α1 (seat) and α2 (torso)")
+        ax_a.legend(loc="upper right", ncols=5 if y_prbs is not None else 3)
+
+        # differential angle
+        if y_prbs is not None:
+            ax_d.plot(t_out, y_prbs[:, 2], color=c_prbs, lw=0.9, alpha=0.55, label="PRBS")
+        ax_d.plot(t_out, y_opt[:, 2], color=c_opt, lw=1.4, label="δ = α2 − α1 (u*)")
+        _bounds(ax_d, lim["delta"], label=f"bounds ±{lim['delta']:g} rad")
+        dd = [y_opt[:, 2]] + ([y_prbs[:, 2]] if y_prbs is not None else [])
+        _symmetric_ylim(ax_d, float(max(np.abs(a).max() for a in dd)), lim["delta"])
+        ax_d.set_ylabel("δ (rad)")
+        ax_d.set_title("Differential angle δ = α2 − α1")
+        ax_d.legend(loc="upper right", ncols=3)
+
+        # human torque
+        if y_prbs is not None:
+            ax_h.plot(t_out, y_prbs[:, 3], color=c_prbs, lw=0.9, alpha=0.55, label="PRBS")
+        ax_h.plot(t_out, y_opt[:, 3], color=c_opt, lw=1.2, label="u_h (u*)")
+        if lim["u_h"] is not None:
+            _bounds(ax_h, lim["u_h"], label=f"bounds ±{lim['u_h']:g} Nm")
+        hh = [y_opt[:, 3]] + ([y_prbs[:, 3]] if y_prbs is not None else [])
+        _symmetric_ylim(ax_h, float(max(np.abs(a).max() for a in hh)), lim["u_h"])
+        ax_h.set_ylabel("u_h (Nm)")
+        ax_h.set_xlabel("time t (s)")
+        ax_h.set_title("Human control torque u_h", fontsize=10)
+        ax_h.legend(loc="upper right", ncols=3)
+        ax_a.set_xlim(t_out[0], t_out[-1])
+        for ax in (ax_a, ax_d):
+            ax.tick_params(labelbottom=False)
+
+        # autocorrelation
+        lo, hi = rho_prbs - beta, rho_prbs + beta
+        ax_r.fill_between(lags, lo, hi, color=COLORS["band"], alpha=0.22, lw=0,
+                          label=f"band ρ(PRBS) ± β (β = {beta:g})")
+        ax_r.plot(lags, lo, color=COLORS["bound"], ls="--", lw=0.9)
+        ax_r.plot(lags, hi, color=COLORS["bound"], ls="--", lw=0.9)
+        ax_r.plot(lags, rho_prbs, color=c_prbs, lw=1.3, label="ρ(PRBS)")
+        ax_r.plot(lags, rho_opt, "o-", color=c_opt, lw=0.8, ms=2.8 if m > 60 else 4,
+                  label="ρ(u*)")
+        ax_r.axhline(0.0, color="0.3", lw=0.6)
+        pad = 0.01 * (lags[-1] - lags[0]) if m > 1 else 0.5
+        ax_r.set_xlim(lags[0] - pad, lags[-1] + pad)
+        ax_r.set_xlabel("lag j (samples)")
+        ax_r.set_ylabel("ρ_j = R_uu(j) / R_uu(0)")
+        ax_r.set_title("Normalized autocorrelation of the input")
+        ax_r.legend(loc="upper right", ncols=3)
+        fig.suptitle("Simulated response to the optimal input (cf. Priess et al. 2015, Fig. 5)",
+                     fontsize=12)
+        return _save(fig, out_path)
+
+
+# --------------------------------------------------------------------------- variances
+def variance_figure(estimates, theta_true, names, out_path, crb_var=None, units=None) -> Path:
+    """Spread of the parameter estimates under the PRBS and the optimal input.
+
+    One panel per parameter (four columns; a spare panel holds the legend):
+    a box plot per input with the individual estimates overlaid, the true
+    value as a horizontal line and, if ``crb_var`` is given, the ``-+1``
+    sigma Cramer-Rao interval around the true value per input.  Each panel
+    also states the ratio of the sample variances (optimal / PRBS), the
+    quantity of the paper's Table 1.
+
+    Parameters
+    ----------
+    estimates : pandas.DataFrame
+        One row per fitted trial: a column ``input`` (``"prbs"`` or
+        ``"optimal"``; further labels get their own colour) and one column
+        per entry of ``names``.  NaN estimates (failed fits) are ignored.
+    theta_true : array_like, shape (p,)
+        True parameter values, in the order of ``names``.
+    names : sequence of str, length p
+        Parameter names (columns of ``estimates``).
+    out_path : str or os.PathLike
+        Target PNG file; its parent directory is created if needed.
+    crb_var : dict, optional
+        ``input -> array (p,)`` of Cramer-Rao variances per parameter;
+        non-negative, NaN for unknown.  Keys must be labels in
+        ``estimates["input"]``.
+    units : sequence of str, length p, optional
+        Units shown in the panel titles.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        Missing columns, no rows, ``theta_true``/``units``/``crb_var``
+        entries of the wrong length, negative variances or unknown inputs.
+    """
+    if not isinstance(estimates, pd.DataFrame):
+        raise ValueError("estimates must be a pandas DataFrame")
+    names = [str(s) for s in names]
+    p = len(names)
+    if p == 0:
+        raise ValueError("names is empty")
+    if len(set(names)) != p:
+        raise ValueError("names contains duplicates")
+    missing = [c for c in ["input", *names] if c not in estimates.columns]
+    if missing:
+        raise ValueError(f"estimates lacks the column(s) {missing}")
+    if len(estimates) == 0:
+        raise ValueError("estimates has no rows")
+    theta_true = _vector("theta_true", theta_true, p)
+    if units is not None:
+        units = [str(s) for s in units]
+        if len(units) != p:
+            raise ValueError(f"units must have length {p}, got {len(units)}")
+    try:
+        values = estimates[names].to_numpy(dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"estimates must hold numbers: {exc}") from None
+    labels = estimates["input"].astype(str).to_numpy()
+    present = list(dict.fromkeys(labels))
+    inputs = [k for k in _INPUT_ORDER if k in present] + \
+        [k for k in present if k not in _INPUT_ORDER]
+    others = [k for k in inputs if k not in _INPUT_ORDER]
+    crb_sd = {}
+    if crb_var is not None:
+        if not isinstance(crb_var, dict):
+            raise ValueError("crb_var must be a dict input -> array of variances")
+        for key, var in crb_var.items():
+            if key not in inputs:
+                raise ValueError(f"crb_var names the input {key!r}, which is not in "
+                                 f"estimates['input'] ({inputs})")
+            v = np.asarray(var, dtype=float)
+            if v.shape != (p,):
+                raise ValueError(f"crb_var[{key!r}] must have shape ({p},), got {v.shape}")
+            if np.any(v[~np.isnan(v)] < 0.0) or np.any(np.isinf(v)):
+                raise ValueError(f"crb_var[{key!r}] must be finite and >= 0 (NaN: unknown)")
+            crb_sd[key] = np.sqrt(v)
+
+    ncols = 4
+    nrows = math.ceil((p + 1) / ncols)
+    colors = {k: _input_color(k, others) for k in inputs}
+    rng = np.random.default_rng(0)       # jitter of the overlaid points (cosmetic only)
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(10, 2.45 * nrows + 0.6), layout="constrained")
+        axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+        pos = np.arange(len(inputs), dtype=float)
+        for i, name in enumerate(names):
+            ax = axes[i]
+            data = [values[labels == k, i] for k in inputs]
+            data = [d[np.isfinite(d)] for d in data]
+            for x, k in zip(pos, inputs):
+                sd = crb_sd.get(k)
+                if sd is not None and np.isfinite(sd[i]):
+                    ax.fill_between([x - 0.42, x + 0.42], theta_true[i] - sd[i],
+                                    theta_true[i] + sd[i], color=colors[k], alpha=0.13,
+                                    lw=0.8, ec=colors[k], ls="--", zorder=0)
+            ok = [j for j, d in enumerate(data) if d.size > 0]
+            if ok:
+                bp = ax.boxplot([data[j] for j in ok], positions=pos[ok], widths=0.5,
+                                patch_artist=True, showfliers=False, manage_ticks=False,
+                                medianprops={"color": "black", "lw": 1.2},
+                                whiskerprops={"lw": 0.9}, capprops={"lw": 0.9})
+                for patch, j in zip(bp["boxes"], ok):
+                    patch.set_facecolor(colors[inputs[j]])
+                    patch.set_alpha(0.35)
+                    patch.set_edgecolor(colors[inputs[j]])
+                for j in ok:
+                    xj = pos[j] + rng.uniform(-0.12, 0.12, data[j].size)
+                    ax.plot(xj, data[j], "o", ms=2.6, color=colors[inputs[j]], alpha=0.8,
+                            mew=0, zorder=3)
+            ax.axhline(theta_true[i], color=COLORS["true"], lw=1.1, ls="-", zorder=2)
+            ax.set_xticks(pos, [_INPUT_LABELS.get(k, k).replace(" u*", "") for k in inputs])
+            ax.set_xlim(-0.6, pos[-1] + 0.6)
+            ax.grid(axis="x", visible=False)
+            title = name if units is None or not units[i] else f"{name} ({units[i]})"
+            ax.set_title(title, fontsize=10.5)
+            ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4), useOffset=False)
+            if "prbs" in inputs and "optimal" in inputs:
+                vp = data[inputs.index("prbs")]
+                vo = data[inputs.index("optimal")]
+                if vp.size > 1 and vo.size > 1 and np.var(vp, ddof=1) > 0.0:
+                    r = np.var(vo, ddof=1) / np.var(vp, ddof=1)
+                    ax.text(0.03, 0.04, f"var ratio {r:.2g}", transform=ax.transAxes,
+                            fontsize=8, ha="left", va="bottom",
+                            bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none",
+                                  "alpha": 0.8}, zorder=5)
+        for ax in axes[p:]:
+            ax.set_axis_off()
+        handles = [Patch(fc=colors[k], ec=colors[k], alpha=0.5,
+                         label=f"{_INPUT_LABELS.get(k, k)} estimates") for k in inputs]
+        handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
+        for k in inputs:
+            if k in crb_sd:
+                handles.append(Patch(fc=colors[k], ec=colors[k], alpha=0.13, ls="--",
+                                     label=f"±1σ Cramér-Rao ({_INPUT_LABELS.get(k, k)})"))
+        counts = ", ".join(f"{_INPUT_LABELS.get(k, k)}: {int(np.sum(labels == k))}"
+                           for k in inputs)
+        axes[p].legend(handles=handles, loc="center", frameon=False, fontsize=9,
+                       title=f"trials ({counts})", title_fontsize=8.5)
+        fig.suptitle("Parameter estimates: PRBS vs optimal input", fontsize=12)
+        return _save(fig, out_path)

@@ -1,0 +1,150 @@
+"""The successive convex QP, its subproblem, the QCQP baseline and the criteria loop."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oed.config import ConfigError, load_study
+from oed.design import (InfeasibleStartError, SCPOptions, build_problem, scaled_baseline,
+                        solve_qcqp, successive_qp)
+from oed.design.subproblem import SubproblemSolver
+from oed.experiment import Experiment
+from oed.signals import autocorr
+
+SMALL = Path(__file__).parent / "data" / "small.yaml"
+
+
+@pytest.fixture(scope="module")
+def small():
+    study = load_study(SMALL)
+    exp = Experiment.from_study(study)
+    at = exp.maps.at(study.model.nominal)
+    return study, exp, at
+
+
+def _problem(small, criterion=None):
+    study, exp, at = small
+    return build_problem(at, study.design, exp.baseline(), criterion)
+
+
+def _run(problem, **kw):
+    iterates = []
+    res = successive_qp(problem, SCPOptions(max_iterations=60, **kw),
+                        progress=lambda row, u: iterates.append(u.copy()))
+    return res, iterates
+
+
+@pytest.mark.parametrize("solver", ["qpoases", "osqp"])
+def test_scp_monotone_and_feasible(small, solver):
+    problem = _problem(small)
+    res, iterates = _run(problem, solver=solver)
+    J = np.array([row["J"] for row in res.history])
+    assert res.status == "converged"
+    assert np.all(np.diff(J) <= 0.0), "J increased"
+    assert res.ratio > 1.5
+    for u in iterates:                       # every accepted iterate, true autocorrelation too
+        assert problem.constraints.max_violation(u) == 0.0
+        assert np.max(np.abs(autocorr(u, 30) - autocorr(problem.u0, 30))) <= 0.1
+        assert np.max(np.abs(u)) <= 8.0
+    steps = np.abs(np.diff(np.vstack([problem.u0] + iterates), axis=0)).max(axis=1)
+    assert np.all(steps <= 0.5 + 1e-12)      # Eq. 9
+    # the history's trace F is the recomputed one
+    assert res.history[-1]["trace_F"] == pytest.approx(np.trace(problem.fim(res.u)), rel=1e-12)
+
+
+def test_linearization_majorizes_T_criterion(small):
+    problem = _problem(small)
+    rng = np.random.default_rng(3)
+    u = problem.u0 + rng.uniform(-1, 1, problem.N)
+    J, g, _ = problem.objective_and_gradient(u)
+    # gradient against central differences
+    eps = 1e-4
+    idx = rng.choice(problem.N, 8, replace=False)
+    for k in idx:
+        e = np.zeros(problem.N)
+        e[k] = eps
+        fd = (problem.objective(u + e) - problem.objective(u - e)) / (2 * eps)
+        assert fd == pytest.approx(g[k], rel=1e-6, abs=1e-6 * np.abs(g).max())
+    # J concave: the linearization is a global upper bound (majorizer), with a positive gap
+    for _ in range(20):
+        d = rng.uniform(-0.5, 0.5, problem.N)
+        gap = J + g @ d - problem.objective(u + d)
+        assert gap >= -1e-9 * abs(J)
+    d = rng.uniform(-0.5, 0.5, problem.N)
+    assert J + g @ d - problem.objective(u + d) > 0
+
+
+def test_qpoases_and_osqp_agree_on_a_subproblem(small):
+    problem = _problem(small)
+    cons = problem.constraints
+    u = problem.u0
+    J, g, _ = problem.objective_and_gradient(u)
+    lbd, ubd = cons.box.step_bounds(u)
+    lbd, ubd = np.maximum(lbd, -0.5), np.minimum(ubd, 0.5)
+    live = [c for c in cons.outputs if not c.can_never_bind(8.0)]
+    A_fixed = np.vstack([c.G for c in live])
+    rows = [c.all_rows(u, 0.5) for c in live]
+    fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows]))
+    var = cons.autocorr.linearization(u)
+    gn = g / np.abs(g).max()
+    sols = {s: SubproblemSolver(problem.N, A_fixed, 30, s).solve(gn, 1e-3 / 0.5, lbd, ubd, fixed, var)
+            for s in ("qpoases", "osqp")}
+    assert np.max(np.abs(sols["qpoases"] - sols["osqp"])) < 1e-6
+    # and it is the minimizer: no better feasible point along random feasible directions
+    obj = {s: gn @ d + 0.5 * 2e-3 * d @ d for s, d in sols.items()}
+    assert obj["qpoases"] == pytest.approx(obj["osqp"], rel=1e-7)
+
+
+def test_qcqp_baseline_is_feasible_and_improves(small):
+    problem = _problem(small)
+    q = solve_qcqp(problem)
+    assert q.status == "Solve_Succeeded"
+    assert max(q.max_violation.values()) == 0.0
+    assert q.ratio > 1.5
+
+
+def test_scaled_baseline(small):
+    problem = _problem(small)
+    sb = scaled_baseline(problem)
+    assert sb["alpha"] > 1.0
+    scaled = sb["alpha"] * problem.u0
+    assert problem.constraints.max_violation(scaled) <= 1e-12
+    # the binding constraint is exactly active after scaling
+    rep = problem.constraints.report(scaled)[sb["binding"]]
+    assert rep["max_abs"] == pytest.approx(rep["bound"], rel=1e-12)
+    assert sb["trace_F"] == pytest.approx(sb["alpha"] ** 2 * np.trace(problem.fim(problem.u0)),
+                                          rel=1e-12)
+
+
+@pytest.mark.parametrize("crit", ["D", "A"])
+def test_other_criteria_decrease_true_criterion(small, crit):
+    problem = _problem(small, crit)
+    res, iterates = _run(problem)
+    J = np.array([row["J"] for row in res.history])
+    assert len(J) > 2
+    assert np.all(np.diff(J) <= 0.0)
+    assert J[-1] < J[0]
+    for u in iterates:
+        assert problem.constraints.max_violation(u) == 0.0
+    assert problem.criterion.value(problem.fim(res.u)) == pytest.approx(res.J, rel=1e-12)
+
+
+def test_infeasible_start_names_the_constraint(small):
+    study, exp, at = small
+    from dataclasses import replace
+    design = replace(study.design, output_limits={**study.design.output_limits, "a1": 0.1})
+    problem = build_problem(at, design, exp.baseline())
+    with pytest.raises(InfeasibleStartError, match=r"'a1' constraint by 0\.12"):
+        successive_qp(problem)
+
+
+def test_bad_solver_name(small, tmp_path):
+    problem = _problem(small)
+    with pytest.raises(ValueError, match="unknown QP solver 'cplex'.*qpoases"):
+        successive_qp(problem, SCPOptions(solver="cplex"))
+    text = SMALL.read_text().replace("solver: qpoases", "solver: cplex").replace(
+        "../../models", str(SMALL.parent.parent.parent / "models"))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match=r"bad\.yaml: field 'design\.solver'.*'cplex'"):
+        load_study(bad)
