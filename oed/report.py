@@ -31,6 +31,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
 
 from oed.io import atomic_path
 
@@ -65,7 +66,10 @@ _STYLE = {
 }
 _DPI = 150
 _INPUT_ORDER = ("prbs", "optimal")
-_INPUT_LABELS = {"prbs": "PRBS", "optimal": "optimal u*"}
+_INPUT_LABELS = {"prbs": "PRBS", "optimal": r"optimal $u^\star$"}
+_SHORT_LABELS = {"prbs": "PRBS", "optimal": "optimal"}
+#: legend to the right of its axes (constrained layout makes room for it)
+_OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxespad": 0.0}
 
 
 # --------------------------------------------------------------------------- validation
@@ -165,6 +169,11 @@ def _symmetric_ylim(ax, data_max: float, limit: float | None) -> None:
         ax.set_ylim(-1.12 * top, 1.12 * top)
 
 
+def _unit(text: str) -> str:
+    """Unit text for a title: powers as superscripts (``kg m^2`` -> ``kg m²``)."""
+    return text.replace("^2", "²").replace("^3", "³").replace("^-1", "⁻¹")
+
+
 def _input_color(name: str, others: list[str]) -> str:
     if name in COLORS and name in _INPUT_ORDER:
         return COLORS[name]
@@ -222,24 +231,25 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
                   label="start (PRBS)")
         ts, uo = _step_xy(t, u_opt)
         ax_u.plot(ts, uo, drawstyle="steps-post", color=COLORS["optimal"], lw=1.3,
-                  label="optimal u*")
+                  label=r"optimal $u^\star$")
         if limit is not None:
-            _bounds(ax_u, limit, label=f"input limit ±{limit:g} Nm")
+            _bounds(ax_u, limit, label=f"limits ±{limit:g} Nm")
         _symmetric_ylim(ax_u, float(max(np.abs(u_opt).max(), np.abs(u_start).max())), limit)
         ax_u.set_xlim(ts[0], ts[-1])
-        ax_u.set_xlabel("time t (s)")
-        ax_u.set_ylabel("input torque u (Nm)")
-        ax_u.set_title("Optimal input sequence u*")
-        ax_u.legend(loc="upper right", ncols=3)
+        ax_u.set_xlabel("time $t$ (s)")
+        ax_u.set_ylabel("input torque $u$ (Nm)")
+        ax_u.set_title(r"Optimal input sequence $u^\star$")
+        ax_u.legend(**_OUTSIDE)
 
         # bottom: the cost per iteration
         it, J, trF = h["iteration"].to_numpy(), h["J"].to_numpy(), h["trace_F"].to_numpy()
         ax_j.plot(it, J, "o-", color=COLORS["optimal"], ms=4, lw=1.0, mfc="white", mew=1.2)
         ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label="start (PRBS)")
-        ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label="final u*")
+        ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label=r"final $u^\star$")
         t_opt = bool(np.allclose(J, -trF, rtol=1e-9, atol=0.0))
-        ax_j.set_ylabel("cost J = −trace F" if t_opt else "cost J")
-        ax_j.set_xlabel("iteration i")
+        ax_j.set_ylabel(r"cost $J = -\mathrm{tr}\,F$" if t_opt else "cost $J$")
+        ax_j.set_xlabel("iteration $i$")
+        ax_j.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax_j.set_title("Objective against iteration")
         if it.size > 1:
             ax_j.set_xlim(it[0] - 0.03 * (it[-1] - it[0]) - 0.5,
@@ -247,11 +257,12 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
         if trF[0] != 0.0:
             ratio = trF[-1] / trF[0]
             ax_j.text(0.98, 0.93,
-                      f"trace F(u*) / trace F(PRBS) = {ratio:.3g}\n"
+                      r"$\mathrm{tr}\,F(u^\star)\,/\,\mathrm{tr}\,F(\mathrm{PRBS})$"
+                      f" = {ratio:.3g}\n"
                       f"{int(it[-1]) if float(it[-1]).is_integer() else it[-1]:g} iterations",
                       transform=ax_j.transAxes, ha="right", va="top",
                       bbox={"boxstyle": "round,pad=0.35", "fc": "white", "ec": "0.7"})
-        ax_j.legend(loc="lower left")
+        ax_j.legend(**_OUTSIDE)
         fig.suptitle("Time-domain optimal input design (cf. Priess et al. 2015, Fig. 4)",
                      fontsize=12)
         return _save(fig, out_path)
@@ -330,46 +341,50 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
         # angles
         if y_prbs is not None:
             ax_a.plot(t_out, y_prbs[:, 0], color=c_prbs, lw=0.9, alpha=0.55,
-                      label="α1 (PRBS)")
+                      label=r"$\alpha_1$ (PRBS)")
             ax_a.plot(t_out, y_prbs[:, 1], color=c_prbs, lw=0.9, alpha=0.55, ls=":",
-                      label="α2 (PRBS)")
-        ax_a.plot(t_out, y_opt[:, 0], color=c_opt, lw=1.4, label="α1 (u*)")
-        ax_a.plot(t_out, y_opt[:, 1], color=c_a2, lw=1.4, label="α2 (u*)")
+                      label=r"$\alpha_2$ (PRBS)")
+        ax_a.plot(t_out, y_opt[:, 0], color=c_opt, lw=1.4, label=r"$\alpha_1$ ($u^\star$)")
+        ax_a.plot(t_out, y_opt[:, 1], color=c_a2, lw=1.4, label=r"$\alpha_2$ ($u^\star$)")
         if math.isclose(lim["a1"], lim["a2"]):
             _bounds(ax_a, lim["a1"], label=f"bounds ±{lim['a1']:g} rad")
         else:
-            _bounds(ax_a, lim["a1"], color=c_opt, label=f"α1 bound ±{lim['a1']:g} rad")
-            _bounds(ax_a, lim["a2"], color=c_a2, label=f"α2 bound ±{lim['a2']:g} rad")
+            _bounds(ax_a, lim["a1"], color=c_opt, label=rf"$\alpha_1$ bounds ±{lim['a1']:g} rad")
+            _bounds(ax_a, lim["a2"], color=c_a2, label=rf"$\alpha_2$ bounds ±{lim['a2']:g} rad")
         ang = [y_opt[:, :2]] + ([y_prbs[:, :2]] if y_prbs is not None else [])
         _symmetric_ylim(ax_a, float(max(np.abs(a).max() for a in ang)),
                         max(lim["a1"], lim["a2"]))
         ax_a.set_ylabel("angle (rad)")
-        ax_a.set_title("Simulated angles α1 (seat) and α2 (torso)")
-        ax_a.legend(loc="upper right", ncols=5 if y_prbs is not None else 3)
+        ax_a.set_title(r"Simulated angles $\alpha_1$ (seat) and $\alpha_2$ (torso)")
+        ax_a.legend(**_OUTSIDE)
 
         # differential angle
         if y_prbs is not None:
             ax_d.plot(t_out, y_prbs[:, 2], color=c_prbs, lw=0.9, alpha=0.55, label="PRBS")
-        ax_d.plot(t_out, y_opt[:, 2], color=c_opt, lw=1.4, label="δ = α2 − α1 (u*)")
+        ax_d.plot(t_out, y_opt[:, 2], color=c_opt, lw=1.4, label=r"$\delta$ ($u^\star$)")
         _bounds(ax_d, lim["delta"], label=f"bounds ±{lim['delta']:g} rad")
         dd = [y_opt[:, 2]] + ([y_prbs[:, 2]] if y_prbs is not None else [])
         _symmetric_ylim(ax_d, float(max(np.abs(a).max() for a in dd)), lim["delta"])
-        ax_d.set_ylabel("δ (rad)")
-        ax_d.set_title("Differential angle δ = α2 − α1")
-        ax_d.legend(loc="upper right", ncols=3)
+        ax_d.set_ylabel(r"$\delta$ (rad)")
+        ax_d.set_title(r"Differential angle $\delta = \alpha_2 - \alpha_1$")
+        ax_d.legend(**_OUTSIDE)
 
         # human torque
         if y_prbs is not None:
             ax_h.plot(t_out, y_prbs[:, 3], color=c_prbs, lw=0.9, alpha=0.55, label="PRBS")
-        ax_h.plot(t_out, y_opt[:, 3], color=c_opt, lw=1.2, label="u_h (u*)")
+        ax_h.plot(t_out, y_opt[:, 3], color=c_opt, lw=1.2, label=r"$u_h$ ($u^\star$)")
         if lim["u_h"] is not None:
             _bounds(ax_h, lim["u_h"], label=f"bounds ±{lim['u_h']:g} Nm")
         hh = [y_opt[:, 3]] + ([y_prbs[:, 3]] if y_prbs is not None else [])
         _symmetric_ylim(ax_h, float(max(np.abs(a).max() for a in hh)), lim["u_h"])
-        ax_h.set_ylabel("u_h (Nm)")
-        ax_h.set_xlabel("time t (s)")
-        ax_h.set_title("Human control torque u_h", fontsize=10)
-        ax_h.legend(loc="upper right", ncols=3)
+        ax_h.set_ylabel("$u_h$ (Nm)")
+        ax_h.set_xlabel("time $t$ (s)")
+        title = "Human control torque $u_h$"
+        if lim["u_h"] is not None:
+            peak = float(np.abs(y_opt[:, 3]).max())
+            title += rf" (peak $|u_h|$ = {peak:.3g} Nm, {100.0 * peak / lim['u_h']:.0f} % of bound)"
+        ax_h.set_title(title, fontsize=10)
+        ax_h.legend(**_OUTSIDE)
         ax_a.set_xlim(t_out[0], t_out[-1])
         for ax in (ax_a, ax_d):
             ax.tick_params(labelbottom=False)
@@ -377,19 +392,19 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
         # autocorrelation
         lo, hi = rho_prbs - beta, rho_prbs + beta
         ax_r.fill_between(lags, lo, hi, color=COLORS["band"], alpha=0.22, lw=0,
-                          label=f"band ρ(PRBS) ± β (β = {beta:g})")
+                          label=rf"$\rho(\mathrm{{PRBS}}) \pm \beta$, $\beta$ = {beta:g}")
         ax_r.plot(lags, lo, color=COLORS["bound"], ls="--", lw=0.9)
         ax_r.plot(lags, hi, color=COLORS["bound"], ls="--", lw=0.9)
-        ax_r.plot(lags, rho_prbs, color=c_prbs, lw=1.3, label="ρ(PRBS)")
+        ax_r.plot(lags, rho_prbs, color=c_prbs, lw=1.3, label=r"$\rho(\mathrm{PRBS})$")
         ax_r.plot(lags, rho_opt, "o-", color=c_opt, lw=0.8, ms=2.8 if m > 60 else 4,
-                  label="ρ(u*)")
+                  label=r"$\rho(u^\star)$")
         ax_r.axhline(0.0, color="0.3", lw=0.6)
         pad = 0.01 * (lags[-1] - lags[0]) if m > 1 else 0.5
         ax_r.set_xlim(lags[0] - pad, lags[-1] + pad)
-        ax_r.set_xlabel("lag j (samples)")
-        ax_r.set_ylabel("ρ_j = R_uu(j) / R_uu(0)")
+        ax_r.set_xlabel("lag $j$ (samples)")
+        ax_r.set_ylabel(r"$\rho_j = R_{uu}(j)\,/\,R_{uu}(0)$")
         ax_r.set_title("Normalized autocorrelation of the input")
-        ax_r.legend(loc="upper right", ncols=3)
+        ax_r.legend(**_OUTSIDE)
         fig.suptitle("Simulated response to the optimal input (cf. Priess et al. 2015, Fig. 5)",
                      fontsize=12)
         return _save(fig, out_path)
@@ -511,32 +526,32 @@ def variance_figure(estimates, theta_true, names, out_path, crb_var=None, units=
                     ax.plot(xj, data[j], "o", ms=2.6, color=colors[inputs[j]], alpha=0.8,
                             mew=0, zorder=3)
             ax.axhline(theta_true[i], color=COLORS["true"], lw=1.1, ls="-", zorder=2)
-            ax.set_xticks(pos, [_INPUT_LABELS.get(k, k).replace(" u*", "") for k in inputs])
+            ax.set_xticks(pos, [_SHORT_LABELS.get(k, k) for k in inputs])
             ax.set_xlim(-0.6, pos[-1] + 0.6)
             ax.grid(axis="x", visible=False)
-            title = name if units is None or not units[i] else f"{name} ({units[i]})"
-            ax.set_title(title, fontsize=10.5)
+            title = name if units is None or not units[i] else f"{name} ({_unit(units[i])})"
+            ax.set_title(title, fontsize=10.5, loc="left")
             ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4), useOffset=False)
             if "prbs" in inputs and "optimal" in inputs:
                 vp = data[inputs.index("prbs")]
                 vo = data[inputs.index("optimal")]
                 if vp.size > 1 and vo.size > 1 and np.var(vp, ddof=1) > 0.0:
                     r = np.var(vo, ddof=1) / np.var(vp, ddof=1)
-                    ax.text(0.03, 0.04, f"var ratio {r:.2g}", transform=ax.transAxes,
-                            fontsize=8, ha="left", va="bottom",
-                            bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none",
-                                  "alpha": 0.8}, zorder=5)
+                    ax.set_title(f"ratio {r:.2g}", fontsize=8.5, loc="right", color="0.25")
         for ax in axes[p:]:
             ax.set_axis_off()
         handles = [Patch(fc=colors[k], ec=colors[k], alpha=0.5,
                          label=f"{_INPUT_LABELS.get(k, k)} estimates") for k in inputs]
         handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
         for k in inputs:
-            if k in crb_sd:
+            if k in crb_sd and np.any(np.isfinite(crb_sd[k])):
                 handles.append(Patch(fc=colors[k], ec=colors[k], alpha=0.13, ls="--",
                                      label=f"±1σ Cramér-Rao ({_INPUT_LABELS.get(k, k)})"))
         counts = ", ".join(f"{_INPUT_LABELS.get(k, k)}: {int(np.sum(labels == k))}"
                            for k in inputs)
+        if "prbs" in inputs and "optimal" in inputs:
+            handles.append(Line2D([], [], ls="none",
+                                  label="ratio: sample variance\noptimal / PRBS"))
         axes[p].legend(handles=handles, loc="center", frameon=False, fontsize=9,
                        title=f"trials ({counts})", title_fontsize=8.5)
         fig.suptitle("Parameter estimates: PRBS vs optimal input", fontsize=12)

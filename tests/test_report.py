@@ -1,0 +1,285 @@
+"""Report figures (oed.report): valid PNGs, atomic writes, input validation."""
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from matplotlib.figure import Figure
+
+from oed import report
+from oed.report import figure4, figure5, variance_figure
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+N = 60
+T = 0.1
+NAMES = ["K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w"]
+THETA = np.array([-330.0, -430.0, -85.0, -125.0, 2.5, 2.0, 0.10, 0.25, 0.30, 0.08, 0.10])
+LIMITS = {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0}
+
+
+# --------------------------------------------------------------------------- data
+@pytest.fixture
+def fig4_args():
+    rng = np.random.default_rng(0)
+    t = np.arange(N) * T
+    u_start = 6.0 * np.where(np.sin(np.arange(N) / 3.0) >= 0.0, 1.0, -1.0)
+    u_opt = np.clip(u_start + rng.normal(0.0, 1.0, N), -8.0, 8.0)
+    tr = 100.0 * (1.0 + 0.6 * (1.0 - np.exp(-np.arange(8) / 2.0)))
+    history = [{"iteration": i, "J": -v, "trace_F": v, "step": 0.5} for i, v in enumerate(tr)]
+    return dict(t=t, u_opt=u_opt, u_start=u_start, history=history, input_limit=8.0)
+
+
+def _outputs(u):
+    a1 = np.convolve(u, 0.004 * np.exp(-np.arange(20) / 5.0))[:N]
+    a2 = np.convolve(u, 0.005 * np.exp(-np.arange(20) / 4.0))[:N]
+    return np.column_stack([a1, a2, a2 - a1, 30.0 * a2])
+
+
+@pytest.fixture
+def fig5_args(fig4_args):
+    u, u0 = fig4_args["u_opt"], fig4_args["u_start"]
+    lags = np.arange(1, N // 2 + 1)
+    rho = lambda s: np.array([s[:-j] @ s[j:] for j in lags]) / (s @ s)  # noqa: E731
+    return dict(t_out=(np.arange(N) + 1) * T, y_opt=_outputs(u), limits=dict(LIMITS),
+                lags=lags, rho_opt=rho(u), rho_prbs=rho(u0), beta=0.1, y_prbs=_outputs(u0))
+
+
+@pytest.fixture
+def var_args():
+    rng = np.random.default_rng(1)
+    sd = 0.1 * np.abs(THETA)
+    rows = [{"input": inp, **dict(zip(NAMES, THETA + f * sd * rng.normal(size=THETA.size)))}
+            for inp, f in (("prbs", 1.0), ("optimal", 0.5)) for _ in range(10)]
+    return dict(estimates=pd.DataFrame(rows), theta_true=THETA, names=NAMES,
+                crb_var={"prbs": sd**2, "optimal": (0.5 * sd) ** 2})
+
+
+def _png_size(path):
+    """(width, height) in pixels from the IHDR chunk; asserts the PNG signature."""
+    data = path.read_bytes()
+    assert data[:8] == PNG_SIGNATURE
+    assert data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+def _assert_png(path, min_bytes=20_000, min_height=600):
+    assert path.is_file()
+    assert path.stat().st_size > min_bytes
+    w, h = _png_size(path)
+    assert 800 <= w <= 2000 and min_height <= h <= 1600
+    # nothing but the target in its directory: no temporary file left behind
+    assert [p.name for p in path.parent.iterdir()] == [path.name]
+
+
+# --------------------------------------------------------------------------- PNGs
+def test_figure4_writes_png(tmp_path, fig4_args):
+    out = tmp_path / "fig4.png"
+    assert figure4(out_path=out, **fig4_args) == out
+    _assert_png(out)
+
+
+def test_figure4_history_dataframe_and_no_limit(tmp_path, fig4_args):
+    fig4_args["history"] = pd.DataFrame(fig4_args["history"])
+    fig4_args["input_limit"] = None
+    out = tmp_path / "sub" / "dir" / "fig4.png"    # missing parents are created
+    figure4(out_path=out, **fig4_args)
+    _assert_png(out)
+
+
+def test_figure4_single_history_row(tmp_path, fig4_args):
+    fig4_args["history"] = fig4_args["history"][:1]
+    out = tmp_path / "fig4.png"
+    figure4(out_path=out, **fig4_args)
+    _assert_png(out)
+
+
+def test_figure5_writes_png(tmp_path, fig5_args):
+    out = tmp_path / "fig5.png"
+    assert figure5(out_path=out, **fig5_args) == out
+    _assert_png(out)
+
+
+def test_figure5_without_prbs_response_and_u_h_limit(tmp_path, fig5_args):
+    fig5_args.pop("y_prbs")
+    fig5_args["limits"] = {"a1": 0.26, "a2": 0.3, "delta": 0.5}
+    out = tmp_path / "fig5.png"
+    figure5(out_path=out, **fig5_args)
+    _assert_png(out)
+
+
+def test_variance_figure_writes_png(tmp_path, var_args):
+    out = tmp_path / "var.png"
+    units = ["Nm/rad"] * 2 + ["Nms/rad"] * 2 + ["kg m^2"] * 2 + ["m"] * 3 + ["s"] * 2
+    assert variance_figure(out_path=out, units=units, **var_args) == out
+    _assert_png(out)
+
+
+def test_variance_figure_without_crb_with_nans_and_one_input(tmp_path, var_args):
+    est = var_args["estimates"].copy()
+    est.loc[est["input"] == "optimal", "K1"] = np.nan     # all optimal K1 fits failed
+    est.loc[0, "J2"] = np.nan
+    out = tmp_path / "var.png"
+    variance_figure(est, THETA, NAMES, out)
+    _assert_png(out)
+    out.unlink()
+    variance_figure(est[est["input"] == "prbs"], THETA, NAMES, out,
+                    crb_var={"prbs": np.full(THETA.size, np.nan)})
+    _assert_png(out)
+
+
+def test_variance_figure_few_parameters(tmp_path, var_args):
+    out = tmp_path / "var.png"
+    variance_figure(var_args["estimates"], THETA[:3], NAMES[:3], out)
+    _assert_png(out, min_bytes=10_000, min_height=300)   # one row of panels
+
+
+def test_file_mode_follows_umask(tmp_path, fig4_args):
+    out = tmp_path / "fig4.png"
+    old = os.umask(0o027)
+    try:
+        figure4(out_path=out, **fig4_args)
+    finally:
+        os.umask(old)
+    assert out.stat().st_mode & 0o777 == 0o640
+
+
+def test_no_pyplot_import():
+    code = "import sys, oed.report; assert 'matplotlib.pyplot' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --------------------------------------------------------------------------- failures
+def _call(kind, args, out):
+    fn = {"fig4": figure4, "fig5": figure5, "var": variance_figure}[kind]
+    return fn(out_path=out, **args)
+
+
+@pytest.fixture
+def all_args(fig4_args, fig5_args, var_args):
+    return {"fig4": fig4_args, "fig5": fig5_args, "var": var_args}
+
+
+@pytest.mark.parametrize("kind", ["fig4", "fig5", "var"])
+def test_out_path_is_directory_leaves_nothing_behind(tmp_path, all_args, kind):
+    target = tmp_path / "plot.png"
+    target.mkdir()
+    (target / "keep.txt").write_text("x")
+    with pytest.raises(OSError):
+        _call(kind, all_args[kind], target)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plot.png"]
+    assert [p.name for p in target.iterdir()] == ["keep.txt"]
+
+
+@pytest.mark.parametrize("kind", ["fig4", "fig5", "var"])
+def test_failing_savefig_keeps_existing_file(tmp_path, all_args, kind, monkeypatch):
+    target = tmp_path / "plot.png"
+    target.write_bytes(b"old content")
+
+    def broken_savefig(self, fname, *args, **kwargs):
+        with open(fname, "wb") as fh:          # a half-written file ...
+            fh.write(PNG_SIGNATURE + b"partial")
+        raise RuntimeError("disk full")        # ... then the failure
+
+    monkeypatch.setattr(Figure, "savefig", broken_savefig)
+    with pytest.raises(RuntimeError, match="disk full"):
+        _call(kind, all_args[kind], target)
+    assert target.read_bytes() == b"old content"
+    assert [p.name for p in tmp_path.iterdir()] == ["plot.png"]
+
+
+def test_validation_happens_before_writing(tmp_path, fig4_args):
+    out = tmp_path / "fig4.png"
+    fig4_args["u_opt"] = fig4_args["u_opt"][:-1]
+    with pytest.raises(ValueError):
+        figure4(out_path=out, **fig4_args)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- bad inputs
+def _set(d, key, value):
+    d = dict(d)
+    d[key] = value
+    return d
+
+
+BAD_FIG4 = {
+    "u_opt short": lambda a: _set(a, "u_opt", a["u_opt"][:-1]),
+    "u_start 2-D": lambda a: _set(a, "u_start", a["u_start"].reshape(6, 10)),
+    "t short": lambda a: _set(a, "t", a["t"][:-2]),
+    "t one sample": lambda a: {**a, "t": a["t"][:1], "u_opt": a["u_opt"][:1],
+                               "u_start": a["u_start"][:1]},
+    "t decreasing": lambda a: _set(a, "t", a["t"][::-1]),
+    "u NaN": lambda a: _set(a, "u_opt", np.where(np.arange(N) == 3, np.nan, a["u_opt"])),
+    "history key": lambda a: _set(a, "history", [{"iteration": 0, "J": -1.0}]),
+    "history empty": lambda a: _set(a, "history", []),
+    "history not dicts": lambda a: _set(a, "history", [1, 2, 3]),
+    "limit negative": lambda a: _set(a, "input_limit", -8.0),
+    "limit nan": lambda a: _set(a, "input_limit", float("nan")),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FIG4))
+def test_figure4_bad_inputs(tmp_path, fig4_args, case):
+    with pytest.raises(ValueError):
+        figure4(out_path=tmp_path / "f.png", **BAD_FIG4[case](fig4_args))
+    assert list(tmp_path.iterdir()) == []
+
+
+BAD_FIG5 = {
+    "y_opt 3 columns": lambda a: _set(a, "y_opt", a["y_opt"][:, :3]),
+    "y_opt transposed": lambda a: _set(a, "y_opt", a["y_opt"].T),
+    "y_opt rows": lambda a: _set(a, "y_opt", a["y_opt"][:-1]),
+    "y_prbs shape": lambda a: _set(a, "y_prbs", a["y_prbs"][:, :2]),
+    "t_out short": lambda a: _set(a, "t_out", a["t_out"][:-1]),
+    "rho_opt short": lambda a: _set(a, "rho_opt", a["rho_opt"][:-1]),
+    "rho_prbs 2-D": lambda a: _set(a, "rho_prbs", a["rho_prbs"][None, :]),
+    "lags unsorted": lambda a: _set(a, "lags", a["lags"][::-1]),
+    "beta zero": lambda a: _set(a, "beta", 0.0),
+    "limits missing": lambda a: _set(a, "limits", {"a1": 0.26, "a2": 0.26}),
+    "limits negative": lambda a: _set(a, "limits", {**LIMITS, "delta": -0.5}),
+    "limits not dict": lambda a: _set(a, "limits", [0.26, 0.26, 0.5, 60.0]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FIG5))
+def test_figure5_bad_inputs(tmp_path, fig5_args, case):
+    with pytest.raises(ValueError):
+        figure5(out_path=tmp_path / "f.png", **BAD_FIG5[case](fig5_args))
+    assert list(tmp_path.iterdir()) == []
+
+
+BAD_VAR = {
+    "theta short": lambda a: _set(a, "theta_true", THETA[:-1]),
+    "theta 2-D": lambda a: _set(a, "theta_true", THETA[None, :]),
+    "missing column": lambda a: _set(a, "estimates", a["estimates"].drop(columns="tau")),
+    "missing input": lambda a: _set(a, "estimates", a["estimates"].drop(columns="input")),
+    "no rows": lambda a: _set(a, "estimates", a["estimates"].iloc[:0]),
+    "not a frame": lambda a: _set(a, "estimates", a["estimates"].to_dict()),
+    "no names": lambda a: {**a, "names": [], "theta_true": THETA[:0]},
+    "duplicate names": lambda a: {**a, "names": NAMES[:-1] + ["K1"]},
+    "crb shape": lambda a: _set(a, "crb_var", {"prbs": np.ones(3)}),
+    "crb negative": lambda a: _set(a, "crb_var", {"prbs": -np.ones(THETA.size)}),
+    "crb unknown input": lambda a: _set(a, "crb_var", {"chirp": np.ones(THETA.size)}),
+    "text estimates": lambda a: _set(a, "estimates", a["estimates"].assign(K1="abc")),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_VAR))
+def test_variance_figure_bad_inputs(tmp_path, var_args, case):
+    with pytest.raises(ValueError):
+        variance_figure(out_path=tmp_path / "f.png", **BAD_VAR[case](var_args))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_units_length_checked(tmp_path, var_args):
+    with pytest.raises(ValueError, match="units"):
+        variance_figure(out_path=tmp_path / "f.png", units=["m"], **var_args)
+
+
+def test_colors_are_shared():
+    assert report.COLORS["prbs"] != report.COLORS["optimal"]
