@@ -1,0 +1,129 @@
+"""The variance table: estimates under the PRBS vs the optimal input (the paper's Table 1).
+
+Plain pandas/numpy over an estimates frame; no files.  Confidence intervals
+on a sample variance use the chi-square law of ``(n - 1) s^2 / sigma^2`` and
+on a ratio of two independent sample variances the F law (both assume
+normally distributed estimates, which the Cramer-Rao regime implies).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+__all__ = ["PAPER_TABLE1", "variance_table", "to_markdown", "findings"]
+
+#: Priess et al. 2015, Table 1: (variance under the PRBS, variance under u*), 10 trials each.
+PAPER_TABLE1 = {
+    "K1": (2727, 2238), "K2": (2374, 496.6), "K3": (5.306e4, 5840), "K4": (1.621e4, 1238),
+    "J1": (1.031, 0.2304), "J2": (0.228, 0.298), "l1": (0.0007639, 0.0005456),
+    "l12": (0.0008781, 0.001225), "l2": (0.004951, 0.0009266), "tau": (0.0004225, 0.000375),
+    "T_w": (0.005771, 0.0004575),
+}
+
+
+def _var_ci(s2, n, level):
+    a = 1.0 - level
+    lo = (n - 1) * s2 / stats.chi2.ppf(1 - a / 2, n - 1)
+    hi = (n - 1) * s2 / stats.chi2.ppf(a / 2, n - 1)
+    return lo, hi
+
+
+def _ratio_ci(r, n_num, n_den, level):
+    a = 1.0 - level
+    lo = r / stats.f.ppf(1 - a / 2, n_num - 1, n_den - 1)
+    hi = r / stats.f.ppf(a / 2, n_num - 1, n_den - 1)
+    return lo, hi
+
+
+def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: dict,
+                   level: float = 0.95) -> pd.DataFrame:
+    """Per parameter: true value, mean and variance under each input, ratios and intervals.
+
+    Parameters
+    ----------
+    estimates : DataFrame with columns ``input`` (prbs|optimal), ``converged`` and one
+        column per parameter; only converged fits enter the statistics
+    names, units : parameter names and units
+    theta_true : (p,) the virtual subject
+    crb_var : {'prbs': (p,), 'optimal': (p,)} Cramer-Rao variances of one trial
+    level : confidence level of the intervals
+
+    Returns
+    -------
+    DataFrame, one row per parameter; ``ratio = var_optimal / var_prbs``.
+    """
+    est = estimates[estimates["converged"].astype(bool)]
+    groups = {k: est[est["input"] == k] for k in ("prbs", "optimal")}
+    rows = []
+    for i, (name, unit) in enumerate(zip(names, units)):
+        row = {"parameter": name, "unit": unit, "true": float(theta_true[i])}
+        for k, g in groups.items():
+            x = g[name].to_numpy(dtype=float)
+            n = x.size
+            row[f"n_{k}"] = n
+            row[f"mean_{k}"] = float(np.mean(x)) if n else np.nan
+            s2 = float(np.var(x, ddof=1)) if n > 1 else np.nan
+            row[f"var_{k}"] = s2
+            lo, hi = _var_ci(s2, n, level) if n > 1 else (np.nan, np.nan)
+            row[f"var_{k}_ci_low"], row[f"var_{k}_ci_high"] = lo, hi
+            row[f"crb_var_{k}"] = float(crb_var[k][i])
+        r = row["var_optimal"] / row["var_prbs"]
+        row["ratio"] = r
+        row["ratio_ci_low"], row["ratio_ci_high"] = (
+            _ratio_ci(r, row["n_optimal"], row["n_prbs"], level)
+            if row["n_optimal"] > 1 and row["n_prbs"] > 1 else (np.nan, np.nan))
+        row["crb_ratio"] = row["crb_var_optimal"] / row["crb_var_prbs"]
+        pv = PAPER_TABLE1.get(name)
+        row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def findings(table: pd.DataFrame) -> dict:
+    """Counts a reader needs to judge the claim: where u* lowers the variance, and by how much."""
+    lower = table["ratio"] < 1
+    sig = table["ratio_ci_high"] < 1
+    crb_lower = table["crb_ratio"] < 1
+    within = (table["var_prbs_ci_low"] <= table["crb_var_prbs"]) & \
+             (table["crb_var_prbs"] <= table["var_prbs_ci_high"])
+    within_opt = (table["var_optimal_ci_low"] <= table["crb_var_optimal"]) & \
+                 (table["crb_var_optimal"] <= table["var_optimal_ci_high"])
+    return {
+        "n_parameters": int(len(table)),
+        "lower_variance": int(lower.sum()),
+        "significantly_lower": int(sig.sum()),
+        "crb_predicts_lower": int(crb_lower.sum()),
+        "median_ratio": float(np.median(table["ratio"])),
+        "geometric_mean_ratio": float(np.exp(np.mean(np.log(table["ratio"])))),
+        "crb_inside_ci_prbs": int(within.sum()),
+        "crb_inside_ci_optimal": int(within_opt.sum()),
+        "paper_lower_variance": int((table["paper_ratio"] < 1).sum()),
+    }
+
+
+def to_markdown(table: pd.DataFrame, title: str) -> str:
+    """A readable Markdown table (no extra dependency)."""
+    cols = [("parameter", "param"), ("true", "true"), ("mean_prbs", "mean PRBS"),
+            ("var_prbs", "var PRBS"), ("mean_optimal", "mean u*"), ("var_optimal", "var u*"),
+            ("ratio", "ratio u*/PRBS"), ("ratio_ci", "95% CI"), ("crb_ratio", "CRB ratio"),
+            ("crb_var_prbs", "CRB var PRBS"), ("crb_var_optimal", "CRB var u*"),
+            ("paper_ratio", "paper ratio")]
+    lines = [f"### {title}", "", "| " + " | ".join(h for _, h in cols) + " |",
+             "|" + "|".join("---" for _ in cols) + "|"]
+    for _, r in table.iterrows():
+        cells = []
+        for key, _ in cols:
+            if key == "parameter":
+                cells.append(f"{r['parameter']} ({r['unit']})" if r["unit"] else r["parameter"])
+            elif key == "ratio_ci":
+                cells.append(f"[{r['ratio_ci_low']:.3g}, {r['ratio_ci_high']:.3g}]")
+            else:
+                cells.append(f"{r[key]:.4g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    n = int(table["n_prbs"].iloc[0]), int(table["n_optimal"].iloc[0])
+    lines += ["", f"{n[0]} PRBS and {n[1]} optimal-input fits (converged only). ratio = variance "
+              "under u* / variance under the PRBS (< 1: u* is better); CRB = Cramer-Rao variance "
+              "of one trial predicted by F at theta_hat; paper ratio = the paper's Table 1 "
+              "(measured on a real subject, 10 trials each)."]
+    return "\n".join(lines) + "\n"
