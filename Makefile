@@ -10,9 +10,10 @@ OUT    := results/$(NAME)
 MODEL  := models/seated_balance.yaml
 SRC    := $(shell find oed -name '*.py')
 
-.PHONY: all test bench clean model fim
+.PHONY: all test bench clean model fim prelim design trials table
 
-all: model fim
+# the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
+all: model fim table
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -35,6 +36,22 @@ fim: $(OUT)/fim_prbs.json
 $(OUT)/fim_prbs.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
 	mkdir -p $(OUT)
 	$(OED) fim $(STUDY) --json --out $@
+
+prelim: $(OUT)/prelim/theta_hat.json
+$(OUT)/prelim/theta_hat.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
+	$(OED) prelim $(STUDY)
+
+design: $(OUT)/design/summary.json
+$(OUT)/design/summary.json: $(OUT)/prelim/theta_hat.json
+	$(OED) design $(STUDY)
+
+trials: $(OUT)/trials/estimates.csv
+$(OUT)/trials/estimates.csv: $(OUT)/design/summary.json
+	$(OED) trials $(STUDY)
+
+table: $(OUT)/table/variance.csv
+$(OUT)/table/variance.csv: $(OUT)/trials/estimates.csv
+	$(OED) table $(STUDY)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -202,7 +202,7 @@ class OutputErrorProblem:
         key = theta.tobytes()
         if self._cache_key == key and (self._cache_at.dh is not None or not derivatives):
             return self._cache_at
-        at = self.maps.at(theta, derivatives=derivatives)
+        at = self.maps.at(theta, derivatives=derivatives, initial_state=False)   # x0 = 0
         self._cache_key, self._cache_at = key, at
         return at
 

@@ -66,6 +66,8 @@ def _init_worker(study_path: str, theta_true, theta0, inputs: dict, multistarts:
     from .experiment import Experiment
     from .simulate import VirtualSubject
 
+    # per-trial warnings (stops reached) are summarized once by the parent
+    logging.getLogger("oed.simulate").setLevel(logging.ERROR)
     study = load_study(study_path)
     exp = Experiment.from_study(study)
     _CTX.update(
@@ -83,7 +85,8 @@ def _run_task(task: TrialTask) -> dict:
     fit = c["estimator"].fit(u, trial.y, theta0=c["theta0"], multistarts=c["multistarts"],
                              seed=task.index)
     row = {"input": task.input_name, "set": task.set_name, "trial": task.index,
-           "seed": task.seed, **fit.to_dict(), "hit_stops": bool(trial.hit_stops)}
+           "seed": task.seed, **fit.to_dict(), "hit_stops": bool(trial.hit_stops),
+           "peak_a1": float(trial.peak[0])}
     out = {"row": row}
     if c["keep_data"]:
         out["y"] = trial.y
@@ -147,6 +150,13 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
                         os.environ[k] = v
     finally:
         bar.close()
+    for name in sorted({t.input_name for t in tasks}):
+        hits = [r for r, t in zip(results, tasks) if t.input_name == name and r["row"]["hit_stops"]]
+        if hits:
+            log.warning("%s: %d of %d %s trials took the nonlinear subject's seat beyond its "
+                        "stops, up to |a1| = %.4f rad (flagged in hit_stops; not clipped)", desc,
+                        len(hits), sum(t.input_name == name for t in tasks), name,
+                        max(r["row"]["peak_a1"] for r in hits))
     n_bad = sum(not r["row"]["converged"] for r in results)
     if n_bad:
         log.warning("%s: %d of %d fits did not converge", desc, n_bad, len(results))

@@ -124,21 +124,33 @@ class ExperimentMaps:
         self.markov_jac = ca.Function("markov_jac", [th],
                                       [hv, Ov, ca.jacobian(hv, th), ca.jacobian(Ov, th)],
                                       ["theta"], ["h", "O", "dh", "dO"])
+        # without the initial-state rows' derivatives (most of the cost; unused when x0 = 0)
+        self.markov_jac_u = ca.Function("markov_jac_u", [th], [hv, Ov, ca.jacobian(hv, th)],
+                                        ["theta"], ["h", "O", "dh"])
 
-    def at(self, theta, derivatives: bool = True) -> "MapsAt":
-        """Evaluate the maps at theta (p,). Returns a :class:`MapsAt` (numpy only)."""
+    def at(self, theta, derivatives: bool = True, initial_state: bool = True) -> "MapsAt":
+        """Evaluate the maps at theta (p,). Returns a :class:`MapsAt` (numpy only).
+
+        ``initial_state=False`` skips the derivatives of the x0 columns (``dO``),
+        about three quarters of the cost, for uses with x0 = 0 (fits, designs).
+        """
         theta = np.asarray(theta, dtype=float).reshape(-1)
         if theta.shape != (self.p,):
             raise ValueError(f"theta must have {self.p} entries, got {theta.size}")
         N, ny, n, p = self.N, self.ny, self.n, self.p
         if derivatives:
-            hv, Ov, dh, dO = (np.array(x) for x in self.markov_jac(theta))
-            # vec is column-major: h[j, m] -> index j + ny m ; O[r, s] -> r + ny N s
+            if initial_state:
+                hv, Ov, dh, dO = (np.array(x) for x in self.markov_jac(theta))
+                # vec is column-major: O[r, s] -> index r + ny N s
+                dO = dO.reshape(n, N, ny, p).transpose(1, 2, 0, 3)        # (N, ny, n, p)
+            else:
+                hv, Ov, dh = (np.array(x) for x in self.markov_jac_u(theta))
+                dO = None
+            # vec is column-major: h[j, m] -> index j + ny m
             dh = dh.reshape(N, ny, p)                                    # (N, ny, p)
-            dO = dO.reshape(n, N, ny, p).transpose(1, 2, 0, 3)            # (N, ny, n, p)
             if self.scaling == "relative":
                 dh = dh * theta
-                dO = dO * theta
+                dO = None if dO is None else dO * theta
         else:
             hv, Ov = (np.array(x) for x in self.markov(theta)[:2])
             dh = dO = None
@@ -181,12 +193,26 @@ class MapsAt:
         if self.dh is None:
             raise ValueError("these maps were evaluated without derivatives")
 
-    def _whitened(self):
+    def _need_initial_state(self):
+        if self.dO is None:
+            raise ValueError("these maps were evaluated with initial_state=False: the x0 "
+                             "columns' derivatives are not available")
+
+    def _x0_term(self, dO, x0):
+        """The x0 part of the sensitivities, dO x0 (zero without x0)."""
+        if x0 is None or not np.any(x0):
+            return 0.0
+        self._need_initial_state()
+        return np.einsum("kjsp,s->kjp", dO, self._x0(x0))
+
+    def _whitened(self, initial_state: bool = True):
         """Measured-output sensitivities whitened by Sigma^-1/2: (N, 2, p) and (N, 2, n, p)."""
         self._need_derivatives()
         W = self.maps.whitener
         idx = list(GROUPS["measured"])
         dh = np.einsum("ij,kjp->kip", W, self.dh[:, idx, :])
+        if not initial_state or self.dO is None:
+            return dh, None
         dO = np.einsum("ij,kjsp->kisp", W, self.dO[:, idx, :, :])
         return dh, dO
 
@@ -199,6 +225,7 @@ class MapsAt:
     def H(self, i: int, group: str = "measured") -> np.ndarray:
         """Explicit H_i = dG/dtheta_i (scaled as the maps say): (N * ny_g, n + N)."""
         self._need_derivatives()
+        self._need_initial_state()
         idx = list(GROUPS[group])
         return self._explicit(self.dh[:, idx, i], self.dO[..., i][:, idx, :])
 
@@ -227,16 +254,18 @@ class MapsAt:
         F = S^T S.
         """
         u = self._u(u)
+        with_x0 = x0 is not None and np.any(x0)
         if whiten:
-            dh, dO = self._whitened()
+            dh, dO = self._whitened(initial_state=with_x0)
         else:
             self._need_derivatives()
             idx = list(GROUPS["measured"])
-            dh, dO = self.dh[:, idx, :], self.dO[:, idx, :, :]
+            dh = self.dh[:, idx, :]
+            dO = self.dO[:, idx, :, :] if with_x0 and self.dO is not None else None
         Tu = _lower_toeplitz(u)
         N, m, p = dh.shape
         S = (Tu @ dh.reshape(N, m * p)).reshape(N, m, p)
-        return S + np.einsum("kjsp,s->kjp", dO, self._x0(x0))
+        return S + self._x0_term(dO, x0)
 
     # ------------------------------------------------------------------ information
     def fim(self, u, x0=None) -> np.ndarray:
@@ -255,12 +284,13 @@ class MapsAt:
         W = 0.5 * (W + W.T)
         S = self.sensitivity(u, x0, whiten=True)            # (N, 2, p)
         R = S @ W                                           # (N, 2, p): sum_i W_ij S_i
-        dh, _ = self._whitened()
+        dh, _ = self._whitened(initial_state=False)
         N = dh.shape[0]
         return 2.0 * _correlate_adjoint(dh.reshape(N, -1), R.reshape(N, -1))
 
     def Q(self) -> np.ndarray:
         """Q = sum_i H_i^T Sigma^-1 H_i, (n + N, n + N), so that trace F = U^T Q U."""
+        self._need_initial_state()
         dh, dO = self._whitened()
         N, m, p = dh.shape
         n = dO.shape[2]

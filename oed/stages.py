@@ -196,7 +196,7 @@ def read_trials_csv(path, N: int, T: float, stops: dict):
 
 def _estimates_frame(results, names) -> pd.DataFrame:
     rows = [r["row"] for r in results]
-    cols = ["input", "set", "trial", *names, "cost", "converged", "seed", "hit_stops"]
+    cols = ["input", "set", "trial", *names, "cost", "converged", "seed", "hit_stops", "peak_a1"]
     return pd.DataFrame(rows)[cols]
 
 
@@ -309,7 +309,9 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
         md.append(f"u* lowers the variance of {f['lower_variance']} of {f['n_parameters']} "
                   f"parameters ({f['significantly_lower']} with the 95 % interval of the ratio "
                   f"below 1); the Cramer-Rao bound predicts {f['crb_predicts_lower']}; median "
-                  f"ratio {f['median_ratio']:.3g}. The CRB lies inside the 95 % interval of the "
+                  f"ratio {f['median_ratio']:.3g}; the mean squared error (bias included) is "
+                  f"lower for {f['lower_mse']}, and the bias larger under u* for "
+                  f"{f['larger_bias']}. The CRB lies inside the 95 % interval of the "
                   f"measured variance for {f['crb_inside_ci_prbs']} (PRBS) and "
                   f"{f['crb_inside_ci_optimal']} (u*) parameters.\n")
     table = pd.concat(tables, ignore_index=True)

@@ -63,6 +63,8 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
             n = x.size
             row[f"n_{k}"] = n
             row[f"mean_{k}"] = float(np.mean(x)) if n else np.nan
+            row[f"bias_{k}"] = row[f"mean_{k}"] - row["true"]
+            row[f"mse_{k}"] = float(np.mean((x - row["true"]) ** 2)) if n else np.nan
             s2 = float(np.var(x, ddof=1)) if n > 1 else np.nan
             row[f"var_{k}"] = s2
             lo, hi = _var_ci(s2, n, level) if n > 1 else (np.nan, np.nan)
@@ -74,6 +76,7 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
             _ratio_ci(r, row["n_optimal"], row["n_prbs"], level)
             if row["n_optimal"] > 1 and row["n_prbs"] > 1 else (np.nan, np.nan))
         row["crb_ratio"] = row["crb_var_optimal"] / row["crb_var_prbs"]
+        row["mse_ratio"] = row["mse_optimal"] / row["mse_prbs"]
         pv = PAPER_TABLE1.get(name)
         row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
         rows.append(row)
@@ -91,6 +94,8 @@ def findings(table: pd.DataFrame) -> dict:
                  (table["crb_var_optimal"] <= table["var_optimal_ci_high"])
     return {
         "n_parameters": int(len(table)),
+        "lower_mse": int((table["mse_ratio"] < 1).sum()),
+        "larger_bias": int((table["bias_optimal"].abs() > table["bias_prbs"].abs()).sum()),
         "lower_variance": int(lower.sum()),
         "significantly_lower": int(sig.sum()),
         "crb_predicts_lower": int(crb_lower.sum()),
@@ -107,6 +112,7 @@ def to_markdown(table: pd.DataFrame, title: str) -> str:
     cols = [("parameter", "param"), ("true", "true"), ("mean_prbs", "mean PRBS"),
             ("var_prbs", "var PRBS"), ("mean_optimal", "mean u*"), ("var_optimal", "var u*"),
             ("ratio", "ratio u*/PRBS"), ("ratio_ci", "95% CI"), ("crb_ratio", "CRB ratio"),
+            ("mse_ratio", "MSE ratio"),
             ("crb_var_prbs", "CRB var PRBS"), ("crb_var_optimal", "CRB var u*"),
             ("paper_ratio", "paper ratio")]
     lines = [f"### {title}", "", "| " + " | ".join(h for _, h in cols) + " |",
@@ -124,6 +130,7 @@ def to_markdown(table: pd.DataFrame, title: str) -> str:
     n = int(table["n_prbs"].iloc[0]), int(table["n_optimal"].iloc[0])
     lines += ["", f"{n[0]} PRBS and {n[1]} optimal-input fits (converged only). ratio = variance "
               "under u* / variance under the PRBS (< 1: u* is better); CRB = Cramer-Rao variance "
-              "of one trial predicted by F at theta_hat; paper ratio = the paper's Table 1 "
+              "of one trial predicted by F at theta_hat; MSE ratio = mean squared error about the "
+              "true value (variance + bias^2), u* / PRBS; paper ratio = the paper's Table 1 "
               "(measured on a real subject, 10 trials each)."]
     return "\n".join(lines) + "\n"
