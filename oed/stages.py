@@ -324,7 +324,44 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     report.variance_figure(big[big["converged"].astype(bool)], cfg.nominal, cfg.names,
                            out / "variance.png", crb_var=crb, units=cfg.units)
     write_json(out / "findings.json", facts)
+    _write_results_readme(root, study, "\n".join(md))
     return facts
+
+
+def _write_results_readme(root: Path, study, variance_md: str) -> None:
+    """results/STUDY/README.md: what the run found, with the figures and the table."""
+    import json
+
+    from .io import atomic_path
+
+    lines = [f"# Results of the study `{study.name}`", "",
+             f"Written by `oed table` from the files of this directory (`make all "
+             f"STUDY={study.source}`); regenerate them rather than editing by hand.", ""]
+    summ = root / "design" / "summary.json"
+    if summ.exists():
+        s = json.loads(summ.read_text())
+        sp = s["scaled_prbs"]
+        lines += ["## Input design", "",
+                  f"- trace F(u*) / trace F(PRBS) = **{s['ratio']:.3f}** ({s['solver']}, "
+                  f"{s['iterations']} iterations, {s['seconds']:.2f} s, {s['status']}); "
+                  f"design theta: {s['theta_source']}",
+                  f"- largest feasible PRBS scaling x{sp['alpha']:.3f} (bound by "
+                  f"{sp['binding']}); u* vs that scaled PRBS: "
+                  f"**{s['ratio_vs_scaled_prbs']:.3f}**",
+                  "- max violation: " + ", ".join(f"{k} {v:.2g}"
+                                                  for k, v in s["max_violation"].items()),
+                  "- active samples: " + ", ".join(f"{k} {v}" for k, v in s["active"].items())]
+        if s.get("qcqp"):
+            q = s["qcqp"]
+            lines.append(f"- Ipopt QCQP baseline: ratio {q['ratio']:.3f} (vs scaled PRBS "
+                         f"{q['ratio_vs_scaled_prbs']:.3f}), {q['iterations']} iterations, "
+                         f"{q['seconds']:.1f} s, {q['status']}, max violation "
+                         f"{max(q['max_violation'].values()):.2g}")
+        lines += ["", "![Fig. 4](design/figure4.png)", "", "![Fig. 5](design/figure5.png)", ""]
+    lines += ["## Identification", "", "![estimates](table/variance.png)", "",
+              variance_md.replace("# Variance of the estimates", "## Variance of the estimates")]
+    with atomic_path(root / "README.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
 
 
 # ------------------------------------------------------------------ fit (lab data)

@@ -62,7 +62,8 @@ class QPBackend:
 #: Solver plugins (a new backend is one entry here).
 QP_BACKENDS = {
     QPSolver.QPOASES: QPBackend("qpoases", {"printLevel": "none", "error_on_fail": False,
-                                            "nWSR": 100000, "sparse": True}, 1e-9, True),
+                                            "nWSR": 100000, "sparse": True,
+                                            "enableFarBounds": False}, 1e-9, True),
     QPSolver.OSQP: QPBackend("osqp", {"error_on_fail": False,
                                       "osqp": {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7,
                                                "max_iter": 50000, "polish": True,
