@@ -124,6 +124,27 @@ def from_plant(plant) -> Block:
                  names)
 
 
+def _selection(signals, producer, yoff, ny_all, inputs, what):
+    """0/1 matrices (S, E) with ``signals = S yall + E uext``.
+
+    ``signals``: (signal name, owning block or None) pairs; a name must be a
+    block output (``producer``) or an external input.
+    """
+    S = np.zeros((len(signals), ny_all))
+    E = np.zeros((len(signals), len(inputs)))
+    for row, (sig, owner) in enumerate(signals):
+        if sig in producer:
+            bi, oi = producer[sig]
+            S[row, yoff[bi] + oi] = 1.0
+        elif sig in inputs:
+            E[row, list(inputs).index(sig)] = 1.0
+        else:
+            where = f"{what} {owner!r}" if owner else what
+            raise ValueError(f"connect: {where} {sig!r} is neither an external input nor any "
+                             "block's output")
+    return S, E
+
+
 def connect(blocks, inputs, outputs, name="closed_loop") -> Block:
     """Interconnect blocks by signal name into one block.
 
@@ -155,20 +176,9 @@ def connect(blocks, inputs, outputs, name="closed_loop") -> Block:
     Db = ca.diagcat(*[b.D for b in blocks])
     yoff = np.cumsum([0] + [len(b.outputs) for b in blocks])
     ny_all, nw = int(yoff[-1]), int(sum(len(b.inputs) for b in blocks))
-    S = np.zeros((nw, ny_all))      # w = S yall + E uext
-    E = np.zeros((nw, len(inputs)))
-    row = 0
-    for blk in blocks:
-        for sig in blk.inputs:
-            if sig in producer:
-                bi, oi = producer[sig]
-                S[row, yoff[bi] + oi] = 1.0
-            elif sig in inputs:
-                E[row, list(inputs).index(sig)] = 1.0
-            else:
-                raise ValueError(f"connect: input {sig!r} of block {blk.name!r} is neither an "
-                                 "external input nor any block's output")
-            row += 1
+    # w = S yall + E uext: each block input is some block's output or an external input
+    block_inputs = [(sig, blk.name) for blk in blocks for sig in blk.inputs]
+    S, E = _selection(block_inputs, producer, yoff, ny_all, inputs, "input of block")
     # (I - S Db) w = S Cb x + E uext; S Db is nilpotent without algebraic loops,
     # so the inverse is the finite Neumann series (exact, no symbolic division).
     N = ca.mtimes(ca.DM(S), Db)
@@ -183,16 +193,8 @@ def connect(blocks, inputs, outputs, name="closed_loop") -> Block:
         raise ValueError("connect: algebraic loop (a loop of direct feedthrough) is not supported")
     Wx = ca.mtimes(inv, ca.mtimes(ca.DM(S), Cb))
     Wu = ca.mtimes(inv, ca.DM(E))
-    sel = np.zeros((len(outputs), ny_all))
-    selu = np.zeros((len(outputs), len(inputs)))
-    for i, sig in enumerate(outputs):
-        if sig in producer:
-            bi, oi = producer[sig]
-            sel[i, yoff[bi] + oi] = 1.0
-        elif sig in inputs:
-            selu[i, list(inputs).index(sig)] = 1.0
-        else:
-            raise ValueError(f"connect: output {sig!r} is not a signal of the interconnection")
+    sel, selu = _selection([(sig, None) for sig in outputs], producer, yoff, ny_all, inputs,
+                           "output")
     A = Ab + ca.mtimes(Bb, Wx)
     B = ca.mtimes(Bb, Wu)
     C = ca.mtimes(ca.DM(sel), Cb + ca.mtimes(Db, Wx))

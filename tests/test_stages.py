@@ -1,0 +1,542 @@
+"""The pipeline stages on the small study: the output-file contract, rechecked independently.
+
+One module-scoped chain prelim -> design -> trials -> table runs in a temporary
+results root (never results/); every test reads the files the chain wrote and
+recomputes what they claim (constraints, trace F, the ratio, theta_hat, the
+variances) with code that does not go through the stage under test.
+"""
+from __future__ import annotations
+
+import filecmp
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from oed.cli import main
+from oed.config import load_study
+from oed.design import InfeasibleStartError
+from oed.io import to_jsonable
+from oed.maps import ExperimentMaps
+from oed.model import build_model
+from oed.signals import prbs
+from oed.stages import run_design, run_prelim, run_table, run_trials_stage
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = REPO / "tests" / "data" / "small.yaml"
+MODEL = REPO / "models" / "seated_balance.yaml"
+NAMES = ["K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w"]
+OUTPUTS = ["a1", "a2", "delta", "u_h"]
+CONSTRAINTS = ["input", *OUTPUTS, "autocorrelation"]
+HISTORY_COLUMNS = ["iteration", "J", "trace_F", "step", "max_autocorr_violation", "seconds"]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------ the chain (run once)
+@pytest.fixture(scope="module")
+def study():
+    return load_study(SMALL)
+
+
+@pytest.fixture(scope="module")
+def maps(study):
+    """Independent maps of the small study (built here, not by a stage)."""
+    return ExperimentMaps(build_model(study.model), study.N, study.T, sigma=study.sigma,
+                          scaling=study.scaling)
+
+
+@pytest.fixture(scope="module")
+def u_prbs(study):
+    p = study.prbs
+    return prbs(study.N, p.amplitude, p.clock_period, p.register_bits, p.seed)
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    """prelim -> design (with the QCQP baseline) -> trials -> table in a temporary root."""
+    root = tmp_path_factory.mktemp("results")
+    prelim = run_prelim(SMALL, workers=2, progress=False, root=root)
+    design = run_design(SMALL, root=root)
+    trials = run_trials_stage(SMALL, workers=2, progress=False, root=root)
+    facts = run_table(SMALL, root=root)
+    d = root / "small"
+    return SimpleNamespace(root=root, dir=d, prelim=prelim, design=design, trials=trials,
+                           facts=facts, prelim_dir=d / "prelim", design_dir=d / "design",
+                           trials_dir=d / "trials", table_dir=d / "table")
+
+
+def read_json(path):
+    return json.loads(Path(path).read_text())
+
+
+def theta_vec(d: dict) -> np.ndarray:
+    return np.array([d[n] for n in NAMES], dtype=float)
+
+
+def assert_png(path: Path):
+    assert path.is_file(), path
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC, path
+    assert len(data) > 5000, f"{path} is suspiciously small ({len(data)} bytes)"
+
+
+def no_temp_files(directory: Path):
+    left = [p.name for p in directory.iterdir() if p.name.startswith(".")]
+    assert not left, f"temporary files left in {directory}: {left}"
+
+
+def run_cli(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def error_line(err: str) -> str:
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("oed: error:")]
+    assert len(lines) == 1, f"expected exactly one error line on stderr, got:\n{err}"
+    return lines[0]
+
+
+# ------------------------------------------------------------------ contract: files and columns
+def test_prelim_files_follow_the_contract(chain, study, u_prbs):
+    d = chain.prelim_dir
+    for f in ("trials.csv", "estimates.csv", "theta_hat.json"):
+        assert (d / f).is_file(), f
+    no_temp_files(d)
+    tr = pd.read_csv(d / "trials.csv")
+    assert list(tr.columns) == ["trial", "t", "u", "a1", "a2"]
+    m = study.trials.prelim_trials
+    assert sorted(tr["trial"].unique()) == list(range(m))
+    assert len(tr) == m * study.N
+    for k, g in tr.groupby("trial"):
+        assert len(g) == study.N
+        np.testing.assert_allclose(g["t"].to_numpy(), np.arange(study.N) * study.T,
+                                   rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(g["u"].to_numpy(), u_prbs)
+        assert np.all(np.isfinite(g[["a1", "a2"]].to_numpy()))
+    # independent noise per trial
+    a = [g["a1"].to_numpy() for _, g in tr.groupby("trial")]
+    assert not np.allclose(a[0], a[1])
+
+    est = pd.read_csv(d / "estimates.csv")
+    for c in ["trial", *NAMES, "cost", "converged"]:
+        assert c in est.columns, c
+    assert sorted(est["trial"]) == list(range(m))
+    assert est["converged"].dtype == bool
+    lo, hi = study.model.lower, study.model.upper
+    P = est[NAMES].to_numpy()
+    assert np.all((P >= lo) & (P <= hi))
+    assert np.all(np.isfinite(est["cost"])) and np.all(est["cost"] > 0)
+
+    hat = read_json(d / "theta_hat.json")
+    assert list(hat["theta"]) == NAMES
+    assert hat == chain.prelim
+
+
+def test_trials_csv_pairs_u_k_with_the_angles_at_t_plus_T(chain, study, maps):
+    """a1, a2 on row k are sampled at t_k + T: they match the noise-free model output
+    y_(k+1) of the virtual subject to about the sensor noise, and are far from y_k."""
+    tr = pd.read_csv(chain.prelim_dir / "trials.csv")
+    at = maps.at(study.model.nominal, derivatives=False)
+    for _, g in tr.groupby("trial"):
+        u = g["u"].to_numpy()
+        y = g[["a1", "a2"]].to_numpy()
+        model = at.outputs(u)[:, :2]                    # y_1..y_N (samples at (k+1) T)
+        resid = (y - model).std(axis=0)
+        assert np.all(resid < 2 * study.sigma), resid
+        late = np.vstack([np.zeros((1, 2)), model[:-1]])   # y_0..y_(N-1): at t_k
+        assert np.all((y - late).std(axis=0) > 3 * resid)
+
+
+def test_design_files_follow_the_contract(chain, study, u_prbs):
+    d = chain.design_dir
+    for f in ("input.csv", "baseline.csv", "history.csv", "summary.json"):
+        assert (d / f).is_file(), f
+    assert_png(d / "figure4.png")
+    assert_png(d / "figure5.png")
+    no_temp_files(d)
+    for f in ("input.csv", "baseline.csv"):
+        df = pd.read_csv(d / f)
+        assert list(df.columns) == ["t", "u"], f
+        assert len(df) == study.N
+        np.testing.assert_allclose(df["t"], np.arange(study.N) * study.T, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(pd.read_csv(d / "baseline.csv")["u"].to_numpy(), u_prbs)
+
+    h = pd.read_csv(d / "history.csv")
+    assert [c for c in h.columns if c in HISTORY_COLUMNS] == HISTORY_COLUMNS
+    s = read_json(d / "summary.json")
+    assert s == json.loads(json.dumps(to_jsonable(chain.design)))     # what run_design returned
+    for k in ("J0", "J_opt", "ratio", "ratio_vs_scaled_prbs", "iterations", "seconds", "solver",
+              "active", "max_violation", "qcqp"):
+        assert k in s, k
+    assert s["solver"] == study.design.solver
+    assert set(s["active"]) == set(CONSTRAINTS)
+    assert set(s["max_violation"]) == set(CONSTRAINTS)
+    assert all(isinstance(v, int) and v >= 0 for v in s["active"].values())
+    q = s["qcqp"]
+    assert q is not None, "small.yaml asks for the QCQP baseline"
+    for k in ("J0", "J_opt", "ratio", "ratio_vs_scaled_prbs", "iterations", "seconds", "solver",
+              "active", "max_violation"):
+        assert k in q, k
+    assert q["solver"] == "ipopt"
+    assert set(q["max_violation"]) == set(CONSTRAINTS)
+    assert set(q["active"]) == set(CONSTRAINTS)
+
+
+def test_trials_estimates_follow_the_contract(chain, study):
+    est = pd.read_csv(chain.trials_dir / "estimates.csv")
+    no_temp_files(chain.trials_dir)
+    for c in ["input", "trial", *NAMES, "cost", "converged"]:
+        assert c in est.columns, c
+    assert set(est["input"]) == {"prbs", "optimal"}
+    counts = est.groupby(["set", "input"]).size().to_dict()
+    n_paper, n_mc = study.trials.paper_trials, study.trials.monte_carlo
+    assert counts == {("paper", "prbs"): n_paper, ("paper", "optimal"): n_paper,
+                      ("montecarlo", "prbs"): n_mc, ("montecarlo", "optimal"): n_mc}
+    for (_, _), g in est.groupby(["set", "input"]):
+        assert sorted(g["trial"]) == list(range(len(g)))
+    assert est["converged"].dtype == bool
+    assert est["converged"].mean() >= 0.8
+    P = est[NAMES].to_numpy()
+    assert np.all((P >= study.model.lower) & (P <= study.model.upper))
+    assert np.all(np.isfinite(est["cost"]))
+    # every trial has its own noise: no two fits are identical
+    assert not est.duplicated(subset=NAMES).any()
+    # the estimates cluster around the virtual subject (theta_true = nominal)
+    ok = est[est["converged"]]
+    rel = np.abs(np.median(ok[NAMES].to_numpy(), axis=0) / study.model.nominal - 1)
+    assert np.all(rel < 0.5), dict(zip(NAMES, rel))
+
+
+def test_table_files_follow_the_contract(chain):
+    d = chain.table_dir
+    for f in ("variance.csv", "variance.md"):
+        assert (d / f).is_file(), f
+    assert_png(d / "variance.png")
+    no_temp_files(d)
+    v = pd.read_csv(d / "variance.csv")
+    for c in ("table", "parameter", "true", "mean_prbs", "var_prbs", "mean_optimal",
+              "var_optimal", "ratio", "crb_var_prbs", "crb_var_optimal"):
+        assert c in v.columns, c
+    assert [c for c in v.columns if "ci" in c], "no confidence intervals in variance.csv"
+    md = (d / "variance.md").read_text()
+    assert md.count("| K1") == 2 and md.count("| T_w") == 2       # both tables, every row
+    assert "Monte-Carlo" in md
+
+
+# ------------------------------------------------------------------ prelim recheck
+def test_theta_hat_is_mean_of_converged_prelim_fits(chain):
+    est = pd.read_csv(chain.prelim_dir / "estimates.csv")
+    hat = read_json(chain.prelim_dir / "theta_hat.json")
+    ok = est[est["converged"]]
+    assert len(ok) >= 1
+    np.testing.assert_allclose(theta_vec(hat["theta"]), ok[NAMES].to_numpy().mean(axis=0),
+                               rtol=1e-14, atol=0)
+    assert hat["n_trials"] == len(est)
+    assert hat["n_converged"] == len(ok)
+
+
+def test_prelim_rerun_is_byte_identical_and_independent_of_workers(chain, tmp_path):
+    again = run_prelim(SMALL, workers=2, progress=False, root=tmp_path / "again")
+    serial = run_prelim(SMALL, workers=1, progress=False, root=tmp_path / "serial")
+    for f in ("trials.csv", "estimates.csv", "theta_hat.json"):
+        ref = chain.prelim_dir / f
+        assert filecmp.cmp(ref, tmp_path / "again" / "small" / "prelim" / f, shallow=False), \
+            f"rerun with the same seed changed {f}"
+        assert filecmp.cmp(ref, tmp_path / "serial" / "small" / "prelim" / f, shallow=False), \
+            f"workers=1 and workers=2 give different {f}"
+    assert again == serial == chain.prelim
+    e1 = pd.read_csv(tmp_path / "serial" / "small" / "prelim" / "estimates.csv")
+    e2 = pd.read_csv(chain.prelim_dir / "estimates.csv")
+    np.testing.assert_array_equal(e1[NAMES + ["cost"]].to_numpy(), e2[NAMES + ["cost"]].to_numpy())
+
+
+# ------------------------------------------------------------------ design recheck
+@pytest.fixture(scope="module")
+def design_check(chain, study, maps, u_prbs):
+    s = read_json(chain.design_dir / "summary.json")
+    hat = read_json(chain.prelim_dir / "theta_hat.json")
+    u = pd.read_csv(chain.design_dir / "input.csv")["u"].to_numpy()
+    theta = theta_vec(s["theta"])
+    at = maps.at(theta)
+    return SimpleNamespace(s=s, hat=hat, u=u, theta=theta, at=at,
+                           history_path=chain.design_dir / "history.csv",
+                           trF=float(np.trace(at.fim(u))), trF0=float(np.trace(at.fim(u_prbs))))
+
+
+def test_design_uses_prelim_theta_hat(design_check):
+    np.testing.assert_allclose(design_check.theta, theta_vec(design_check.hat["theta"]),
+                               rtol=1e-15)
+    assert design_check.s["theta_source"].endswith("theta_hat.json")
+
+
+def normalized_autocorr(u, max_lag):
+    r0 = float(u @ u)
+    return np.array([u[:-j] @ u[j:] / r0 for j in range(1, max_lag + 1)])
+
+
+def test_design_input_satisfies_every_constraint(design_check, study, u_prbs):
+    d = study.design
+    u = design_check.u
+    assert np.max(np.abs(u)) <= d.input_limit
+    y = design_check.at.outputs(u)                           # (N, 4): a1, a2, delta, u_h
+    np.testing.assert_allclose(y[:, 2], y[:, 1] - y[:, 0], rtol=1e-9, atol=1e-12)
+    for j, name in enumerate(OUTPUTS):
+        assert np.max(np.abs(y[:, j])) <= d.output_limits[name] * (1 + 1e-9), name
+    dev = normalized_autocorr(u, d.max_lag) - normalized_autocorr(u_prbs, d.max_lag)
+    assert np.max(np.abs(dev)) <= d.beta + 1e-12
+    # the summary reports the same numbers
+    c = design_check.s["constraints"]
+    assert c["input"]["max_abs"] == pytest.approx(np.max(np.abs(u)), rel=1e-12)
+    for j, name in enumerate(OUTPUTS):
+        assert c[name]["max_abs"] == pytest.approx(np.max(np.abs(y[:, j])), rel=1e-9), name
+        assert c[name]["bound"] == d.output_limits[name]
+    assert c["autocorrelation"]["max_abs"] == pytest.approx(np.max(np.abs(dev)), rel=1e-9)
+    assert all(v == 0.0 for v in design_check.s["max_violation"].values())
+
+
+def test_design_input_is_a_real_improvement(design_check, study, u_prbs):
+    """u* is not the PRBS, uses the input range and binds some limit."""
+    u = design_check.u
+    assert np.max(np.abs(u - u_prbs)) > study.design.step_bound
+    assert design_check.s["ratio"] > 1.2
+    assert design_check.s["ratio_vs_scaled_prbs"] > 1.0
+    assert sum(design_check.s["active"].values()) > 0
+
+
+def test_design_ratio_and_trace_recomputed(design_check):
+    s = design_check.s
+    assert s["ratio"] == pytest.approx(design_check.trF / design_check.trF0, rel=1e-9)
+    assert s["J_opt"] == pytest.approx(-design_check.trF, rel=1e-9)       # T: J = -trace F
+    assert s["J0"] == pytest.approx(-design_check.trF0, rel=1e-9)
+
+
+def test_design_ratio_vs_largest_feasible_prbs_scaling(design_check, study, u_prbs):
+    d = study.design
+    y0 = design_check.at.outputs(u_prbs)
+    alphas = [d.input_limit / np.max(np.abs(u_prbs))]
+    alphas += [d.output_limits[n] / np.max(np.abs(y0[:, j])) for j, n in enumerate(OUTPUTS)]
+    alpha = min(alphas)
+    # the autocorrelation is scale invariant: alpha * PRBS is feasible, trace F scales by alpha^2
+    assert design_check.s["ratio_vs_scaled_prbs"] == \
+        pytest.approx(design_check.trF / (alpha**2 * design_check.trF0), rel=1e-9)
+
+
+def test_design_history(design_check, study):
+    s = design_check.s
+    h = pd.read_csv(design_check.history_path)
+    assert list(h["iteration"]) == list(range(len(h)))
+    assert len(h) == s["iterations"] + 1                        # iteration 0 = the start
+    assert h["J"].iloc[0] == pytest.approx(s["J0"], rel=1e-12)
+    assert h["trace_F"].iloc[0] == pytest.approx(design_check.trF0, rel=1e-9)
+    assert h["step"].iloc[0] == 0
+    assert h["J"].iloc[-1] == pytest.approx(s["J_opt"], rel=1e-12)
+    assert h["trace_F"].iloc[-1] == pytest.approx(design_check.trF, rel=1e-9)
+    np.testing.assert_allclose(h["J"], -h["trace_F"], rtol=1e-12)
+    assert np.all(np.diff(h["J"]) <= 0), "accepted iterates must not increase J"
+    assert np.all(h["step"] <= study.design.step_bound * (1 + 1e-9))
+    assert np.all(h["step"].iloc[1:] > 0)
+    assert np.all(h["max_autocorr_violation"] <= 0)
+    assert np.all(np.diff(h["seconds"]) >= 0)                   # cumulative
+    assert h["seconds"].iloc[-1] <= s["seconds"] + 1e-9
+    if s["status"] == "converged":
+        rel = abs(h["J"].iloc[-1] - h["J"].iloc[-2]) / abs(h["J"].iloc[-2])
+        assert rel < study.design.stop_tolerance
+
+
+def test_design_qcqp_block_is_feasible_and_consistent(design_check, study, u_prbs):
+    q = design_check.s["qcqp"]
+    assert q["trace_F_prbs"] == pytest.approx(design_check.trF0, rel=1e-9)
+    assert q["ratio"] == pytest.approx(q["trace_F_opt"] / design_check.trF0, rel=1e-9)
+    assert q["J0"] == pytest.approx(-design_check.trF0, rel=1e-9)      # u0^T Q u0 = trace F
+    assert max(q["max_violation"].values()) <= 1e-6
+    # the two solvers of the same problem should land near each other
+    assert q["ratio"] == pytest.approx(design_check.s["ratio"], rel=0.15)
+
+
+def test_design_cli_options(capsys, tmp_path, study):
+    """`oed design --theta nominal --solver osqp --no-qcqp --out DIR` in-process."""
+    out = tmp_path / "d"
+    rc, stdout, err = run_cli(capsys, "design", SMALL, "--theta", "nominal", "--solver", "osqp",
+                              "--no-qcqp", "--out", out, "--results", tmp_path / "res")
+    assert rc == 0, err
+    assert "ratio" in stdout
+    s = read_json(out / "summary.json")
+    assert s["solver"] == "osqp" and s["qcqp"] is None and s["theta_source"] == "nominal"
+    np.testing.assert_array_equal(theta_vec(s["theta"]), study.model.nominal)
+    assert s["ratio"] > 1.2
+    assert not (tmp_path / "res").exists(), "--out given: nothing goes under --results"
+
+
+def _variant(tmp_path: Path, **design_changes) -> Path:
+    data = yaml.safe_load(SMALL.read_text())
+    data["model"] = str(MODEL)
+    for k, v in design_changes.items():
+        data["design"]["output_limits"][k] = v
+    path = tmp_path / "tight_a1.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_design_infeasible_start_exits_2_and_writes_nothing(capsys, tmp_path):
+    variant = _variant(tmp_path, a1=0.1)
+    out = tmp_path / "design_out"
+    rc, stdout, err = run_cli(capsys, "design", variant, "--theta", "nominal", "--no-qcqp",
+                              "--out", out, "--results", tmp_path / "res")
+    assert rc == 2, err
+    line = error_line(err)
+    assert "'a1'" in line
+    assert not out.exists() or not any(out.iterdir()), "a failed design wrote files"
+    assert not (tmp_path / "res").exists()
+    with pytest.raises(InfeasibleStartError, match="a1"):
+        run_design(variant, "nominal", out_dir=out, qcqp=False, root=tmp_path / "res")
+    assert not out.exists() or not any(out.iterdir())
+
+
+# ------------------------------------------------------------------ fit (lab data)
+def test_fit_on_prelim_trials_reproduces_prelim_estimates(capsys, chain, study, tmp_path):
+    """prelim/trials.csv is in the lab format; fitted with the same first start
+    (nominal) and the same start sets, `oed fit` must give prelim's estimates."""
+    out = tmp_path / "fit"
+    rc, stdout, err = run_cli(capsys, "fit", SMALL, "--data", chain.prelim_dir / "trials.csv",
+                              "--theta", "nominal", "--out", out, "--results", chain.root)
+    assert rc == 0, err
+    fit = pd.read_csv(out / "estimates.csv")
+    ref = pd.read_csv(chain.prelim_dir / "estimates.csv")
+    assert list(fit["trial"]) == list(ref["trial"])
+    np.testing.assert_allclose(fit[NAMES].to_numpy(), ref[NAMES].to_numpy(), rtol=1e-7)
+    np.testing.assert_allclose(fit["cost"], ref["cost"], rtol=1e-9)
+    assert list(fit["converged"]) == list(ref["converged"])
+    th = read_json(out / "theta.json")
+    assert list(th["theta"]) == NAMES
+    assert th["n_trials"] == study.trials.prelim_trials
+    ok = fit[fit["converged"]]
+    np.testing.assert_allclose(theta_vec(th["mean_of_trials"]), ok[NAMES].mean().to_numpy(),
+                               rtol=1e-12)
+    assert th["converged"]
+    assert json.loads(stdout) == th
+
+
+def test_fit_joint_estimate_is_within_crb_of_truth(capsys, chain, study, maps, u_prbs, tmp_path):
+    """The joint fit of the prelim trials (default start = prelim theta_hat) lands within
+    a few Cramer-Rao standard deviations of the virtual subject."""
+    out = tmp_path / "fit_joint"
+    rc, stdout, err = run_cli(capsys, "fit", SMALL, "--data", chain.prelim_dir / "trials.csv",
+                              "--out", out, "--results", chain.root)
+    assert rc == 0, err
+    th = read_json(out / "theta.json")
+    assert th["start"].endswith("theta_hat.json")
+    m = th["n_trials"]
+    truth = study.model.nominal
+    F = m * maps.at(truth).fim(u_prbs)                     # m independent PRBS trials
+    std = np.sqrt(np.diag(np.diag(truth) @ np.linalg.inv(F) @ np.diag(truth)))
+    z = (theta_vec(th["theta"]) - truth) / std
+    assert np.all(np.abs(z) < 5), dict(zip(NAMES, np.round(z, 2)))
+
+
+@pytest.fixture(scope="module")
+def lab(chain):
+    return pd.read_csv(chain.prelim_dir / "trials.csv")
+
+
+def _write(df: pd.DataFrame, path: Path) -> Path:
+    df.to_csv(path, index=False, float_format="%.17g")
+    return path
+
+
+def _bad_lab_files(lab: pd.DataFrame, N: int, T: float) -> dict:
+    """{case: (frame, [needles in the error message])}; row numbers are file lines."""
+    cases = {}
+    idx = lab.index[lab["trial"] == 1]                  # trial 1: df rows N..2N-1
+
+    d = lab.copy()                                       # a gap: t jumps by 2T at sample 30
+    d.loc[idx[30:], "t"] += T
+    cases["gap"] = (d, ["trial 1", f"row {idx[30] + 2}", "gap"])
+
+    d = lab.copy()                                       # sampled at T/2 instead of T
+    d.loc[idx, "t"] = np.arange(N) * T / 2
+    cases["sample_time"] = (d, ["trial 1", f"row {idx[1] + 2}"])
+
+    d = lab.copy()
+    d["a2"] = d["a2"].astype(object)
+    d.loc[idx[7], "a2"] = np.nan
+    cases["nan"] = (d, [f"row {idx[7] + 2}", "a2"])
+
+    d = lab.drop(index=lab.index[lab["trial"] == 2][-1])    # trial 2 one sample short
+    cases["short_trial"] = (d, ["trial 2", f"{N - 1}"])
+
+    d = lab.copy()
+    d.loc[idx[12], "a1"] = 0.3                           # beyond the seat's stops (0.26 rad)
+    cases["beyond_stops"] = (d, ["trial 1", f"row {idx[12] + 2}", "a1"])
+
+    d = lab.drop(columns=["a2"])
+    cases["missing_column"] = (d, ["a2"])
+    return cases
+
+
+@pytest.mark.parametrize("case", ["gap", "sample_time", "nan", "short_trial", "beyond_stops",
+                                  "missing_column"])
+def test_fit_bad_lab_file_exits_2_naming_file_and_row(capsys, tmp_path, lab, study, case):
+    frame, needles = _bad_lab_files(lab, study.N, study.T)[case]
+    path = _write(frame, tmp_path / f"lab_{case}.csv")
+    out = tmp_path / "fit_out"
+    rc, stdout, err = run_cli(capsys, "fit", SMALL, "--data", path, "--theta", "nominal",
+                              "--out", out, "--results", tmp_path / "res")
+    assert rc == 2, err
+    line = error_line(err)
+    for n in [str(path), *needles]:
+        assert n in line, f"{n!r} not in {line!r}"
+    assert not out.exists(), "a rejected data file must not produce results"
+
+
+# ------------------------------------------------------------------ table recheck
+def test_variance_table_recomputed(chain, study, maps, u_prbs):
+    v = pd.read_csv(chain.table_dir / "variance.csv")
+    est = pd.read_csv(chain.trials_dir / "estimates.csv")
+    assert sorted(v["table"].unique()) == ["montecarlo", "paper"]
+    hat = theta_vec(read_json(chain.prelim_dir / "theta_hat.json")["theta"])
+    u_opt = pd.read_csv(chain.design_dir / "input.csv")["u"].to_numpy()
+    at = maps.at(hat)
+    crb = {}
+    for k, u in (("prbs", u_prbs), ("optimal", u_opt)):
+        Finv = np.linalg.inv(at.fim(u))
+        crb[k] = np.diag(np.diag(hat) @ Finv @ np.diag(hat))
+    for set_name in ("paper", "montecarlo"):
+        t = v[v["table"] == set_name]
+        assert list(t["parameter"]) == NAMES, set_name
+        np.testing.assert_allclose(t["true"], study.model.nominal, rtol=1e-15)
+        np.testing.assert_allclose(t["ratio"], t["var_optimal"] / t["var_prbs"], rtol=1e-12)
+        for k in ("prbs", "optimal"):
+            g = est[(est["set"] == set_name) & (est["input"] == k) & est["converged"]]
+            x = g[NAMES].to_numpy()
+            assert (t[f"n_{k}"] == len(g)).all()
+            np.testing.assert_allclose(t[f"var_{k}"], np.var(x, axis=0, ddof=1), rtol=1e-10)
+            np.testing.assert_allclose(t[f"mean_{k}"], x.mean(axis=0), rtol=1e-12)
+            np.testing.assert_allclose(t[f"crb_var_{k}"], crb[k], rtol=1e-8)
+            lo, hi = t[f"var_{k}_ci_low"].to_numpy(), t[f"var_{k}_ci_high"].to_numpy()
+            assert np.all(lo < t[f"var_{k}"]) and np.all(t[f"var_{k}"] < hi)
+
+
+def test_table_findings_match_the_table(chain):
+    v = pd.read_csv(chain.table_dir / "variance.csv")
+    for set_name, f in chain.facts.items():
+        t = v[v["table"] == set_name]
+        assert f["n_parameters"] == len(NAMES)
+        assert f["lower_variance"] == int((t["ratio"] < 1).sum())
+        assert f["median_ratio"] == pytest.approx(float(np.median(t["ratio"])), rel=1e-12)
+
+
+def test_stage_order_errors_exit_2(capsys, tmp_path):
+    """trials before design / table before trials: exit 2 naming the missing file."""
+    root = tmp_path / "empty"
+    rc, _, err = run_cli(capsys, "trials", SMALL, "--workers", "1", "--results", root)
+    assert rc == 2
+    assert "input.csv" in error_line(err)
+    rc, _, err = run_cli(capsys, "table", SMALL, "--results", root)
+    assert rc == 2
+    assert "estimates.csv" in error_line(err)
