@@ -89,8 +89,12 @@ def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
 def _fim_text(r: dict) -> str:
     lines = [f"Fisher information of {r['input']} (N = {r['N']}, T = {r['T']} s, "
              f"sigma = {r['sigma']} rad, scaling = {r['scaling']})",
-             f"trace F = {r['trace']:.6g}   log det F = {r['logdet']:.6g}",
-             "Cramer-Rao standard deviations:"]
+             f"trace F = {r['trace']:.6g}   log det F = "
+             + (f"{r['logdet']:.6g}" if r["logdet"] is not None else
+                f"-inf (rank {r['rank']} of {len(r['parameters'])}: not identifiable)")]
+    if r["logdet"] is None:
+        return "\n".join(lines)
+    lines.append("Cramer-Rao standard deviations:")
     for name in r["parameters"]:
         lines.append(f"  {name:>4}: {r['theta'][name]:>10.4g}  +- {r['crb_std'][name]:.4g} "
                      f"({100 * r['crb_relative_std'][name]:.3g} %)")

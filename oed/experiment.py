@@ -54,9 +54,21 @@ class Experiment:
     def fim_report(self, u, theta) -> dict:
         """F(u) at theta with the study's scaling and Sigma, its criteria and Cramer-Rao std."""
         theta = self.study.model.check_theta(theta)
+        names = self.study.model.names
         F = self.maps.at(theta).fim(u)
-        sign, logdet = np.linalg.slogdet(F)
-        crb = cramer_rao(F, theta, self.study.scaling)
+        w = np.linalg.eigvalsh(0.5 * (F + F.T))
+        tol = max(w[-1], 0.0) * F.shape[0] * np.finfo(float).eps * 10
+        rank = int(np.sum(w > tol))
+        if rank < F.shape[0]:
+            # not identifiable from this input: no finite log det, no Cramer-Rao bound
+            log.warning("F has rank %d < %d: the input does not identify every parameter",
+                        rank, F.shape[0])
+            logdet, std, rel, cond = None, dict.fromkeys(names), dict.fromkeys(names), None
+        else:
+            logdet = float(np.linalg.slogdet(F)[1])
+            crb = cramer_rao(F, theta, self.study.scaling)
+            std, rel = dict(zip(names, crb.std)), dict(zip(names, crb.relative_std))
+            cond = float(w[-1] / w[0])
         return {
             "parameters": self.study.model.names,
             "theta": theta,
@@ -66,10 +78,13 @@ class Experiment:
             "T": self.study.T,
             "fim": F,
             "trace": float(np.trace(F)),
-            "logdet": float(logdet) if sign > 0 else float("-inf"),
-            "criteria": {name: _safe(criterion(name).value, F) for name in ("T", "D", "A", "E")},
-            "crb_std": dict(zip(self.study.model.names, crb.std)),
-            "crb_relative_std": dict(zip(self.study.model.names, crb.relative_std)),
+            "logdet": logdet,
+            "rank": rank,
+            "condition_number": cond,
+            "criteria": {name: _safe(criterion(name).value, F) if rank == F.shape[0] or
+                         name == "T" else None for name in ("T", "D", "A", "E")},
+            "crb_std": std,
+            "crb_relative_std": rel,
         }
 
 

@@ -295,8 +295,9 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     tables, md, facts = [], [f"# Variance of the estimates: {study.name}", "",
                              f"Virtual subject theta_true = the nominal model; fits start at "
                              f"theta_hat ({source}); Cramer-Rao variances at theta_hat.", ""], {}
-    for set_name, title in (("paper", "Ten trials each (as the paper's Table 1)"),
-                            ("montecarlo", "Monte-Carlo trials")):
+    tr = study.trials
+    for set_name, title in (("paper", f"{tr.paper_trials} trials each (as the paper's Table 1)"),
+                            ("montecarlo", f"{tr.monte_carlo} Monte-Carlo trials each")):
         sub = est[est["set"] == set_name]
         if sub.empty:
             continue

@@ -89,7 +89,7 @@ def model_json():
     p = subprocess.run([str(OED), "model", str(MODEL), "--json"], capture_output=True,
                        text=True, cwd=REPO, timeout=120)
     assert p.returncode == 0, p.stderr
-    return json.loads(p.stdout)
+    return strict_json(p.stdout)
 
 
 def test_console_script_model_json_layout(model_json):
@@ -258,9 +258,17 @@ def fim_from_finite_differences(model, theta, u, T, sigma, h=1e-5):
     return S.T @ S / sigma**2
 
 
+def strict_json(text: str):
+    """json.loads that rejects NaN / Infinity (not JSON; jq and browsers refuse them)."""
+    def bad(c):
+        raise ValueError(f"non-standard JSON constant {c}")
+    return json.loads(text, parse_constant=bad)
+
+
 def test_fim_json_layout_and_invariants(fim_json, small):
     study = small[0]
     r = fim_json
+    strict_json(json.dumps(r))
     assert r["parameters"] == NAMES
     assert list(r["theta"]) == NAMES
     assert [r["theta"][n] for n in NAMES] == pytest.approx(study.model.nominal.tolist())
@@ -360,6 +368,52 @@ def test_fim_bad_input_csv_exits_2(capsys, tmp_path, small, case):
     assert_user_error(capsys, ["fim", SMALL, "--input", path, "--json"], path, needle)
 
 
+def _input_file(path: Path, N: int, T: float, u) -> Path:
+    return write_input(path, (np.arange(N) * T).tolist(), list(u))
+
+
+def test_fim_all_zero_input_does_not_crash(capsys, tmp_path, small):
+    """u = 0 carries no information (F = 0): the command must say so -- either a clean
+    user error (exit 2 naming the file) or a report with trace 0 and infinite
+    Cramer-Rao bounds -- never an uncaught numpy.linalg.LinAlgError traceback."""
+    study = small[0]
+    path = _input_file(tmp_path / "zeros.csv", study.N, study.T, np.zeros(study.N))
+    try:
+        rc = main(["fim", str(SMALL), "--input", str(path), "--json"])
+    except Exception as exc:  # noqa: BLE001 - the point of the test
+        pytest.fail(f"oed fim crashed on an all-zero input: {type(exc).__name__}: {exc}")
+    out, err = capsys.readouterr()
+    if rc == 2:
+        assert str(path) in error_line(err)
+    else:
+        assert rc == 0, err
+        r = json.loads(out)
+        assert r["trace"] == 0
+        assert all(v is None or v == float("inf") for v in r["crb_std"].values())
+
+
+def test_fim_rank_deficient_input_reports_singular_F(capsys, tmp_path, small):
+    """An impulse in the last sample only excites y_N: rank F <= 2 < 11 parameters, so
+    det F = 0 exactly. The report must not print a finite log det nor NaN standard
+    deviations (NaN is not even valid JSON)."""
+    study = small[0]
+    u = np.zeros(study.N)
+    u[-1] = 1.0
+    path = _input_file(tmp_path / "last_impulse.csv", study.N, study.T, u)
+    rc, out, err = run(capsys, "fim", SMALL, "--input", path, "--json")
+    if rc == 2:
+        assert str(path) in error_line(err)
+        return
+    assert rc == 0, err
+    r = json.loads(out)
+    F = np.array(r["fim"], dtype=float)
+    assert np.linalg.matrix_rank(F) <= 2
+    assert r["logdet"] is None or r["logdet"] == float("-inf"), \
+        f"log det of a rank-{np.linalg.matrix_rank(F)} F reported as {r['logdet']}"
+    std = [v for v in r["crb_std"].values()]
+    assert not any(isinstance(v, float) and np.isnan(v) for v in std), r["crb_std"]
+
+
 def test_fim_missing_input_file_exits_2(capsys, tmp_path):
     path = tmp_path / "nope.csv"
     assert_user_error(capsys, ["fim", SMALL, "--input", path], path)
@@ -372,7 +426,7 @@ def test_fim_out_writes_json_atomically(capsys, tmp_path, fim_json):
     assert rc == 0, err
     assert out.is_file()
     assert [p.name for p in out.parent.iterdir()] == ["fim.json"]     # no temp leftovers
-    written = json.loads(out.read_text())
+    written = strict_json(out.read_text())
     assert written == json.loads(stdout)
     np.testing.assert_array_equal(np.array(written["fim"]), np.array(fim_json["fim"]))
     # --out alone prints nothing on stdout and still writes the file

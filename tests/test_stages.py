@@ -241,9 +241,13 @@ def test_theta_hat_is_mean_of_converged_prelim_fits(chain):
     assert hat["n_converged"] == len(ok)
 
 
-def test_prelim_rerun_is_byte_identical_and_independent_of_workers(chain, tmp_path):
+def test_prelim_rerun_is_byte_identical_and_independent_of_workers(capsys, chain, tmp_path):
     again = run_prelim(SMALL, workers=2, progress=False, root=tmp_path / "again")
-    serial = run_prelim(SMALL, workers=1, progress=False, root=tmp_path / "serial")
+    # the serial run goes through the CLI (`oed prelim --workers 1 --results ROOT`)
+    rc, stdout, err = run_cli(capsys, "prelim", SMALL, "--workers", "1",
+                              "--results", tmp_path / "serial")
+    assert rc == 0, err
+    serial = json.loads(stdout)
     for f in ("trials.csv", "estimates.csv", "theta_hat.json"):
         ref = chain.prelim_dir / f
         assert filecmp.cmp(ref, tmp_path / "again" / "small" / "prelim" / f, shallow=False), \
@@ -254,6 +258,22 @@ def test_prelim_rerun_is_byte_identical_and_independent_of_workers(chain, tmp_pa
     e1 = pd.read_csv(tmp_path / "serial" / "small" / "prelim" / "estimates.csv")
     e2 = pd.read_csv(chain.prelim_dir / "estimates.csv")
     np.testing.assert_array_equal(e1[NAMES + ["cost"]].to_numpy(), e2[NAMES + ["cost"]].to_numpy())
+
+
+def test_prelim_seed_is_used(chain, study, tmp_path):
+    """Another trials.seed gives other noise on the same PRBS."""
+    data = yaml.safe_load(SMALL.read_text())
+    data["model"] = str(MODEL)
+    data["trials"]["seed"] = study.trials.seed + 1
+    data["trials"]["prelim_trials"] = 1
+    other = tmp_path / "small.yaml"           # same stem: results land in ROOT/small
+    other.write_text(yaml.safe_dump(data))
+    run_prelim(other, workers=1, progress=False, root=tmp_path / "res")
+    a = pd.read_csv(tmp_path / "res" / "small" / "prelim" / "trials.csv")
+    b = pd.read_csv(chain.prelim_dir / "trials.csv")
+    b = b[b["trial"] == 0].reset_index(drop=True)
+    np.testing.assert_array_equal(a["u"], b["u"])
+    assert np.abs(a["a1"] - b["a1"]).max() > study.sigma
 
 
 # ------------------------------------------------------------------ design recheck
@@ -298,6 +318,13 @@ def test_design_input_satisfies_every_constraint(design_check, study, u_prbs):
         assert c[name]["bound"] == d.output_limits[name]
     assert c["autocorrelation"]["max_abs"] == pytest.approx(np.max(np.abs(dev)), rel=1e-9)
     assert all(v == 0.0 for v in design_check.s["max_violation"].values())
+    # active rows: slack below 1e-4 of the bound
+    act = design_check.s["active"]
+    assert act["input"] == int(np.sum(np.abs(u) >= d.input_limit * (1 - 1e-4)))
+    for j, name in enumerate(OUTPUTS):
+        lim = d.output_limits[name]
+        assert act[name] == int(np.sum(np.abs(y[:, j]) >= lim * (1 - 1e-4))), name
+    assert act["autocorrelation"] == int(np.sum(np.abs(dev) >= d.beta * (1 - 1e-4)))
 
 
 def test_design_input_is_a_real_improvement(design_check, study, u_prbs):
@@ -344,9 +371,15 @@ def test_design_history(design_check, study):
     assert np.all(h["max_autocorr_violation"] <= 0)
     assert np.all(np.diff(h["seconds"]) >= 0)                   # cumulative
     assert h["seconds"].iloc[-1] <= s["seconds"] + 1e-9
+    # E_stop: stop at the first accepted iterate whose relative change of J is below it
+    J = h["J"].to_numpy()
+    rel = np.abs(np.diff(J)) / np.abs(J[:-1])
+    assert np.all(rel[:-1] >= study.design.stop_tolerance), "should have stopped earlier"
+    assert s["status"] in ("converged", "max_iterations", "step_too_small")
     if s["status"] == "converged":
-        rel = abs(h["J"].iloc[-1] - h["J"].iloc[-2]) / abs(h["J"].iloc[-2])
-        assert rel < study.design.stop_tolerance
+        assert rel[-1] < study.design.stop_tolerance
+    elif s["status"] == "max_iterations":
+        assert s["iterations"] == study.design.max_iterations
 
 
 def test_design_qcqp_block_is_feasible_and_consistent(design_check, study, u_prbs):
@@ -520,6 +553,25 @@ def test_variance_table_recomputed(chain, study, maps, u_prbs):
             np.testing.assert_allclose(t[f"crb_var_{k}"], crb[k], rtol=1e-8)
             lo, hi = t[f"var_{k}_ci_low"].to_numpy(), t[f"var_{k}_ci_high"].to_numpy()
             assert np.all(lo < t[f"var_{k}"]) and np.all(t[f"var_{k}"] < hi)
+
+
+def test_variance_md_titles_state_the_real_trial_counts(chain, study):
+    """The small study has paper_trials = 4: its table must not be titled 'Ten trials'."""
+    md = (chain.table_dir / "variance.md").read_text()
+    titles = [ln for ln in md.splitlines() if ln.startswith("###")]
+    assert len(titles) == 2, titles
+    if study.trials.paper_trials != 10:
+        assert "Ten trials" not in titles[0], titles[0]
+    assert f"{study.trials.paper_trials} PRBS and {study.trials.paper_trials} optimal" in md
+
+
+def test_table_cli_reproduces_the_table(capsys, chain, tmp_path):
+    out = tmp_path / "table"
+    rc, stdout, err = run_cli(capsys, "table", SMALL, "--out", out, "--results", chain.root)
+    assert rc == 0, err
+    assert json.loads(stdout) == json.loads(json.dumps(to_jsonable(chain.facts)))
+    assert filecmp.cmp(out / "variance.csv", chain.table_dir / "variance.csv", shallow=False)
+    assert_png(out / "variance.png")
 
 
 def test_table_findings_match_the_table(chain):
