@@ -82,6 +82,7 @@ def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
         source = "baseline PRBS"
     rep = exp.fim_report(u, theta)
     rep["input"] = source
+    rep["u"] = u              # the input itself (N,), Nm: so that others can recompute F
     rep["theta"] = dict(zip(study.model.names, rep["theta"]))
     return rep
 
