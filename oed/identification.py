@@ -8,10 +8,10 @@ parallel (one CasADi build per worker process) with a progress bar.
 from __future__ import annotations
 
 import logging
-import os
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -138,7 +138,6 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
                 with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                          initargs=init_args) as pool:
                     futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
-                    from concurrent.futures import as_completed
                     for fut in as_completed(futures):
                         results[futures[fut]] = fut.result()
                         bar.update()

@@ -49,11 +49,12 @@ def design_theta(study, study_path, spec=None, root="results"):
     return load_theta(spec, study.model), str(spec)
 
 
-def _block(res, trF_prbs, scaled) -> dict:
+def _block(res, scaled) -> dict:
+    """A DesignResult as a summary.json block, with the scaled-PRBS comparison."""
     s = res.summary()
     s["J_opt"] = s.pop("J")
     s["trace_F_opt"] = s.pop("trace_F")
-    s["trace_F_prbs"] = trF_prbs
+    s["trace_F_prbs"] = s.pop("trace_F0")
     s["ratio_vs_scaled_prbs"] = s["trace_F_opt"] / scaled["trace_F"]
     return s
 
@@ -94,14 +95,14 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         "theta": dict(zip(study.model.names, theta)),
         "criterion": problem.criterion.name, "scaling": study.scaling, "sigma": study.sigma,
         "N": study.N, "T": study.T, "model_build_seconds": exp.build_seconds,
-        **_block(res, res.trace_F0, scaled),
+        **_block(res, scaled),
         "scaled_prbs": {k: scaled[k] for k in ("alpha", "binding", "trace_F", "J", "alphas")},
         "constraints": problem.constraints.report(res.u),
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
     if run_qcqp and problem.criterion.name == "T":
         q = solve_qcqp(problem, QCQPOptions())
-        summary["qcqp"] = _block(q, q.trace_F0, scaled)
+        summary["qcqp"] = _block(q, scaled)
     else:
         summary["qcqp"] = None
 

@@ -8,7 +8,7 @@
 """
 from .problem import DesignProblem, InfeasibleStartError, build_problem
 from .scp import SCPOptions, DesignResult, successive_qp
-from .qcqp import QCQPOptions, solve_qcqp  # noqa: E402
+from .qcqp import QCQPOptions, solve_qcqp
 from .scaled import scaled_baseline
 
 __all__ = ["DesignProblem", "InfeasibleStartError", "build_problem", "SCPOptions", "DesignResult",
