@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["atomic_path", "write_json", "write_csv", "read_input_csv", "write_input_csv",
-           "DataError", "to_jsonable"]
+__all__ = ["atomic_path", "write_json", "write_csv", "write_text", "read_numeric_csv",
+           "read_input_csv", "write_input_csv", "DataError", "to_jsonable"]
 
 
 class DataError(ValueError):
@@ -72,6 +72,11 @@ def write_json(path, data) -> None:
         tmp.write_text(json.dumps(to_jsonable(data), indent=2) + "\n")
 
 
+def write_text(path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
 def write_csv(path, frame: pd.DataFrame) -> None:
     with atomic_path(path) as tmp:
         frame.to_csv(tmp, index=False, float_format="%.17g")
@@ -83,6 +88,33 @@ def write_input_csv(path, u, T: float) -> None:
     write_csv(path, pd.DataFrame({"t": np.arange(u.size) * T, "u": u}))
 
 
+def read_numeric_csv(path, columns) -> pd.DataFrame:
+    """Read a CSV and return its ``columns`` as floats, every value finite.
+
+    Raises
+    ------
+    DataError
+        Unreadable file, a missing column, or a value that is not a finite
+        number (named by file line and column).
+    """
+    path = Path(path)
+    try:
+        df = pd.read_csv(path)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: cannot read CSV: {exc}") from exc
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise DataError(f"{path}: missing column(s) {missing} (need {list(columns)}; "
+                        f"found {list(df.columns)})")
+    num = df[list(columns)].apply(pd.to_numeric, errors="coerce").astype(float)
+    bad = ~np.isfinite(num.to_numpy())
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise DataError(f"{path}: row {r + 2}, column '{columns[c]}': "
+                        f"{df[columns[c]].iloc[r]!r} is not a finite number")
+    return num
+
+
 def read_input_csv(path, N: int, T: float) -> np.ndarray:
     """Read an input CSV (columns ``t``, ``u``) and validate it against the study.
 
@@ -92,26 +124,13 @@ def read_input_csv(path, N: int, T: float) -> np.ndarray:
         Missing column, wrong number of rows (must be N), a NaN or non-number,
         or sample times that are not 0, T, 2T, ...
     """
-    path = Path(path)
-    try:
-        df = pd.read_csv(path)
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{path}: cannot read CSV: {exc}") from exc
-    for col in ("t", "u"):
-        if col not in df.columns:
-            raise DataError(f"{path}: missing column '{col}' (columns found: {list(df.columns)})")
+    df = read_numeric_csv(path, ("t", "u"))
     if len(df) != N:
         raise DataError(f"{path}: has {len(df)} rows, the study needs N = {N} samples")
-    for col in ("t", "u"):
-        vals = pd.to_numeric(df[col], errors="coerce").to_numpy(dtype=float)
-        bad = np.flatnonzero(~np.isfinite(vals))
-        if bad.size:
-            raise DataError(f"{path}: column '{col}' row {bad[0] + 2} is not a finite number "
-                            f"({df[col].iloc[bad[0]]!r})")
-    t = df["t"].to_numpy(dtype=float)
+    t = df["t"].to_numpy()
     expected = np.arange(N) * T
     k = np.flatnonzero(np.abs(t - expected) > 1e-6 * max(T, 1.0))
     if k.size:
         raise DataError(f"{path}: column 't' row {k[0] + 2} is {t[k[0]]:g} s, expected "
                         f"{expected[k[0]]:g} s (t_k = k T with T = {T:g} s)")
-    return df["u"].to_numpy(dtype=float)
+    return df["u"].to_numpy()

@@ -18,7 +18,8 @@ from .identification import TrialTask, run_trials, trial_seed
 from .design import (QCQPOptions, SCPOptions, build_problem, scaled_baseline, solve_qcqp,
                      successive_qp)
 from .experiment import Experiment
-from .io import DataError, read_input_csv, write_csv, write_input_csv, write_json
+from .io import (DataError, read_input_csv, read_numeric_csv, write_csv, write_input_csv,
+                 write_json, write_text)
 from .signals import autocorr
 
 __all__ = ["results_dir", "design_theta", "run_design", "run_prelim", "run_trials_stage",
@@ -84,7 +85,6 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     at = exp.maps.at(theta)
     u_prbs = exp.baseline()
     problem = build_problem(at, study.design, u_prbs)
-    problem.check_start()
     d = study.design
     opts = SCPOptions(solver=solver or d.solver, step_bound=d.step_bound,
                       stop_tolerance=d.stop_tolerance, max_iterations=d.max_iterations)
@@ -151,20 +151,7 @@ def read_trials_csv(path, N: int, T: float, stops: dict):
     from the study's, a gap, a NaN, a trial of the wrong length or an angle beyond the
     seat's stops is a :class:`DataError` naming the file, the trial and the row.
     """
-    path = Path(path)
-    try:
-        df = pd.read_csv(path)
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{path}: cannot read CSV: {exc}") from exc
-    missing = [c for c in TRIAL_COLUMNS if c not in df.columns]
-    if missing:
-        raise DataError(f"{path}: missing column(s) {missing} (need {list(TRIAL_COLUMNS)})")
-    num = df[list(TRIAL_COLUMNS)].apply(pd.to_numeric, errors="coerce")
-    bad = num.isna().to_numpy() | ~np.isfinite(num.to_numpy(dtype=float))
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        raise DataError(f"{path}: row {r + 2}, column '{TRIAL_COLUMNS[c]}': "
-                        f"{df[TRIAL_COLUMNS[c]].iloc[r]!r} is not a finite number")
+    num = read_numeric_csv(path, TRIAL_COLUMNS)
     ids, inputs, outputs = [], [], []
     for trial, g in num.groupby("trial", sort=True):
         rows = g.index.to_numpy() + 2
@@ -199,6 +186,14 @@ def _estimates_frame(results, names) -> pd.DataFrame:
     rows = [r["row"] for r in results]
     cols = ["input", "set", "trial", *names, "cost", "converged", "seed", "hit_stops", "peak_a1"]
     return pd.DataFrame(rows)[cols]
+
+
+def _stage_inputs(exp, study, study_path, root: Path) -> dict:
+    """The two inputs the trials compare: the baseline PRBS and the designed u*."""
+    path = root / "design" / "input.csv"
+    if not path.exists():
+        raise DataError(f"{path}: missing; run `oed design {study_path}` first")
+    return {"prbs": exp.baseline(), "optimal": read_input_csv(path, study.N, study.T)}
 
 
 def _theta_json(theta, names, **extra) -> dict:
@@ -253,10 +248,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     out = Path(out_dir) if out_dir else root / "trials"
     exp = Experiment.from_study(study)
     theta0, source = design_theta(study, study_path, None, root.parent)
-    u_opt_path = root / "design" / "input.csv"
-    if not u_opt_path.exists():
-        raise DataError(f"{u_opt_path}: missing; run `oed design {study_path}` first")
-    inputs = {"prbs": exp.baseline(), "optimal": read_input_csv(u_opt_path, study.N, study.T)}
+    inputs = _stage_inputs(exp, study, study_path, root)
     tr = study.trials
     tasks = [TrialTask(k, s, i, trial_seed(tr.seed, "trials", k, s, i))
              for s, n in (("paper", tr.paper_trials), ("montecarlo", tr.monte_carlo))
@@ -289,8 +281,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     theta_hat, source = design_theta(study, study_path, None, root.parent)
     exp = Experiment.from_study(study)
     at = exp.maps.at(theta_hat)
-    inputs = {"prbs": exp.baseline(),
-              "optimal": read_input_csv(root / "design" / "input.csv", study.N, study.T)}
+    inputs = _stage_inputs(exp, study, study_path, root)
     crb = {k: np.diag(cramer_rao(at.fim(u), theta_hat, study.scaling).covariance)
            for k, u in inputs.items()}
     tables, md, facts = [], [f"# Variance of the estimates: {study.name}", "",
@@ -320,9 +311,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     big = est[est["set"] == ("montecarlo" if (est["set"] == "montecarlo").any() else "paper")]
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "variance.csv", table)
-    from .io import atomic_path
-    with atomic_path(out / "variance.md") as tmp:
-        tmp.write_text("\n".join(md))
+    write_text(out / "variance.md", "\n".join(md))
     report.variance_figure(big[big["converged"].astype(bool)], cfg.nominal, cfg.names,
                            out / "variance.png", crb_var=crb, units=cfg.units)
     write_json(out / "findings.json", facts)
@@ -333,8 +322,6 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
 def _write_results_readme(root: Path, study, variance_md: str) -> None:
     """results/STUDY/README.md: what the run found, with the figures and the table."""
     import json
-
-    from .io import atomic_path
 
     lines = [f"# Results of the study `{study.name}`", "",
              f"Written by `oed table` from the files of this directory (`make all "
@@ -362,8 +349,7 @@ def _write_results_readme(root: Path, study, variance_md: str) -> None:
         lines += ["", "![Fig. 4](design/figure4.png)", "", "![Fig. 5](design/figure5.png)", ""]
     lines += ["## Identification", "", "![estimates](table/variance.png)", "",
               variance_md.replace("# Variance of the estimates", "## Variance of the estimates")]
-    with atomic_path(root / "README.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_text(root / "README.md", "\n".join(lines) + "\n")
 
 
 # ------------------------------------------------------------------ fit (lab data)
