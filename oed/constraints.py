@@ -91,26 +91,16 @@ class OutputLimit:
         """True if no input in the box |u| <= input_limit can reach the limit (exact)."""
         return bool(np.all(np.abs(self.c) + input_limit * self._norm1 <= self.limit))
 
-    def rows(self, u, radius: float, margin: float = 0.0):
-        """Rows that can bind within ``|d|_inf <= radius``, as (A, lo, hi) on d.
+    def all_rows(self, u, radius: float, margin: float = 0.0):
+        """Every row as (G, lo, hi) on the step d; rows that cannot bind get infinite bounds.
 
         Screening is exact: a row with ``|y_i(u)| + radius ||G_i||_1 <= limit``
-        cannot be violated by any admissible step, so it is left out.
+        cannot be violated by any step with ``|d|_inf <= radius``.  Keeping the
+        row set fixed lets the QP solver hot-start from the previous working set.
         """
         y = self.values(u)
-        keep = np.abs(y) + radius * self._norm1 > self.limit * (1.0 - margin)
         L = self.limit * (1.0 - margin)
-        return self.G[keep], -L - y[keep], L - y[keep]
-
-    def all_rows(self, u, radius: float, margin: float = 0.0):
-        """Like :meth:`rows` but keeps every row; screened rows get infinite bounds.
-
-        A fixed row set lets the QP solver hot-start from the previous
-        iteration's working set.
-        """
-        y = self.values(u)
-        keep = np.abs(y) + radius * self._norm1 > self.limit * (1.0 - margin)
-        L = self.limit * (1.0 - margin)
+        keep = np.abs(y) + radius * self._norm1 > L
         return self.G, np.where(keep, -L - y, -np.inf), np.where(keep, L - y, np.inf)
 
 

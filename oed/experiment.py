@@ -81,15 +81,8 @@ class Experiment:
             "logdet": logdet,
             "rank": rank,
             "condition_number": cond,
-            "criteria": {name: _safe(criterion(name).value, F) if rank == F.shape[0] or
-                         name == "T" else None for name in ("T", "D", "A", "E")},
+            "criteria": {name: criterion(name).value(F) if rank == F.shape[0] or name == "T"
+                         else None for name in ("T", "D", "A", "E")},
             "crb_std": std,
             "crb_relative_std": rel,
         }
-
-
-def _safe(fn, F):
-    try:
-        return fn(F)
-    except np.linalg.LinAlgError:
-        return None

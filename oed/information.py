@@ -9,19 +9,11 @@ in :data:`CRITERIA`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
 __all__ = ["Criterion", "TOptimal", "DOptimal", "AOptimal", "EOptimal", "CRITERIA", "criterion",
-           "cramer_rao", "CriterionName"]
-
-
-class CriterionName(str, Enum):
-    T = "T"
-    D = "D"
-    A = "A"
-    E = "E"
+           "cramer_rao"]
 
 
 class Criterion:
@@ -29,9 +21,6 @@ class Criterion:
 
     name: str = ""
     description: str = ""
-    #: True when J(u) = value(F(u)) is a concave quadratic in u (its
-    #: linearization majorizes it globally).
-    quadratic: bool = False
 
     def value(self, F: np.ndarray) -> float:
         raise NotImplementedError
@@ -45,13 +34,12 @@ def _check_pd(F, name):
     if w[0] <= 0:
         raise np.linalg.LinAlgError(
             f"{name}-criterion needs a positive definite F; smallest eigenvalue {w[0]:.3g}")
-    return w
 
 
 class TOptimal(Criterion):
     """J = -trace F (the paper's Eq. 4): concave quadratic in u."""
 
-    name, description, quadratic = "T", "-trace F", True
+    name, description = "T", "-trace F"
 
     def value(self, F):
         return -float(np.trace(F))

@@ -120,16 +120,17 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     for it in range(1, opt.max_iterations + 1):
         radius = opt.step_bound
         accepted = None
-        for attempt in range(opt.max_shrinks + 1):
-            lbd, ubd = cons.box.step_bounds(u, margin)
-            lbd, ubd = np.maximum(lbd, -radius), np.minimum(ubd, radius)
+        # what does not depend on the step radius is computed once per iterate
+        box_lo, box_hi = cons.box.step_bounds(u, margin)
+        var = cons.autocorr.linearization(u) if cons.autocorr is not None else None
+        # the QP is scale invariant in g: normalize it, so that the solvers'
+        # tolerances act on numbers of order one
+        gn = g / max(float(np.max(np.abs(g))), 1e-300)
+        for _ in range(opt.max_shrinks + 1):
+            lbd, ubd = np.maximum(box_lo, -radius), np.minimum(box_hi, radius)
             rows = [c.all_rows(u, radius, margin) for c in live]
             fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows])) \
                 if rows else None
-            var = cons.autocorr.linearization(u) if cons.autocorr is not None else None
-            # the QP is scale invariant in g: normalize it, so that the solvers'
-            # tolerances act on numbers of order one
-            gn = g / max(float(np.max(np.abs(g))), 1e-300)
             tq = time.perf_counter()
             try:
                 d = qp.solve(gn, opt.prox / radius, lbd, ubd, fixed, var)
