@@ -72,6 +72,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import qmc
 
+from .information import cramer_rao
 from .maps import ExperimentMaps
 
 __all__ = [
@@ -690,16 +691,4 @@ def covariance(maps: ExperimentMaps, theta, inputs) -> np.ndarray:
     numerically singular (parameters not locally identifiable from these inputs).
     """
     theta = np.asarray(theta, dtype=float).reshape(-1)
-    F = fisher(maps, theta, inputs, scaling="relative")
-    s = np.sqrt(np.diag(F))
-    if not np.all(s > 0):
-        raise ValueError("Fisher information has a zero diagonal entry: a parameter has no "
-                         "effect on the outputs for these inputs")
-    E = F / np.outer(s, s)
-    w = np.linalg.eigvalsh(E)
-    if not w[0] > 1e-14 * w[-1]:
-        raise ValueError(f"Fisher information is numerically singular (condition "
-                         f"{w[-1] / max(w[0], 1e-300):.3g}); parameters are not identifiable")
-    Crel = np.linalg.inv(E) / np.outer(s, s)
-    Crel = 0.5 * (Crel + Crel.T)
-    return Crel * np.outer(theta, theta)
+    return cramer_rao(fisher(maps, theta, inputs, scaling="relative"), theta, "relative").covariance

@@ -122,16 +122,30 @@ def cramer_rao(F: np.ndarray, theta: np.ndarray, scaling: str) -> CramerRao:
     """Cramer-Rao covariance of the raw parameters from F in the given scaling.
 
     Under ``relative`` scaling F_rel = diag(theta) F_raw diag(theta), hence
-    Cov_raw = diag(theta) F_rel^-1 diag(theta).
+    Cov_raw = diag(theta) F_rel^-1 diag(theta).  F is equilibrated (unit
+    diagonal) before it is inverted.
+
+    Raises
+    ------
+    ValueError
+        If F is numerically singular: the parameters are not locally
+        identifiable from the experiment.
     """
     theta = np.asarray(theta, dtype=float)
-    Finv = np.linalg.inv(0.5 * (F + F.T))
-    if scaling == "relative":
-        cov = Finv * np.outer(theta, theta)
-    elif scaling == "none":
-        cov = Finv
-    else:
+    if scaling not in ("relative", "none"):
         raise ValueError(f"unknown scaling {scaling!r}")
+    F = 0.5 * (F + F.T)
+    s = np.sqrt(np.diag(F))
+    if not np.all(s > 0):
+        raise ValueError("Fisher information has a zero diagonal entry: a parameter has no "
+                         "effect on the outputs for these inputs")
+    E = F / np.outer(s, s)
+    w = np.linalg.eigvalsh(E)
+    if not w[0] > 1e-14 * w[-1]:
+        raise ValueError(f"Fisher information is numerically singular (condition "
+                         f"{w[-1] / max(w[0], 1e-300):.3g}); parameters are not identifiable")
+    Finv = np.linalg.inv(E) / np.outer(s, s)
+    cov = Finv * np.outer(theta, theta) if scaling == "relative" else Finv
     cov = 0.5 * (cov + cov.T)
     std = np.sqrt(np.diag(cov))
     return CramerRao(cov, std, std / np.abs(theta))
