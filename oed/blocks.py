@@ -202,3 +202,90 @@ def connect(blocks, inputs, outputs, name="closed_loop") -> Block:
     states = [s for b in blocks for s in b.states]
     return Block(name, ca.simplify(A), ca.simplify(B), ca.simplify(C), ca.simplify(D),
                  list(inputs), list(outputs), states)
+
+
+# --------------------------------------------------------------------------- model-file blocks
+@dataclass
+class SISO:
+    """A model-file loop block: a scalar input expression through SISO linear dynamics.
+
+    ``input`` is an SX expression over signal symbols and parameters; the
+    output is ``y = C z + D input`` with ``z' = A z + B input`` (``A`` (n, n),
+    ``B`` (n, 1), ``C`` (1, n), ``D`` (1, 1), SX in the parameters).  A static
+    block has n = 0 and D = 1.
+    """
+
+    name: str
+    output: str
+    input: ca.SX
+    A: ca.SX
+    B: ca.SX
+    C: ca.SX
+    D: ca.SX
+    states: list
+    kind: str
+
+    @property
+    def n_states(self) -> int:
+        return len(self.states)
+
+    @property
+    def feedthrough(self) -> bool:
+        return not (ca.SX(self.D).is_zero())
+
+
+def _static(spec, inp):
+    return inp, ca.SX(0, 0), ca.SX(0, 1), ca.SX(1, 0), ca.SX(1.0), []
+
+
+def _siso_static(spec, ex):
+    return _static(spec, ex(spec.fields["expression"]))
+
+
+def _siso_gain(spec, ex):
+    terms = [ex(g) * ex(s) for s, g in spec.fields["gains"].items()]
+    total = terms[0]
+    for t in terms[1:]:
+        total = total + t
+    return _static(spec, total)
+
+
+def _siso_spring_damper(spec, ex):
+    f = spec.fields
+    inp = ex(f["input"]) - ex(f["stiffness"]) * ex(f["angle"]) - ex(f["damping"]) * ex(f["rate"])
+    return _static(spec, inp)
+
+
+def _siso_delay(spec, ex):
+    order = spec.fields.get("pade_order", 5)
+    tau = ex(spec.fields["time"])
+    A1, B1, C1, D1 = _balanced_unit_pade(order)
+    states = [f"{spec.name}{i + 1}" for i in range(order)]
+    return (ex(spec.fields["input"]), ca.SX(ca.DM(A1)) / tau, ca.SX(ca.DM(B1)) / tau,
+            ca.SX(ca.DM(C1)), ca.SX(ca.DM(D1)), states)
+
+
+def _siso_lag(spec, ex):
+    T = ex(spec.fields["time_constant"])
+    gain = ex(spec.fields.get("gain", "1"))
+    return (ex(spec.fields["input"]), ca.reshape(-1 / T, 1, 1), ca.reshape(gain / T, 1, 1),
+            ca.SX(1.0), ca.SX(0.0), [spec.output])
+
+
+#: Block types of model files (a new type is one function here and one entry in
+#: :data:`oed.modelfile.BLOCK_FIELDS`).
+SISO_KINDS = {"static": _siso_static, "gain": _siso_gain, "spring_damper": _siso_spring_damper,
+              "delay": _siso_delay, "lag": _siso_lag}
+
+
+def siso_block(spec, symbols: dict) -> SISO:
+    """Build the :class:`SISO` block of a model-file ``BlockSpec`` over ``symbols``
+    (parameter and signal names -> SX)."""
+    from .expressions import parse
+
+    def ex(text):
+        return parse(text, symbols).value
+
+    inp, A, B, C, D, states = SISO_KINDS[spec.type](spec, ex)
+    return SISO(spec.name, spec.output, inp, ca.SX(A), ca.SX(B), ca.SX(C), ca.SX(D),
+                list(states), spec.type)

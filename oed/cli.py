@@ -1,8 +1,8 @@
-"""The ``oed`` command line: thin wrappers over the package.
+"""The ``oed`` command line: built here, in one place, over the stage functions.
 
-Each subcommand parses its arguments, calls one function of the package and
-prints the result; errors in user input (YAML, JSON, CSV) exit with status 2
-and a one-line message naming the file and the field.
+Each subcommand parses its arguments, calls one function of :mod:`oed.stages`
+and prints the result; errors in user input (YAML, JSON, CSV) exit with
+status 2 and a one-line message naming the file and the field.
 """
 from __future__ import annotations
 
@@ -10,13 +10,11 @@ import argparse
 import json
 import logging
 import sys
-from pathlib import Path
 
-import numpy as np
-
-from .config import ConfigError, load_model, load_study, load_theta
+from . import stages
+from .config import ConfigError
 from .design.problem import InfeasibleStartError
-from .io import DataError, read_input_csv, to_jsonable, write_json
+from .io import DataError, to_jsonable, write_json
 
 log = logging.getLogger("oed")
 
@@ -31,65 +29,23 @@ def _emit(data: dict, as_json: bool, out: str | None, text_fn) -> None:
         print(text_fn(data))
 
 
-# ------------------------------------------------------------------ model
-def model_report(model_path, theta_spec=None) -> dict:
-    """The continuous-time closed loop at theta: states, outputs, A, B, C, D, poles."""
-    from .model import build_model
-
-    cfg = load_model(model_path)
-    theta = load_theta(theta_spec, cfg)
-    model = build_model(cfg)
-    A, B, C, D = model.matrices(theta)
-    poles = model.poles(theta)
-    return {
-        "model": cfg.name,
-        "parameters": dict(zip(cfg.names, theta)),
-        "states": model.states,
-        "outputs": list(model.outputs),
-        "inputs": ["u"],
-        "A": A, "B": B, "C": C, "D": D,
-        "poles": [[float(p.real), float(p.imag)] for p in poles],
-        "dc_gain": dict(zip(model.outputs, model.dc_gain(theta))),
-    }
+def _print_json(d) -> None:
+    print(json.dumps(to_jsonable(d), indent=2))
 
 
+# ------------------------------------------------------------------ text of the reports
 def _model_text(r: dict) -> str:
     lines = [f"model {r['model']}: {len(r['states'])} states {r['states']}",
-             f"outputs {r['outputs']}", "poles (rad/s):"]
+             f"outputs {r['outputs']}", "poles (1/s):"]
     lines += [f"  {re:+.6g} {im:+.6g}j" for re, im in r["poles"]]
-    lines.append("DC gain from u (per Nm): " +
+    lines.append(f"DC gain from {r['inputs'][0]}: " +
                  ", ".join(f"{k} {v:.4g}" for k, v in r["dc_gain"].items()))
     return "\n".join(lines)
 
 
-def cmd_model(args) -> None:
-    _emit(model_report(args.model, args.theta), args.json, args.out, _model_text)
-
-
-# ------------------------------------------------------------------ fim
-def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
-    """The Fisher information of an input (default: the study's baseline PRBS)."""
-    from .experiment import Experiment
-
-    study = load_study(study_path)
-    theta = load_theta(theta_spec, study.model)
-    exp = Experiment.from_study(study)
-    if input_csv:
-        u = read_input_csv(input_csv, study.N, study.T)
-        source = str(input_csv)
-    else:
-        u = exp.baseline()
-        source = "baseline PRBS"
-    rep = exp.fim_report(u, theta)
-    rep["input"] = source
-    rep["u"] = u              # the input itself (N,), Nm: so that others can recompute F
-    rep["theta"] = dict(zip(study.model.names, rep["theta"]))
-    return rep
-
-
 def _fim_text(r: dict) -> str:
     lines = [f"Fisher information of {r['input']} (N = {r['N']}, T = {r['T']} s, "
-             f"sigma = {r['sigma']} rad, scaling = {r['scaling']})",
+             f"sigma = {r['sigma']}, scaling = {r['scaling']})",
              f"trace F = {r['trace']:.6g}   log det F = "
              + (f"{r['logdet']:.6g}" if r["logdet"] is not None else
                 f"-inf (rank {r['rank']} of {len(r['parameters'])}: not identifiable)")]
@@ -102,8 +58,50 @@ def _fim_text(r: dict) -> str:
     return "\n".join(lines)
 
 
-def cmd_fim(args) -> None:
-    _emit(fim_report(args.study, args.input, args.theta), args.json, args.out, _fim_text)
+def _design_text(s: dict) -> str:
+    lines = [f"design ({s['solver']}): {s['status']} after {s['iterations']} iterations, "
+             f"{s['seconds']:.2f} s",
+             f"trace F ratio vs PRBS {s['ratio']:.4g}; vs the largest feasible PRBS scaling "
+             f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
+             f"{s['ratio_vs_scaled_prbs']:.4g}",
+             "max violation: " + ", ".join(f"{k} {v:.2g}" for k, v in s["max_violation"].items())]
+    if s["qcqp"]:
+        q = s["qcqp"]
+        lines.append(f"QCQP (Ipopt): {q['status']} after {q['iterations']} iterations, "
+                     f"{q['seconds']:.2f} s, ratio {q['ratio']:.4g}, max violation "
+                     f"{max(q['max_violation'].values()):.2g}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ commands
+def cmd_model(a) -> None:
+    _emit(stages.model_report(a.model, a.theta), a.json, a.out, _model_text)
+
+
+def cmd_fim(a) -> None:
+    _emit(stages.fim_report(a.study, a.input, a.theta), a.json, a.out, _fim_text)
+
+
+def cmd_design(a) -> None:
+    print(_design_text(stages.run_design(a.study, a.theta, a.out, a.solver,
+                                         False if a.no_qcqp else None, root=a.results)))
+
+
+def cmd_prelim(a) -> None:
+    _print_json(stages.run_prelim(a.study, a.out, a.workers, root=a.results))
+
+
+def cmd_trials(a) -> None:
+    est = stages.run_trials_stage(a.study, a.out, a.workers, root=a.results)
+    print(f"{len(est)} fits, {int(est['converged'].sum())} converged")
+
+
+def cmd_table(a) -> None:
+    _print_json(stages.run_table(a.study, a.out, root=a.results))
+
+
+def cmd_fit(a) -> None:
+    _print_json(stages.run_fit(a.study, a.data, a.out, a.theta, root=a.results))
 
 
 # ------------------------------------------------------------------ parser
@@ -111,38 +109,62 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oed", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
     sub = p.add_subparsers(dest="command", required=True)
+    theta_help = "'nominal' or a JSON file {name: value}"
 
     m = sub.add_parser("model", help="closed-loop state-space model at theta")
-    m.add_argument("model", help="model YAML file (models/seated_balance.yaml)")
-    m.add_argument("--theta", default="nominal", help="'nominal' or a JSON file {name: value}")
+    m.add_argument("model", help="model YAML file (e.g. models/seated_balance.yaml)")
+    m.add_argument("--theta", default="nominal", help=theta_help)
     m.add_argument("--json", action="store_true", help="print JSON")
     m.add_argument("--out", help="also write the JSON to this file")
     m.set_defaults(func=cmd_model)
 
     f = sub.add_parser("fim", help="Fisher information of an input")
     f.add_argument("study", help="study YAML file")
-    f.add_argument("--input", help="input CSV with columns t,u (default: the baseline PRBS)")
-    f.add_argument("--theta", default="nominal", help="'nominal' or a JSON file {name: value}")
+    f.add_argument("--input", help="input CSV with columns t and the model's input "
+                                   "(default: the baseline PRBS)")
+    f.add_argument("--theta", default="nominal", help=theta_help)
     f.add_argument("--json", action="store_true", help="print JSON")
     f.add_argument("--out", help="also write the JSON to this file")
     f.set_defaults(func=cmd_fim)
 
-    for register in _EXTRA_COMMANDS:
-        register(sub)
+    def stage(name, help_, func):
+        s = sub.add_parser(name, help=help_)
+        s.add_argument("study", help="study YAML file")
+        s.add_argument("--results", default="results", help="results root (default: results)")
+        s.set_defaults(func=func)
+        return s
+
+    d = stage("design", "optimize the input (successive QP) and write design/", cmd_design)
+    d.add_argument("--theta", default=None,
+                   help=theta_help + " (default: prelim/theta_hat.json if present)")
+    d.add_argument("--out", default=None, help="output directory (default results/STUDY/design)")
+    d.add_argument("--solver", choices=["qpoases", "osqp"], default=None,
+                   help="QP solver (default: the study's design.solver)")
+    d.add_argument("--no-qcqp", action="store_true", help="skip the Ipopt QCQP baseline")
+
+    for name, help_, func in (
+            ("prelim", "preliminary PRBS trials on the virtual subject -> theta_hat", cmd_prelim),
+            ("trials", "simulated trials of the PRBS and u*, each fitted", cmd_trials)):
+        s = stage(name, help_, func)
+        s.add_argument("--out", default=None)
+        s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+
+    stage("table", "variance table and figure from the trials", cmd_table).add_argument(
+        "--out", default=None)
+
+    s = stage("fit", "fit recorded trials (CSV: trial, t, the input, the measured outputs)",
+              cmd_fit)
+    s.add_argument("--data", required=True,
+                   help="CSV with columns trial,t,<input>,<measured outputs> (seated balance: "
+                        "trial,t,u,a1,a2)")
+    s.add_argument("--out", default=None, help="default results/STUDY/fit/DATA")
+    s.add_argument("--theta", default=None, help="first start: " + theta_help +
+                   " (default: prelim/theta_hat.json if present)")
     return p
 
 
-#: Stage subcommands register themselves here (see oed.stages).
-_EXTRA_COMMANDS: list = []
-
-
 def main(argv=None) -> int:
-    try:
-        from . import stages  # noqa: F401  (registers design/prelim/trials/table/fit)
-    except ImportError as exc:  # pragma: no cover - only while a stage module is missing
-        log.debug("stage commands unavailable: %s", exc)
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose + 1, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:

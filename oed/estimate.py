@@ -5,8 +5,8 @@ input ``u_j`` (N samples, x0 = 0) the measured angles are
 
     y_jk = yhat_k(theta; u_j) + e_jk,   e_jk ~ N(0, Sigma) i.i.d.,  k = 1..N,
 
-with ``yhat`` the noise-free [a1, a2] of the linearized Pade model (the maps'
-``at(theta).outputs(u)``). All trials share one theta. The negative
+with ``yhat`` the noise-free measured outputs (for seated balance [a1, a2])
+of the linearized Pade model (the maps' ``at(theta).outputs(u)``). All trials share one theta. The negative
 log-likelihood, up to a theta-independent constant, is
 
     cost(theta) = 1/2 sum_j sum_k || W (yhat_jk(theta) - y_jk) ||^2,
@@ -85,14 +85,11 @@ __all__ = [
     "covariance",
     "start_points",
     "check_data",
-    "MEASURED",
     "METHODS",
 ]
 
 log = logging.getLogger(__name__)
 
-#: The measured output channels, in the order of the ``outputs`` array's last axis.
-MEASURED = ("a1", "a2")
 #: Optimizers: the projected LM of this module, or scipy's trust-region reflective.
 METHODS = ("lm", "trf")
 #: Default log half-width of the multistart perturbations (+-30 % in log space).
@@ -100,11 +97,12 @@ DEFAULT_SPREAD = math.log(1.3)
 
 
 # --------------------------------------------------------------------------- data checks
-def check_data(N: int, inputs, outputs) -> tuple[np.ndarray, np.ndarray]:
+def check_data(N: int, inputs, outputs, channels=("y",)) -> tuple[np.ndarray, np.ndarray]:
     """Validate and normalize trial data to ``(m, N)`` inputs and ``(m, N, 2)`` outputs.
 
     ``inputs``: ``(N,)`` (one input, used for every trial) or ``(m, N)`` (Nm).
-    ``outputs``: ``(N, 2)`` (one trial) or ``(m, N, 2)`` measured [a1, a2] (rad);
+    ``outputs``: ``(N, c)`` (one trial) or ``(m, N, c)`` measured ``channels`` (the
+    model's measured outputs, e.g. [a1, a2] in rad);
     sample ``k`` (0-based) is ``y_{k+1} = y(t = (k+1) T)``, the response to
     ``u_0 .. u_k`` from rest.
 
@@ -121,9 +119,10 @@ def check_data(N: int, inputs, outputs) -> tuple[np.ndarray, np.ndarray]:
             f"outputs must be a numeric array of shape (N, 2) or (m, N, 2): {exc}") from None
     if y.ndim == 2:
         y = y[None]
-    if y.ndim != 3 or y.shape[2] != len(MEASURED):
+    c = len(channels)
+    if y.ndim != 3 or y.shape[2] != c:
         raise ValueError(
-            f"outputs must have shape (N, 2) or (m, N, 2), columns {list(MEASURED)} in rad; "
+            f"outputs must have shape (N, {c}) or (m, N, {c}), columns {list(channels)}; "
             f"got shape {np.shape(outputs)}")
     m = y.shape[0]
     if m < 1:
@@ -147,7 +146,7 @@ def check_data(N: int, inputs, outputs) -> tuple[np.ndarray, np.ndarray]:
             idx = [int(i) for i in np.argwhere(bad)[0]]
             where = f"trial {idx[0]}, sample {idx[1]}"
             if name == "outputs":
-                where += f", channel {MEASURED[idx[2]]}"
+                where += f", channel {channels[idx[2]]}"
             raise ValueError(
                 f"{name} contain {int(bad.sum())} non-finite value(s) (NaN/inf), the first at "
                 f"{where}; remove or interpolate missing samples (or drop the trial) before "
@@ -168,7 +167,7 @@ class OutputErrorProblem:
 
     def __init__(self, maps: ExperimentMaps, inputs, outputs, lower, upper, theta_ref):
         self.maps = maps
-        self.inputs, self.outputs = check_data(maps.N, inputs, outputs)
+        self.inputs, self.outputs = check_data(maps.N, inputs, outputs, maps.model.measured)
         self.m = self.inputs.shape[0]
         self.p = maps.p
         self.lower = np.asarray(lower, dtype=float)
@@ -196,7 +195,7 @@ class OutputErrorProblem:
 
     @property
     def n_residuals(self) -> int:
-        return 2 * self.m * self.maps.N
+        return len(self.maps.groups["measured"]) * self.m * self.maps.N
 
     # -- model evaluations
     def _at(self, theta, derivatives):
@@ -208,10 +207,11 @@ class OutputErrorProblem:
         return at
 
     def predict(self, theta) -> np.ndarray:
-        """Noise-free [a1, a2] of every trial at theta: (m, N, 2)."""
+        """Noise-free measured outputs of every trial at theta: (m, N, c)."""
         at = self._at(np.asarray(theta, dtype=float), derivatives=False)
         with np.errstate(all="ignore"):
-            yu = np.stack([at.outputs(u)[:, :2] for u in self.unique_inputs])
+            idx = list(self.maps.groups["measured"])
+            yu = np.stack([at.outputs(u)[:, idx] for u in self.unique_inputs])
         return yu[self.trial_input]
 
     def residual(self, z) -> np.ndarray:
@@ -566,9 +566,7 @@ class Estimator:
 
     def is_stable(self, theta) -> bool:
         """True if the continuous closed loop at theta is asymptotically stable."""
-        with np.errstate(all="ignore"):
-            ev = self.maps.model.poles(theta)
-        return bool(np.all(np.isfinite(ev)) and np.max(ev.real) < 0.0)
+        return self.maps.model.is_stable(theta)
 
     def _stable_start(self, prob, z0, z, halvings: int = 6):
         """Pull a perturbed start towards z0 (halving the perturbation; deterministic)
@@ -607,7 +605,7 @@ class Estimator:
     def fit(self, inputs, outputs, theta0=None, multistarts: int = 3, seed: int = 0) -> FitResult:
         """Fit theta to one or several trials (see the module docstring).
 
-        inputs : (N,) or (m, N), Nm; outputs : (N, 2) or (m, N, 2), [a1, a2] in rad.
+        inputs : (N,) or (m, N); outputs : (N, c) or (m, N, c), the c measured outputs.
         theta0 : the first start (default: the reference = the model's nominal).
         multistarts : number of starts (>= 1); seed : of the deterministic start set.
         """

@@ -15,7 +15,7 @@ import numpy as np
 from .config import StudyConfig
 from .information import cramer_rao, criterion
 from .maps import ExperimentMaps
-from .model import SeatedBalanceModel, build_model
+from .model import ClosedLoopModel, build_model
 from .signals import prbs
 
 __all__ = ["Experiment"]
@@ -28,7 +28,7 @@ class Experiment:
     """The study's model and maps (built once) and its baseline PRBS."""
 
     study: StudyConfig
-    model: SeatedBalanceModel
+    model: ClosedLoopModel
     maps: ExperimentMaps
     build_seconds: float = field(default=0.0)
 
@@ -36,7 +36,7 @@ class Experiment:
     def from_study(cls, study: StudyConfig) -> "Experiment":
         t0 = time.perf_counter()
         model = build_model(study.model)
-        maps = ExperimentMaps(model, study.N, study.T, sigma=study.sigma, scaling=study.scaling)
+        maps = ExperimentMaps(model, study.N, study.T, sigma=study.Sigma, scaling=study.scaling)
         dt = time.perf_counter() - t0
         log.info("built model and maps for N = %d, T = %g s in %.2f s", study.N, study.T, dt)
         return cls(study, model, maps, dt)
@@ -47,7 +47,7 @@ class Experiment:
         return np.arange(self.study.N) * self.study.T
 
     def baseline(self) -> np.ndarray:
-        """The study's baseline PRBS (N,), Nm; identical on every run."""
+        """The study's baseline PRBS (N,), in the model's input unit; identical on every run."""
         p = self.study.prbs
         return prbs(self.study.N, p.amplitude, p.clock_period, p.register_bits, p.seed)
 
@@ -73,7 +73,7 @@ class Experiment:
             "parameters": self.study.model.names,
             "theta": theta,
             "scaling": self.study.scaling,
-            "sigma": self.study.sigma,
+            "sigma": self.study.noise,
             "N": self.study.N,
             "T": self.study.T,
             "fim": F,

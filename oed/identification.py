@@ -86,7 +86,7 @@ def _run_task(task: TrialTask) -> dict:
                              seed=task.index)
     row = {"input": task.input_name, "set": task.set_name, "trial": task.index,
            "seed": task.seed, **fit.to_dict(), "hit_stops": bool(trial.hit_stops),
-           "peak_a1": float(trial.peak[0])}
+           **{f"peak_{n}": float(v) for n, v in zip(c["subject"].stop_outputs, trial.peak)}}
     out = {"row": row}
     if c["keep_data"]:
         out["y"] = trial.y
@@ -152,10 +152,12 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
     for name in sorted({t.input_name for t in tasks}):
         hits = [r for r, t in zip(results, tasks) if t.input_name == name and r["row"]["hit_stops"]]
         if hits:
-            log.warning("%s: %d of %d %s trials took the nonlinear subject's seat beyond its "
-                        "stops, up to |a1| = %.4f rad (flagged in hit_stops; not clipped)", desc,
-                        len(hits), sum(t.input_name == name for t in tasks), name,
-                        max(r["row"]["peak_a1"] for r in hits))
+            peaks = {k: max(r["row"][k] for r in hits) for k in hits[0]["row"]
+                     if k.startswith("peak_")}
+            log.warning("%s: %d of %d %s trials took the nonlinear subject past its stops (up "
+                        "to %s; flagged in hit_stops; not clipped)", desc, len(hits),
+                        sum(t.input_name == name for t in tasks), name,
+                        ", ".join(f"|{k[5:]}| = {v:.4g}" for k, v in peaks.items()))
     n_bad = sum(not r["row"]["converged"] for r in results)
     if n_bad:
         log.warning("%s: %d of %d fits did not converge", desc, n_bad, len(results))

@@ -82,10 +82,10 @@ def write_csv(path, frame: pd.DataFrame) -> None:
         frame.to_csv(tmp, index=False, float_format="%.17g")
 
 
-def write_input_csv(path, u, T: float) -> None:
-    """Write an input sequence as columns ``t, u`` with t_k = k T (s), u in Nm."""
+def write_input_csv(path, u, T: float, column: str = "u") -> None:
+    """Write an input sequence as columns ``t, <column>`` with t_k = k T (s)."""
     u = np.asarray(u, dtype=float)
-    write_csv(path, pd.DataFrame({"t": np.arange(u.size) * T, "u": u}))
+    write_csv(path, pd.DataFrame({"t": np.arange(u.size) * T, column: u}))
 
 
 def read_numeric_csv(path, columns) -> pd.DataFrame:
@@ -115,8 +115,8 @@ def read_numeric_csv(path, columns) -> pd.DataFrame:
     return num
 
 
-def read_input_csv(path, N: int, T: float) -> np.ndarray:
-    """Read an input CSV (columns ``t``, ``u``) and validate it against the study.
+def read_input_csv(path, N: int, T: float, column: str = "u") -> np.ndarray:
+    """Read an input CSV (columns ``t`` and the model's input, e.g. ``u``) and validate it.
 
     Raises
     ------
@@ -124,7 +124,7 @@ def read_input_csv(path, N: int, T: float) -> np.ndarray:
         Missing column, wrong number of rows (must be N), a NaN or non-number,
         or sample times that are not 0, T, 2T, ...
     """
-    df = read_numeric_csv(path, ("t", "u"))
+    df = read_numeric_csv(path, ("t", column))
     if len(df) != N:
         raise DataError(f"{path}: has {len(df)} rows, the study needs N = {N} samples")
     t = df["t"].to_numpy()
@@ -133,4 +133,4 @@ def read_input_csv(path, N: int, T: float) -> np.ndarray:
     if k.size:
         raise DataError(f"{path}: column 't' row {k[0] + 2} is {t[k[0]]:g} s, expected "
                         f"{expected[k[0]]:g} s (t_k = k T with T = {T:g} s)")
-    return df["u"].to_numpy()
+    return df[column].to_numpy()

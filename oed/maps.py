@@ -23,24 +23,30 @@ import numpy as np
 import scipy.linalg as sla
 
 from .discretize import zoh_function
-from .model import OUTPUTS, SeatedBalanceModel
+from .model import ClosedLoopModel
 
-__all__ = ["ExperimentMaps", "MapsAt", "GROUPS", "SCALINGS"]
+__all__ = ["ExperimentMaps", "MapsAt", "output_groups", "SCALINGS"]
 
 log = logging.getLogger(__name__)
 
-#: Output groups: name -> indices into the model outputs (a1, a2, delta, u_h).
-GROUPS = {"measured": (0, 1), "a1": (0,), "a2": (1,), "delta": (2,), "u_h": (3,), "all": (0, 1, 2, 3)}
 SCALINGS = ("relative", "none")
 
 
+def output_groups(model: ClosedLoopModel) -> dict:
+    """Output groups of a model: 'measured', 'all' and each output by name -> indices."""
+    groups = {"measured": tuple(model.measured_index), "all": tuple(range(model.n_outputs))}
+    groups.update({name: (i,) for i, name in enumerate(model.outputs)})
+    return groups
+
+
 def _noise_whitener(sigma, ny: int) -> np.ndarray:
-    """Return W with W^T W = Sigma^-1 for Sigma = sigma^2 I (float) or a (ny, ny) matrix."""
+    """Return W with W^T W = Sigma^-1 for Sigma = sigma^2 I (float), diag(sigma^2) (a
+    vector of ny standard deviations) or a (ny, ny) matrix."""
     s = np.asarray(sigma, dtype=float)
-    if s.ndim == 0:
-        if not (np.isfinite(s) and s > 0):
-            raise ValueError(f"sigma must be a positive number, got {sigma!r}")
-        return np.eye(ny) / float(s)
+    if s.ndim == 0 or s.shape == (ny,) and ny > 1:
+        if not np.all(np.isfinite(s) & (s > 0)):
+            raise ValueError(f"sigma must be positive numbers, got {sigma!r}")
+        return np.eye(ny) / s
     if s.shape != (ny, ny) or not np.allclose(s, s.T):
         raise ValueError(f"Sigma must be a symmetric ({ny}, {ny}) matrix")
     L = np.linalg.cholesky(s)            # Sigma = L L^T
@@ -77,11 +83,13 @@ class ExperimentMaps:
 
     Parameters
     ----------
-    model : SeatedBalanceModel
+    model : ClosedLoopModel
     N : int, number of samples
     T : float, sample time (s)
-    sigma : float or (2, 2) array
-        Sensor noise: Sigma = sigma^2 I for a float, else Sigma itself (rad^2).
+    sigma : float, (m,) or (m, m) array
+        Sensor noise of the m measured outputs: Sigma = sigma^2 I for a float,
+        diag(sigma^2) for m standard deviations, else Sigma itself (in the
+        outputs' units squared).
     scaling : {'relative', 'none'}
         ``relative``: sensitivities with respect to ln(theta) (columns times theta_i).
 
@@ -91,7 +99,7 @@ class ExperimentMaps:
     in the constructor, once; :meth:`at` only evaluates them.
     """
 
-    def __init__(self, model: SeatedBalanceModel, N: int, T: float, sigma=1.0,
+    def __init__(self, model: ClosedLoopModel, N: int, T: float, sigma=1.0,
                  scaling: str = "relative"):
         if scaling not in SCALINGS:
             raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
@@ -99,10 +107,11 @@ class ExperimentMaps:
             raise ValueError(f"N must be a positive integer, got {N!r}")
         self.model, self.N, self.T, self.scaling = model, int(N), float(T), scaling
         self.sigma = sigma
-        self.whitener = _noise_whitener(sigma, len(GROUPS["measured"]))
+        self.groups = output_groups(model)
+        self.whitener = _noise_whitener(sigma, len(self.groups["measured"]))
         self.n = model.n_states
         self.p = model.n_params
-        self.ny = len(OUTPUTS)
+        self.ny = model.n_outputs
         self.zoh = zoh_function(model, self.T)
         self._build()
 
@@ -165,10 +174,10 @@ class MapsAt:
 
     Attributes
     ----------
-    h : (N, 4)  Markov parameters h_m, m = 1..N, of outputs (a1, a2, delta, u_h)
-    O : (N, 4, n)  observability rows C Ad^k, k = 1..N
-    dh : (N, 4, p)  d h / d theta (times theta_i under relative scaling)
-    dO : (N, 4, n, p)  d O / d theta (likewise)
+    h : (N, ny)  Markov parameters h_m, m = 1..N, of the model outputs
+    O : (N, ny, n)  observability rows C Ad^k, k = 1..N
+    dh : (N, ny, p)  d h / d theta (times theta_i under relative scaling)
+    dO : (N, ny, n, p)  d O / d theta (likewise)
     """
 
     maps: ExperimentMaps
@@ -206,10 +215,10 @@ class MapsAt:
         return np.einsum("kjsp,s->kjp", dO, self._x0(x0))
 
     def _whitened(self, initial_state: bool = True):
-        """Measured-output sensitivities whitened by Sigma^-1/2: (N, 2, p) and (N, 2, n, p)."""
+        """Measured-output sensitivities whitened by Sigma^-1/2: (N, m, p) and (N, m, n, p)."""
         self._need_derivatives()
         W = self.maps.whitener
-        idx = list(GROUPS["measured"])
+        idx = list(self.maps.groups["measured"])
         dh = np.einsum("ij,kjp->kip", W, self.dh[:, idx, :])
         if not initial_state or self.dO is None:
             return dh, None
@@ -219,14 +228,14 @@ class MapsAt:
     # ------------------------------------------------------------------ linear maps
     def G(self, group: str = "measured") -> np.ndarray:
         """Explicit G for an output group: (N * ny_g, n + N), rows sample-major."""
-        idx = list(GROUPS[group])
+        idx = list(self.maps.groups[group])
         return self._explicit(self.h[:, idx], self.O[:, idx, :])
 
     def H(self, i: int, group: str = "measured") -> np.ndarray:
         """Explicit H_i = dG/dtheta_i (scaled as the maps say): (N * ny_g, n + N)."""
         self._need_derivatives()
         self._need_initial_state()
-        idx = list(GROUPS[group])
+        idx = list(self.maps.groups[group])
         return self._explicit(self.dh[:, idx, i], self.dO[..., i][:, idx, :])
 
     def _explicit(self, h, O):
@@ -236,19 +245,20 @@ class MapsAt:
 
     def toeplitz(self, group: str) -> np.ndarray:
         """The input part of G for a single-output group: (N, N) lower Toeplitz."""
-        idx = GROUPS[group]
+        idx = self.maps.groups[group]
         if len(idx) != 1:
-            raise ValueError(f"group {group!r} has {len(idx)} outputs; pick one of a1, a2, delta, u_h")
+            raise ValueError(f"group {group!r} has {len(idx)} outputs; pick one of "
+                             f"{list(self.maps.model.outputs)}")
         return _lower_toeplitz(self.h[:, idx[0]])
 
     def outputs(self, u, x0=None) -> np.ndarray:
-        """Noise-free outputs y_1..y_N of all four signals for input u (N,): (N, 4)."""
+        """Noise-free outputs y_1..y_N of every model output for input u (N,): (N, ny)."""
         u = self._u(u)
         Tu = _lower_toeplitz(u)                          # Tu[k, j] = u[k - j]
         return Tu @ self.h + np.einsum("kjs,s->kj", self.O, self._x0(x0))
 
     def sensitivity(self, u, x0=None, whiten: bool = False) -> np.ndarray:
-        """Measured-output sensitivities dy_k/dtheta (scaled): (N, 2, p).
+        """Measured-output sensitivities dy_k/dtheta (scaled): (N, m, p).
 
         With ``whiten=True`` they are premultiplied by Sigma^-1/2, so that
         F = S^T S.
@@ -259,7 +269,7 @@ class MapsAt:
             dh, dO = self._whitened(initial_state=with_x0)
         else:
             self._need_derivatives()
-            idx = list(GROUPS["measured"])
+            idx = list(self.maps.groups["measured"])
             dh = self.dh[:, idx, :]
             dO = self.dO[:, idx, :, :] if with_x0 and self.dO is not None else None
         Tu = _lower_toeplitz(u)

@@ -1,19 +1,14 @@
-"""The seated-balance plant, derived symbolically from its Lagrangian (CasADi SX).
+"""Euler-Lagrange equations of motion for any model file (CasADi SX).
 
-Coordinates ``q = [a1, a2]`` (rad, absolute from vertical), state
-``x = [a1, a2, a1', a2']``.  Kinetic and potential energy and the generalized
-forces of ../shared/spec/seated-balance-model.md go in; the nonlinear
-equations of motion ``x' = f(x, u_r, u_h)`` and their linearization about
-upright come out.  Nothing of the linear matrices is typed in by hand.
+The model file gives the kinetic energy ``T(q, q')``, the potential energy
+``V(q)`` and the generalized forces ``Q(q, q', signals)`` as expressions
+(:mod:`oed.modelfile`); :func:`derive_mechanics` parses them and derives
 
-Two inputs enter the mechanics:
+    d/dt dL/dq' - dL/dq = Q,   L = T - V,
+    M(q) q'' = Q - (d/dq dL/dq') q' + dL/dq,
 
-* ``u_r``: the total robot torque at the pivot (Nm).  The robot's virtual
-  spring-damper ``u_r = u - k_r a1 - c_r a1'`` is a separate block
-  (:func:`oed.blocks.robot`), closed in :mod:`oed.loop`; :attr:`Plant.eom`
-  also offers the full equations with the robot already closed, as the spec
-  writes them, for simulating the virtual subject.
-* ``u_h``: the human's active torque at L4 (Nm).
+solved for ``q''`` symbolically.  The state is ``x = [q; q']``.  Nothing of
+a particular model is typed in here: names and sizes come from the file.
 """
 from __future__ import annotations
 
@@ -21,116 +16,85 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from .config import ModelConfig, PARAMETER_ORDER
+from .expressions import parse
+from .modelfile import ModelConfig
 
-__all__ = ["Plant", "derive_plant", "theta_symbols"]
+__all__ = ["Mechanics", "derive_mechanics", "parameter_symbols"]
 
 
-def theta_symbols() -> tuple[ca.SX, dict]:
-    """A symbolic parameter vector theta (11,) and a name -> element dict."""
-    theta = ca.SX.sym("theta", len(PARAMETER_ORDER))
-    return theta, {n: theta[i] for i, n in enumerate(PARAMETER_ORDER)}
+def parameter_symbols(config: ModelConfig, theta: ca.SX | None = None) -> tuple[ca.SX, dict]:
+    """The estimable-parameter symbol theta (p,) and a name -> SX table of every parameter
+    (fixed ones as constants)."""
+    if theta is None:
+        theta = ca.SX.sym("theta", len(config.params))
+    table = {n: ca.SX(float(v)) for n, v in config.fixed.items()}
+    table.update({p.name: theta[i] for i, p in enumerate(config.params)})
+    return theta, table
 
 
 @dataclass
-class Plant:
-    """Symbolic plant.
+class Mechanics:
+    """The mechanics of a model: ``x' = f(x, signals; theta)``.
 
     Attributes
     ----------
-    theta : SX (11,)
-        Parameter symbol, in :data:`oed.config.PARAMETER_ORDER`.
-    x : SX (4,)  state [a1, a2, a1', a2'] (rad, rad/s)
-    u_r, u_h : SX scalars, robot torque at the pivot and human torque at L4 (Nm)
-    xdot : SX (4,)  nonlinear right-hand side f(x, u_r, u_h; theta)
-    A, B : SX (4, 4), (4, 2)  linearization at upright, inputs [u_r, u_h]
-    mass, damping, stiffness : SX (2, 2)  M, C, K of M q'' + C q' + K q = ...
-        for the plant with the robot spring-damper closed (the spec's form).
-    f_open : Function (x, u_r, u_h, theta) -> xdot
-    eom : Function (x, u, u_h, theta) -> xdot, robot spring-damper closed.
+    q, dq : SX (nq,)  coordinates and velocities (the model's units)
+    x : SX (2 nq,)  the state [q; dq]
+    coordinates, velocities : list of str (nq,)
+    inputs : list of str  the loop signals the forces use (e.g. u_r, u_h)
+    signals : SX (len(inputs),)  their symbols
+    xdot : SX (2 nq,)  [dq; q''] as a function of x, signals and theta
+    mass : SX (nq, nq)  M(q) = d2T/dq'^2
+    kinetic, potential : SX  T and V
+    forces : SX (nq,)  Q
     """
 
-    theta: ca.SX
+    q: ca.SX
+    dq: ca.SX
     x: ca.SX
-    u_r: ca.SX
-    u_h: ca.SX
+    coordinates: list
+    velocities: list
+    inputs: list
+    signals: ca.SX
     xdot: ca.SX
-    A: ca.SX
-    B: ca.SX
     mass: ca.SX
-    damping: ca.SX
-    stiffness: ca.SX
-    f_open: ca.Function
-    eom: ca.Function
-    fixed: dict
+    kinetic: ca.SX
+    potential: ca.SX
+    forces: ca.SX
 
 
-def _lagrange(T, V, Qgen, q, dq):
-    """Euler-Lagrange: d/dt dL/dq' - dL/dq = Q, solved for q''.
+def derive_mechanics(config: ModelConfig, params: dict) -> Mechanics:
+    """Parse the energies and forces of ``config`` and derive the equations of motion.
 
-    Returns (M(q), ddq expression) with d/dt dL/dq' = M q'' + (d/dq dL/dq') q'.
+    Parameters
+    ----------
+    config : ModelConfig
+    params : dict  name -> SX of every parameter (see :func:`parameter_symbols`)
     """
+    names = [q for q, _ in config.coordinates]
+    q = ca.SX.sym("q", len(names))
+    dq = ca.SX.sym("dq", len(names))
+    states = {n: q[i] for i, n in enumerate(names)}
+    states.update({"d" + n: dq[i] for i, n in enumerate(names)})
+    energy = {**params, **states}
+    T = parse(config.kinetic, energy).value
+    V = parse(config.potential, energy).value
+    # every other name the definitions and forces use is a loop signal (or the input)
+    known_signals = [config.input_name, *(b.output for b in config.blocks)]
+    signal_syms = {s: ca.SX.sym(s) for s in known_signals}
+    table = {**params, **states, **signal_syms}
+    for dname, text in config.definitions:
+        table[dname] = parse(text, table).value
+    Q = [parse(text, table).value for _, text in config.forces]
+    Q = ca.vertcat(*Q)
+    inputs = [s for s in known_signals if ca.depends_on(Q, signal_syms[s])]
+    sig = ca.vertcat(*[signal_syms[s] for s in inputs]) if inputs else ca.SX(0, 1)
+
     L = T - V
     dL_ddq = ca.gradient(L, dq)
     M = ca.jacobian(dL_ddq, dq)
     rest = ca.mtimes(ca.jacobian(dL_ddq, q), dq) - ca.gradient(L, q)
-    ddq = ca.solve(M, Qgen - rest)
-    return M, ddq
-
-
-def derive_plant(model: ModelConfig) -> Plant:
-    """Derive the nonlinear equations and the linearization from the Lagrangian.
-
-    Parameters
-    ----------
-    model : ModelConfig
-        Supplies the fixed parameters g, M1, M2, k_h, c_h, k_r, c_r.
-    """
-    fx = model.fixed
-    g, M1, M2 = fx["g"], fx["M1"], fx["M2"]
-    k_h, c_h, k_r, c_r = fx["k_h"], fx["c_h"], fx["k_r"], fx["c_r"]
-    theta, p = theta_symbols()
-    J1, J2, l1, l12, l2 = p["J1"], p["J2"], p["l1"], p["l12"], p["l2"]
-
-    q = ca.SX.sym("q", 2)
-    dq = ca.SX.sym("dq", 2)
-    a1, a2 = q[0], q[1]
-    da1, da2 = dq[0], dq[1]
-    u_r = ca.SX.sym("u_r")
-    u_h = ca.SX.sym("u_h")
-
-    T = (0.5 * (J1 + M1 * l1**2) * da1**2 + 0.5 * J2 * da2**2
-         + 0.5 * M2 * (l12**2 * da1**2 + l2**2 * da2**2 + 2 * l12 * l2 * ca.cos(a1 - a2) * da1 * da2))
-    V = g * ((M1 * l1 + M2 * l12) * ca.cos(a1) + M2 * l2 * ca.cos(a2))
-    tau_L4 = u_h - k_h * (a2 - a1) - c_h * (da2 - da1)
-    Qgen = ca.vertcat(u_r - tau_L4, tau_L4)
-
-    _, ddq = _lagrange(T, V, Qgen, q, dq)
-    x = ca.vertcat(q, dq)
-    xdot = ca.vertcat(dq, ddq)
-    xdot = ca.substitute(xdot, ca.vertcat(q, dq), x)
-
-    f_open = ca.Function("plant_open", [x, u_r, u_h, theta], [xdot],
-                         ["x", "u_r", "u_h", "theta"], ["xdot"])
-    u = ca.SX.sym("u")
-    xdot_closed = f_open(x, u - k_r * x[0] - c_r * x[2], u_h, theta)
-    eom = ca.Function("seated_balance_eom", [x, u, u_h, theta], [xdot_closed],
-                      ["x", "u", "u_h", "theta"], ["xdot"])
-
-    # Linearization about upright (x = 0, inputs 0): exact symbolic Jacobians.
-    at0 = [ca.DM.zeros(4), 0, 0]
-    A = ca.substitute(ca.jacobian(xdot, x), ca.vertcat(x, u_r, u_h), ca.vertcat(*at0))
-    B = ca.substitute(ca.jacobian(xdot, ca.vertcat(u_r, u_h)), ca.vertcat(x, u_r, u_h),
-                      ca.vertcat(*at0))
-    A, B = ca.simplify(A), ca.simplify(B)
-
-    # Second-order form of the closed (robot-included) linearization, from the Lagrangian:
-    # M = d2T/dq'^2 at q = 0; K, C from the generalized forces and the potential.
-    Mq = ca.substitute(ca.hessian(T, dq)[0], q, ca.DM.zeros(2))
-    Qc = ca.vertcat(u - k_r * a1 - c_r * da1 - tau_L4, tau_L4)
-    zero = ca.vertcat(q, dq, u, u_h)
-    z0 = ca.DM.zeros(6)
-    Kq = ca.substitute(ca.hessian(V, q)[0] - ca.jacobian(Qc, q), zero, z0)
-    Cq = ca.substitute(-ca.jacobian(Qc, dq), zero, z0)
-    return Plant(theta=theta, x=x, u_r=u_r, u_h=u_h, xdot=xdot, A=A, B=B, mass=Mq, damping=Cq,
-                 stiffness=Kq, f_open=f_open, eom=eom, fixed=dict(fx))
+    ddq = ca.solve(M, Q - rest)
+    return Mechanics(q=q, dq=dq, x=ca.vertcat(q, dq), coordinates=names,
+                     velocities=["d" + n for n in names], inputs=inputs, signals=sig,
+                     xdot=ca.vertcat(dq, ddq), mass=M, kinetic=T, potential=V, forces=Q)

@@ -2,8 +2,8 @@
 
 * :func:`figure4` -- the optimal input ``u*`` over time and the cost ``J``
   against the design iteration (Priess et al. 2015, Fig. 4).
-* :func:`figure5` -- the simulated response to ``u*`` (angles, differential
-  angle, human torque) with their bounds and the normalized autocorrelation
+* :func:`figure5` -- the simulated response to ``u*`` (every model output,
+  the measured ones together) with their bounds and the normalized autocorrelation
   of ``u*`` inside its band around the PRBS autocorrelation (Fig. 5).
 * :func:`variance_figure` -- the spread of the parameter estimates under the
   PRBS and the optimal input, one panel per parameter (the data behind the
@@ -269,13 +269,27 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
 
 
 # --------------------------------------------------------------------------- Fig. 5
+_SERIES = [COLORS["optimal"], COLORS["a2"], *_EXTRA_COLORS]
+
+
+def _label(name: str) -> str:
+    """A math label of an output name: a1 -> alpha_1 style only for Greek names."""
+    greek = {"a": r"\alpha", "delta": r"\delta", "tau": r"\tau", "theta": r"\theta"}
+    head, _, tail = name.partition("_")
+    if name[:-1] in greek and name[-1].isdigit():
+        return rf"${greek[name[:-1]]}_{name[-1]}$"
+    if name in greek:
+        return rf"${greek[name]}$"
+    return rf"${head}_{{{tail}}}$" if tail else name
+
+
 def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
-            y_prbs=None) -> Path:
+            y_prbs=None, *, outputs, units=None, measured=None) -> Path:
     """Fig. 5 of the paper: the simulated response to ``u*`` and its autocorrelation.
 
-    Panels, top to bottom: the angles ``a1``, ``a2`` with their bounds; the
-    differential angle ``delta = a2 - a1`` with its bounds; the human torque
-    ``u_h`` with its bounds (the paper reports it inactive); the normalized
+    Panels, top to bottom: the measured outputs together (for seated
+    balance the angles ``a1``, ``a2``) with their bounds; one panel for each
+    other output with its bound (``delta``, ``u_h``); the normalized
     autocorrelation ``rho_j`` of ``u*`` against the lag ``j`` inside the band
     ``rho_prbs -+ beta`` of Eq. (7).
 
@@ -283,13 +297,11 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
     ----------
     t_out : array_like, shape (N,)
         Output times (s), strictly increasing, N >= 2.
-    y_opt : array_like, shape (N, 4)
-        Model outputs under ``u*``: columns ``a1`` (rad), ``a2`` (rad),
-        ``delta`` (rad), ``u_h`` (Nm).
+    y_opt : array_like, shape (N, ny)
+        Model outputs under ``u*``, one column per name in ``outputs``.
     limits : dict
-        Output bounds ``|y| <= limits[key]`` for the keys ``a1``, ``a2``,
-        ``delta`` (rad) and, optionally, ``u_h`` (Nm; without it the
-        ``u_h`` panel has no bounds).
+        Output bounds ``|y| <= limits[name]`` (> 0) for some of the outputs;
+        an output without a limit is drawn without bounds.
     lags : array_like, shape (M,)
         Lags ``j`` (samples) of the autocorrelation, strictly increasing.
     rho_opt, rho_prbs : array_like, shape (M,)
@@ -298,8 +310,14 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
         Half width of the autocorrelation band (> 0).
     out_path : str or os.PathLike
         Target PNG file; its parent directory is created if needed.
-    y_prbs : array_like, shape (N, 4), optional
+    y_prbs : array_like, shape (N, ny), optional
         The same outputs under the PRBS, drawn faintly for comparison.
+    outputs : sequence of str (ny,)
+        The output names (the model's).
+    units : sequence of str (ny,), optional
+        Their units.
+    measured : sequence of str, optional
+        The outputs drawn together in the top panel (default: the first).
 
     Returns
     -------
@@ -309,84 +327,78 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
     Raises
     ------
     ValueError
-        On arrays of the wrong shape or with non-finite values, a missing or
-        non-positive limit, or a non-positive ``beta``.
+        On arrays of the wrong shape or with non-finite values, a limit for an
+        unknown output or a non-positive limit, or a non-positive ``beta``.
     """
+    outputs = list(outputs)
+    ny = len(outputs)
+    if ny < 1 or len(set(outputs)) != ny:
+        raise ValueError(f"outputs must be distinct names, got {outputs!r}")
+    units = [""] * ny if units is None else list(units)
+    if len(units) != ny:
+        raise ValueError(f"units must have {ny} entries, got {len(units)}")
+    top = list(measured) if measured else outputs[:1]
+    if not set(top) <= set(outputs):
+        raise ValueError(f"measured {top!r} are not all among the outputs {outputs!r}")
     t_out = _times("t_out", t_out)
     n = t_out.size
-    y_opt = _matrix("y_opt", y_opt, (n, 4))
-    y_prbs = None if y_prbs is None else _matrix("y_prbs", y_prbs, (n, 4))
+    y_opt = _matrix("y_opt", y_opt, (n, ny))
+    y_prbs = None if y_prbs is None else _matrix("y_prbs", y_prbs, (n, ny))
     if not isinstance(limits, dict):
-        raise ValueError("limits must be a dict with the keys a1, a2, delta (and u_h)")
-    missing = [k for k in ("a1", "a2", "delta") if k not in limits]
-    if missing:
-        raise ValueError(f"limits lacks the key(s) {missing}")
-    lim = {k: _positive(f"limits[{k!r}]", limits[k]) for k in ("a1", "a2", "delta")}
-    lim["u_h"] = None if limits.get("u_h") is None else _positive("limits['u_h']",
-                                                                  limits["u_h"])
+        raise ValueError("limits must be a dict {output name: bound}")
+    unknown = [k for k in limits if k not in outputs]
+    if unknown:
+        raise ValueError(f"limits has the key(s) {unknown}, not among the outputs {outputs}")
+    lim = {k: _positive(f"limits[{k!r}]", v) for k, v in limits.items() if v is not None}
     lags = _times("lags", lags) if np.size(lags) > 1 else _vector("lags", lags)
     m = lags.size
     rho_opt = _vector("rho_opt", rho_opt, m)
     rho_prbs = _vector("rho_prbs", rho_prbs, m)
     beta = _positive("beta", beta)
 
-    c_opt, c_a2, c_prbs = COLORS["optimal"], COLORS["a2"], COLORS["prbs"]
+    panels = [top] + [[o] for o in outputs if o not in top]
+    c_prbs, c_opt = COLORS["prbs"], COLORS["optimal"]
     with matplotlib.rc_context(_STYLE):
-        fig = Figure(figsize=(10, 8.5), layout="constrained")
-        ax_a, ax_d, ax_h, ax_r = fig.subplots(
-            4, 1, gridspec_kw={"height_ratios": [3, 2, 1.4, 2.6]})
-        for ax in (ax_d, ax_h):
-            ax.sharex(ax_a)
-
-        # angles
-        if y_prbs is not None:
-            ax_a.plot(t_out, y_prbs[:, 0], color=c_prbs, lw=0.9, alpha=0.55,
-                      label=r"$\alpha_1$ (PRBS)")
-            ax_a.plot(t_out, y_prbs[:, 1], color=c_prbs, lw=0.9, alpha=0.55, ls=":",
-                      label=r"$\alpha_2$ (PRBS)")
-        ax_a.plot(t_out, y_opt[:, 0], color=c_opt, lw=1.4, label=r"$\alpha_1$ ($u^\star$)")
-        ax_a.plot(t_out, y_opt[:, 1], color=c_a2, lw=1.4, label=r"$\alpha_2$ ($u^\star$)")
-        if math.isclose(lim["a1"], lim["a2"]):
-            _bounds(ax_a, lim["a1"], label=f"bounds ±{lim['a1']:g} rad")
-        else:
-            _bounds(ax_a, lim["a1"], color=c_opt, label=rf"$\alpha_1$ bounds ±{lim['a1']:g} rad")
-            _bounds(ax_a, lim["a2"], color=c_a2, label=rf"$\alpha_2$ bounds ±{lim['a2']:g} rad")
-        ang = [y_opt[:, :2]] + ([y_prbs[:, :2]] if y_prbs is not None else [])
-        _symmetric_ylim(ax_a, float(max(np.abs(a).max() for a in ang)),
-                        max(lim["a1"], lim["a2"]))
-        ax_a.set_ylabel("angle (rad)")
-        ax_a.set_title(r"Simulated angles $\alpha_1$ (seat) and $\alpha_2$ (torso)")
-        ax_a.legend(**_OUTSIDE)
-
-        # differential angle
-        if y_prbs is not None:
-            ax_d.plot(t_out, y_prbs[:, 2], color=c_prbs, lw=0.9, alpha=0.55, label="PRBS")
-        ax_d.plot(t_out, y_opt[:, 2], color=c_opt, lw=1.4, label=r"$\delta$ ($u^\star$)")
-        _bounds(ax_d, lim["delta"], label=f"bounds ±{lim['delta']:g} rad")
-        dd = [y_opt[:, 2]] + ([y_prbs[:, 2]] if y_prbs is not None else [])
-        _symmetric_ylim(ax_d, float(max(np.abs(a).max() for a in dd)), lim["delta"])
-        ax_d.set_ylabel(r"$\delta$ (rad)")
-        ax_d.set_title(r"Differential angle $\delta = \alpha_2 - \alpha_1$")
-        ax_d.legend(**_OUTSIDE)
-
-        # human torque
-        if y_prbs is not None:
-            ax_h.plot(t_out, y_prbs[:, 3], color=c_prbs, lw=0.9, alpha=0.55, label="PRBS")
-        ax_h.plot(t_out, y_opt[:, 3], color=c_opt, lw=1.2, label=r"$u_h$ ($u^\star$)")
-        if lim["u_h"] is not None:
-            _bounds(ax_h, lim["u_h"], label=f"bounds ±{lim['u_h']:g} Nm")
-        hh = [y_opt[:, 3]] + ([y_prbs[:, 3]] if y_prbs is not None else [])
-        _symmetric_ylim(ax_h, float(max(np.abs(a).max() for a in hh)), lim["u_h"])
-        ax_h.set_ylabel("$u_h$ (Nm)")
-        ax_h.set_xlabel("time $t$ (s)")
-        title = "Human control torque $u_h$"
-        if lim["u_h"] is not None:
-            peak = float(np.abs(y_opt[:, 3]).max())
-            title += rf" (peak $|u_h|$ = {peak:.3g} Nm, {100.0 * peak / lim['u_h']:.0f} % of bound)"
-        ax_h.set_title(title, fontsize=10)
-        ax_h.legend(**_OUTSIDE)
-        ax_a.set_xlim(t_out[0], t_out[-1])
-        for ax in (ax_a, ax_d):
+        fig = Figure(figsize=(10, 3.2 + 1.9 * len(panels)), layout="constrained")
+        axes = fig.subplots(len(panels) + 1, 1, gridspec_kw={
+            "height_ratios": [3] + [2] * (len(panels) - 1) + [2.6]})
+        ax_r = axes[-1]
+        for ax in axes[1:-1]:
+            ax.sharex(axes[0])
+        for ax, names in zip(axes[:-1], panels):
+            cols = [outputs.index(o) for o in names]
+            peak = 0.0
+            for k, (o, c) in enumerate(zip(names, cols)):
+                color = _SERIES[k % len(_SERIES)]
+                if y_prbs is not None:
+                    ax.plot(t_out, y_prbs[:, c], color=c_prbs, lw=0.9, alpha=0.55,
+                            ls="-" if k == 0 else ":", label=f"{_label(o)} (PRBS)")
+                    peak = max(peak, float(np.abs(y_prbs[:, c]).max()))
+                ax.plot(t_out, y_opt[:, c], color=color, lw=1.4,
+                        label=rf"{_label(o)} ($u^\star$)")
+                peak = max(peak, float(np.abs(y_opt[:, c]).max()))
+            bounds = {o: lim[o] for o in names if o in lim}
+            if bounds and len(set(bounds.values())) == 1:
+                b = next(iter(bounds.values()))
+                _bounds(ax, b, label=f"bounds ±{b:g} {units[cols[0]]}".rstrip())
+            else:
+                for k, o in enumerate(names):
+                    if o in bounds:
+                        _bounds(ax, bounds[o], color=_SERIES[k % len(_SERIES)],
+                                label=f"{_label(o)} bounds ±{bounds[o]:g} "
+                                      f"{units[outputs.index(o)]}".rstrip())
+            _symmetric_ylim(ax, peak, max(bounds.values()) if bounds else None)
+            unit = units[cols[0]]
+            ax.set_ylabel(", ".join(_label(o) for o in names) + (f" ({unit})" if unit else ""))
+            title = ("Simulated " if ax is axes[0] else "") + ", ".join(_label(o) for o in names)
+            if len(names) == 1 and names[0] in lim:
+                pk = float(np.abs(y_opt[:, cols[0]]).max())
+                title += f" (peak {pk:.3g} {unit}, {100.0 * pk / lim[names[0]]:.0f} % of bound)"
+            ax.set_title(title, fontsize=10)
+            ax.legend(**_OUTSIDE)
+        axes[-2].set_xlabel("time $t$ (s)")
+        axes[0].set_xlim(t_out[0], t_out[-1])
+        for ax in axes[:-2]:
             ax.tick_params(labelbottom=False)
 
         # autocorrelation

@@ -1,9 +1,9 @@
 """Pipeline stages: files in, files out (the output contract of the spec).
 
-Each stage is a plain function over a study file that computes everything
-first and only then writes its files (each atomically), so a failed stage
-never leaves a half-written result.  The CLI subcommands of the same names
-are thin wrappers registered at the bottom of this module.
+Each stage is a plain function over a study (or model) file that computes
+everything first and only then writes its files (each atomically), so a
+failed stage never leaves a half-written result.  The command line
+(:mod:`oed.cli`) is built in one place over these functions.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .config import load_study, load_theta
+from .config import load_model, load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
 from .design import (QCQPOptions, SCPOptions, build_problem, scaled_baseline, solve_qcqp,
                      successive_qp)
@@ -22,8 +22,9 @@ from .io import (DataError, read_input_csv, read_numeric_csv, write_csv, write_i
                  write_json, write_text)
 from .signals import autocorr
 
-__all__ = ["results_dir", "design_theta", "run_design", "run_prelim", "run_trials_stage",
-           "run_table", "run_fit", "read_trials_csv"]
+__all__ = ["results_dir", "design_theta", "model_report", "fim_report", "run_design",
+           "run_prelim", "run_trials_stage", "run_table", "run_fit", "read_trials_csv",
+           "trial_columns", "trials_frame"]
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,46 @@ def design_theta(study, study_path, spec=None, root="results"):
         return study.model.nominal.copy(), "nominal"
     log.info("design theta: %s", spec)
     return load_theta(spec, study.model), str(spec)
+
+
+# ------------------------------------------------------------------ model, fim
+def model_report(model_path, theta_spec=None) -> dict:
+    """The continuous-time closed loop at theta: states, outputs, A, B, C, D, poles."""
+    from .model import build_model
+
+    cfg = load_model(model_path)
+    theta = load_theta(theta_spec, cfg)
+    model = build_model(cfg)
+    A, B, C, D = model.matrices(theta)
+    poles = model.poles(theta)
+    return {
+        "model": cfg.name,
+        "parameters": dict(zip(cfg.names, theta)),
+        "states": model.states,
+        "outputs": list(model.outputs),
+        "inputs": [cfg.input_name],
+        "A": A, "B": B, "C": C, "D": D,
+        "poles": [[float(p.real), float(p.imag)] for p in poles],
+        "dc_gain": dict(zip(model.outputs, model.dc_gain(theta))),
+    }
+
+
+def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
+    """The Fisher information of an input (default: the study's baseline PRBS)."""
+    study = load_study(study_path)
+    theta = load_theta(theta_spec, study.model)
+    exp = Experiment.from_study(study)
+    if input_csv:
+        u = read_input_csv(input_csv, study.N, study.T, study.model.input_name)
+        source = str(input_csv)
+    else:
+        u = exp.baseline()
+        source = "baseline PRBS"
+    rep = exp.fim_report(u, theta)
+    rep["input"] = source
+    rep["u"] = u              # the input itself (N,): so that others can recompute F
+    rep["theta"] = dict(zip(study.model.names, rep["theta"]))
+    return rep
 
 
 def _block(res, scaled) -> dict:
@@ -93,7 +134,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     summary = {
         "study": str(study_path), "theta_source": source,
         "theta": dict(zip(study.model.names, theta)),
-        "criterion": problem.criterion.name, "scaling": study.scaling, "sigma": study.sigma,
+        "criterion": problem.criterion.name, "scaling": study.scaling, "sigma": study.noise,
         "N": study.N, "T": study.T, "model_build_seconds": exp.build_seconds,
         **_block(res, scaled),
         "scaled_prbs": {k: scaled[k] for k in ("alpha", "binding", "trace_F", "J", "alphas")},
@@ -114,12 +155,14 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     y_prbs = at.outputs(u_prbs)
     lags = np.arange(1, d.max_lag + 1)
     out.mkdir(parents=True, exist_ok=True)
-    write_input_csv(out / "input.csv", res.u, study.T)
-    write_input_csv(out / "baseline.csv", u_prbs, study.T)
+    write_input_csv(out / "input.csv", res.u, study.T, study.model.input_name)
+    write_input_csv(out / "baseline.csv", u_prbs, study.T, study.model.input_name)
     write_csv(out / "history.csv", hist)
     report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit)
     report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
-                   autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs)
+                   autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs,
+                   outputs=exp.model.outputs, units=exp.model.output_units,
+                   measured=exp.model.measured)
     write_json(out / "summary.json", summary)
     log.info("design: trace F ratio %.4g (vs scaled PRBS %.4g) in %d iterations, %.2f s -> %s",
              summary["ratio"], summary["ratio_vs_scaled_prbs"], res.iterations, res.seconds, out)
@@ -128,30 +171,37 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
 
 
 # ------------------------------------------------------------------ trial data files
-#: Long trial format, one row per sample: t = k T (k = 0..N-1) is the start of
-#: sample interval k, u the torque held on [t, t + T) (Nm), a1 and a2 the angles
-#: sampled at its end, t + T (rad) -- the pairing (u_k, y_k+1) of the maps.
-TRIAL_COLUMNS = ("trial", "t", "u", "a1", "a2")
+def trial_columns(model) -> tuple:
+    """Long trial format, one row per sample: ``trial, t, <input>, <measured outputs>``.
+
+    ``t = k T`` (k = 0..N-1) is the start of sample interval k, the input is held
+    on ``[t, t + T)``, the measured outputs are sampled at its end, ``t + T`` -- the
+    pairing (u_k, y_k+1) of the maps.  For seated balance: trial, t, u, a1, a2.
+    """
+    return ("trial", "t", model.input_name, *model.measured)
 
 
-def trials_frame(u_list, y_list, T: float) -> pd.DataFrame:
-    """Long-format frame of trials (see TRIAL_COLUMNS)."""
+def trials_frame(u_list, y_list, T: float, model) -> pd.DataFrame:
+    """Long-format frame of trials (see :func:`trial_columns`)."""
     parts = []
     for j, (u, y) in enumerate(zip(u_list, y_list)):
         N = u.size
-        parts.append(pd.DataFrame({"trial": j, "t": np.arange(N) * T, "u": u,
-                                   "a1": y[:, 0], "a2": y[:, 1]}))
+        cols = {"trial": j, "t": np.arange(N) * T, model.input_name: u}
+        cols.update({name: y[:, c] for c, name in enumerate(model.measured)})
+        parts.append(pd.DataFrame(cols))
     return pd.concat(parts, ignore_index=True)
 
 
-def read_trials_csv(path, N: int, T: float, stops: dict):
-    """Read recorded trials (columns trial, t, u, a1, a2; angles in rad) and validate them.
+def read_trials_csv(path, N: int, T: float, model):
+    """Read recorded trials (columns :func:`trial_columns`) and validate them.
 
-    Returns (trial ids, inputs (m, N), outputs (m, N, 2)). A sample time that differs
-    from the study's, a gap, a NaN, a trial of the wrong length or an angle beyond the
-    seat's stops is a :class:`DataError` naming the file, the trial and the row.
+    Returns (trial ids, inputs (m, N), outputs (m, N, c)). A sample time that differs
+    from the study's, a gap, a NaN, a trial of the wrong length or a measured output
+    beyond its mechanical stops is a :class:`DataError` naming the file, the trial and
+    the row.
     """
-    num = read_numeric_csv(path, TRIAL_COLUMNS)
+    num = read_numeric_csv(path, trial_columns(model))
+    measured = list(model.measured)
     ids, inputs, outputs = [], [], []
     for trial, g in num.groupby("trial", sort=True):
         rows = g.index.to_numpy() + 2
@@ -168,23 +218,27 @@ def read_trials_csv(path, N: int, T: float, stops: dict):
         if abs(t[0]) > 1e-6 * T:
             raise DataError(f"{path}: trial {trial:g}, row {rows[0]}: t must start at 0, "
                             f"got {t[0]:g} s")
-        y = g[["a1", "a2"]].to_numpy()
-        for c, name in enumerate(("a1", "a2")):
-            over = np.abs(y[:, c]) > stops[name]
+        y = g[measured].to_numpy()
+        for c, name in enumerate(measured):
+            o = model.output(name)
+            if o.stops is None:
+                continue
+            over = np.abs(y[:, c]) > o.stops
             if over.any():
                 k = int(np.argmax(over))
                 raise DataError(f"{path}: trial {trial:g}, row {rows[k]}: {name} = "
-                                f"{y[k, c]:g} rad is beyond the seat's stops +-{stops[name]:g} rad "
+                                f"{y[k, c]:g} {o.unit} is beyond its stops +-{o.stops:g} "
                                 "(a trial that hits the stops cannot be fitted by this model)")
         ids.append(trial)
-        inputs.append(g["u"].to_numpy())
+        inputs.append(g[model.input_name].to_numpy())
         outputs.append(y)
     return ids, np.array(inputs), np.array(outputs)
 
 
-def _estimates_frame(results, names) -> pd.DataFrame:
+def _estimates_frame(results, model) -> pd.DataFrame:
     rows = [r["row"] for r in results]
-    cols = ["input", "set", "trial", *names, "cost", "converged", "seed", "hit_stops", "peak_a1"]
+    cols = ["input", "set", "trial", *model.names, "cost", "converged", "seed", "hit_stops",
+            *(f"peak_{o.name}" for o in model.outputs if o.stops is not None)]
     return pd.DataFrame(rows)[cols]
 
 
@@ -193,7 +247,8 @@ def _stage_inputs(exp, study, study_path, root: Path) -> dict:
     path = root / "design" / "input.csv"
     if not path.exists():
         raise DataError(f"{path}: missing; run `oed design {study_path}` first")
-    return {"prbs": exp.baseline(), "optimal": read_input_csv(path, study.N, study.T)}
+    return {"prbs": exp.baseline(),
+            "optimal": read_input_csv(path, study.N, study.T, study.model.input_name)}
 
 
 def _theta_json(theta, names, **extra) -> dict:
@@ -217,12 +272,12 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
              for i in range(tr.prelim_trials)]
     res = run_trials(study_path, tasks, {"prbs": u}, theta_true, study.model.nominal,
                      tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim")
-    est = _estimates_frame(res, names).drop(columns=["input", "set"])
+    est = _estimates_frame(res, study.model).drop(columns=["input", "set"])
     ok = est[est["converged"]]
     if ok.empty:
         raise RuntimeError("no preliminary fit converged; theta_hat cannot be formed")
     theta_hat = ok[names].to_numpy().mean(axis=0)
-    data = trials_frame([u] * len(res), [r["y"] for r in res], study.T)
+    data = trials_frame([u] * len(res), [r["y"] for r in res], study.T, study.model)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "trials.csv", data)
     write_csv(out / "estimates.csv", est)
@@ -255,7 +310,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
              for k in ("prbs", "optimal") for i in range(n)]
     res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
                      workers, progress=progress, desc="trials")
-    est = _estimates_frame(res, names)
+    est = _estimates_frame(res, study.model)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "estimates.csv", est)
     log.info("trials: %d fits (%d converged), fits started at %s -> %s", len(est),
@@ -359,8 +414,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
 
     study = load_study(study_path)
     names = study.model.names
-    lim = study.design.output_limits
-    ids, U, Y = read_trials_csv(data_path, study.N, study.T, {"a1": lim["a1"], "a2": lim["a2"]})
+    ids, U, Y = read_trials_csv(data_path, study.N, study.T, study.model)
     theta0, source = design_theta(study, study_path, theta_spec, root)
     exp = Experiment.from_study(study)
     est = Estimator(exp.maps)
@@ -382,94 +436,3 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
                           data=str(data_path))
     write_json(out / "theta.json", summary)
     return summary
-
-
-# ------------------------------------------------------------------ CLI registration
-def _design_cmd(args):
-    s = run_design(args.study, args.theta, args.out, args.solver,
-                   False if args.no_qcqp else None, root=args.results)
-    lines = [f"design ({s['solver']}): {s['status']} after {s['iterations']} iterations, "
-             f"{s['seconds']:.2f} s",
-             f"trace F ratio vs PRBS {s['ratio']:.4g}; vs the largest feasible PRBS scaling "
-             f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
-             f"{s['ratio_vs_scaled_prbs']:.4g}",
-             "max violation: " + ", ".join(f"{k} {v:.2g}" for k, v in s["max_violation"].items())]
-    if s["qcqp"]:
-        q = s["qcqp"]
-        lines.append(f"QCQP (Ipopt): {q['status']} after {q['iterations']} iterations, "
-                     f"{q['seconds']:.2f} s, ratio {q['ratio']:.4g}, max violation "
-                     f"{max(q['max_violation'].values()):.2g}")
-    print("\n".join(lines))
-
-
-def _register_design(sub):
-    p = sub.add_parser("design", help="optimize the input (successive QP) and write design/")
-    p.add_argument("study")
-    p.add_argument("--theta", default=None,
-                   help="'nominal' or a JSON file (default: prelim/theta_hat.json if present)")
-    p.add_argument("--out", default=None, help="output directory (default results/STUDY/design)")
-    p.add_argument("--solver", choices=["qpoases", "osqp"], default=None,
-                   help="QP solver (default: the study's design.solver)")
-    p.add_argument("--no-qcqp", action="store_true", help="skip the Ipopt QCQP baseline")
-    p.set_defaults(func=_design_cmd)
-
-
-def _print_json(d):
-    import json
-
-    from .io import to_jsonable
-    print(json.dumps(to_jsonable(d), indent=2))
-
-
-def _register_pipeline(sub):
-    p = sub.add_parser("prelim", help="preliminary PRBS trials on the virtual subject -> theta_hat")
-    p.add_argument("study")
-    p.add_argument("--out", default=None)
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    p.set_defaults(func=lambda a: _print_json(run_prelim(a.study, a.out, a.workers, root=a.results)))
-
-    p = sub.add_parser("trials", help="simulated trials of the PRBS and u*, each fitted")
-    p.add_argument("study")
-    p.add_argument("--out", default=None)
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-
-    def _trials(a):
-        est = run_trials_stage(a.study, a.out, a.workers, root=a.results)
-        print(f"{len(est)} fits, {int(est['converged'].sum())} converged")
-    p.set_defaults(func=_trials)
-
-    p = sub.add_parser("table", help="variance table and figure from the trials")
-    p.add_argument("study")
-    p.add_argument("--out", default=None)
-    p.set_defaults(func=lambda a: _print_json(run_table(a.study, a.out, root=a.results)))
-
-    p = sub.add_parser("fit", help="fit recorded trials (CSV: trial,t,u,a1,a2)")
-    p.add_argument("study")
-    p.add_argument("--data", required=True, help="CSV with columns trial,t,u,a1,a2 (rad)")
-    p.add_argument("--out", default=None, help="default results/STUDY/fit/DATA")
-    p.add_argument("--theta", default=None, help="first start: 'nominal' or a JSON file "
-                   "(default: prelim/theta_hat.json if present)")
-    p.set_defaults(func=lambda a: _print_json(run_fit(a.study, a.data, a.out, a.theta, root=a.results)))
-
-
-def _register_all():
-    from . import cli
-
-    for reg in (_register_design, _register_pipeline):
-        if reg not in [getattr(r, "__wrapped__", r) for r in cli._EXTRA_COMMANDS]:
-            cli._EXTRA_COMMANDS.append(_with_results_option(reg))
-
-
-def _with_results_option(register):
-    """Every stage subcommand takes --results ROOT (default: results)."""
-    def wrapped(sub):
-        before = set(sub.choices)
-        register(sub)
-        for name in set(sub.choices) - before:
-            sub.choices[name].add_argument("--results", default="results",
-                                           help="results root (default: results)")
-    wrapped.__wrapped__ = register
-    return wrapped
-
-
-_register_all()

@@ -272,7 +272,7 @@ def test_fim_json_layout_and_invariants(fim_json, small):
     assert r["parameters"] == NAMES
     assert list(r["theta"]) == NAMES
     assert [r["theta"][n] for n in NAMES] == pytest.approx(study.model.nominal.tolist())
-    assert r["N"] == study.N and r["T"] == study.T and r["sigma"] == study.sigma
+    assert r["N"] == study.N and r["T"] == study.T and r["sigma"] == study.Sigma
     assert r["scaling"] == "relative"
     F = np.array(r["fim"], dtype=float)
     assert F.shape == (11, 11)
@@ -300,14 +300,14 @@ def test_fim_crb_std_relative_scaling(fim_json):
 def test_fim_equals_explicit_sensitivity_maps(fim_json, small):
     study, model, maps, u = small
     F = np.array(fim_json["fim"], dtype=float)
-    F_ref = fim_from_explicit_H(maps, study.model.nominal, u, study.sigma)
+    F_ref = fim_from_explicit_H(maps, study.model.nominal, u, study.Sigma)
     np.testing.assert_allclose(F, F_ref, rtol=1e-8, atol=1e-10 * np.abs(F_ref).max())
 
 
 def test_fim_equals_finite_difference_sensitivities(fim_json, small):
     study, model, maps, u = small
     F = np.array(fim_json["fim"], dtype=float)
-    F_fd = fim_from_finite_differences(model, study.model.nominal.copy(), u, study.T, study.sigma)
+    F_fd = fim_from_finite_differences(model, study.model.nominal.copy(), u, study.T, study.Sigma)
     np.testing.assert_allclose(F, F_fd, rtol=1e-5, atol=1e-8 * np.abs(F_fd).max())
 
 
@@ -340,7 +340,7 @@ def test_fim_theta_option(capsys, tmp_path, small):
     f = write_theta(tmp_path / "theta.json", theta)
     r = run_json(capsys, "fim", SMALL, "--theta", f, "--json")
     th = np.array([theta[n] for n in NAMES])
-    F_ref = fim_from_explicit_H(maps, th, u, study.sigma)
+    F_ref = fim_from_explicit_H(maps, th, u, study.Sigma)
     np.testing.assert_allclose(np.array(r["fim"]), F_ref, rtol=1e-8,
                                atol=1e-10 * np.abs(F_ref).max())
 

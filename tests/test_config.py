@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from oed.config import (FIXED_NAMES, PARAMETER_ORDER, ConfigError, load_model, load_study,
-                        load_theta)
+from oed.config import ConfigError, load_model, load_study, load_theta
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL_FILE = REPO / "models" / "seated_balance.yaml"
@@ -24,6 +23,8 @@ SPEC_TABLE = {  # name: (nominal, lower, upper), seated-balance-model.md
     "T_w": (0.10, 0.02, 0.40),
 }
 SPEC_FIXED = {"g": 9.81, "M1": 40.0, "M2": 40.0, "k_h": 100.0, "c_h": 10.0, "k_r": 100.0, "c_r": 20.0}
+#: The estimated parameters in the spec's (the paper's Table 1) order.
+PARAMETER_ORDER = ("K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -61,14 +62,18 @@ def test_model_file_matches_spec(model_cfg):
         nom, lo, hi = SPEC_TABLE[n]
         assert model_cfg.nominal[i] == nom and model_cfg.lower[i] == lo and model_cfg.upper[i] == hi
     assert model_cfg.fixed == SPEC_FIXED
-    assert set(FIXED_NAMES) == set(SPEC_FIXED)
-    assert model_cfg.pade_order == 5
+    delay = [b for b in model_cfg.blocks if b.type == "delay"]
+    assert len(delay) == 1 and delay[0].fields["pade_order"] == 5
+    assert model_cfg.output_names == ["a1", "a2", "delta", "u_h"]
+    assert model_cfg.measured == ["a1", "a2"] and model_cfg.input_name == "u"
+    assert model_cfg.output("a1").stops == 0.26
     assert np.all(model_cfg.lower < model_cfg.nominal) and np.all(model_cfg.nominal < model_cfg.upper)
 
 
 def test_study_file_loads():
     s = load_study(STUDY_FILE)
-    assert (s.N, s.T, s.sigma, s.scaling) == (300, 0.1, 0.003, "relative")
+    assert (s.N, s.T, s.sigma, s.scaling) == (300, 0.1, (0.003, 0.003), "relative")
+    assert s.Sigma == 0.003 and s.noise == 0.003
     assert s.model.names == list(PARAMETER_ORDER)
     assert (s.prbs.amplitude, s.prbs.clock_period, s.prbs.register_bits, s.prbs.seed) == (6.0, 5, 6, 1)
     d = s.design
@@ -92,57 +97,90 @@ def _mut(f):
     return d
 
 
+def _param(d, name):
+    return d["parameters"][name]
+
+
+def _block(d, name):
+    return next(b for b in d["loop"] if b["name"] == name)
+
+
 BAD_MODELS = [
-    ("missing fixed value", lambda d: d["fixed"]["g"].pop("value"), ["fixed.g.value", "missing"]),
-    ("missing fixed entry", lambda d: d["fixed"].pop("M2"), ["fixed.M2", "missing"]),
-    ("missing nominal", lambda d: d["parameters"]["K1"].pop("nominal"), ["parameters.K1.nominal", "missing"]),
-    ("missing parameter", lambda d: d["parameters"].pop("tau"), ["parameters.tau", "missing"]),
+    ("missing fixed value", lambda d: _param(d, "g").pop("value"), ["parameters.g.lower", "missing"]),
+    ("missing nominal", lambda d: _param(d, "K1").pop("nominal"), ["parameters.K1.nominal", "missing"]),
     ("missing section", lambda d: d.pop("parameters"), ["'parameters'", "missing"]),
-    ("misspelt field", lambda d: d["parameters"]["J1"].update(nomnal=d["parameters"]["J1"]["nominal"]),
+    ("no estimable parameter", lambda d: d.update(parameters={
+        k: ({"value": v["nominal"]} if "nominal" in v else v) for k, v in d["parameters"].items()}),
+     ["'parameters'", "no estimable"]),
+    ("misspelt field", lambda d: _param(d, "J1").update(nomnal=_param(d, "J1")["nominal"]),
      ["parameters.J1.nomnal", "unknown"]),
-    ("misspelt fixed field", lambda d: d["fixed"]["c_h"].update(vaule=1.0), ["fixed.c_h.vaule"]),
-    ("extra parameter", lambda d: d["parameters"].update(K5={"nominal": -1, "lower": -2, "upper": -0.5}),
-     ["parameters.K5"]),
+    ("misspelt fixed field", lambda d: _param(d, "c_h").update(vaule=1.0), ["parameters.c_h.vaule"]),
     ("misspelt top level", lambda d: d.update(lop=d.pop("loop")), ["'lop'", "unknown"]),
-    ("misspelt loop field", lambda d: d["loop"].update(pade_ordr=5), ["loop.pade_ordr"]),
-    ("out-of-range nominal", lambda d: d["parameters"]["K1"].update(nominal=-2000.0),
+    ("misspelt block field", lambda d: _block(d, "delay").update(pade_ordr=5),
+     ["loop[2].pade_ordr", "unknown"]),
+    ("out-of-range nominal", lambda d: _param(d, "K1").update(nominal=-2000.0),
      ["parameters.K1.nominal", "-2000", "outside the allowed range", "[-1000, -50]"]),
-    ("out-of-range nominal high", lambda d: d["parameters"]["tau"].update(nominal=0.5),
+    ("out-of-range nominal high", lambda d: _param(d, "tau").update(nominal=0.5),
      ["parameters.tau.nominal", "[0.02, 0.2]"]),
-    ("lower > upper", lambda d: d["parameters"]["J1"].update(lower=8.0, upper=0.5), ["parameters.J1.lower"]),
-    ("lower == upper", lambda d: d["parameters"]["l2"].update(lower=0.3, upper=0.3), ["parameters.l2.lower"]),
-    ("positive gain bound", lambda d: d["parameters"]["K3"].update(upper=5.0), ["parameters.K3.upper"]),
-    ("nonpositive physical lower", lambda d: d["parameters"]["l1"].update(lower=0.0), ["parameters.l1.lower"]),
-    ("negative mass", lambda d: d["fixed"]["M1"].update(value=-40.0), ["fixed.M1.value", "outside"]),
-    ("zero gravity", lambda d: d["fixed"]["g"].update(value=0.0), ["fixed.g.value"]),
-    ("negative spring", lambda d: d["fixed"]["k_h"].update(value=-1.0), ["fixed.k_h.value"]),
-    ("string number", lambda d: d["parameters"]["J2"].update(nominal="two"), ["parameters.J2.nominal", "number"]),
-    ("bool number", lambda d: d["parameters"]["J2"].update(nominal=True), ["parameters.J2.nominal", "number"]),
-    ("nan", lambda d: d["parameters"]["J2"].update(nominal=float("nan")), ["parameters.J2.nominal"]),
-    ("wrong order", lambda d: d.update(parameters=dict(
-        [(k, d["parameters"][k]) for k in ["K1", "K2", "K3", "K4", "J2", "J1", "l1", "l12", "l2", "tau", "T_w"]])),
-     ["'parameters'", "order"]),
+    ("lower > upper", lambda d: _param(d, "J1").update(lower=8.0, upper=0.5), ["parameters.J1.lower"]),
+    ("lower == upper", lambda d: _param(d, "l2").update(lower=0.3, upper=0.3), ["parameters.l2.lower"]),
+    ("box contains zero", lambda d: _param(d, "K3").update(upper=5.0), ["parameters.K3.lower", "contains 0"]),
+    ("box starts at zero", lambda d: _param(d, "l1").update(lower=0.0), ["parameters.l1.lower"]),
+    ("negative mass", lambda d: _param(d, "M1").update(value=-400.0),
+     ["mechanics.kinetic", "not positive definite"]),
+    ("string number", lambda d: _param(d, "J2").update(nominal="two"), ["parameters.J2.nominal", "number"]),
+    ("bool number", lambda d: _param(d, "J2").update(nominal=True), ["parameters.J2.nominal", "number"]),
+    ("nan", lambda d: _param(d, "J2").update(nominal=float("nan")), ["parameters.J2.nominal"]),
     ("entry not a mapping", lambda d: d["parameters"].update(K1=5), ["parameters.K1", "mapping"]),
-    ("fixed not a mapping", lambda d: d.update(fixed=[1, 2, 3]), ["'fixed'", "mapping"]),
-    ("pade order zero", lambda d: d["loop"].update(pade_order=0), ["loop.pade_order"]),
-    ("pade order too high", lambda d: d["loop"].update(pade_order=9), ["loop.pade_order"]),
-    ("pade order float", lambda d: d["loop"].update(pade_order=2.5), ["loop.pade_order", "integer"]),
-    ("unit not a string", lambda d: d["parameters"]["K1"].update(unit=3), ["parameters.K1.unit"]),
+    ("parameters not a mapping", lambda d: d.update(parameters=[1, 2, 3]), ["'parameters'", "mapping"]),
+    ("pade order zero", lambda d: _block(d, "delay").update(pade_order=0), ["loop[2].pade_order"]),
+    ("pade order too high", lambda d: _block(d, "delay").update(pade_order=9), ["loop[2].pade_order"]),
+    ("pade order float", lambda d: _block(d, "delay").update(pade_order=2.5),
+     ["loop[2].pade_order", "integer"]),
+    ("unit not a string", lambda d: _param(d, "K1").update(unit=3), ["parameters.K1.unit"]),
+    # expressions: the file, the field and the token
+    ("misspelt symbol in the kinetic energy",
+     lambda d: d["mechanics"].update(kinetic=d["mechanics"]["kinetic"].replace("l12", "l13")),
+     ["mechanics.kinetic", "unknown name 'l13'"]),
+    ("misspelt symbol in a force", lambda d: d["mechanics"]["forces"].update(a2="tau_L5"),
+     ["mechanics.forces.a2", "unknown name 'tau_L5'"]),
+    ("block input nothing produces", lambda d: _block(d, "delay").update(input="vv"),
+     ["loop[2].input", "unknown name 'vv'"]),
+    ("gain of an unknown signal", lambda d: _block(d, "human_gains")["gains"].update(da3="K4"),
+     ["loop[1].gains.da3", "unknown signal 'da3'"]),
+    ("signal in a parameter field", lambda d: _block(d, "muscle").update(time_constant="T_w*a1"),
+     ["loop[3].time_constant", "unknown name 'a1'"]),
+    ("disallowed call", lambda d: d["mechanics"].update(potential="__import__('os')"),
+     ["mechanics.potential", "disallowed function"]),
+    ("attribute access", lambda d: d["mechanics"].update(potential="g.real"),
+     ["mechanics.potential", "disallowed construct 'g.real'"]),
+    ("does not parse", lambda d: d["mechanics"].update(potential="g*(M1 + "),
+     ["mechanics.potential", "does not parse"]),
+    ("comparison", lambda d: d["outputs"]["delta"].update(expression="a2 > a1"),
+     ["outputs.delta.expression", "disallowed construct"]),
+    ("signal produced twice", lambda d: _block(d, "muscle").update(output="v"),
+     ["loop[3].output", "already defined"]),
+    ("name clash with a parameter", lambda d: _block(d, "human_gains").update(output="K1"),
+     ["loop[1].output", "already defined as a parameter"]),
+    ("missing force", lambda d: d["mechanics"]["forces"].pop("a2"), ["mechanics.forces.a2", "missing"]),
+    ("force of an unknown coordinate", lambda d: d["mechanics"]["forces"].update(a3="u"),
+     ["mechanics.forces.a3", "unknown"]),
+    ("unknown block type", lambda d: _block(d, "muscle").update(type="pid"), ["loop[3].type", "pid"]),
+    ("nothing measured", lambda d: [(o.pop("measured", None), o.pop("noise", None))
+                                    for o in d["outputs"].values()],
+     ["'outputs'", "measured"]),
+    ("noise on an unmeasured output", lambda d: d["outputs"]["delta"].update(noise=0.1),
+     ["outputs.delta.noise"]),
+    ("unknown motor-noise signal", lambda d: d["motor_noise"].update(signal="w9"),
+     ["motor_noise.signal", "w9"]),
 ]
 
 
 @pytest.mark.parametrize("label,mutate,fragments", BAD_MODELS, ids=[b[0] for b in BAD_MODELS])
 def test_bad_model_file(tmp_path, label, mutate, fragments):
     path = write(tmp_path, _mut(mutate))
-    expect_error(load_model, path, *fragments)
-
-
-def test_misspelt_parameter_name(tmp_path):
-    """A misspelt parameter (J3 for J2) is reported: as missing J2 or unknown J3."""
-    d = base_model()
-    d["parameters"] = {("J3" if k == "J2" else k): v for k, v in d["parameters"].items()}
-    msg = expect_error(load_model, write(tmp_path, d))
-    assert "parameters.J2" in msg or "parameters.J3" in msg
+    msg = expect_error(load_model, path, *fragments)
+    assert "\n" not in msg                     # one line
 
 
 def test_model_not_a_mapping(tmp_path):
@@ -151,7 +189,7 @@ def test_model_not_a_mapping(tmp_path):
 
 
 def test_model_invalid_yaml(tmp_path):
-    path = write(tmp_path, "name: x\nfixed: {g: {value: 9.81\nparameters: [\n")
+    path = write(tmp_path, "name: x\nparameters: {g: {value: 9.81\nloop: [\n")
     expect_error(load_model, path, "invalid YAML")
 
 
@@ -161,12 +199,50 @@ def test_model_missing_file(tmp_path):
 
 def test_defaults(tmp_path):
     d = base_model()
-    d.pop("loop")
     d.pop("name")
     for k in d["parameters"]:
         d["parameters"][k].pop("unit")
+    _block(d, "delay").pop("pade_order")
     cfg = load_model(write(tmp_path, d, "plain.yaml"))
-    assert cfg.pade_order == 5 and cfg.name == "plain"
+    assert cfg.name == "plain" and "pade_order" not in cfg.blocks[2].fields
+    from oed.model import build_model
+    assert build_model(cfg).n_states == 10          # the default Pade order is 5
+
+
+# --------------------------------------------------------------------------- estimated subset
+def test_restrict_to_the_gains(model_cfg):
+    sub = model_cfg.restrict(["K1", "K2", "K3", "K4", "tau", "T_w"], {"J1": 3.0})
+    assert sub.names == ["K1", "K2", "K3", "K4", "tau", "T_w"]
+    assert sub.fixed["J1"] == 3.0 and sub.fixed["l2"] == 0.30      # held: given / nominal
+    assert sub.fixed["g"] == 9.81
+    np.testing.assert_array_equal(sub.nominal, [-330, -430, -85, -125, 0.08, 0.10])
+
+
+def test_study_estimate_subset(tmp_path):
+    d = base_study()
+    d["estimate"] = ["K1", "K2", "K3", "K4", "tau", "T_w"]
+    d["held"] = {"J2": 2.2}
+    s = load_study(write(tmp_path, d, "s.yaml"))
+    assert s.model.names == ["K1", "K2", "K3", "K4", "tau", "T_w"]
+    assert s.model.fixed["J2"] == 2.2 and s.full_model.names == list(PARAMETER_ORDER)
+
+
+BAD_SUBSETS = [
+    ("unknown parameter", {"estimate": ["K1", "K9"]}, ["field 'estimate'", "'K9'", "not an estimable"]),
+    ("a fixed parameter", {"estimate": ["K1", "g"]}, ["'g'", "fixed parameter"]),
+    ("listed twice", {"estimate": ["K1", "K1"]}, ["'estimate'", "twice"]),
+    ("empty", {"estimate": []}, ["'estimate'", "at least one"]),
+    ("held and estimated", {"estimate": ["K1"], "held": {"K1": -300.0}}, ["'K1'", "both"]),
+    ("held outside its box", {"estimate": ["K1"], "held": {"J1": 9.0}}, ["J1", "outside the box"]),
+    ("held unknown", {"estimate": ["K1"], "held": {"M9": 9.0}}, ["'M9'", "not an estimable"]),
+]
+
+
+@pytest.mark.parametrize("label,extra,fragments", BAD_SUBSETS, ids=[b[0] for b in BAD_SUBSETS])
+def test_bad_estimate_subset(tmp_path, label, extra, fragments):
+    d = base_study()
+    d.update(extra)
+    expect_error(load_study, write(tmp_path, d), *fragments)
 
 
 # --------------------------------------------------------------------------- check_theta, load_theta
@@ -259,9 +335,12 @@ BAD_STUDIES = [
     ("prbs seed too large", lambda d: d["baseline"].update(seed=64), ["baseline.seed"]),
     ("clock period above N", lambda d: d["baseline"].update(clock_period=301), ["baseline.clock_period"]),
     ("baseline type", lambda d: d["baseline"].update(type="chirp"), ["baseline.type"]),
-    ("missing output limit", lambda d: d["design"]["output_limits"].pop("u_h"),
-     ["design.output_limits.u_h", "missing"]),
-    ("extra output limit", lambda d: d["design"]["output_limits"].update(a3=1.0), ["design.output_limits.a3"]),
+    ("extra output limit", lambda d: d["design"]["output_limits"].update(a3=1.0),
+     ["design.output_limits.a3", "unknown output"]),
+    ("output limit negative", lambda d: d["design"]["output_limits"].update(u_h=-1.0),
+     ["design.output_limits.u_h"]),
+    ("sigma of an unknown output", lambda d: d["experiment"].update(sigma={"a3": 0.01}),
+     ["experiment.sigma.a3", "unknown"]),
     ("max_lag >= N", lambda d: d["design"]["autocorrelation"].update(max_lag=300),
      ["design.autocorrelation.max_lag"]),
     ("step bound zero", lambda d: d["design"].update(step_bound=0.0), ["design.step_bound"]),
@@ -313,3 +392,22 @@ def test_study_defaults(tmp_path):
     assert s.scaling == "relative" and s.design.criterion == "T"
     assert s.design.max_lag == s.N // 2
     assert s.trials.seed == 2015
+
+
+def test_motor_noise_needs_a_signal(tmp_path):
+    m = _mut(lambda d: d.pop("motor_noise"))
+    mp = write(tmp_path, m, "m.yaml")
+    d = base_study()
+    d["model"] = str(mp)
+    d["trials"]["motor_noise"] = 1.0
+    expect_error(load_study, write(tmp_path, d, "s.yaml"), "trials.motor_noise", "names no")
+
+
+def test_sigma_per_output_and_from_the_model(tmp_path):
+    d = base_study()
+    d["experiment"]["sigma"] = {"a1": 0.002}
+    s = load_study(write(tmp_path, d, "s.yaml"))
+    assert s.sigma == (0.002, 0.003) and s.noise == {"a1": 0.002, "a2": 0.003}
+    np.testing.assert_array_equal(s.Sigma, np.diag([0.002**2, 0.003**2]))
+    d["experiment"].pop("sigma")
+    assert load_study(write(tmp_path, d, "s2.yaml")).sigma == (0.003, 0.003)

@@ -10,12 +10,16 @@ References written here, independently of the code under test:
 """
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import casadi as ca
 import numpy as np
 import pytest
 
-from oed.config import PARAMETER_ORDER
-from oed.mechanics import derive_plant
+from oed.mechanics import derive_mechanics, parameter_symbols
+
+#: The estimated parameters in the spec's (the paper's Table 1) order.
+PARAMETER_ORDER = ("K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w")
 
 
 # --------------------------------------------------------------------------- references
@@ -97,6 +101,32 @@ def energy_and_power(x, xdot, u, u_h, theta, fixed):
 
 
 # --------------------------------------------------------------------------- fixtures
+def derive_plant(cfg):
+    """The generic mechanics of the model file, seen as the spec's plant: inputs u_r, u_h;
+    the robot closed by hand (u_r = u - k_r a1 - c_r a1', as the spec writes it); M, C, K
+    read off the code's own linearization (K = -M A21, C = -M A22)."""
+    theta, par = parameter_symbols(cfg)
+    m = derive_mechanics(cfg, par)
+    assert m.inputs == ["u_r", "u_h"] and m.coordinates == ["a1", "a2"]
+    x, (u_r, u_h) = m.x, (m.signals[0], m.signals[1])
+    f_open = ca.Function("plant_open", [x, u_r, u_h, theta], [m.xdot])
+    u = ca.SX.sym("u")
+    kr, cr = cfg.fixed["k_r"], cfg.fixed["c_r"]
+    eom = ca.Function("eom", [x, u, u_h, theta], [f_open(x, u - kr * x[0] - cr * x[2], u_h, theta)])
+    zero = ca.vertcat(x, u_r, u_h)
+
+    def at0(e):
+        return ca.substitute(e, zero, ca.DM.zeros(6))
+
+    A = at0(ca.jacobian(m.xdot, x))
+    B = at0(ca.jacobian(m.xdot, ca.vertcat(u_r, u_h)))
+    Acl = at0(ca.jacobian(eom(x, u, u_h, theta), x))
+    M0 = at0(m.mass)
+    return SimpleNamespace(theta=theta, x=x, A=A, B=B, f_open=f_open, eom=eom, mass=M0,
+                           damping=-ca.mtimes(M0, Acl[2:, 2:]),
+                           stiffness=-ca.mtimes(M0, Acl[2:, :2]))
+
+
 @pytest.fixture(scope="module")
 def plant(model_cfg):
     return derive_plant(model_cfg)

@@ -24,9 +24,13 @@ import scipy.linalg as sla
 from scipy.optimize import linear_sum_assignment
 from scipy.signal import cont2discrete
 
-from oed.config import PARAMETER_ORDER
+from dataclasses import replace
+
 from oed.maps import ExperimentMaps
-from oed.model import MEASURED, OUTPUTS, build_model
+from oed.model import build_model
+
+#: The estimated parameters in the spec's (the paper's Table 1) order.
+PARAMETER_ORDER = ("K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w")
 
 T_SAMPLE = 0.1
 N_MARKOV = 50
@@ -147,7 +151,7 @@ def test_structure(model):
     assert model.n_states == 10
     assert model.n_params == 11
     assert list(model.outputs) == ["a1", "a2", "delta", "u_h"]
-    assert tuple(OUTPUTS) == ("a1", "a2", "delta", "u_h") and tuple(MEASURED) == ("a1", "a2")
+    assert tuple(model.measured) == ("a1", "a2") and model.measured_index == (0, 1)
     assert model.states[:4] == ["a1", "a2", "da1", "da2"]
     assert model.states[-1] == "u_h"
     A, B, C, D = model.matrices()
@@ -159,23 +163,38 @@ def test_no_feedthrough(model, all_points):
         np.testing.assert_array_equal(model.matrices(th)[3], 0.0)
 
 
-def test_plant_rows_match_nonlinear_eom(model, model_cfg, box_points):
-    """The first four rows of the closed loop are the linearized mechanics with u_h = the
-    muscle state: compare with central differences of the nonlinear eom."""
-    eom = model.plant.eom
+def test_linear_model_is_the_jacobian_of_the_nonlinear_loop(model, box_points):
+    """(A, B, C) equal central differences of the nonlinear closed loop f, h at upright."""
+    n = model.n_states
+    h = 1e-6
     for th in box_points:
-        A, B, _, _ = model.matrices(th)
-        ih = model.states.index("u_h")
-        J = np.zeros((4, 10))
-        h = 1e-5
-        for i in range(4):
-            e = np.zeros(4)
+        A, B, C, _ = model.matrices(th)
+        J = np.zeros((n, n))
+        Jc = np.zeros((model.n_outputs, n))
+        for i in range(n):
+            e = np.zeros(n)
             e[i] = h
-            J[:, i] = (np.array(eom(e, 0, 0, th)).ravel() - np.array(eom(-e, 0, 0, th)).ravel()) / (2 * h)
-        J[:, ih] = np.array(eom(np.zeros(4), 0, 1.0, th)).ravel()
-        bu = np.array(eom(np.zeros(4), 1.0, 0, th)).ravel()
-        np.testing.assert_allclose(A[:4], J, rtol=1e-7, atol=1e-7 * np.abs(J).max())
-        np.testing.assert_allclose(B[:4, 0], bu, rtol=1e-12, atol=1e-14)
+            J[:, i] = (np.array(model.f(e, 0, 0, th)).ravel()
+                       - np.array(model.f(-e, 0, 0, th)).ravel()) / (2 * h)
+            Jc[:, i] = (np.array(model.h(e, 0, 0, th)).ravel()
+                        - np.array(model.h(-e, 0, 0, th)).ravel()) / (2 * h)
+        bu = (np.array(model.f(np.zeros(n), h, 0, th)).ravel()
+              - np.array(model.f(np.zeros(n), -h, 0, th)).ravel()) / (2 * h)
+        np.testing.assert_allclose(A, J, rtol=1e-6, atol=1e-7 * np.abs(J).max())
+        np.testing.assert_allclose(B[:, 0], bu, rtol=1e-7, atol=1e-9 * np.abs(bu).max())
+        np.testing.assert_allclose(C, Jc, rtol=1e-7, atol=1e-9)
+        np.testing.assert_array_equal(np.array(model.f(np.zeros(n), 0, 0, th)).ravel(), 0.0)
+
+
+def test_motor_noise_enters_after_the_delay(model, box_points):
+    """w is added to v_delayed: it drives only the muscle state, with gain 1/T_w."""
+    i = model.states.index("u_h")
+    n = model.n_states
+    for th in box_points:
+        bw = np.array(model.f(np.zeros(n), 0, 1.0, th)).ravel()
+        expect = np.zeros(n)
+        expect[i] = 1.0 / th[PARAMETER_ORDER.index("T_w")]
+        np.testing.assert_allclose(bw, expect, rtol=1e-14)
 
 
 # --------------------------------------------------------------------------- vs python-control
@@ -264,9 +283,15 @@ def test_markov_parameters_through_experiment_maps(model, model_cfg, stable_poin
     print(f"max rel Markov error (ExperimentMaps): {worst:.2e}")
 
 
+def with_pade_order(cfg, order):
+    blocks = tuple(replace(b, fields={**b.fields, "pade_order": order}) if b.type == "delay"
+                   else b for b in cfg.blocks)
+    return replace(cfg, blocks=blocks)
+
+
 @pytest.mark.parametrize("order", [1, 3, 6])
 def test_other_pade_orders(model_cfg, stable_points, order):
-    m = build_model(model_cfg, pade_order=order)
+    m = build_model(with_pade_order(model_cfg, order))
     assert m.n_states == 4 + order + 1
     s = 1j * OMEGA
     for th in stable_points[:3]:
@@ -279,8 +304,7 @@ def test_other_pade_orders(model_cfg, stable_points, order):
 
 
 def test_pade_order_from_config(model_cfg):
-    from dataclasses import replace
-    m = build_model(replace(model_cfg, pade_order=2))
+    m = build_model(with_pade_order(model_cfg, 2))
     assert m.n_states == 4 + 2 + 1
 
 

@@ -46,7 +46,9 @@ def fig5_args(fig4_args):
     lags = np.arange(1, N // 2 + 1)
     rho = lambda s: np.array([s[:-j] @ s[j:] for j in lags]) / (s @ s)  # noqa: E731
     return dict(t_out=(np.arange(N) + 1) * T, y_opt=_outputs(u), limits=dict(LIMITS),
-                lags=lags, rho_opt=rho(u), rho_prbs=rho(u0), beta=0.1, y_prbs=_outputs(u0))
+                lags=lags, rho_opt=rho(u), rho_prbs=rho(u0), beta=0.1, y_prbs=_outputs(u0),
+                outputs=["a1", "a2", "delta", "u_h"], units=["rad", "rad", "rad", "Nm"],
+                measured=["a1", "a2"])
 
 
 @pytest.fixture
@@ -240,7 +242,10 @@ BAD_FIG5 = {
     "rho_prbs 2-D": lambda a: _set(a, "rho_prbs", a["rho_prbs"][None, :]),
     "lags unsorted": lambda a: _set(a, "lags", a["lags"][::-1]),
     "beta zero": lambda a: _set(a, "beta", 0.0),
-    "limits missing": lambda a: _set(a, "limits", {"a1": 0.26, "a2": 0.26}),
+    "limits of an unknown output": lambda a: _set(a, "limits", {**LIMITS, "a3": 0.26}),
+    "outputs too few": lambda a: _set(a, "outputs", ["a1", "a2", "delta"]),
+    "units too few": lambda a: _set(a, "units", ["rad"]),
+    "measured not an output": lambda a: _set(a, "measured", ["a9"]),
     "limits negative": lambda a: _set(a, "limits", {**LIMITS, "delta": -0.5}),
     "limits not dict": lambda a: _set(a, "limits", [0.26, 0.26, 0.5, 60.0]),
 }

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -48,8 +49,16 @@ def ref_input():
     return prbs(300, 6.0, 5, 6, 1)
 
 
+def _with_pade_order(cfg, order):
+    if order is None:
+        return cfg
+    blocks = tuple(replace(b, fields={**b.fields, "pade_order": order}) if b.type == "delay"
+                   else b for b in cfg.blocks)
+    return replace(cfg, blocks=blocks)
+
+
 def _linear(cfg, u, pade_order=None, theta=None):
-    model = build_model(cfg, pade_order=pade_order)
+    model = build_model(_with_pade_order(cfg, pade_order))
     theta = cfg.nominal if theta is None else theta
     return ExperimentMaps(model, u.size, T, 0.003).at(theta, derivatives=False).outputs(u)
 
@@ -154,7 +163,8 @@ def test_fractional_delay_agrees_with_integer_delay(cfg, ref_input):
 
 # --------------------------------------------------------------------------- noise and seeds
 def test_noise_statistics(subject, ref_input):
-    sigma = subject.sigma
+    assert np.array_equal(subject.sigma, [0.003, 0.003])
+    sigma = 0.003
     e = []
     for seed in range(5):
         tr = subject.simulate(ref_input, seed)
@@ -214,8 +224,9 @@ def test_reference_does_not_hit_stops(subject, ref_input, caplog):
 def test_from_study():
     study = load_study(STUDY)
     vs = VirtualSubject.from_study(study)
-    assert vs.sigma == study.sigma and vs.T == study.T
-    assert vs.motor_noise == study.trials.motor_noise and vs.stop_angle == 0.26
+    assert tuple(vs.sigma) == study.sigma and vs.T == study.T
+    assert vs.motor_noise == study.trials.motor_noise
+    assert vs.stop_outputs == ("a1",) and vs.stops.tolist() == [0.26]
 
 
 # --------------------------------------------------------------------------- speed

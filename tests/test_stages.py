@@ -148,7 +148,7 @@ def test_trials_csv_pairs_u_k_with_the_angles_at_t_plus_T(chain, study, maps):
         y = g[["a1", "a2"]].to_numpy()
         model = at.outputs(u)[:, :2]                    # y_1..y_N (samples at (k+1) T)
         resid = (y - model).std(axis=0)
-        assert np.all(resid < 2 * study.sigma), resid
+        assert np.all(resid < 2 * np.asarray(study.sigma)), resid
         late = np.vstack([np.zeros((1, 2)), model[:-1]])   # y_0..y_(N-1): at t_k
         assert np.all((y - late).std(axis=0) > 3 * resid)
 
@@ -273,7 +273,7 @@ def test_prelim_seed_is_used(chain, study, tmp_path):
     b = pd.read_csv(chain.prelim_dir / "trials.csv")
     b = b[b["trial"] == 0].reset_index(drop=True)
     np.testing.assert_array_equal(a["u"], b["u"])
-    assert np.abs(a["a1"] - b["a1"]).max() > study.sigma
+    assert np.abs(a["a1"] - b["a1"]).max() > study.Sigma
 
 
 # ------------------------------------------------------------------ design recheck
