@@ -7,7 +7,8 @@ STAMP  := $(VENV)/.installed
 STUDY  ?= studies/priess2015.yaml
 NAME   := $(basename $(notdir $(STUDY)))
 OUT    := results/$(NAME)
-MODEL  := models/seated_balance.yaml
+# the model file the study names (its `model:` field, relative to the study file)
+MODEL  := $(dir $(STUDY))$(shell sed -n 's/^model:[[:space:]]*\([^[:space:]#]*\).*/\1/p' $(STUDY))
 SRC    := $(shell find oed -name '*.py')
 
 .PHONY: all test bench clean model fim prelim design trials table

@@ -96,6 +96,9 @@ class TrialsConfig:
     seed: int = 2015
     motor_noise: float = 0.0
     multistarts: int = 3
+    #: variances a publication reports, {name: (under the PRBS, under u*)}, and its source
+    published: dict = field(default_factory=dict)
+    published_source: str = ""
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,28 @@ def _sigma(ex: Reader, model: ModelConfig) -> tuple:
         ex.fail(f"is missing: the model gives no noise for the measured output {missing[0]!r}",
                 "sigma")
     return tuple(o.noise for o in measured)
+
+
+def _published(pr: Reader, model: ModelConfig) -> dict:
+    """``trials.published``: {source: str, variances: {name: [var PRBS, var u*]}}."""
+    if not pr.data:
+        return {}
+    source = pr.string("source")
+    vr = pr.sub("variances")
+    out = {}
+    for name, v in vr.data.items():
+        if name not in model.names:
+            vr.fail(f"unknown parameter; estimable parameters of model {model.name!r}: "
+                    f"{model.names}", str(name))
+        ok = isinstance(v, list) and len(v) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+            and x > 0 for x in v)
+        if not ok:
+            vr.fail(f"expected [variance under the PRBS, variance under u*], two numbers > 0, "
+                    f"got {v!r}", str(name))
+        out[name] = (float(v[0]), float(v[1]))
+    pr.done(allowed_extra=("variances",))
+    return {"published": out, "published_source": source}
 
 
 def load_study(path) -> StudyConfig:
@@ -232,6 +257,7 @@ def load_study(path) -> StudyConfig:
         seed=t.integer("seed", default=2015, lo=0, hi=2**32 - 1),
         motor_noise=t.number("motor_noise", default=0.0, lo=0.0),
         multistarts=t.integer("multistarts", default=3, lo=1, hi=100),
+        **_published(t.sub("published", default={}), full),
     )
     if trials.motor_noise > 0 and model.motor_noise_signal is None:
         t.fail(f"model {model.name!r} ({model.source}) names no motor_noise signal; "

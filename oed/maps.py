@@ -4,7 +4,10 @@ For an experiment of N samples, ``U = [x0; u_0 .. u_{N-1}]`` and
 ``Y = [y_1; ..; y_N]`` (the paper's indexing, ``y_k`` stacked sample by
 sample).  ``G = [O | T]`` with observability rows ``O_k = C Ad^k`` and the
 block lower-triangular Toeplitz ``T`` of the Markov parameters
-``h_m = C Ad^(m-1) Bd``.  The Markov parameters and the observability rows are
+``h_m = C Ad^(m-1) Bd``.  An output with direct feedthrough (``D != 0``, e.g.
+an ankle angle body sway minus the platform tilt) is sampled at the end of
+its interval with the input still held, ``y_k = C x_k + D u_(k-1)``, so
+``h_1 = C Bd + D``.  The Markov parameters and the observability rows are
 one CasADi function of theta (built once per N, by repeated doubling, no loop
 over samples); their derivatives come from CasADi's algorithmic
 differentiation of that function, so ``H_i`` is exact.
@@ -118,7 +121,7 @@ class ExperimentMaps:
     def _build(self):
         th = ca.MX.sym("theta", self.p)
         Ad, Bd = self.zoh(th)
-        C = self.model.ss(th)[2]
+        _, _, C, D = self.model.ss(th)
         K, P, L = Bd, Ad, 1            # K = [Bd, Ad Bd, ..., Ad^(L-1) Bd]
         W = ca.mtimes(C, Ad)           # W = [C Ad; C Ad^2; ...; C Ad^L]
         while L < self.N:
@@ -127,6 +130,10 @@ class ExperimentMaps:
             P = ca.mtimes(P, P)
             L *= 2
         h = ca.mtimes(C, K[:, :self.N])                  # (ny, N)
+        if not self._zero_feedthrough():
+            # y_k = C x_k + D u_(k-1): the output sampled at the end of interval k - 1, the
+            # input still held (the virtual subject's convention); so h_1 = C Bd + D
+            h = ca.horzcat(h[:, :1] + D, h[:, 1:])
         O = W[: self.ny * self.N, :]                     # (ny N, n)
         hv, Ov = ca.vec(h), ca.vec(O)
         self.markov = ca.Function("markov", [th], [hv, Ov, Ad, Bd], ["theta"], ["h", "O", "Ad", "Bd"])
@@ -136,6 +143,9 @@ class ExperimentMaps:
         # without the initial-state rows' derivatives (most of the cost; unused when x0 = 0)
         self.markov_jac_u = ca.Function("markov_jac_u", [th], [hv, Ov, ca.jacobian(hv, th)],
                                         ["theta"], ["h", "O", "dh"])
+
+    def _zero_feedthrough(self) -> bool:
+        return bool(ca.SX(self.model.D).is_zero())
 
     def at(self, theta, derivatives: bool = True, initial_state: bool = True) -> "MapsAt":
         """Evaluate the maps at theta (p,). Returns a :class:`MapsAt` (numpy only).

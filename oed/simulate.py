@@ -27,11 +27,14 @@ Classical RK4 with a fixed step ``dt = T / substeps`` on the state
 with ``dt <= max_step`` (default 1 ms) for which every ``tau / dt`` is an
 integer (searched up to four times that count); then the delayed signal is needed
 only at history grid points and step midpoints.  The history of ``v`` is
-stored on the grid ``t_j = j dt`` together with its one-sided derivatives
-``v'(t_j+)`` and ``v'(t_{j+1}-)`` (``v' = dv/dx f``, by AD; one-sided
-because ``x''`` jumps where ``u`` jumps, which is always at a grid point).
+stored on the grid ``t_j = j dt`` as one-sided values and derivatives
+``v(t_j+), v'(t_j+)`` and ``v(t_j-), v'(t_j-)`` (``v' = dv/dx f``, by AD;
+one-sided because ``x''`` jumps where ``u`` jumps, which is always at a grid
+point, and ``v`` itself jumps there when the delay input has feedthrough of
+``u``, as the standing model's sensed tilt does).
 The delayed value at any RK4 stage time is the cubic Hermite interpolant of
-that history on the grid interval containing it, exact at grid points and
+that history on the grid interval containing it (from the right limit at its
+left end to the left limit at its right end), exact at grid points and
 ``O(dt^4)`` in between, so the delay costs RK4 none of its order.  The three
 stages of a step see ``v(t_n - tau)``, ``v(t_n + dt/2 - tau)`` (both middle
 stages) and ``v(t_n + dt - tau)``.  If ``tau / dt`` is not an integer (an
@@ -122,9 +125,13 @@ def _stage_taps(r: float):
     """Interpolation recipes for the delayed signal at stage offsets c = 0, 1/2, 1.
 
     The delay is ``r`` steps. For each c the query point is ``n + c - r``; it
-    lies on the grid interval ``[n + j, n + j + 1]`` with ``j = ceil(c - r) - 1``
-    and local coordinate ``s = c - r - j`` in ``(0, 1]``. Returns
-    ``[(j, (h00, h10, h01, h11)), ...]`` for c = 0, 1/2, 1.
+    lies on the grid interval ``[n + j, n + j + 1]`` with local coordinate
+    ``s = c - r - j``.  The delayed signal may jump at grid points (a delay
+    input with feedthrough of the held input), and a step's stages see it on
+    the open interval, so the first stage takes the right limit
+    (``j = floor(c - r)``, ``s`` in ``[0, 1)``) and the others the left limit
+    (``j = ceil(c - r) - 1``, ``s`` in ``(0, 1]``); for a continuous signal the
+    two agree.  Returns ``[(j, (h00, h10, h01, h11)), ...]`` for c = 0, 1/2, 1.
     """
     taps = []
     for c in (0.0, 0.5, 1.0):
@@ -132,7 +139,7 @@ def _stage_taps(r: float):
         qi = round(q)
         if abs(q - qi) <= _INT_TOL * max(1.0, abs(q)):
             q = float(qi)
-        j = math.ceil(q) - 1
+        j = math.floor(q) if c == 0.0 else math.ceil(q) - 1
         s = q - j
         taps.append((j, _hermite(s)))
     return taps
@@ -252,7 +259,7 @@ class VirtualSubject:
         #: length of each history buffer (values, right and left derivatives)
         self.history = [int(math.floor(ri)) + 2 for ri in r]
         self.nx = len(model.cut.states)
-        self.n_state = self.nx + 3 * sum(self.history)
+        self.n_state = self.nx + 4 * sum(self.history)
         self._sample = self._build_sample()
         self._trials: dict[int, ca.Function] = {}
         self.build_seconds = time.perf_counter() - t0
@@ -296,14 +303,16 @@ class VirtualSubject:
         u = ca.SX.sym("u")
         w = ca.SX.sym("w")
         x = S[0:nx]
-        # per delay: Python lists of SX scalars (the delay line is renamed, not copied)
-        V, DR, DL = [], [], []
+        # per delay: Python lists of SX scalars (the delay line is renamed, not copied);
+        # right limits at abs. n0-B .. n0-1, left limits at abs. n0-B+1 .. n0
+        V, DR, VL, DL = [], [], [], []
         off = nx
         for B in self.history:
-            V.append([S[off + i] for i in range(B)])              # v at abs. n0-B .. n0-1
-            DR.append([S[off + B + i] for i in range(B)])         # v'(t_j+), same indices
-            DL.append([S[off + 2 * B + i] for i in range(B)])     # v'(t_j-), n0-B+1 .. n0
-            off += 3 * B
+            V.append([S[off + i] for i in range(B)])              # v(t_j+)
+            DR.append([S[off + B + i] for i in range(B)])         # v'(t_j+)
+            VL.append([S[off + 2 * B + i] for i in range(B)])     # v(t_j-)
+            DL.append([S[off + 3 * B + i] for i in range(B)])     # v'(t_j-)
+            off += 4 * B
 
         xs = ca.SX.sym("xs", nx)
         xd = ca.SX.sym("xd", nx)
@@ -321,17 +330,24 @@ class VirtualSubject:
             B = self.history[k]
             a = B + i + j                                 # list index of abs. n + j
             out = None
-            for coef, val in ((h00, V[k][a]), (h01, V[k][a + 1]),
+            # V, DR at list index a: abs. n + j (right limits); VL, DL at list index a:
+            # abs. n + j + 1 (left limits)
+            for coef, val in ((h00, V[k][a]), (h01, VL[k][a]),
                               (h10 * dt, DR[k][a]), (h11 * dt, DL[k][a])):
                 if coef != 0.0:
                     out = coef * val if out is None else out + coef * val
             return out
 
+        # a delay input with feedthrough of u or w jumps at grid points: then the first
+        # stage of every step needs the delayed signal's right limit, not the last stage's
+        # left limit of the step before
+        jumps = nd > 0 and bool(ca.depends_on(v_expr, ca.vertcat(u, w)))
         peaks = [ca.SX(0) for _ in self._stop_index]
-        d0 = [delayed(k, 0, taps[k][0]) for k in range(nd)]
-        fx = f(x, d0)
-        d1 = d0
+        d1 = []
+        fx = None
         for i in range(m):
+            if fx is None or jumps:
+                fx = f(x, [delayed(k, i, taps[k][0]) for k in range(nd)])
             vi = vfun(x, u, w)
             dvi = vdot(x, u, w, fx)
             for k in range(nd):
@@ -344,16 +360,18 @@ class VirtualSubject:
             k3 = f(x + 0.5 * dt * k2, dh)
             k4 = f(x + dt * k3, d1)
             x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-            fx = f(x, d1)                                 # k1 of the next step (same u)
+            fx = f(x, d1)            # v'(t_{n+1}-); and k1 of the next step if v is continuous
+            vl = vfun(x, u, w)                            # v(t_{n+1}-)
             dvl = vdot(x, u, w, fx)                       # v'(t_{n+1}-)
             for k in range(nd):
+                VL[k].append(vl[k])
                 DL[k].append(dvl[k])
             if peaks:
                 yi = cut.y(x, u, w, ca.vertcat(*d1) if nd else zd, th)
                 peaks = [ca.fmax(p, ca.fabs(yi[j])) for p, j in zip(peaks, self._stop_index)]
         hist = []
         for k, B in enumerate(self.history):
-            hist += [*V[k][-B:], *DR[k][-B:], *DL[k][-B:]]
+            hist += [*V[k][-B:], *DR[k][-B:], *VL[k][-B:], *DL[k][-B:]]
         S_next = ca.vertcat(x, *hist)
         y = cut.y(x, u, w, ca.vertcat(*d1) if nd else zd, th)
         pk = ca.vertcat(*peaks) if peaks else ca.SX(0, 1)

@@ -348,12 +348,13 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
         sub = est[est["set"] == set_name]
         if sub.empty:
             continue
-        t = variance_table(sub, cfg.names, cfg.units, cfg.nominal, crb)
+        t = variance_table(sub, cfg.names, cfg.units, cfg.nominal, crb,
+                           published=tr.published)
         t.insert(0, "table", set_name)
         tables.append(t)
         facts[set_name] = findings(t)
         f = facts[set_name]
-        md.append(to_markdown(t, title))
+        md.append(to_markdown(t, title, tr.published_source))
         md.append(f"u* lowers the variance of {f['lower_variance']} of {f['n_parameters']} "
                   f"parameters ({f['significantly_lower']} with the 95 % interval of the ratio "
                   f"below 1); the Cramer-Rao bound predicts {f['crb_predicts_lower']}; median "

@@ -11,16 +11,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-__all__ = ["PAPER_TABLE1", "variance_table", "to_markdown", "findings"]
-
-#: Priess et al. 2015, Table 1: (variance under the PRBS, variance under u*), 10 trials each.
-PAPER_TABLE1 = {
-    "K1": (2727, 2238), "K2": (2374, 496.6), "K3": (5.306e4, 5840), "K4": (1.621e4, 1238),
-    "J1": (1.031, 0.2304), "J2": (0.228, 0.298), "l1": (0.0007639, 0.0005456),
-    "l12": (0.0008781, 0.001225), "l2": (0.004951, 0.0009266), "tau": (0.0004225, 0.000375),
-    "T_w": (0.005771, 0.0004575),
-}
-
+__all__ = ["variance_table", "to_markdown", "findings"]
 
 def _var_ci(s2, n, level):
     a = 1.0 - level
@@ -37,7 +28,7 @@ def _ratio_ci(r, n_num, n_den, level):
 
 
 def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: dict,
-                   level: float = 0.95) -> pd.DataFrame:
+                   level: float = 0.95, published: dict | None = None) -> pd.DataFrame:
     """Per parameter: true value, mean and variance under each input, ratios and intervals.
 
     Parameters
@@ -48,6 +39,9 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
     theta_true : (p,) the virtual subject
     crb_var : {'prbs': (p,), 'optimal': (p,)} Cramer-Rao variances of one trial
     level : confidence level of the intervals
+    published : {name: (variance under the PRBS, variance under u*)}, optional
+        Variances a publication reports (the reference study: the paper's Table 1,
+        given in the study file); their ratio is the ``paper_ratio`` column
 
     Returns
     -------
@@ -77,7 +71,7 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
             if row["n_optimal"] > 1 and row["n_prbs"] > 1 else (np.nan, np.nan))
         row["crb_ratio"] = row["crb_var_optimal"] / row["crb_var_prbs"]
         row["mse_ratio"] = row["mse_optimal"] / row["mse_prbs"]
-        pv = PAPER_TABLE1.get(name)
+        pv = (published or {}).get(name)
         row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
         rows.append(row)
     return pd.DataFrame(rows)
@@ -107,7 +101,7 @@ def findings(table: pd.DataFrame) -> dict:
     }
 
 
-def to_markdown(table: pd.DataFrame, title: str) -> str:
+def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> str:
     """A readable Markdown table (no extra dependency)."""
     cols = [("parameter", "param"), ("true", "true"), ("mean_prbs", "mean PRBS"),
             ("var_prbs", "var PRBS"), ("mean_optimal", "mean u*"), ("var_optimal", "var u*"),
@@ -115,6 +109,9 @@ def to_markdown(table: pd.DataFrame, title: str) -> str:
             ("mse_ratio", "MSE ratio"),
             ("crb_var_prbs", "CRB var PRBS"), ("crb_var_optimal", "CRB var u*"),
             ("paper_ratio", "paper ratio")]
+    has_paper = bool(table["paper_ratio"].notna().any())
+    if not has_paper:
+        cols = cols[:-1]
     lines = [f"### {title}", "", "| " + " | ".join(h for _, h in cols) + " |",
              "|" + "|".join("---" for _ in cols) + "|"]
     for _, r in table.iterrows():
@@ -131,6 +128,7 @@ def to_markdown(table: pd.DataFrame, title: str) -> str:
     lines += ["", f"{n[0]} PRBS and {n[1]} optimal-input fits (converged only). ratio = variance "
               "under u* / variance under the PRBS (< 1: u* is better); CRB = Cramer-Rao variance "
               "of one trial predicted by F at theta_hat; MSE ratio = mean squared error about the "
-              "true value (variance + bias^2), u* / PRBS; paper ratio = the paper's Table 1 "
-              "(measured on a real subject, 10 trials each)."]
+              "true value (variance + bias^2), u* / PRBS"
+              + (f"; paper ratio = {published_source or 'the published variances'}."
+                 if has_paper else ".")]
     return "\n".join(lines) + "\n"

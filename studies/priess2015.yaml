@@ -32,3 +32,17 @@ trials:
   seed: 2015
   motor_noise: 0.0
   multistarts: 3
+  published:          # compared in the variance table (its "paper ratio" column)
+    source: the paper's Table 1 (measured on a real subject, 10 trials each)
+    variances:        # name: [variance under the PRBS, variance under u*]
+      K1: [2727, 2238]
+      K2: [2374, 496.6]
+      K3: [53060, 5840]
+      K4: [16210, 1238]
+      J1: [1.031, 0.2304]
+      J2: [0.228, 0.298]
+      l1: [0.0007639, 0.0005456]
+      l12: [0.0008781, 0.001225]
+      l2: [0.004951, 0.0009266]
+      tau: [0.0004225, 0.000375]
+      T_w: [0.005771, 0.0004575]

@@ -1,0 +1,50 @@
+# The reference study (studies/priess2015.yaml) with only the control parameters estimated:
+# the feedback gains, the delay and the muscle lag.  The anthropometrics (J1, J2, l1, l12, l2)
+# are held at the model's nominal values, as a lab that measures them would.
+name: priess2015-gains
+model: ../models/seated_balance.yaml
+estimate: [K1, K2, K3, K4, tau, T_w]
+experiment:
+  N: 300          # samples (30 s trial)
+  T: 0.1          # sample time, s
+  x0: zero        # subject at rest, upright
+  sigma: 0.003    # sensor noise std on both angles, rad
+information:
+  criterion: T    # T-optimal: maximize trace F (the paper's case)
+  scaling: relative   # dy/dln(theta); `none` is the paper-literal raw scaling
+baseline:
+  type: prbs
+  amplitude: 6.0      # Nm
+  clock_period: 5     # samples (0.5 s)
+  register_bits: 6    # maximum-length LFSR of period 63 clocks
+  seed: 1             # initial register state (nonzero)
+design:
+  solver: qpoases     # qpoases | osqp
+  input_limit: 8.0    # |u_k| <= 8 Nm
+  output_limits: {a1: 0.26, a2: 0.26, delta: 0.5, u_h: 60.0}   # rad, rad, rad, Nm
+  autocorrelation: {beta: 0.1, gamma: 0.01, max_lag: 150}
+  step_bound: 0.5     # |u - u_bar|_inf <= 0.5 Nm per iteration
+  stop_tolerance: 1.0e-3
+  max_iterations: 200
+  qcqp_baseline: true
+trials:
+  prelim_trials: 10
+  paper_trials: 10
+  monte_carlo: 200
+  seed: 2015
+  motor_noise: 0.0
+  multistarts: 3
+  published:          # compared in the variance table (its "paper ratio" column)
+    source: the paper's Table 1 (measured on a real subject, 10 trials each)
+    variances:        # name: [variance under the PRBS, variance under u*]
+      K1: [2727, 2238]
+      K2: [2374, 496.6]
+      K3: [53060, 5840]
+      K4: [16210, 1238]
+      J1: [1.031, 0.2304]
+      J2: [0.228, 0.298]
+      l1: [0.0007639, 0.0005456]
+      l12: [0.0008781, 0.001225]
+      l2: [0.004951, 0.0009266]
+      tau: [0.0004225, 0.000375]
+      T_w: [0.005771, 0.0004575]
