@@ -180,8 +180,22 @@ def _input_color(name: str, others: list[str]) -> str:
     return _EXTRA_COLORS[others.index(name) % len(_EXTRA_COLORS)]
 
 
+def _label(name: str) -> str:
+    """A math label of an output name: a1 -> alpha_1 style only for Greek names."""
+    greek = {"a": r"\alpha", "delta": r"\delta", "tau": r"\tau", "theta": r"\theta"}
+    head, _, tail = name.partition("_")
+    if name[:-1] in greek and name[-1].isdigit():
+        return rf"${greek[name[:-1]]}_{name[-1]}$"
+    if name in greek:
+        return rf"${greek[name]}$"
+    if tail:
+        return rf"${head}_{{{tail}}}$"
+    return rf"${name}$" if len(name) == 1 else name
+
+
 # --------------------------------------------------------------------------- Fig. 4
-def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
+def figure4(t, u_opt, u_start, history, out_path, input_limit=None, *, input_name: str = "u",
+            input_unit: str = "Nm") -> Path:
     """Fig. 4 of the paper: the optimal input and the cost against the iteration.
 
     Parameters
@@ -201,6 +215,9 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
         Target PNG file; its parent directory is created if needed.
     input_limit : float, optional
         Input bound ``|u_k| <= input_limit`` (Nm), drawn as dashed lines.
+    input_name, input_unit : str
+        The model's input and its unit (the axis label; the seated-balance torque
+        ``u`` in Nm by default).
 
     Returns
     -------
@@ -233,11 +250,11 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
         ax_u.plot(ts, uo, drawstyle="steps-post", color=COLORS["optimal"], lw=1.3,
                   label=r"optimal $u^\star$")
         if limit is not None:
-            _bounds(ax_u, limit, label=f"limits ±{limit:g} Nm")
+            _bounds(ax_u, limit, label=f"limits ±{limit:g} {input_unit}".rstrip())
         _symmetric_ylim(ax_u, float(max(np.abs(u_opt).max(), np.abs(u_start).max())), limit)
         ax_u.set_xlim(ts[0], ts[-1])
         ax_u.set_xlabel("time $t$ (s)")
-        ax_u.set_ylabel("input torque $u$ (Nm)")
+        ax_u.set_ylabel(f"input {_label(input_name)}" + (f" ({input_unit})" if input_unit else ""))
         ax_u.set_title(r"Optimal input sequence $u^\star$")
         ax_u.legend(**_OUTSIDE)
 
@@ -270,17 +287,6 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
 
 # --------------------------------------------------------------------------- Fig. 5
 _SERIES = [COLORS["optimal"], COLORS["a2"], *_EXTRA_COLORS]
-
-
-def _label(name: str) -> str:
-    """A math label of an output name: a1 -> alpha_1 style only for Greek names."""
-    greek = {"a": r"\alpha", "delta": r"\delta", "tau": r"\tau", "theta": r"\theta"}
-    head, _, tail = name.partition("_")
-    if name[:-1] in greek and name[-1].isdigit():
-        return rf"${greek[name[:-1]]}_{name[-1]}$"
-    if name in greek:
-        return rf"${greek[name]}$"
-    return rf"${head}_{{{tail}}}$" if tail else name
 
 
 def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,

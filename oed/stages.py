@@ -158,7 +158,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     write_input_csv(out / "input.csv", res.u, study.T, study.model.input_name)
     write_input_csv(out / "baseline.csv", u_prbs, study.T, study.model.input_name)
     write_csv(out / "history.csv", hist)
-    report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit)
+    report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit,
+                   input_name=study.model.input_name, input_unit=study.model.input_unit)
     report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
                    autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs,
                    outputs=exp.model.outputs, units=exp.model.output_units,
