@@ -315,6 +315,58 @@ class TrialsConfig:
 
 
 @dataclass(frozen=True)
+class PRTSConfig:
+    """The labs' PRTS baseline: register of ``register_digits`` base-3 stages, clock in samples."""
+
+    clock_period: int = 5
+    register_digits: int = 4
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class MultisineConfig:
+    """The labs' multisine baseline: equal-amplitude lines over ``[f_min, f_max]`` Hz."""
+
+    f_min: float
+    f_max: float
+    crest_iterations: int = 200
+    odd_only: bool = False
+
+
+@dataclass(frozen=True)
+class LabBaselinesConfig:
+    """Baselines scored beside the PRBS and u*, each at its largest feasible amplitude."""
+
+    prts: PRTSConfig | None = None
+    multisine: MultisineConfig | None = None
+
+    @property
+    def names(self) -> tuple:
+        return tuple(k for k in ("prts", "multisine") if getattr(self, k) is not None)
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One recorded channel: its label in the file and (optionally) its expected unit."""
+
+    label: str
+    unit: str | None = None
+
+
+@dataclass(frozen=True)
+class RecordingsConfig:
+    """How recorded trials (C3D) map to the model: ``channels[signal] = ChannelSpec``.
+
+    ``resample``: an analog rate that is an integer multiple of 1/T is decimated
+    (input averaged over each sample interval, angles taken at its end); without
+    it the rate must be 1/T.
+    """
+
+    channels: dict = field(default_factory=dict)
+    resample: bool = False
+
+
+@dataclass(frozen=True)
 class StudyConfig:
     """The validated study file; ``model`` is the loaded :class:`ModelConfig`."""
 
@@ -328,6 +380,9 @@ class StudyConfig:
     design: DesignConfig
     trials: TrialsConfig
     source: str = "<memory>"
+    lab_baselines: LabBaselinesConfig = field(default_factory=LabBaselinesConfig)
+    robot_rate: float | None = None          # Hz; None: 1/T
+    recordings: RecordingsConfig = field(default_factory=RecordingsConfig)
 
 
 def load_study(path) -> StudyConfig:
@@ -398,6 +453,67 @@ def load_study(path) -> StudyConfig:
         multistarts=t.integer("multistarts", default=3, lo=1, hi=100),
     )
     t.done()
+    lab, robot_rate, recordings = _lab_sections(r, N, T)
     r.done()
     return StudyConfig(name=name, model=model, N=N, T=T, sigma=sigma, scaling=scaling, prbs=prbs,
-                       design=design, trials=trials, source=str(path))
+                       design=design, trials=trials, source=str(path), lab_baselines=lab,
+                       robot_rate=robot_rate, recordings=recordings)
+
+
+def _lab_sections(r: _Reader, N: int, T: float):
+    """The optional sections lab_baselines, robot and recordings of a study file."""
+    lb = r.sub("lab_baselines", default={})
+    prts = multisine = None
+    if lb.has("prts"):
+        p = lb.sub("prts")
+        digits = p.integer("register_digits", default=4, lo=2, hi=10)
+        prts = PRTSConfig(clock_period=p.integer("clock_period", lo=1, hi=N),
+                          register_digits=digits,
+                          seed=p.integer("seed", default=1, lo=1, hi=3**digits - 1))
+        p.done()
+    if lb.has("multisine"):
+        m = lb.sub("multisine")
+        band = m.raw("band")
+        nyquist = 0.5 / T
+        if (not isinstance(band, list) or len(band) != 2
+                or any(isinstance(b, bool) or not isinstance(b, (int, float)) for b in band)
+                or not 0 < band[0] <= band[1] < nyquist):
+            m.fail(f"expected [f_min, f_max] in Hz with 0 < f_min <= f_max < {nyquist:g} "
+                   f"(the Nyquist frequency 1/(2T)), got {band!r}", "band")
+        df = 1.0 / (N * T)
+        if int(band[1] / df + 1e-9) < max(1, math.ceil(band[0] / df - 1e-9)):
+            m.fail(f"band {band} Hz holds no DFT line: the lines are spaced 1/(N T) = {df:g} Hz",
+                   "band")
+        multisine = MultisineConfig(float(band[0]), float(band[1]),
+                                    m.integer("crest_iterations", default=200, lo=0, hi=100000),
+                                    m.boolean("odd_only", default=False))
+        m.done()
+    lb.done()
+
+    rb = r.sub("robot", default={})
+    robot_rate = rb.number("rate", default=None, lo=0.0, hi=1e6, lo_open=True) \
+        if rb.has("rate") else None
+    if robot_rate is not None:
+        ratio = robot_rate * T
+        if abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0) or round(ratio) < 1:
+            rb.fail(f"value {robot_rate:g} Hz is not an integer multiple of 1/T = {1 / T:g} Hz "
+                    "(the input is held for whole robot samples)", "rate")
+    rb.done()
+
+    rec = r.sub("recordings", default={})
+    channels, resample = {}, False
+    if rec.has("c3d"):
+        c = rec.sub("c3d")
+        ch = c.sub("channels")
+        for key in list(ch.data):
+            e = ch.sub(key)
+            label = e.string("label")
+            unit = e.string("unit", default=None) if e.has("unit") else None
+            e.done()
+            channels[str(key)] = ChannelSpec(label, unit)
+        ch.done(allowed_extra=tuple(channels))
+        resample = c.boolean("resample", default=False)
+        c.done()
+    rec.done()
+    return (LabBaselinesConfig(prts, multisine), robot_rate,
+            RecordingsConfig(channels, resample))

@@ -20,7 +20,7 @@ __all__ = ["TrialTask", "trial_seed", "run_trials", "default_workers"]
 log = logging.getLogger(__name__)
 
 _STAGE_CODES = {"prelim": 1, "trials": 2}
-_INPUT_CODES = {"prbs": 1, "optimal": 2}
+_INPUT_CODES = {"prbs": 1, "optimal": 2, "prts": 3, "multisine": 4}
 _SET_CODES = {"prelim": 0, "paper": 1, "montecarlo": 2}
 
 

@@ -35,7 +35,7 @@ from matplotlib.ticker import MaxNLocator
 
 from oed.io import atomic_path
 
-__all__ = ["figure4", "figure5", "variance_figure", "COLORS"]
+__all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "COLORS"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,8 @@ COLORS = {
     "band": "#9a9a9a",      # grey fill: autocorrelation band
 }
 _EXTRA_COLORS = ["#2a9d58", "#8e44ad", "#c0392b", "#16a0b5"]
+#: the labs' baselines (oed.baselines) keep one colour on every figure
+COLORS.update({"prts": _EXTRA_COLORS[0], "multisine": _EXTRA_COLORS[1]})
 
 _STYLE = {
     "font.size": 10,
@@ -66,8 +68,9 @@ _STYLE = {
 }
 _DPI = 150
 _INPUT_ORDER = ("prbs", "optimal")
-_INPUT_LABELS = {"prbs": "PRBS", "optimal": r"optimal $u^\star$"}
-_SHORT_LABELS = {"prbs": "PRBS", "optimal": "optimal"}
+_INPUT_LABELS = {"prbs": "PRBS", "optimal": r"optimal $u^\star$", "prts": "PRTS",
+                 "multisine": "multisine"}
+_SHORT_LABELS = {"prbs": "PRBS", "optimal": "optimal", "prts": "PRTS", "multisine": "multisine"}
 #: legend to the right of its axes (constrained layout makes room for it)
 _OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxespad": 0.0}
 
@@ -175,7 +178,7 @@ def _unit(text: str) -> str:
 
 
 def _input_color(name: str, others: list[str]) -> str:
-    if name in COLORS and name in _INPUT_ORDER:
+    if name in COLORS and name in (*_INPUT_ORDER, "prts", "multisine"):
         return COLORS[name]
     return _EXTRA_COLORS[others.index(name) % len(_EXTRA_COLORS)]
 
@@ -475,9 +478,10 @@ def variance_figure(estimates, theta_true, names, out_path, crb_var=None, units=
         raise ValueError(f"estimates must hold numbers: {exc}") from None
     labels = estimates["input"].astype(str).to_numpy()
     present = list(dict.fromkeys(labels))
-    inputs = [k for k in _INPUT_ORDER if k in present] + \
-        [k for k in present if k not in _INPUT_ORDER]
-    others = [k for k in inputs if k not in _INPUT_ORDER]
+    others = [k for k in present if k not in _INPUT_ORDER]
+    # the PRBS first, u* last, further inputs (the labs' baselines) between them
+    inputs = [k for k in ("prbs",) if k in present] + others + \
+        [k for k in ("optimal",) if k in present]
     crb_sd = {}
     if crb_var is not None:
         if not isinstance(crb_var, dict):
@@ -526,7 +530,9 @@ def variance_figure(estimates, theta_true, names, out_path, crb_var=None, units=
                     ax.plot(xj, data[j], "o", ms=2.6, color=colors[inputs[j]], alpha=0.8,
                             mew=0, zorder=3)
             ax.axhline(theta_true[i], color=COLORS["true"], lw=1.1, ls="-", zorder=2)
-            ax.set_xticks(pos, [_SHORT_LABELS.get(k, k) for k in inputs])
+            ax.set_xticks(pos, [_SHORT_LABELS.get(k, k) for k in inputs],
+                          **({"rotation": 30, "ha": "right", "rotation_mode": "anchor",
+                              "fontsize": 8.5} if len(inputs) > 2 else {}))
             ax.set_xlim(-0.6, pos[-1] + 0.6)
             ax.grid(axis="x", visible=False)
             title = name if units is None or not units[i] else f"{name} ({_unit(units[i])})"
@@ -554,5 +560,93 @@ def variance_figure(estimates, theta_true, names, out_path, crb_var=None, units=
                                   label="ratio: sample variance\noptimal / PRBS"))
         axes[p].legend(handles=handles, loc="center", frameon=False, fontsize=9,
                        title=f"trials ({counts})", title_fontsize=8.5)
-        fig.suptitle("Parameter estimates: PRBS vs optimal input", fontsize=12)
+        fig.suptitle("Parameter estimates: PRBS vs optimal input" if len(inputs) <= 2 else
+                     "Parameter estimates under each input", fontsize=12)
+        return _save(fig, out_path)
+
+
+# --------------------------------------------------------------------------- baselines
+def baselines_figure(t, inputs: dict, seat: dict, ratios: dict, input_limit, seat_limit,
+                     out_path, output_name: str = "a1", labels: dict | None = None) -> Path:
+    """The compared inputs side by side: time course, seat response and spectrum.
+
+    One row per input (the PRBS, the labs' baselines at their largest feasible
+    amplitude, u*): the input against time with the input limits, the
+    model's response of the seat angle with its stops, and the amplitude
+    spectrum ``|DFT(u)| / N`` against frequency, with the trace F ratio of
+    the input against the PRBS in the row's title.
+
+    Parameters
+    ----------
+    t : array_like, shape (N,)
+        Sample times ``k T`` (s), strictly increasing.
+    inputs : dict
+        ``{name: (N,) input in Nm}``, drawn in this order.
+    seat : dict
+        ``{name: (N,) seat angle in rad}`` at ``t + T``, same keys as ``inputs``.
+    ratios : dict
+        ``{name: trace F(input) / trace F(PRBS)}``, same keys.
+    input_limit, seat_limit : float
+        Input bound (Nm) and seat stops (rad), > 0.
+    out_path : str or os.PathLike
+        Target PNG file.
+    output_name : str
+        Name of the seat-angle output (for the axis label).
+    labels : dict, optional
+        Display names of the inputs.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+    """
+    t = _times("t", t)
+    n = t.size
+    if not inputs or set(inputs) != set(seat) or set(inputs) != set(ratios):
+        raise ValueError("inputs, seat and ratios must be non-empty dicts with the same keys")
+    u = {k: _vector(f"inputs[{k!r}]", v, n) for k, v in inputs.items()}
+    y = {k: _vector(f"seat[{k!r}]", seat[k], n) for k in inputs}
+    lim_u = _positive("input_limit", input_limit)
+    lim_y = _positive("seat_limit", seat_limit)
+    labels = {**_INPUT_LABELS, **(labels or {})}
+    T = float(t[1] - t[0])
+    freq = np.fft.rfftfreq(n, T)
+    others = [k for k in u if k not in _INPUT_ORDER]
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(12, 1.9 * len(u) + 0.9), layout="constrained")
+        axes = fig.subplots(len(u), 3, squeeze=False,
+                            gridspec_kw={"width_ratios": [2.2, 2.2, 1.6]})
+        for row, k in enumerate(u):
+            c = _input_color(k, others)
+            ax_u, ax_y, ax_f = axes[row]
+            ts, us = _step_xy(t, u[k])
+            ax_u.plot(ts, us, drawstyle="steps-post", color=c, lw=1.1)
+            _bounds(ax_u, lim_u, label=None, lw=0.9)
+            _symmetric_ylim(ax_u, float(np.abs(u[k]).max()), lim_u)
+            ax_u.set_xlim(ts[0], ts[-1])
+            ax_u.set_ylabel("u (Nm)")
+            ax_u.set_title(f"{labels.get(k, k)}: peak {np.abs(u[k]).max():.3g} Nm, "
+                           f"tr F / tr F(PRBS) = {ratios[k]:.3g}", loc="left", fontsize=10)
+            ax_y.plot(t + T, y[k], color=c, lw=1.1)
+            _bounds(ax_y, lim_y, label=None, lw=0.9)
+            _symmetric_ylim(ax_y, float(np.abs(y[k]).max()), lim_y)
+            ax_y.set_xlim(t[0], t[-1] + T)
+            ax_y.set_ylabel(f"{output_name} (rad)")
+            ax_y.set_title(f"model response {output_name} (stops ±{lim_y:g} rad)", loc="left",
+                           fontsize=10)
+            amp = np.abs(np.fft.rfft(u[k])) / n
+            ax_f.vlines(freq[1:], 0.0, amp[1:], color=c, lw=1.0)
+            ax_f.set_xlim(0.0, freq[-1])
+            ax_f.set_ylim(bottom=0.0)
+            ax_f.set_ylabel("|U(f)| / N (Nm)")
+            ax_f.set_title("amplitude spectrum", loc="left", fontsize=10)
+            if row < len(u) - 1:
+                for ax in axes[row]:
+                    ax.tick_params(labelbottom=False)
+        axes[-1, 0].set_xlabel("time $t$ (s)")
+        axes[-1, 1].set_xlabel("time $t$ (s)")
+        axes[-1, 2].set_xlabel("frequency (Hz)")
+        fig.suptitle("The compared inputs: the PRBS at its study amplitude, the labs' "
+                     "baselines at their largest feasible amplitude, u*\n"
+                     f"(input limit ±{lim_u:g} Nm and seat stops dashed)", fontsize=12)
         return _save(fig, out_path)

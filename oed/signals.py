@@ -1,6 +1,12 @@
 """Input signals and their autocorrelation (numpy only).
 
 * :func:`prbs` -- the baseline maximum-length pseudo-random binary sequence.
+* :func:`prts` -- a maximum-length pseudo-random ternary sequence (the
+  perturbation of Peterka's postural-control studies).
+* :func:`multisine`, :func:`multisine_lines`, :func:`crest_factor` -- a
+  periodic sum of equal-amplitude sines on the DFT lines of a band, with
+  Schroeder phases optionally improved by an iterative crest-factor
+  minimization.
 * :func:`autocorr`, :func:`autocorr_jacobian`, :func:`autocorr_hessian` --
   the normalized autocorrelation of the paper's Eq. (6),
 
@@ -28,6 +34,11 @@ from numpy.lib.stride_tricks import sliding_window_view
 __all__ = [
     "PRBS_TAPS",
     "prbs",
+    "PRTS_TAPS",
+    "prts",
+    "multisine_lines",
+    "multisine",
+    "crest_factor",
     "autocorr",
     "autocorr_jacobian",
     "autocorr_hessian",
@@ -164,6 +175,208 @@ def prbs(n_samples: int, amplitude: float, clock_period: int, register_bits: int
     logger.debug("prbs: N=%d, amplitude=%g Nm, clock=%d, bits=%d (period %d clocks), seed=%d",
                  n_samples, amplitude, clock_period, register_bits, period, seed)
     return u
+
+
+# --------------------------------------------------------------------------- PRTS
+#: Recurrences of maximal-length linear shift registers over GF(3), one per
+#: register length ``n``: ``a[k + n] = sum(c * a[k + i] for i, c in taps) mod 3``.
+#: Each characteristic polynomial ``x**n - sum(c x**i)`` is primitive over GF(3),
+#: so the digit sequence has period ``3**n - 1`` (found by an exhaustive search
+#: for the sparsest such recurrence; the tests check the period of every entry).
+PRTS_TAPS: dict[int, tuple[tuple[int, int], ...]] = {
+    2: ((0, 1), (1, 1)), 3: ((0, 2), (1, 1)), 4: ((0, 1), (1, 1)), 5: ((0, 2), (1, 1)),
+    6: ((0, 1), (1, 1)), 7: ((0, 2), (2, 1)), 8: ((0, 1), (3, 1)), 9: ((0, 2), (4, 1)),
+    10: ((0, 1), (1, 1), (3, 1)),
+}
+
+#: Digit -> level of a PRTS: 0 -> 0, 1 -> +1, 2 -> -1 (the quadratic character of GF(3)).
+_TERNARY_LEVELS = np.array([0.0, 1.0, -1.0])
+
+
+def prts(n_samples: int, amplitude: float, clock_period: int, register_digits: int,
+         seed: int = 1) -> np.ndarray:
+    """Maximum-length pseudo-random ternary sequence (PRTS), levels ``{-a, 0, +a}``.
+
+    A linear shift register of ``register_digits`` base-3 stages with the
+    recurrence :data:`PRTS_TAPS` is clocked once per state; each digit is
+    held for ``clock_period`` samples and mapped 0 -> 0, 1 -> +a, 2 -> -a.
+    The digit sequence has period ``L = 3**n - 1`` clocks (Peterka 2002 used
+    ``n = 5``, 242 states).  Over one period the level sequence ``x`` has
+
+    * ``2 * 3**(n-1)`` nonzero states, as many ``+a`` as ``-a``;
+    * the inverse-repeat property ``x[k + L/2] = -x[k]`` (so zero mean and no
+      power at the even harmonics of the period);
+    * the periodic autocorrelation ``sum_k x[k] x[k + j] = 2 * 3**(n-1) a**2``
+      at ``j = 0``, ``-2 * 3**(n-1) a**2`` at ``j = L/2`` and exactly 0 at every
+      other lag (in clocks).
+
+    Parameters
+    ----------
+    n_samples : int
+        Number of samples ``N`` to return (>= 1); the sequence repeats with
+        its period (or is cut) to fill them.
+    amplitude : float
+        Nonzero level ``a`` in Nm (> 0).
+    clock_period : int
+        Samples each state is held for (>= 1).
+    register_digits : int
+        Register length ``n``, a key of :data:`PRTS_TAPS` ([2, 10]).
+    seed : int
+        Initial register state in ``[1, 3**n - 1]``; its base-3 digit ``i``
+        (least significant first) is the ``i``-th output digit.
+
+    Returns
+    -------
+    u : numpy.ndarray, shape (n_samples,)
+        The sequence in Nm, values in ``{-amplitude, 0, +amplitude}``.
+
+    Raises
+    ------
+    ValueError
+        If an argument is out of range; the message names it and the range.
+    """
+    n_samples = _int_arg("n_samples", n_samples, 1)
+    clock_period = _int_arg("clock_period", clock_period, 1)
+    n = _int_arg("register_digits", register_digits, min(PRTS_TAPS), max(PRTS_TAPS))
+    period = 3**n - 1
+    seed = _int_arg("seed", seed, 1, period)
+    amplitude = float(amplitude)
+    if not (np.isfinite(amplitude) and amplitude > 0.0):
+        raise ValueError(f"amplitude must be a finite number > 0 (Nm), got {amplitude!r}")
+
+    n_clocks = -(-n_samples // clock_period)
+    n_digits = min(n_clocks, period)
+    digits = np.empty(max(n_digits, n), dtype=np.int64)
+    digits[:n] = [(seed // 3**i) % 3 for i in range(n)]
+    taps = PRTS_TAPS[n]
+    for k in range(n, n_digits):                       # loop over clocked states only
+        digits[k] = sum(c * digits[k - n + i] for i, c in taps) % 3
+    digits = digits[:n_digits]
+    if n_clocks > n_digits:
+        digits = np.tile(digits, -(-n_clocks // period))[:n_clocks]
+    u = amplitude * _TERNARY_LEVELS[np.repeat(digits, clock_period)[:n_samples]]
+    logger.debug("prts: N=%d, amplitude=%g Nm, clock=%d, digits=%d (period %d clocks), seed=%d",
+                 n_samples, amplitude, clock_period, n, period, seed)
+    return u
+
+
+# --------------------------------------------------------------------------- multisine
+def multisine_lines(n_samples: int, sample_time: float, f_min: float, f_max: float,
+                    odd_only: bool = False) -> np.ndarray:
+    """DFT lines ``l`` (frequency ``l / (N T)``) of a band, below the Nyquist line.
+
+    Parameters
+    ----------
+    n_samples : int
+        Period ``N`` of the multisine in samples (>= 4).
+    sample_time : float
+        ``T`` in s (> 0).
+    f_min, f_max : float
+        Band in Hz, ``0 < f_min <= f_max``.
+    odd_only : bool
+        Keep only the odd lines (no power at even harmonics).
+
+    Returns
+    -------
+    lines : numpy.ndarray of int, shape (K,)
+        The lines ``1 <= l < N/2`` with ``f_min <= l / (N T) <= f_max``.
+
+    Raises
+    ------
+    ValueError
+        If the band holds no line; the message states the resolution and range.
+    """
+    n_samples = _int_arg("n_samples", n_samples, 4)
+    T = float(sample_time)
+    if not (np.isfinite(T) and T > 0):
+        raise ValueError(f"sample_time must be a finite number > 0 (s), got {sample_time!r}")
+    f_min, f_max = float(f_min), float(f_max)
+    if not (0.0 < f_min <= f_max):
+        raise ValueError(f"band must satisfy 0 < f_min <= f_max (Hz), got [{f_min:g}, {f_max:g}]")
+    df = 1.0 / (n_samples * T)
+    tol = 1e-9
+    lo = max(1, int(np.ceil(f_min / df - tol)))
+    hi = min((n_samples - 1) // 2, int(np.floor(f_max / df + tol)))
+    lines = np.arange(lo, hi + 1)
+    if odd_only:
+        lines = lines[lines % 2 == 1]
+    if lines.size == 0:
+        raise ValueError(f"band [{f_min:g}, {f_max:g}] Hz holds no DFT line: the resolution is "
+                         f"1/(N T) = {df:g} Hz and the lines run from {df:g} to "
+                         f"{(n_samples - 1) // 2 * df:g} Hz")
+    return lines
+
+
+def crest_factor(u) -> float:
+    """Crest factor ``max |u| / rms(u)`` (dimensionless; sqrt(2) for one sine, 1 for a PRBS)."""
+    u = _signal(u)
+    rms = float(np.sqrt(np.mean(u * u)))
+    if rms == 0.0:
+        raise ValueError("u is identically zero: the crest factor is undefined")
+    return float(np.max(np.abs(u)) / rms)
+
+
+def _lines_signal(n: int, lines: np.ndarray, phases: np.ndarray) -> np.ndarray:
+    """``sum_k cos(2 pi l_k t / N + phi_k)``, t = 0..N-1, by one inverse real FFT."""
+    X = np.zeros(n // 2 + 1, dtype=complex)
+    X[lines] = 0.5 * n * np.exp(1j * phases)
+    return np.fft.irfft(X, n)
+
+
+def multisine(n_samples: int, sample_time: float, f_min: float, f_max: float,
+              crest_iterations: int = 0, odd_only: bool = False) -> np.ndarray:
+    """Low-crest-factor multisine with unit peak over a band.
+
+    ``u_t = c * sum_k cos(2 pi l_k t / N + phi_k)`` over the lines of
+    :func:`multisine_lines`, all of equal amplitude, so that the DFT of the
+    ``N`` samples has power at these lines only.  The phases start as
+    Schroeder's, ``phi_k = -pi k (k - 1) / K`` (k = 1..K), which give a low
+    crest factor for a flat spectrum; ``crest_iterations > 0`` then improves
+    them by the time-frequency swapping iteration of Van der Ouderaa,
+    Schoukens & Renneboog (1988): clip the time signal at 90 % of its peak,
+    keep the phases of the clipped signal's DFT at the lines, restore the
+    amplitudes, and keep the best crest factor met.  Deterministic.  ``c``
+    scales the peak to 1: the study scales it to its largest feasible
+    amplitude.
+
+    Parameters
+    ----------
+    n_samples : int
+        ``N`` (>= 4): the multisine has exactly this period.
+    sample_time : float
+        ``T`` (s).
+    f_min, f_max : float
+        Band (Hz).
+    crest_iterations : int
+        Iterations of the crest-factor minimization (0: Schroeder phases).
+    odd_only : bool
+        Use only the odd lines of the band.
+
+    Returns
+    -------
+    u : numpy.ndarray, shape (n_samples,)
+        The multisine (dimensionless, ``max |u| = 1``).
+    """
+    crest_iterations = _int_arg("crest_iterations", crest_iterations, 0, 100000)
+    lines = multisine_lines(n_samples, sample_time, f_min, f_max, odd_only)
+    K = lines.size
+    k = np.arange(1, K + 1)
+    phases = -np.pi * k * (k - 1) / K
+    best = _lines_signal(n_samples, lines, phases)
+    best_cf = crest_factor(best)
+    x = best
+    for _ in range(crest_iterations):                    # loop over iterations, not samples
+        peak = np.max(np.abs(x))
+        Y = np.fft.rfft(np.clip(x, -0.9 * peak, 0.9 * peak))
+        phases = np.angle(Y[lines])
+        x = _lines_signal(n_samples, lines, phases)
+        cf = crest_factor(x)
+        if cf < best_cf:
+            best, best_cf = x, cf
+    logger.debug("multisine: N=%d, %d lines (%g..%g Hz), crest factor %.4f after %d iterations",
+                 n_samples, K, lines[0] / (n_samples * sample_time),
+                 lines[-1] / (n_samples * sample_time), best_cf, crest_iterations)
+    return best / np.max(np.abs(best))
 
 
 # --------------------------------------------------------------------------- autocorrelation

@@ -17,7 +17,9 @@ from .config import load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
 from .design import (QCQPOptions, SCPOptions, build_problem, scaled_baseline, solve_qcqp,
                      successive_qp)
+from .baselines import LABELS, lab_signals, score_lab_baselines
 from .experiment import Experiment
+from .export import write_robot_input
 from .io import (DataError, read_input_csv, read_numeric_csv, write_csv, write_input_csv,
                  write_json, write_text)
 from .signals import autocorr
@@ -90,6 +92,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
                       stop_tolerance=d.stop_tolerance, max_iterations=d.max_iterations)
     res = successive_qp(problem, opts)
     scaled = scaled_baseline(problem)
+    lab_u, lab_summary = score_lab_baselines(problem, lab_signals(study), res.u, u_prbs)
     summary = {
         "study": str(study_path), "theta_source": source,
         "theta": dict(zip(study.model.names, theta)),
@@ -98,6 +101,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         **_block(res, scaled),
         "scaled_prbs": {k: scaled[k] for k in ("alpha", "binding", "trace_F", "J", "alphas")},
         "constraints": problem.constraints.report(res.u),
+        "lab_baselines": lab_summary,
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
     if run_qcqp and problem.criterion.name == "T":
@@ -116,11 +120,22 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     out.mkdir(parents=True, exist_ok=True)
     write_input_csv(out / "input.csv", res.u, study.T)
     write_input_csv(out / "baseline.csv", u_prbs, study.T)
+    for name, u in lab_u.items():
+        write_input_csv(out / f"{name}.csv", u, study.T)
     write_csv(out / "history.csv", hist)
     report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit)
     report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
                    autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs)
+    if lab_u:
+        compare = {"prbs": u_prbs, **lab_u, "optimal": res.u}
+        seat = TRIAL_COLUMNS[3]                  # the first measured output: the seat angle
+        report.baselines_figure(
+            t, compare, {k: at.outputs(v)[:, 0] for k, v in compare.items()},
+            {"prbs": 1.0, **{k: v["ratio"] for k, v in lab_summary.items()},
+             "optimal": summary["ratio"]},
+            d.input_limit, d.output_limits[seat], out / "baselines.png", output_name=seat)
     write_json(out / "summary.json", summary)
+    write_robot_input(out, res.u, study, theta, source, summary)
     log.info("design: trace F ratio %.4g (vs scaled PRBS %.4g) in %d iterations, %.2f s -> %s",
              summary["ratio"], summary["ratio_vs_scaled_prbs"], res.iterations, res.seconds, out)
     return summary
@@ -189,11 +204,16 @@ def _estimates_frame(results, names) -> pd.DataFrame:
 
 
 def _stage_inputs(exp, study, study_path, root: Path) -> dict:
-    """The two inputs the trials compare: the baseline PRBS and the designed u*."""
-    path = root / "design" / "input.csv"
-    if not path.exists():
-        raise DataError(f"{path}: missing; run `oed design {study_path}` first")
-    return {"prbs": exp.baseline(), "optimal": read_input_csv(path, study.N, study.T)}
+    """The inputs the trials compare: the baseline PRBS, the designed u* and the
+    study's lab baselines (design/prts.csv, design/multisine.csv) as the design scaled them."""
+    files = {"optimal": "input.csv", **{k: f"{k}.csv" for k in study.lab_baselines.names}}
+    inputs = {"prbs": exp.baseline()}
+    for name, file in files.items():
+        path = root / "design" / file
+        if not path.exists():
+            raise DataError(f"{path}: missing; run `oed design {study_path}` first")
+        inputs[name] = read_input_csv(path, study.N, study.T)
+    return inputs
 
 
 def _theta_json(theta, names, **extra) -> dict:
@@ -252,7 +272,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     tr = study.trials
     tasks = [TrialTask(k, s, i, trial_seed(tr.seed, "trials", k, s, i))
              for s, n in (("paper", tr.paper_trials), ("montecarlo", tr.monte_carlo))
-             for k in ("prbs", "optimal") for i in range(n)]
+             for k in inputs for i in range(n)]
     res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
                      workers, progress=progress, desc="trials")
     est = _estimates_frame(res, names)
@@ -307,6 +327,14 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
                   f"{f['larger_bias']}. The CRB lies inside the 95 % interval of the "
                   f"measured variance for {f['crb_inside_ci_prbs']} (PRBS) and "
                   f"{f['crb_inside_ci_optimal']} (u*) parameters.\n")
+        for k, b in f.get("lab_baselines", {}).items():
+            md.append(f"Against the {LABELS.get(k, k)}: u* lowers the variance of "
+                      f"{b['optimal_lower_variance']} of {f['n_parameters']} parameters "
+                      f"({b['optimal_significantly_lower']} significantly; the Cramer-Rao bound "
+                      f"predicts {b['crb_predicts_optimal_lower']}), median ratio "
+                      f"{b['median_ratio_optimal_vs']:.3g}; the {LABELS.get(k, k)} itself has a "
+                      f"lower variance than the PRBS for {b['lower_variance_than_prbs']} "
+                      f"(median ratio {b['median_ratio_vs_prbs']:.3g}).\n")
     table = pd.concat(tables, ignore_index=True)
     big = est[est["set"] == ("montecarlo" if (est["set"] == "montecarlo").any() else "paper")]
     out.mkdir(parents=True, exist_ok=True)
@@ -346,7 +374,14 @@ def _write_results_readme(root: Path, study, variance_md: str) -> None:
                          f"{q['ratio_vs_scaled_prbs']:.3f}), {q['iterations']} iterations, "
                          f"{q['seconds']:.1f} s, {q['status']}, max violation "
                          f"{max(q['max_violation'].values()):.2g}")
+        for k, b in s.get("lab_baselines", {}).items():
+            lines.append(f"- {LABELS.get(k, k)} at its largest feasible amplitude "
+                         f"{b['amplitude']:.3g} Nm (bound by {b['binding']}, crest factor "
+                         f"{b['crest_factor']:.3g}): trace F / trace F(PRBS) = "
+                         f"**{b['ratio']:.3f}**; u* vs it: **{b['ratio_optimal_vs']:.3f}**")
         lines += ["", "![Fig. 4](design/figure4.png)", "", "![Fig. 5](design/figure5.png)", ""]
+        if s.get("lab_baselines"):
+            lines += ["![the compared inputs](design/baselines.png)", ""]
     lines += ["## Identification", "", "![estimates](table/variance.png)", "",
               variance_md.replace("# Variance of the estimates", "## Variance of the estimates")]
     write_text(root / "README.md", "\n".join(lines) + "\n")

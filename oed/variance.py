@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-__all__ = ["PAPER_TABLE1", "variance_table", "to_markdown", "findings"]
+__all__ = ["PAPER_TABLE1", "variance_table", "to_markdown", "findings", "baseline_names"]
 
 #: Priess et al. 2015, Table 1: (variance under the PRBS, variance under u*), 10 trials each.
 PAPER_TABLE1 = {
@@ -46,7 +46,10 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
         column per parameter; only converged fits enter the statistics
     names, units : parameter names and units
     theta_true : (p,) the virtual subject
-    crb_var : {'prbs': (p,), 'optimal': (p,)} Cramer-Rao variances of one trial
+    crb_var : {'prbs': (p,), 'optimal': (p,), ...} Cramer-Rao variances of one trial;
+        further keys (the labs' baselines, e.g. 'prts') add their columns and
+        ``ratio_optimal_vs_KEY = var_optimal / var_KEY`` with its interval,
+        ``ratio_KEY_vs_prbs`` and ``crb_ratio_optimal_vs_KEY``
     level : confidence level of the intervals
 
     Returns
@@ -55,21 +58,13 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
     """
     est = estimates[estimates["converged"].astype(bool)]
     groups = {k: est[est["input"] == k] for k in ("prbs", "optimal")}
+    # further inputs (the labs' baselines): those with a CRB, in its order
+    extra = {k: est[est["input"] == k] for k in crb_var if k not in groups}
     rows = []
     for i, (name, unit) in enumerate(zip(names, units)):
         row = {"parameter": name, "unit": unit, "true": float(theta_true[i])}
         for k, g in groups.items():
-            x = g[name].to_numpy(dtype=float)
-            n = x.size
-            row[f"n_{k}"] = n
-            row[f"mean_{k}"] = float(np.mean(x)) if n else np.nan
-            row[f"bias_{k}"] = row[f"mean_{k}"] - row["true"]
-            row[f"mse_{k}"] = float(np.mean((x - row["true"]) ** 2)) if n else np.nan
-            s2 = float(np.var(x, ddof=1)) if n > 1 else np.nan
-            row[f"var_{k}"] = s2
-            lo, hi = _var_ci(s2, n, level) if n > 1 else (np.nan, np.nan)
-            row[f"var_{k}_ci_low"], row[f"var_{k}_ci_high"] = lo, hi
-            row[f"crb_var_{k}"] = float(crb_var[k][i])
+            _input_columns(row, g, k, name, i, crb_var, level)
         r = row["var_optimal"] / row["var_prbs"]
         row["ratio"] = r
         row["ratio_ci_low"], row["ratio_ci_high"] = (
@@ -79,8 +74,39 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
         row["mse_ratio"] = row["mse_optimal"] / row["mse_prbs"]
         pv = PAPER_TABLE1.get(name)
         row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
+        for k in extra:
+            _input_columns(row, extra[k], k, name, i, crb_var, level)
+            r = row["var_optimal"] / row[f"var_{k}"]
+            row[f"ratio_optimal_vs_{k}"] = r
+            row[f"ratio_optimal_vs_{k}_ci_low"], row[f"ratio_optimal_vs_{k}_ci_high"] = (
+                _ratio_ci(r, row["n_optimal"], row[f"n_{k}"], level)
+                if row["n_optimal"] > 1 and row[f"n_{k}"] > 1 else (np.nan, np.nan))
+            row[f"ratio_{k}_vs_prbs"] = row[f"var_{k}"] / row["var_prbs"]
+            row[f"crb_ratio_optimal_vs_{k}"] = row["crb_var_optimal"] / row[f"crb_var_{k}"]
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_var: dict,
+                   level: float) -> None:
+    """Mean, bias, MSE, variance with its interval and the CRB of one input, into ``row``."""
+    x = g[name].to_numpy(dtype=float)
+    n = x.size
+    row[f"n_{k}"] = n
+    row[f"mean_{k}"] = float(np.mean(x)) if n else np.nan
+    row[f"bias_{k}"] = row[f"mean_{k}"] - row["true"]
+    row[f"mse_{k}"] = float(np.mean((x - row["true"]) ** 2)) if n else np.nan
+    s2 = float(np.var(x, ddof=1)) if n > 1 else np.nan
+    row[f"var_{k}"] = s2
+    lo, hi = _var_ci(s2, n, level) if n > 1 else (np.nan, np.nan)
+    row[f"var_{k}_ci_low"], row[f"var_{k}_ci_high"] = lo, hi
+    row[f"crb_var_{k}"] = float(crb_var[k][i])
+
+
+def baseline_names(table: pd.DataFrame) -> list:
+    """The further inputs (the labs' baselines) a variance table compares u* with."""
+    return [c[len("ratio_optimal_vs_"):] for c in table.columns
+            if c.startswith("ratio_optimal_vs_") and not c.endswith(("_ci_low", "_ci_high"))]
 
 
 def findings(table: pd.DataFrame) -> dict:
@@ -104,6 +130,14 @@ def findings(table: pd.DataFrame) -> dict:
         "crb_inside_ci_prbs": int(within.sum()),
         "crb_inside_ci_optimal": int(within_opt.sum()),
         "paper_lower_variance": int((table["paper_ratio"] < 1).sum()),
+        **({"lab_baselines": {k: {
+            "optimal_lower_variance": int((table[f"ratio_optimal_vs_{k}"] < 1).sum()),
+            "optimal_significantly_lower": int((table[f"ratio_optimal_vs_{k}_ci_high"] < 1).sum()),
+            "median_ratio_optimal_vs": float(np.median(table[f"ratio_optimal_vs_{k}"])),
+            "crb_predicts_optimal_lower": int((table[f"crb_ratio_optimal_vs_{k}"] < 1).sum()),
+            "lower_variance_than_prbs": int((table[f"ratio_{k}_vs_prbs"] < 1).sum()),
+            "median_ratio_vs_prbs": float(np.median(table[f"ratio_{k}_vs_prbs"])),
+        } for k in baseline_names(table)}} if baseline_names(table) else {}),
     }
 
 
@@ -133,4 +167,29 @@ def to_markdown(table: pd.DataFrame, title: str) -> str:
               "of one trial predicted by F at theta_hat; MSE ratio = mean squared error about the "
               "true value (variance + bias^2), u* / PRBS; paper ratio = the paper's Table 1 "
               "(measured on a real subject, 10 trials each)."]
+    extra = baseline_names(table)
+    if extra:
+        lines += ["", _baselines_markdown(table, extra)]
     return "\n".join(lines) + "\n"
+
+
+def _baselines_markdown(table: pd.DataFrame, extra: list) -> str:
+    """The variances under every input side by side, with u* against each lab baseline."""
+    from .baselines import LABELS as label
+    heads = ["param", "var PRBS", *[f"var {label.get(k, k)}" for k in extra], "var u*",
+             *[f"u*/{label.get(k, k)} (95% CI)" for k in extra],
+             *[f"CRB u*/{label.get(k, k)}" for k in extra]]
+    lines = ["The labs' baselines (each at its largest feasible amplitude) beside the PRBS "
+             "and u*:", "", "| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads)
+             + "|"]
+    for _, r in table.iterrows():
+        cells = [r["parameter"], f"{r['var_prbs']:.4g}",
+                 *[f"{r[f'var_{k}']:.4g}" for k in extra], f"{r['var_optimal']:.4g}",
+                 *[f"{r[f'ratio_optimal_vs_{k}']:.3g} [{r[f'ratio_optimal_vs_{k}_ci_low']:.3g}, "
+                   f"{r[f'ratio_optimal_vs_{k}_ci_high']:.3g}]" for k in extra],
+                 *[f"{r[f'crb_ratio_optimal_vs_{k}']:.3g}" for k in extra]]
+        lines.append("| " + " | ".join(cells) + " |")
+    counts = ", ".join(f"{int(table[f'n_{k}'].iloc[0])} {label.get(k, k)}" for k in extra)
+    lines += ["", f"{counts} fits (converged only); u*/X = variance under u* / variance under "
+              "X (< 1: u* is better); CRB u*/X = the Cramer-Rao prediction of that ratio."]
+    return "\n".join(lines)

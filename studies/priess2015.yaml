@@ -32,3 +32,20 @@ trials:
   seed: 2015
   motor_noise: 0.0
   multistarts: 3
+lab_baselines:           # the labs' own perturbations, scored beside the PRBS and u*
+  prts:                  # Peterka-style pseudo-random ternary sequence, levels {-a, 0, +a}
+    clock_period: 4      # samples per state (0.4 s)
+    register_digits: 4   # 3^4 - 1 = 80 states per period
+    seed: 1
+  multisine:             # equal-amplitude lines, Schroeder phases + crest-factor iterations
+    band: [0.03, 2.0]    # Hz: lines 1..60 of 1/(N T) = 1/30 Hz
+    crest_iterations: 200
+robot:
+  rate: 1000             # Hz: design/robot_input.csv holds u* at this rate (zero-order hold)
+recordings:              # how `oed fit --data FILE.c3d` maps the file's analog channels
+  c3d:
+    channels:
+      a1: {label: SeatAngle, unit: deg}
+      a2: {label: TrunkAngle, unit: deg}
+      u: {label: SeatTorque, unit: N.m}
+    resample: true       # decimate an analog rate that is a multiple of 1/T

@@ -32,6 +32,7 @@ MODEL = REPO / "models" / "seated_balance.yaml"
 NAMES = ["K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w"]
 OUTPUTS = ["a1", "a2", "delta", "u_h"]
 CONSTRAINTS = ["input", *OUTPUTS, "autocorrelation"]
+LAB = ["prts", "multisine"]
 HISTORY_COLUMNS = ["iteration", "J", "trace_F", "step", "max_autocorr_violation", "seconds"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -193,11 +194,12 @@ def test_trials_estimates_follow_the_contract(chain, study):
     no_temp_files(chain.trials_dir)
     for c in ["input", "trial", *NAMES, "cost", "converged"]:
         assert c in est.columns, c
-    assert set(est["input"]) == {"prbs", "optimal"}
+    inputs = {"prbs", "optimal", *LAB}                   # small.yaml asks for both lab baselines
+    assert set(est["input"]) == inputs
     counts = est.groupby(["set", "input"]).size().to_dict()
     n_paper, n_mc = study.trials.paper_trials, study.trials.monte_carlo
-    assert counts == {("paper", "prbs"): n_paper, ("paper", "optimal"): n_paper,
-                      ("montecarlo", "prbs"): n_mc, ("montecarlo", "optimal"): n_mc}
+    assert counts == {**{("paper", k): n_paper for k in inputs},
+                      **{("montecarlo", k): n_mc for k in inputs}}
     for (_, _), g in est.groupby(["set", "input"]):
         assert sorted(g["trial"]) == list(range(len(g)))
     assert est["converged"].dtype == bool
@@ -225,7 +227,8 @@ def test_table_files_follow_the_contract(chain):
         assert c in v.columns, c
     assert [c for c in v.columns if "ci" in c], "no confidence intervals in variance.csv"
     md = (d / "variance.md").read_text()
-    assert md.count("| K1") == 2 and md.count("| T_w") == 2       # both tables, every row
+    # both sets, every row; each set has the PRBS/u* table and the lab-baselines table
+    assert md.count("| K1") == 4 and md.count("| T_w") == 4
     assert "Monte-Carlo" in md
 
 
@@ -592,3 +595,101 @@ def test_stage_order_errors_exit_2(capsys, tmp_path):
     rc, _, err = run_cli(capsys, "table", SMALL, "--results", root)
     assert rc == 2
     assert "estimates.csv" in error_line(err)
+
+
+# ------------------------------------------------------------------ the labs' baselines
+def test_design_scores_lab_baselines_at_their_largest_feasible_amplitude(design_check, study,
+                                                                         u_prbs):
+    """prts.csv / multisine.csv: the study's signals, scaled until the first of the input box
+    and the output limits binds (recomputed here from the model outputs), and their trace F."""
+    from oed.signals import multisine, prts
+
+    s, at, d = design_check.s, design_check.at, study.design
+    p, m = study.lab_baselines.prts, study.lab_baselines.multisine
+    raw = {"prts": prts(study.N, 1.0, p.clock_period, p.register_digits, p.seed),
+           "multisine": multisine(study.N, study.T, m.f_min, m.f_max, m.crest_iterations)}
+    assert set(s["lab_baselines"]) == set(LAB)
+    for k in LAB:
+        u = pd.read_csv(design_check.history_path.parent / f"{k}.csv")["u"].to_numpy()
+        y0 = at.outputs(raw[k])
+        alphas = {"input": d.input_limit / np.max(np.abs(raw[k]))}
+        alphas.update({n: d.output_limits[n] / np.max(np.abs(y0[:, j]))
+                       for j, n in enumerate(OUTPUTS)})
+        binding = min(alphas, key=alphas.get)
+        np.testing.assert_allclose(u, alphas[binding] * raw[k], rtol=1e-12, atol=0)
+        b = s["lab_baselines"][k]
+        assert b["binding"] == binding
+        y = at.outputs(u)
+        assert np.max(np.abs(u)) <= d.input_limit * (1 + 1e-12)
+        for j, n in enumerate(OUTPUTS):
+            assert np.max(np.abs(y[:, j])) <= d.output_limits[n] * (1 + 1e-9), (k, n)
+        tr = float(np.trace(at.fim(u)))
+        assert b["trace_F"] == pytest.approx(tr, rel=1e-9)
+        assert b["ratio"] == pytest.approx(tr / design_check.trF0, rel=1e-9)
+        assert b["ratio_optimal_vs"] == pytest.approx(design_check.trF / tr, rel=1e-9)
+        assert b["crest_factor"] == pytest.approx(np.max(np.abs(u)) / np.sqrt(np.mean(u**2)))
+        # the design beats both on its own criterion
+        assert b["ratio_optimal_vs"] > 1.0
+    assert_png(design_check.history_path.parent / "baselines.png")
+
+
+def test_lab_baselines_in_trials_and_table(chain, study, maps):
+    """The variance table's lab-baseline columns, recomputed from estimates.csv."""
+    v = pd.read_csv(chain.table_dir / "variance.csv")
+    est = pd.read_csv(chain.trials_dir / "estimates.csv")
+    hat = theta_vec(read_json(chain.prelim_dir / "theta_hat.json")["theta"])
+    at = maps.at(hat)
+    for k in LAB:
+        u = pd.read_csv(chain.design_dir / f"{k}.csv")["u"].to_numpy()
+        crb = np.diag(np.diag(hat) @ np.linalg.inv(at.fim(u)) @ np.diag(hat))
+        for set_name in ("paper", "montecarlo"):
+            t = v[v["table"] == set_name]
+            g = est[(est["set"] == set_name) & (est["input"] == k) & est["converged"]]
+            x = g[NAMES].to_numpy()
+            np.testing.assert_allclose(t[f"var_{k}"], np.var(x, axis=0, ddof=1), rtol=1e-10)
+            np.testing.assert_allclose(t[f"ratio_optimal_vs_{k}"], t["var_optimal"] / t[f"var_{k}"],
+                                       rtol=1e-12)
+            np.testing.assert_allclose(t[f"crb_var_{k}"], crb, rtol=1e-8)
+            f = chain.facts[set_name]["lab_baselines"][k]
+            assert f["optimal_lower_variance"] == int((t["var_optimal"] < t[f"var_{k}"]).sum())
+    # the existing PRBS / u* trials are unchanged by adding inputs: seeds are per input
+    seeds = est.groupby("input")["seed"].apply(set)
+    assert not set.intersection(*seeds.tolist())
+
+
+# ------------------------------------------------------------------ the robot's input file
+def test_robot_input_is_the_zero_order_hold_of_u_star(chain, study):
+    import hashlib
+
+    d = chain.design_dir
+    u = pd.read_csv(d / "input.csv")["u"].to_numpy()
+    r = pd.read_csv(d / "robot_input.csv")
+    side = read_json(d / "robot_input.json")
+    rate = study.robot_rate
+    assert rate == 1000.0
+    per = round(study.T * rate)
+    assert list(r.columns) == ["t", "u"] and len(r) == study.N * per
+    np.testing.assert_allclose(r["t"], np.arange(len(r)) / rate, rtol=0, atol=1e-12)
+    # each robot sample j holds the design sample k with k T <= t_j < (k + 1) T
+    k = np.floor(r["t"].to_numpy() / study.T + 1e-9).astype(int)
+    np.testing.assert_array_equal(r["u"].to_numpy(), u[k])
+    assert side["sample_time"] == pytest.approx(1 / rate)
+    assert side["units"] == {"t": "s", "u": "Nm"}
+    assert side["study"]["name"] == study.name and side["model"]["name"] == study.model.name
+    np.testing.assert_allclose(theta_vec(side["theta"]), theta_vec(chain.design["theta"]),
+                               rtol=1e-15)
+    assert side["design"]["ratio"] == chain.design["ratio"]
+    assert side["sha256"] == hashlib.sha256((d / "robot_input.csv").read_bytes()).hexdigest()
+
+
+def test_robot_rate_not_a_multiple_of_1_over_T_is_a_config_error(capsys, tmp_path):
+    data = yaml.safe_load(SMALL.read_text())
+    data["model"] = str(MODEL)
+    data["robot"] = {"rate": 1234.5}
+    path = tmp_path / "bad_rate.yaml"
+    path.write_text(yaml.safe_dump(data))
+    rc, _, err = run_cli(capsys, "design", path, "--theta", "nominal", "--no-qcqp",
+                         "--out", tmp_path / "d")
+    assert rc == 2
+    line = error_line(err)
+    assert str(path) in line and "robot.rate" in line and "1234.5" in line

@@ -8,13 +8,15 @@ from ..constraints import OutputLimit
 __all__ = ["scaled_baseline"]
 
 
-def scaled_baseline(problem) -> dict:
+def scaled_baseline(problem, u=None) -> dict:
     """Largest alpha with alpha * u0 feasible, and trace F(alpha u0) = alpha^2 trace F(u0).
 
     The autocorrelation is scale invariant; the input box and the (linear,
-    zero-offset) output limits each bound alpha.
+    zero-offset) output limits each bound alpha.  ``u`` (N,) scales another
+    signal than the start input ``problem.u0`` under the same box and output
+    limits (its autocorrelation is not checked: see :mod:`oed.baselines`).
     """
-    u0 = problem.u0
+    u0 = problem.u0 if u is None else np.asarray(u, dtype=float)
     cons = problem.constraints
     alphas = {cons.box.name: cons.box.limit / float(np.max(np.abs(u0)))}
     for c in cons.outputs:

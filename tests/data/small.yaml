@@ -14,3 +14,14 @@ design:
   max_iterations: 60
   qcqp_baseline: true
 trials: {prelim_trials: 4, paper_trials: 4, monte_carlo: 20, seed: 11, motor_noise: 0.0, multistarts: 2}
+lab_baselines:
+  prts: {clock_period: 3, register_digits: 3, seed: 1}
+  multisine: {band: [0.1, 2.0], crest_iterations: 100}
+robot: {rate: 1000}
+recordings:
+  c3d:
+    channels:
+      a1: {label: SeatAngle, unit: rad}
+      a2: {label: TrunkAngle, unit: rad}
+      u: {label: SeatTorque, unit: N.m}
+    resample: true
