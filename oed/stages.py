@@ -395,7 +395,16 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
     study = load_study(study_path)
     names = study.model.names
     lim = study.design.output_limits
-    ids, U, Y = read_trials_csv(data_path, study.N, study.T, {"a1": lim["a1"], "a2": lim["a2"]})
+    stops = {n: lim[n] for n in TRIAL_COLUMNS[3:]}
+    if Path(data_path).suffix.lower() == ".c3d":
+        from .recordings import read_c3d_trial
+
+        signals = {TRIAL_COLUMNS[2]: "Nm", **{n: "rad" for n in TRIAL_COLUMNS[3:]}}
+        u, y = read_c3d_trial(data_path, study.recordings, study.source, signals, study.N,
+                              study.T, stops)
+        ids, U, Y = [0], u[None, :], y[None, :, :]
+    else:
+        ids, U, Y = read_trials_csv(data_path, study.N, study.T, stops)
     theta0, source = design_theta(study, study_path, theta_spec, root)
     exp = Experiment.from_study(study)
     est = Estimator(exp.maps)
@@ -478,9 +487,11 @@ def _register_pipeline(sub):
     p.add_argument("--out", default=None)
     p.set_defaults(func=lambda a: _print_json(run_table(a.study, a.out, root=a.results)))
 
-    p = sub.add_parser("fit", help="fit recorded trials (CSV: trial,t,u,a1,a2)")
+    p = sub.add_parser("fit", help="fit recorded trials (CSV: trial,t,u,a1,a2; or one C3D trial)")
     p.add_argument("study")
-    p.add_argument("--data", required=True, help="CSV with columns trial,t,u,a1,a2 (rad)")
+    p.add_argument("--data", required=True,
+                   help="CSV with columns trial,t,u,a1,a2 (rad), or a .c3d file of one trial "
+                        "(channels mapped by the study's recordings.c3d)")
     p.add_argument("--out", default=None, help="default results/STUDY/fit/DATA")
     p.add_argument("--theta", default=None, help="first start: 'nominal' or a JSON file "
                    "(default: prelim/theta_hat.json if present)")
