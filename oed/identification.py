@@ -3,19 +3,26 @@
 A trial is one task ``(input name, set, index)`` with its own seed derived
 from the study seed by :func:`trial_seed`, so the numbers are identical for
 any number of worker processes.  :func:`run_trials` runs the tasks in
-parallel (one CasADi build per worker process) with a progress bar.
+parallel (one CasADi build per worker process) with a progress bar, on a
+local process pool (the default) or on a Dask cluster (``scheduler``: a new
+LocalCluster, or the address of a running scheduler); the results are the
+same bit for bit on either, for any number of workers.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import multiprocessing as mp
 import os
+import pickle
+import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TrialTask", "trial_seed", "run_trials", "default_workers"]
+__all__ = ["TrialTask", "trial_seed", "run_trials", "default_workers", "default_scheduler"]
 
 log = logging.getLogger(__name__)
 
@@ -59,18 +66,23 @@ def default_workers() -> int:
 _CTX: dict = {}
 
 
-def _init_worker(study_path: str, theta_true, theta0, inputs: dict, multistarts: int,
-                 keep_data: bool):
-    from .config import load_study
+def _make_context(study, theta_true, theta0, inputs: dict, multistarts: int,
+                  keep_data: bool) -> dict:
+    """What a worker needs to run trials: the subject, the estimator and the inputs.
+
+    ``study`` is a study file path or an already loaded StudyConfig (what a Dask
+    worker gets, so that it needs no access to the study's files).
+    """
+    from .config import StudyConfig, load_study
     from .estimate import Estimator
     from .experiment import Experiment
     from .simulate import VirtualSubject
 
     # per-trial warnings (stops reached) are summarized once by the parent
     logging.getLogger("oed.simulate").setLevel(logging.ERROR)
-    study = load_study(study_path)
+    study = study if isinstance(study, StudyConfig) else load_study(study)
     exp = Experiment.from_study(study)
-    _CTX.update(
+    return dict(
         study=study,
         subject=VirtualSubject.from_study(study, theta=np.asarray(theta_true)),
         estimator=Estimator(exp.maps),
@@ -78,8 +90,13 @@ def _init_worker(study_path: str, theta_true, theta0, inputs: dict, multistarts:
         multistarts=multistarts, keep_data=keep_data)
 
 
-def _run_task(task: TrialTask) -> dict:
-    c = _CTX
+def _init_worker(*init_args):
+    _CTX.clear()
+    _CTX.update(_make_context(*init_args))
+
+
+def _run_task(task: TrialTask, ctx: dict | None = None) -> dict:
+    c = _CTX if ctx is None else ctx
     u = c["inputs"][task.input_name]
     trial = c["subject"].simulate(u, seed=task.seed)
     fit = c["estimator"].fit(u, trial.y, theta0=c["theta0"], multistarts=c["multistarts"],
@@ -93,10 +110,100 @@ def _run_task(task: TrialTask) -> dict:
     return out
 
 
+# ------------------------------------------------------------------ Dask
+#: one context per worker thread, keyed by the digest of its arguments
+_DASK_CTX = threading.local()
+
+
+def _dask_task(key: str, init_args: tuple, task: TrialTask) -> dict:
+    """Run one trial on a Dask worker, building the worker's context on first use."""
+    ctx = getattr(_DASK_CTX, "ctx", None)
+    if ctx is None or ctx[0] != key:
+        ctx = (key, _make_context(*init_args))
+        _DASK_CTX.ctx = ctx
+    return _run_task(task, ctx[1])
+
+
+def default_scheduler() -> str | None:
+    """The Dask scheduler from $OED_SCHEDULER ('local' or an address), else None."""
+    return os.environ.get("OED_SCHEDULER") or None
+
+
+@contextmanager
+def _dask_client(scheduler: str, workers: int):
+    """A Client of a new LocalCluster (``'local'``) or of the scheduler at an address."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:  # pragma: no cover - a declared dependency
+        raise RuntimeError(f"--scheduler needs dask.distributed: {exc}") from exc
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(max(level, logging.WARNING))     # its INFO lines are not oed's output
+    try:
+        yield from _dask_client_of(scheduler, workers, Client, LocalCluster)
+    finally:
+        quiet.setLevel(level)
+
+
+def _dask_client_of(scheduler, workers, Client, LocalCluster):
+    if scheduler == "local":
+        # one BLAS thread per worker process, as in the process pool
+        with _one_blas_thread(), LocalCluster(n_workers=workers, threads_per_worker=1,
+                                              processes=True, dashboard_address=None,
+                                              silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client:
+            log.info("Dask: LocalCluster with %d workers at %s", workers,
+                     cluster.scheduler_address)
+            yield client
+    else:
+        from .config import ConfigError
+
+        try:
+            client = Client(scheduler, timeout=os.environ.get("OED_SCHEDULER_TIMEOUT", "20s"))
+        except (OSError, TimeoutError, ValueError) as exc:
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(f"--scheduler / OED_SCHEDULER {scheduler!r}: cannot reach the "
+                              f"Dask scheduler ({msg})") from None
+        with client:
+            n = len(client.scheduler_info().get("workers", {}))
+            log.info("Dask: scheduler %s with %d workers", scheduler, n)
+            yield client
+
+
+def _run_dask(init_args: tuple, tasks: list, scheduler: str, workers: int, bar) -> list:
+    from distributed import as_completed as dask_completed
+
+    key = hashlib.sha256(pickle.dumps(init_args)).hexdigest()
+    results: list = [None] * len(tasks)
+    with _dask_client(scheduler, workers) as client:
+        args = client.scatter([init_args], broadcast=True, hash=False)[0]    # one object
+        futures = {client.submit(_dask_task, key, args, t, pure=False): i
+                   for i, t in enumerate(tasks)}
+        for fut in dask_completed(futures):
+            results[futures[fut]] = fut.result()
+            bar.update()
+    return results
+
+
+@contextmanager
+def _one_blas_thread():
+    """OMP/OpenBLAS threads = 1 for the processes started inside (restored after)."""
+    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    os.environ.update({k: "1" for k in saved})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 # ------------------------------------------------------------------ parent side
 def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts: int,
                workers: int | None = None, keep_data: bool = False, progress: bool = True,
-               desc: str = "trials") -> list:
+               desc: str = "trials", scheduler: str | None = None) -> list:
     """Simulate and fit every task; returns the results in task order.
 
     Parameters
@@ -108,6 +215,9 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
     multistarts : starts per fit
     workers : processes (default :func:`default_workers`); 1 runs in this process
     keep_data : also return the simulated noisy angles ``y`` (N, 2)
+    scheduler : None (default: $OED_SCHEDULER, else the local process pool), ``'local'``
+        (a Dask LocalCluster of ``workers`` processes) or the address of a Dask
+        scheduler (``tcp://host:port``); the results are the same in every case
 
     Returns
     -------
@@ -123,17 +233,22 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
                  keep_data)
     bar = tqdm(total=len(tasks), desc=desc, unit="fit", disable=not progress, leave=False)
     results: list = [None] * len(tasks)
+    scheduler = default_scheduler() if scheduler is None else scheduler
     try:
-        if workers == 1:
+        if scheduler:
+            from .config import load_study
+
+            # the workers get the loaded study, not its path: they need no access to its files
+            dask_args = (load_study(study_path), *init_args[1:])
+            results = _run_dask(dask_args, tasks, scheduler, workers, bar)
+        elif workers == 1:
             _init_worker(*init_args)
             for i, t in enumerate(tasks):
                 results[i] = _run_task(t)
                 bar.update()
         else:
             # one thread of BLAS per worker: the parallelism is across trials
-            saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-            os.environ.update({k: "1" for k in saved})
-            try:
+            with _one_blas_thread():
                 ctx = mp.get_context("spawn")
                 with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                          initargs=init_args) as pool:
@@ -141,12 +256,6 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
                     for fut in as_completed(futures):
                         results[futures[fut]] = fut.result()
                         bar.update()
-            finally:
-                for k, v in saved.items():
-                    if v is None:
-                        os.environ.pop(k, None)
-                    else:
-                        os.environ[k] = v
     finally:
         bar.close()
     for name in sorted({t.input_name for t in tasks}):

@@ -221,7 +221,8 @@ def _theta_json(theta, names, **extra) -> dict:
 
 
 # ------------------------------------------------------------------ prelim
-def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="results") -> dict:
+def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="results",
+               scheduler=None) -> dict:
     """10 (prelim_trials) PRBS trials on the virtual subject, one fit each; theta_hat = mean.
 
     Writes prelim/trials.csv, prelim/estimates.csv, prelim/theta_hat.json.
@@ -236,7 +237,8 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     tasks = [TrialTask("prbs", "prelim", i, trial_seed(tr.seed, "prelim", "prbs", "prelim", i))
              for i in range(tr.prelim_trials)]
     res = run_trials(study_path, tasks, {"prbs": u}, theta_true, study.model.nominal,
-                     tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim")
+                     tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim",
+                     scheduler=scheduler)
     est = _estimates_frame(res, names).drop(columns=["input", "set"])
     ok = est[est["converged"]]
     if ok.empty:
@@ -256,7 +258,7 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
 
 # ------------------------------------------------------------------ trials
 def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
-                     root="results") -> pd.DataFrame:
+                     root="results", scheduler=None) -> pd.DataFrame:
     """Simulated trials of the PRBS and of u* (paper set and Monte-Carlo set), each fitted.
 
     Fits start from prelim/theta_hat.json (or nominal without it); the subject is
@@ -274,7 +276,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
              for s, n in (("paper", tr.paper_trials), ("montecarlo", tr.monte_carlo))
              for k in inputs for i in range(n)]
     res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
-                     workers, progress=progress, desc="trials")
+                     workers, progress=progress, desc="trials", scheduler=scheduler)
     est = _estimates_frame(res, names)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "estimates.csv", est)
@@ -470,15 +472,18 @@ def _register_pipeline(sub):
     p.add_argument("study")
     p.add_argument("--out", default=None)
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    p.set_defaults(func=lambda a: _print_json(run_prelim(a.study, a.out, a.workers, root=a.results)))
+    _scheduler_option(p)
+    p.set_defaults(func=lambda a: _print_json(run_prelim(a.study, a.out, a.workers, root=a.results,
+                                                         scheduler=a.scheduler)))
 
     p = sub.add_parser("trials", help="simulated trials of the PRBS and u*, each fitted")
     p.add_argument("study")
     p.add_argument("--out", default=None)
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    _scheduler_option(p)
 
     def _trials(a):
-        est = run_trials_stage(a.study, a.out, a.workers, root=a.results)
+        est = run_trials_stage(a.study, a.out, a.workers, root=a.results, scheduler=a.scheduler)
         print(f"{len(est)} fits, {int(est['converged'].sum())} converged")
     p.set_defaults(func=_trials)
 
@@ -496,6 +501,13 @@ def _register_pipeline(sub):
     p.add_argument("--theta", default=None, help="first start: 'nominal' or a JSON file "
                    "(default: prelim/theta_hat.json if present)")
     p.set_defaults(func=lambda a: _print_json(run_fit(a.study, a.data, a.out, a.theta, root=a.results)))
+
+
+def _scheduler_option(p):
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the trials on Dask: 'local' (a LocalCluster of --workers processes) "
+                        "or a scheduler address tcp://HOST:PORT (default: $OED_SCHEDULER, else "
+                        "the local process pool)")
 
 
 def _register_all():

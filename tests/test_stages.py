@@ -693,3 +693,38 @@ def test_robot_rate_not_a_multiple_of_1_over_T_is_a_config_error(capsys, tmp_pat
     assert rc == 2
     line = error_line(err)
     assert str(path) in line and "robot.rate" in line and "1234.5" in line
+
+
+# ------------------------------------------------------------------ Dask
+def test_trials_on_a_dask_cluster_are_byte_identical_to_the_process_pool(capsys, chain, tmp_path):
+    """`oed trials --scheduler ADDRESS` against a running cluster (a LocalCluster started
+    here, as a hand-started `dask scheduler` + `dask worker` would be) writes the same
+    estimates.csv, byte for byte, as the process pool of the chain."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        rc, stdout, err = run_cli(capsys, "trials", SMALL, "--scheduler", cluster.scheduler_address,
+                                  "--results", chain.root, "--out", tmp_path / "dask")
+    assert rc == 0, err
+    assert filecmp.cmp(tmp_path / "dask" / "estimates.csv", chain.trials_dir / "estimates.csv",
+                       shallow=False)
+
+
+def test_prelim_on_a_local_dask_cluster_of_one_worker_is_byte_identical(capsys, chain, tmp_path):
+    pytest.importorskip("distributed")
+    rc, stdout, err = run_cli(capsys, "prelim", SMALL, "--scheduler", "local", "--workers", "1",
+                              "--results", tmp_path / "res")
+    assert rc == 0, err
+    for f in ("trials.csv", "estimates.csv", "theta_hat.json"):
+        assert filecmp.cmp(tmp_path / "res" / "small" / "prelim" / f, chain.prelim_dir / f,
+                           shallow=False), f
+
+
+def test_unreachable_scheduler_exits_2(capsys, chain, tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    monkeypatch.setenv("OED_SCHEDULER_TIMEOUT", "2s")
+    rc, _, err = run_cli(capsys, "trials", SMALL, "--scheduler", "tcp://127.0.0.1:9",
+                         "--results", chain.root, "--out", tmp_path / "x")
+    assert rc == 2
+    assert "tcp://127.0.0.1:9" in error_line(err)
+    assert not (tmp_path / "x").exists()
