@@ -273,7 +273,7 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
 
 # --------------------------------------------------------------------------- Fig. 5
 def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
-            y_prbs=None) -> Path:
+            y_prbs=None, rho_others=None) -> Path:
     """Fig. 5 of the paper: the simulated response to ``u*`` and its autocorrelation.
 
     Panels, top to bottom: the angles ``a1``, ``a2`` with their bounds; the
@@ -303,6 +303,9 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
         Target PNG file; its parent directory is created if needed.
     y_prbs : array_like, shape (N, 4), optional
         The same outputs under the PRBS, drawn faintly for comparison.
+    rho_others : dict, optional
+        ``{name: (M,) rho}`` of further inputs (the labs' baselines), drawn
+        thinly in the autocorrelation panel; the band does not apply to them.
 
     Returns
     -------
@@ -332,6 +335,7 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
     rho_opt = _vector("rho_opt", rho_opt, m)
     rho_prbs = _vector("rho_prbs", rho_prbs, m)
     beta = _positive("beta", beta)
+    rho_others = {k: _vector(f"rho_others[{k!r}]", v, m) for k, v in (rho_others or {}).items()}
 
     c_opt, c_a2, c_prbs = COLORS["optimal"], COLORS["a2"], COLORS["prbs"]
     with matplotlib.rc_context(_STYLE):
@@ -399,6 +403,9 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
         ax_r.plot(lags, lo, color=COLORS["bound"], ls="--", lw=0.9)
         ax_r.plot(lags, hi, color=COLORS["bound"], ls="--", lw=0.9)
         ax_r.plot(lags, rho_prbs, color=c_prbs, lw=1.3, label=r"$\rho(\mathrm{PRBS})$")
+        for k, r in rho_others.items():
+            ax_r.plot(lags, r, color=_input_color(k, list(rho_others)), lw=0.9, alpha=0.8,
+                      label=rf"$\rho$({_INPUT_LABELS.get(k, k)}), band not applied")
         ax_r.plot(lags, rho_opt, "o-", color=c_opt, lw=0.8, ms=2.8 if m > 60 else 4,
                   label=r"$\rho(u^\star)$")
         ax_r.axhline(0.0, color="0.3", lw=0.6)

@@ -125,7 +125,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     write_csv(out / "history.csv", hist)
     report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit)
     report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
-                   autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs)
+                   autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs,
+                   rho_others={k: autocorr(v, d.max_lag) for k, v in lab_u.items()})
     if lab_u:
         compare = {"prbs": u_prbs, **lab_u, "optimal": res.u}
         seat = TRIAL_COLUMNS[3]                  # the first measured output: the seat angle

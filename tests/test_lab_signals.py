@@ -167,3 +167,27 @@ def test_lab_baselines_fields_are_validated(tmp_path, section, needle):
     with pytest.raises(ConfigError, match="s.yaml") as exc:
         load_study(path)
     assert needle in str(exc.value)
+
+
+# ------------------------------------------------------------------ figures
+def test_baselines_figure_and_figure5_with_the_lab_baselines(tmp_path):
+    from oed.report import baselines_figure, figure5
+    from oed.signals import autocorr
+
+    N, T = 60, 0.1
+    t = np.arange(N) * T
+    u = {"prbs": prts(N, 6.0, 3, 3), "prts": prts(N, 8.0, 2, 3),
+         "multisine": 8 * multisine(N, T, 0.1, 2.0), "optimal": prts(N, 8.0, 1, 4)}
+    seat = {k: 0.02 * np.cumsum(v) / N for k, v in u.items()}
+    ratios = dict(zip(u, (1.0, 0.9, 0.6, 1.9)))
+    out = baselines_figure(t, u, seat, ratios, 8.0, 0.26, tmp_path / "b.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20000
+    with pytest.raises(ValueError, match="same keys"):
+        baselines_figure(t, u, {"prbs": seat["prbs"]}, ratios, 8.0, 0.26, tmp_path / "c.png")
+    assert not (tmp_path / "c.png").exists()
+    y = np.zeros((N, 4)) + 0.01 * np.arange(N)[:, None] / N
+    rho = {k: autocorr(u[k], 20) for k in u}
+    figure5(t + T, y, {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0}, np.arange(1, 21),
+            rho["optimal"], rho["prbs"], 0.1, tmp_path / "f5.png",
+            rho_others={"prts": rho["prts"], "multisine": rho["multisine"]})
+    assert (tmp_path / "f5.png").stat().st_size > 20000
