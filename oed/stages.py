@@ -391,33 +391,48 @@ def _write_results_readme(root: Path, study, variance_md: str) -> None:
 
 
 # ------------------------------------------------------------------ fit (lab data)
+def _read_recorded(path, study):
+    """(trial ids, inputs (m, N), outputs (m, N, 2)) of one CSV or C3D file (one C3D = one trial)."""
+    lim = study.design.output_limits
+    stops = {n: lim[n] for n in TRIAL_COLUMNS[3:]}
+    if Path(path).suffix.lower() == ".c3d":
+        from .recordings import read_c3d_trial
+
+        signals = {TRIAL_COLUMNS[2]: "Nm", **{n: "rad" for n in TRIAL_COLUMNS[3:]}}
+        u, y = read_c3d_trial(path, study.recordings, study.source, signals, study.N, study.T,
+                              stops)
+        return [0], u[None, :], y[None, :, :]
+    return read_trials_csv(path, study.N, study.T, stops)
+
+
 def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results") -> dict:
-    """Fit recorded trials with the study's estimator: estimates.csv and theta.json."""
+    """Fit recorded trials with the study's estimator: estimates.csv and theta.json.
+
+    ``data_path``: a CSV (trial, t, u, a1, a2) or a C3D file of one trial, or a list of
+    such files, fitted together (then estimates.csv has a ``file`` column).
+    """
     from .estimate import Estimator
 
     study = load_study(study_path)
     names = study.model.names
-    lim = study.design.output_limits
-    stops = {n: lim[n] for n in TRIAL_COLUMNS[3:]}
-    if Path(data_path).suffix.lower() == ".c3d":
-        from .recordings import read_c3d_trial
-
-        signals = {TRIAL_COLUMNS[2]: "Nm", **{n: "rad" for n in TRIAL_COLUMNS[3:]}}
-        u, y = read_c3d_trial(data_path, study.recordings, study.source, signals, study.N,
-                              study.T, stops)
-        ids, U, Y = [0], u[None, :], y[None, :, :]
-    else:
-        ids, U, Y = read_trials_csv(data_path, study.N, study.T, stops)
+    paths = [data_path] if isinstance(data_path, (str, Path)) else list(data_path)
+    parts = [_read_recorded(p, study) for p in paths]
+    ids = [i for part in parts for i in part[0]]
+    files = [Path(p).name for p, part in zip(paths, parts) for _ in part[0]]
+    U = np.concatenate([part[1] for part in parts])
+    Y = np.concatenate([part[2] for part in parts])
     theta0, source = design_theta(study, study_path, theta_spec, root)
     exp = Experiment.from_study(study)
     est = Estimator(exp.maps)
     rows = []
     for j, (u, y) in enumerate(zip(U, Y)):
         fit = est.fit(u, y, theta0=theta0, multistarts=study.trials.multistarts, seed=j)
-        rows.append({"trial": ids[j], **fit.to_dict()})
+        rows.append({**({"file": files[j]} if len(paths) > 1 else {}), "trial": ids[j],
+                     **fit.to_dict()})
     joint = est.fit(U, Y, theta0=theta0, multistarts=study.trials.multistarts, seed=0)
     df = pd.DataFrame(rows)
-    out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / Path(data_path).stem
+    stem = Path(paths[0]).stem + (f"_and_{len(paths) - 1}_more" if len(paths) > 1 else "")
+    out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / stem
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "estimates.csv", df)
     ok = df[df["converged"]]
@@ -426,7 +441,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
                           mean_of_trials=dict(zip(names, ok[names].mean().tolist())) if len(ok)
                           else None,
                           n_trials=len(ids), n_converged=int(len(ok)), start=source,
-                          data=str(data_path))
+                          data=str(paths[0]) if len(paths) == 1 else [str(p) for p in paths])
     write_json(out / "theta.json", summary)
     return summary
 
@@ -495,13 +510,15 @@ def _register_pipeline(sub):
 
     p = sub.add_parser("fit", help="fit recorded trials (CSV: trial,t,u,a1,a2; or one C3D trial)")
     p.add_argument("study")
-    p.add_argument("--data", required=True,
+    p.add_argument("--data", required=True, nargs="+", metavar="FILE",
                    help="CSV with columns trial,t,u,a1,a2 (rad), or a .c3d file of one trial "
-                        "(channels mapped by the study's recordings.c3d)")
+                        "(channels mapped by the study's recordings.c3d); several files are "
+                        "fitted together")
     p.add_argument("--out", default=None, help="default results/STUDY/fit/DATA")
     p.add_argument("--theta", default=None, help="first start: 'nominal' or a JSON file "
                    "(default: prelim/theta_hat.json if present)")
-    p.set_defaults(func=lambda a: _print_json(run_fit(a.study, a.data, a.out, a.theta, root=a.results)))
+    p.set_defaults(func=lambda a: _print_json(run_fit(a.study, a.data if len(a.data) > 1 else
+                                                      a.data[0], a.out, a.theta, root=a.results)))
 
 
 def _scheduler_option(p):

@@ -194,3 +194,33 @@ def test_not_a_c3d_file_exits_2(capsys, tmp_path):
     bad.write_bytes(b"not a c3d file at all" * 20)
     rc, err = fit(capsys, SMALL, bad, tmp_path / "out")
     assert rc == 2 and str(bad) in err
+
+
+def test_several_c3d_files_are_fitted_together_like_one_csv_of_their_trials(capsys, tmp_path,
+                                                                             trial):
+    study, u, y = trial
+    y2 = y + study.sigma * np.random.default_rng(4).standard_normal(y.shape)
+    paths, parts = [], []
+    for j, yy in enumerate((y, y2)):
+        raw = frames(u, yy, 1).astype(np.float32).astype(float)
+        paths.append(write_c3d(tmp_path / f"s{j}.c3d", LABELS, ("N.m", "rad", "rad"),
+                               1 / study.T, raw))
+        parts.append(pd.DataFrame({"trial": j, "t": np.arange(study.N) * study.T,
+                                   "u": raw[0, :-1], "a1": raw[1, 1:], "a2": raw[2, 1:]}))
+    twin = tmp_path / "both.csv"
+    pd.concat(parts).to_csv(twin, index=False, float_format="%.17g")
+    rc = main(["fit", str(SMALL), "--data", *map(str, paths), "--theta", "nominal",
+               "--results", str(tmp_path / "res")])
+    _, err = capsys.readouterr()
+    assert rc == 0, err
+    out = tmp_path / "res" / "small" / "fit" / "s0_and_1_more"
+    rc, err = fit(capsys, SMALL, twin, tmp_path / "fit_csv")
+    assert rc == 0, err
+    a = pd.read_csv(out / "estimates.csv")
+    b = pd.read_csv(tmp_path / "fit_csv" / "estimates.csv")
+    assert list(a["file"]) == ["s0.c3d", "s1.c3d"]
+    pd.testing.assert_frame_equal(a.drop(columns=["file", "trial"]), b.drop(columns=["trial"]))
+    ja = json.loads((out / "theta.json").read_text())
+    jb = json.loads((tmp_path / "fit_csv" / "theta.json").read_text())
+    assert ja["theta"] == jb["theta"] and ja["n_trials"] == 2
+    assert ja["data"] == [str(p) for p in paths]
