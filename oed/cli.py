@@ -88,11 +88,13 @@ def cmd_design(a) -> None:
 
 
 def cmd_prelim(a) -> None:
-    _print_json(stages.run_prelim(a.study, a.out, a.workers, root=a.results))
+    _print_json(stages.run_prelim(a.study, a.out, a.workers, root=a.results,
+                                  scheduler=a.scheduler))
 
 
 def cmd_trials(a) -> None:
-    est = stages.run_trials_stage(a.study, a.out, a.workers, root=a.results)
+    est = stages.run_trials_stage(a.study, a.out, a.workers, root=a.results,
+                                  scheduler=a.scheduler)
     print(f"{len(est)} fits, {int(est['converged'].sum())} converged")
 
 
@@ -101,7 +103,8 @@ def cmd_table(a) -> None:
 
 
 def cmd_fit(a) -> None:
-    _print_json(stages.run_fit(a.study, a.data, a.out, a.theta, root=a.results))
+    _print_json(stages.run_fit(a.study, a.data if len(a.data) > 1 else a.data[0], a.out,
+                               a.theta, root=a.results))
 
 
 # ------------------------------------------------------------------ parser
@@ -148,15 +151,20 @@ def build_parser() -> argparse.ArgumentParser:
         s = stage(name, help_, func)
         s.add_argument("--out", default=None)
         s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+        s.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run the trials on Dask: 'local' (a LocalCluster of --workers "
+                            "processes) or a scheduler address tcp://HOST:PORT (default: "
+                            "$OED_SCHEDULER, else the local process pool)")
 
     stage("table", "variance table and figure from the trials", cmd_table).add_argument(
         "--out", default=None)
 
-    s = stage("fit", "fit recorded trials (CSV: trial, t, the input, the measured outputs)",
-              cmd_fit)
-    s.add_argument("--data", required=True,
+    s = stage("fit", "fit recorded trials (CSV: trial, t, the input, the measured outputs; or "
+                     "one C3D trial)", cmd_fit)
+    s.add_argument("--data", required=True, nargs="+", metavar="FILE",
                    help="CSV with columns trial,t,<input>,<measured outputs> (seated balance: "
-                        "trial,t,u,a1,a2)")
+                        "trial,t,u,a1,a2), or a .c3d file of one trial (channels mapped by the "
+                        "study's recordings.c3d); several files are fitted together")
     s.add_argument("--out", default=None, help="default results/STUDY/fit/DATA")
     s.add_argument("--theta", default=None, help="first start: " + theta_help +
                    " (default: prelim/theta_hat.json if present)")

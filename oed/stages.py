@@ -17,7 +17,9 @@ from .config import load_model, load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
 from .design import (QCQPOptions, SCPOptions, build_problem, scaled_baseline, solve_qcqp,
                      successive_qp)
+from .baselines import LABELS, lab_signals, score_lab_baselines
 from .experiment import Experiment
+from .export import write_robot_input
 from .io import (DataError, read_input_csv, read_numeric_csv, write_csv, write_input_csv,
                  write_json, write_text)
 from .signals import autocorr
@@ -131,6 +133,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
                       stop_tolerance=d.stop_tolerance, max_iterations=d.max_iterations)
     res = successive_qp(problem, opts)
     scaled = scaled_baseline(problem)
+    lab_u, lab_summary = score_lab_baselines(problem, lab_signals(study), res.u, u_prbs)
     summary = {
         "study": str(study_path), "theta_source": source,
         "theta": dict(zip(study.model.names, theta)),
@@ -139,6 +142,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         **_block(res, scaled),
         "scaled_prbs": {k: scaled[k] for k in ("alpha", "binding", "trace_F", "J", "alphas")},
         "constraints": problem.constraints.report(res.u),
+        "lab_baselines": lab_summary,
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
     if run_qcqp and problem.criterion.name == "T":
@@ -157,14 +161,28 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     out.mkdir(parents=True, exist_ok=True)
     write_input_csv(out / "input.csv", res.u, study.T, study.model.input_name)
     write_input_csv(out / "baseline.csv", u_prbs, study.T, study.model.input_name)
+    for name, u in lab_u.items():
+        write_input_csv(out / f"{name}.csv", u, study.T, study.model.input_name)
     write_csv(out / "history.csv", hist)
     report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit,
                    input_name=study.model.input_name, input_unit=study.model.input_unit)
     report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
                    autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs,
+                   rho_others={k: autocorr(v, d.max_lag) for k, v in lab_u.items()},
                    outputs=exp.model.outputs, units=exp.model.output_units,
                    measured=exp.model.measured)
+    if lab_u:
+        compare = {"prbs": u_prbs, **lab_u, "optimal": res.u}
+        seat = exp.model.measured[0]             # the first measured output (the seat angle)
+        report.baselines_figure(
+            t, compare, {k: at.outputs(v)[:, 0] for k, v in compare.items()},
+            {"prbs": 1.0, **{k: v["ratio"] for k, v in lab_summary.items()},
+             "optimal": summary["ratio"]},
+            d.input_limit, d.output_limits.get(seat), out / "baselines.png", output_name=seat,
+            input_name=study.model.input_name, input_unit=study.model.input_unit,
+            output_unit=study.model.output(seat).unit)
     write_json(out / "summary.json", summary)
+    write_robot_input(out, res.u, study, theta, source, summary)
     log.info("design: trace F ratio %.4g (vs scaled PRBS %.4g) in %d iterations, %.2f s -> %s",
              summary["ratio"], summary["ratio_vs_scaled_prbs"], res.iterations, res.seconds, out)
     return summary
@@ -244,12 +262,16 @@ def _estimates_frame(results, model) -> pd.DataFrame:
 
 
 def _stage_inputs(exp, study, study_path, root: Path) -> dict:
-    """The two inputs the trials compare: the baseline PRBS and the designed u*."""
-    path = root / "design" / "input.csv"
-    if not path.exists():
-        raise DataError(f"{path}: missing; run `oed design {study_path}` first")
-    return {"prbs": exp.baseline(),
-            "optimal": read_input_csv(path, study.N, study.T, study.model.input_name)}
+    """The inputs the trials compare: the baseline PRBS, the designed u* and the
+    study's lab baselines (design/prts.csv, design/multisine.csv) as the design scaled them."""
+    files = {"optimal": "input.csv", **{k: f"{k}.csv" for k in study.lab_baselines.names}}
+    inputs = {"prbs": exp.baseline()}
+    for name, file in files.items():
+        path = root / "design" / file
+        if not path.exists():
+            raise DataError(f"{path}: missing; run `oed design {study_path}` first")
+        inputs[name] = read_input_csv(path, study.N, study.T, study.model.input_name)
+    return inputs
 
 
 def _theta_json(theta, names, **extra) -> dict:
@@ -257,7 +279,8 @@ def _theta_json(theta, names, **extra) -> dict:
 
 
 # ------------------------------------------------------------------ prelim
-def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="results") -> dict:
+def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="results",
+               scheduler=None) -> dict:
     """10 (prelim_trials) PRBS trials on the virtual subject, one fit each; theta_hat = mean.
 
     Writes prelim/trials.csv, prelim/estimates.csv, prelim/theta_hat.json.
@@ -272,7 +295,8 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     tasks = [TrialTask("prbs", "prelim", i, trial_seed(tr.seed, "prelim", "prbs", "prelim", i))
              for i in range(tr.prelim_trials)]
     res = run_trials(study_path, tasks, {"prbs": u}, theta_true, study.model.nominal,
-                     tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim")
+                     tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim",
+                     scheduler=scheduler)
     est = _estimates_frame(res, study.model).drop(columns=["input", "set"])
     ok = est[est["converged"]]
     if ok.empty:
@@ -292,7 +316,7 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
 
 # ------------------------------------------------------------------ trials
 def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
-                     root="results") -> pd.DataFrame:
+                     root="results", scheduler=None) -> pd.DataFrame:
     """Simulated trials of the PRBS and of u* (paper set and Monte-Carlo set), each fitted.
 
     Fits start from prelim/theta_hat.json (or nominal without it); the subject is
@@ -308,9 +332,9 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     tr = study.trials
     tasks = [TrialTask(k, s, i, trial_seed(tr.seed, "trials", k, s, i))
              for s, n in (("paper", tr.paper_trials), ("montecarlo", tr.monte_carlo))
-             for k in ("prbs", "optimal") for i in range(n)]
+             for k in inputs for i in range(n)]
     res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
-                     workers, progress=progress, desc="trials")
+                     workers, progress=progress, desc="trials", scheduler=scheduler)
     est = _estimates_frame(res, study.model)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "estimates.csv", est)
@@ -364,6 +388,14 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
                   f"{f['larger_bias']}. The CRB lies inside the 95 % interval of the "
                   f"measured variance for {f['crb_inside_ci_prbs']} (PRBS) and "
                   f"{f['crb_inside_ci_optimal']} (u*) parameters.\n")
+        for k, b in f.get("lab_baselines", {}).items():
+            md.append(f"Against the {LABELS.get(k, k)}: u* lowers the variance of "
+                      f"{b['optimal_lower_variance']} of {f['n_parameters']} parameters "
+                      f"({b['optimal_significantly_lower']} significantly; the Cramer-Rao bound "
+                      f"predicts {b['crb_predicts_optimal_lower']}), median ratio "
+                      f"{b['median_ratio_optimal_vs']:.3g}; the {LABELS.get(k, k)} itself has a "
+                      f"lower variance than the PRBS for {b['lower_variance_than_prbs']} "
+                      f"(median ratio {b['median_ratio_vs_prbs']:.3g}).\n")
     table = pd.concat(tables, ignore_index=True)
     big = est[est["set"] == ("montecarlo" if (est["set"] == "montecarlo").any() else "paper")]
     out.mkdir(parents=True, exist_ok=True)
@@ -403,30 +435,64 @@ def _write_results_readme(root: Path, study, variance_md: str) -> None:
                          f"{q['ratio_vs_scaled_prbs']:.3f}), {q['iterations']} iterations, "
                          f"{q['seconds']:.1f} s, {q['status']}, max violation "
                          f"{max(q['max_violation'].values()):.2g}")
+        for k, b in s.get("lab_baselines", {}).items():
+            lines.append(f"- {LABELS.get(k, k)} at its largest feasible amplitude "
+                         f"{b['amplitude']:.3g} Nm (bound by {b['binding']}, crest factor "
+                         f"{b['crest_factor']:.3g}): trace F / trace F(PRBS) = "
+                         f"**{b['ratio']:.3f}**; u* vs it: **{b['ratio_optimal_vs']:.3f}**")
         lines += ["", "![Fig. 4](design/figure4.png)", "", "![Fig. 5](design/figure5.png)", ""]
+        if s.get("lab_baselines"):
+            lines += ["![the compared inputs](design/baselines.png)", ""]
     lines += ["## Identification", "", "![estimates](table/variance.png)", "",
               variance_md.replace("# Variance of the estimates", "## Variance of the estimates")]
     write_text(root / "README.md", "\n".join(lines) + "\n")
 
 
 # ------------------------------------------------------------------ fit (lab data)
+def _read_recorded(path, study):
+    """(trial ids, inputs (m, N), outputs (m, N, c)) of one CSV or C3D file (one C3D = one trial)."""
+    model = study.model
+    if Path(path).suffix.lower() == ".c3d":
+        from .recordings import read_c3d_trial
+
+        signals = {model.input_name: model.input_unit,
+                   **{n: model.output(n).unit for n in model.measured}}
+        stops = {n: model.output(n).stops for n in model.measured
+                 if model.output(n).stops is not None}
+        u, y = read_c3d_trial(path, study.recordings, study.source, signals, study.N, study.T,
+                              stops)
+        return [0], u[None, :], y[None, :, :]
+    return read_trials_csv(path, study.N, study.T, model)
+
+
 def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results") -> dict:
-    """Fit recorded trials with the study's estimator: estimates.csv and theta.json."""
+    """Fit recorded trials with the study's estimator: estimates.csv and theta.json.
+
+    ``data_path``: a CSV (trial, t, u, a1, a2) or a C3D file of one trial, or a list of
+    such files, fitted together (then estimates.csv has a ``file`` column).
+    """
     from .estimate import Estimator
 
     study = load_study(study_path)
     names = study.model.names
-    ids, U, Y = read_trials_csv(data_path, study.N, study.T, study.model)
+    paths = [data_path] if isinstance(data_path, (str, Path)) else list(data_path)
+    parts = [_read_recorded(p, study) for p in paths]
+    ids = [i for part in parts for i in part[0]]
+    files = [Path(p).name for p, part in zip(paths, parts) for _ in part[0]]
+    U = np.concatenate([part[1] for part in parts])
+    Y = np.concatenate([part[2] for part in parts])
     theta0, source = design_theta(study, study_path, theta_spec, root)
     exp = Experiment.from_study(study)
     est = Estimator(exp.maps)
     rows = []
     for j, (u, y) in enumerate(zip(U, Y)):
         fit = est.fit(u, y, theta0=theta0, multistarts=study.trials.multistarts, seed=j)
-        rows.append({"trial": ids[j], **fit.to_dict()})
+        rows.append({**({"file": files[j]} if len(paths) > 1 else {}), "trial": ids[j],
+                     **fit.to_dict()})
     joint = est.fit(U, Y, theta0=theta0, multistarts=study.trials.multistarts, seed=0)
     df = pd.DataFrame(rows)
-    out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / Path(data_path).stem
+    stem = Path(paths[0]).stem + (f"_and_{len(paths) - 1}_more" if len(paths) > 1 else "")
+    out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / stem
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "estimates.csv", df)
     ok = df[df["converged"]]
@@ -435,6 +501,6 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
                           mean_of_trials=dict(zip(names, ok[names].mean().tolist())) if len(ok)
                           else None,
                           n_trials=len(ids), n_converged=int(len(ok)), start=source,
-                          data=str(data_path))
+                          data=str(paths[0]) if len(paths) == 1 else [str(p) for p in paths])
     write_json(out / "theta.json", summary)
     return summary
