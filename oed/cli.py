@@ -7,16 +7,49 @@ status 2 and a one-line message naming the file and the field.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
+import signal
 import sys
 
 from . import stages
 from .config import ConfigError
 from .design.problem import InfeasibleStartError
-from .io import DataError, to_jsonable, write_json
+from .io import DataError, json_text, write_json
+from .outputs import check_output_file
 
 log = logging.getLogger("oed")
+
+#: exit status of a run ended by a signal: 128 + the signal number
+EXIT_SIGINT, EXIT_SIGTERM = 128 + signal.SIGINT, 128 + signal.SIGTERM
+
+
+class Terminated(BaseException):
+    """Raised in the main thread when the process receives SIGTERM (or SIGHUP)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _on_signal(signum, frame):  # noqa: ARG001 (signal handler signature)
+    raise Terminated(signum)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (``oed: error: ...``, exit 2) and no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"oed: error: {self.prog}: {message} (see `{self.prog} --help`)\n")
+
+
+def _workers(text: str) -> int:
+    """--workers: an integer >= 1."""
+    from .workers import parse_workers
+
+    try:
+        return parse_workers(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[1]) from None
 
 
 def _emit(data: dict, as_json: bool, out: str | None, text_fn) -> None:
@@ -24,13 +57,13 @@ def _emit(data: dict, as_json: bool, out: str | None, text_fn) -> None:
         write_json(out, data)
         log.info("wrote %s", out)
     if as_json:
-        print(json.dumps(to_jsonable(data), indent=2))
+        print(json_text(data), end="")
     elif not out:
         print(text_fn(data))
 
 
 def _print_json(d) -> None:
-    print(json.dumps(to_jsonable(d), indent=2))
+    print(json_text(d), end="")
 
 
 # ------------------------------------------------------------------ text of the reports
@@ -75,10 +108,14 @@ def _design_text(s: dict) -> str:
 
 # ------------------------------------------------------------------ commands
 def cmd_model(a) -> None:
+    if a.out:
+        check_output_file(a.out, "the model JSON")
     _emit(stages.model_report(a.model, a.theta), a.json, a.out, _model_text)
 
 
 def cmd_fim(a) -> None:
+    if a.out:
+        check_output_file(a.out, "the FIM JSON")
     _emit(stages.fim_report(a.study, a.input, a.theta), a.json, a.out, _fim_text)
 
 
@@ -106,7 +143,7 @@ def cmd_fit(a) -> None:
 
 # ------------------------------------------------------------------ parser
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="oed", description=__doc__.splitlines()[0])
+    p = _Parser(prog="oed", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
     sub = p.add_subparsers(dest="command", required=True)
     theta_help = "'nominal' or a JSON file {name: value}"
@@ -147,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("trials", "simulated trials of the PRBS and u*, each fitted", cmd_trials)):
         s = stage(name, help_, func)
         s.add_argument("--out", default=None)
-        s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+        s.add_argument("--workers", type=_workers, default=None,
+                       help="processes, an integer >= 1 (default: $OED_WORKERS, else all cores)")
 
     stage("table", "variance table and figure from the trials", cmd_table).add_argument(
         "--out", default=None)
@@ -167,11 +205,32 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose + 1, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    previous = {}
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        try:
+            previous[sig] = signal.signal(sig, _on_signal)
+        except (ValueError, OSError, AttributeError):  # pragma: no cover (not main thread)
+            pass
     try:
+        if getattr(args, "workers", None) is None and hasattr(args, "workers"):
+            from .workers import default_workers
+            default_workers()                      # a bad $OED_WORKERS fails before any work
         args.func(args)
     except (ConfigError, DataError, InfeasibleStartError) as exc:
-        print(f"oed: error: {exc}", file=sys.stderr)
+        print(f"oed: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"oed: interrupted (SIGINT) during `oed {args.command}`; no output of this run "
+              "was committed", file=sys.stderr)
+        return EXIT_SIGINT
+    except Terminated as exc:
+        name = signal.Signals(exc.signum).name
+        print(f"oed: terminated ({name}) during `oed {args.command}`; no output of this run "
+              "was committed", file=sys.stderr)
+        return 128 + exc.signum
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .modelfile import ModelConfig, OutputSpec, ParamSpec, load_model
-from .reader import ConfigError, Reader, read_yaml
+from .reader import ConfigError, Reader, read_json, read_yaml
 
 __all__ = [
     "ConfigError",
@@ -40,10 +40,7 @@ def load_theta(spec, model: ModelConfig) -> np.ndarray:
     if spec is None or spec == "nominal":
         return model.nominal.copy()
     path = Path(spec)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{path}: cannot read parameter JSON: {exc}") from exc
+    data = read_json(path, "parameter JSON")
     if isinstance(data, dict) and isinstance(data.get("theta"), dict):
         data = data["theta"]
     if not isinstance(data, dict):
@@ -58,7 +55,11 @@ def load_theta(spec, model: ModelConfig) -> np.ndarray:
         v = data[n]
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ConfigError(f"{path}: field '{n}': expected a number, got {v!r}")
-        values.append(float(v))
+        try:
+            values.append(float(v))
+        except OverflowError:
+            raise ConfigError(f"{path}: field '{n}': the number {str(v)[:20]}... is too large "
+                              "for a float") from None
     return model.check_theta(values, where=str(path))
 
 

@@ -598,6 +598,10 @@ class Estimator:
         msg = o.message
         if o.status > 0 and not ok:
             msg += f"; but the final Gauss-Newton step {step:.3g} > step_tol {self.step_tol:g}"
+        if not self.is_stable(theta):
+            # an unstable closed loop is no model of a subject who kept balance
+            ok = False
+            msg += "; but the closed loop at the estimate is unstable (not converged)"
         return StartResult(index, theta0, theta, cost, ok, o.status, o.nfev, o.njev,
                            o.iterations, gnorm, step, msg, active)
 

@@ -15,7 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TrialTask", "trial_seed", "run_trials", "default_workers"]
+from .workers import bind_to_parent, default_workers, parse_workers
+
+__all__ = ["TrialTask", "trial_seed", "run_trials", "default_workers", "parse_workers"]
 
 log = logging.getLogger(__name__)
 
@@ -41,20 +43,6 @@ class TrialTask:
     seed: int
 
 
-def default_workers() -> int:
-    """Worker processes: $OED_WORKERS, else the number of usable cores."""
-    env = os.environ.get("OED_WORKERS")
-    if env:
-        n = int(env)
-        if n < 1:
-            raise ValueError(f"OED_WORKERS must be >= 1, got {env!r}")
-        return n
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover
-        return max(1, os.cpu_count() or 1)
-
-
 # ------------------------------------------------------------------ worker side
 _CTX: dict = {}
 
@@ -76,6 +64,25 @@ def _init_worker(study_path: str, theta_true, theta0, inputs: dict, multistarts:
         estimator=Estimator(exp.maps),
         theta0=np.asarray(theta0), inputs={k: np.asarray(v) for k, v in inputs.items()},
         multistarts=multistarts, keep_data=keep_data)
+
+
+def _init_bound_worker(parent: int, *init_args):
+    """Pool initializer: end with the parent process (see :mod:`oed.workers`), then init."""
+    bind_to_parent(parent)
+    _init_worker(*init_args)
+
+
+def _stop_pool(pool) -> None:
+    """End a process pool now: cancel what is queued and terminate the workers."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(timeout=5)
+        if p.is_alive():  # pragma: no cover
+            p.kill()
 
 
 def _run_task(task: TrialTask) -> dict:
@@ -116,7 +123,7 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
     from tqdm import tqdm
 
     tasks = list(tasks)
-    workers = default_workers() if workers is None else int(workers)
+    workers = default_workers() if workers is None else parse_workers(workers)
     workers = max(1, min(workers, len(tasks)))
     init_args = (str(study_path), np.asarray(theta_true).tolist(), np.asarray(theta0).tolist(),
                  {k: np.asarray(v).tolist() for k, v in inputs.items()}, int(multistarts),
@@ -135,12 +142,17 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
             os.environ.update({k: "1" for k in saved})
             try:
                 ctx = mp.get_context("spawn")
-                with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                         initargs=init_args) as pool:
-                    futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
-                    for fut in as_completed(futures):
-                        results[futures[fut]] = fut.result()
-                        bar.update()
+                with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_bound_worker,
+                                         initargs=(os.getpid(), *init_args)) as pool:
+                    try:
+                        futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
+                        for fut in as_completed(futures):
+                            results[futures[fut]] = fut.result()
+                            bar.update()
+                    except BaseException:
+                        # SIGINT/SIGTERM or a failed task: do not wait for the queued fits
+                        _stop_pool(pool)
+                        raise
             finally:
                 for k, v in saved.items():
                     if v is None:

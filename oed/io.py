@@ -7,7 +7,9 @@ only replaced by a complete one.
 """
 from __future__ import annotations
 
+import io
 import json
+import math
 import os
 import tempfile
 from contextlib import contextmanager
@@ -17,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["atomic_path", "write_json", "write_csv", "write_text", "read_numeric_csv",
-           "read_input_csv", "write_input_csv", "DataError", "to_jsonable"]
+           "read_input_csv", "write_input_csv", "DataError", "to_jsonable", "json_text"]
 
 
 class DataError(ValueError):
@@ -27,10 +29,13 @@ class DataError(ValueError):
 @contextmanager
 def atomic_path(path, suffix=None):
     """Yield a temporary path next to ``path``; rename it onto ``path`` on success."""
+    from .outputs import recover
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix,
-                               dir=path.parent)
+    recover(path)              # temporary files of killed runs
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-",
+                               suffix=suffix or path.suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -67,14 +72,51 @@ def to_jsonable(obj):
     return obj
 
 
+def _first_nonfinite(obj, where=""):
+    """The dotted key of the first NaN or infinite float in ``obj`` (plain Python), or None."""
+    if isinstance(obj, float):
+        return None if math.isfinite(obj) else (where or "<top level>")
+    if isinstance(obj, dict):
+        items = obj.items()
+    elif isinstance(obj, (list, tuple)):
+        items = ((f"[{i}]", v) for i, v in enumerate(obj))
+    else:
+        return None
+    for k, v in items:
+        key = f"{where}{k}" if str(k).startswith("[") else (f"{where}.{k}" if where else str(k))
+        bad = _first_nonfinite(v, key)
+        if bad is not None:
+            return bad
+    return None
+
+
+def json_text(data, path="<json>") -> str:
+    """``data`` as strict JSON text (indent 2, newline at the end).
+
+    Raises
+    ------
+    DataError
+        A value is NaN or infinite (JSON has no such number; Python would
+        write ``NaN``/``Infinity``): the message names the file and the key.
+    """
+    plain = to_jsonable(data)
+    bad = _first_nonfinite(plain)
+    if bad is not None:
+        raise DataError(f"{path}: field '{bad}': the value is not a finite number (an "
+                        "overflow?); refusing to write NaN or Infinity into JSON")
+    return json.dumps(plain, indent=2, allow_nan=False) + "\n"
+
+
 def write_json(path, data) -> None:
+    """Write ``data`` as strict JSON (see :func:`json_text`), atomically."""
+    text = json_text(data, path)
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(to_jsonable(data), indent=2) + "\n")
+        tmp.write_text(text, encoding="utf-8")
 
 
 def write_text(path, text: str) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
 
 
 def write_csv(path, frame: pd.DataFrame) -> None:
@@ -97,15 +139,25 @@ def read_numeric_csv(path, columns) -> pd.DataFrame:
         Unreadable file, a missing column, or a value that is not a finite
         number (named by file line and column).
     """
+    from .reader import read_text
+
     path = Path(path)
+    text = read_text(path, DataError, "CSV file")
     try:
-        df = pd.read_csv(path)
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{path}: cannot read CSV: {exc}") from exc
+        df = pd.read_csv(io.StringIO(text))
+    except (ValueError, IndexError, OverflowError) as exc:   # pandas' parser and empty-file errors
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        raise DataError(f"{path}: cannot read CSV: {msg}") from exc
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise DataError(f"{path}: missing column(s) {missing} (need {list(columns)}; "
                         f"found {list(df.columns)})")
+    if df.empty:
+        raise DataError(f"{path}: has its header but no data rows (need columns "
+                        f"{list(columns)}, one row per sample)")
+    dup = [c for c in columns if f"{c}.1" in df.columns]
+    if dup:
+        raise DataError(f"{path}: column '{dup[0]}' is given twice in the header")
     num = df[list(columns)].apply(pd.to_numeric, errors="coerce").astype(float)
     bad = ~np.isfinite(num.to_numpy())
     if bad.any():

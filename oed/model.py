@@ -138,10 +138,49 @@ class ClosedLoopModel:
             ev = self.poles(theta)
         return bool(np.all(np.isfinite(ev)) and np.max(ev.real) < 0.0)
 
+    def unstable_poles(self, theta=None) -> np.ndarray:
+        """The closed-loop poles at theta with real part >= 0 (or not finite), sorted."""
+        with np.errstate(all="ignore"):
+            ev = self.poles(theta)
+        return ev[~np.isfinite(ev) | (ev.real >= 0.0)]
+
+    def check_stable(self, theta=None, source: str = "nominal", purpose: str = "") -> None:
+        """Raise :class:`UnstableModelError` if the closed loop at theta is not stable.
+
+        Parameters
+        ----------
+        theta : (p,) parameters (default nominal)
+        source : where theta came from, for the message (a theta file or 'nominal')
+        purpose : what would be meaningless, e.g. 'the Fisher information'
+        """
+        bad = self.unstable_poles(theta)
+        if bad.size == 0:
+            return
+        shown = ", ".join(_pole_text(p) for p in _conjugate_once(bad)[:6])
+        where = (f"nominal (the nominal values of {self.config.source})" if source == "nominal"
+                 else str(source))
+        raise UnstableModelError(
+            f"{where}: the closed loop of model {self.config.name!r} is unstable at this theta "
+            f"({bad.size} pole(s) with Re >= 0, 1/s: {shown})"
+            + (f"; {purpose} would be meaningless" if purpose else "")
+            + "; give a theta whose closed loop is stable (e.g. stronger gains or a shorter "
+              "delay)")
+
     def dc_gain(self, theta=None) -> np.ndarray:
         """Steady-state gain from u to the outputs, (ny,)."""
         A, B, C, D = self.matrices(theta)
         return (D - C @ np.linalg.solve(A, B)).ravel()
+
+
+def _conjugate_once(poles: np.ndarray) -> list:
+    """One of each complex-conjugate pair (the one with Im >= 0), and the real poles."""
+    return [p for p in poles if not (np.isfinite(p) and p.imag < 0)]
+
+
+def _pole_text(p: complex) -> str:
+    if not np.isfinite(p):
+        return str(p)
+    return f"{p.real:+.4g}" + (f" +- {abs(p.imag):.4g}j" if p.imag != 0 else "")
 
 
 # --------------------------------------------------------------------------- wiring

@@ -6,13 +6,15 @@ that a missing, misspelt or out-of-range value is a :class:`ConfigError`
 """
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-__all__ = ["ConfigError", "Reader", "read_yaml"]
+__all__ = ["ConfigError", "Reader", "read_yaml", "read_text", "read_json",
+           "UniqueKeyLoader"]
 
 
 class ConfigError(ValueError):
@@ -141,12 +143,96 @@ class Reader:
             self.fail(f"unknown field (misspelt?); known fields here: {known}", key)
 
 
-def read_yaml(path: Path) -> Any:
+class DuplicateKeyError(yaml.YAMLError):
+    """A mapping of a YAML file gives one key twice."""
+
+    def __init__(self, key, line: int, first: int):
+        super().__init__(f"line {line}, field {str(key)!r}: duplicate key (first given on "
+                         f"line {first}); each field may be given once")
+        self.key, self.line, self.first = key, line, first
+
+
+class UniqueKeyLoader(yaml.SafeLoader):
+    """A SafeLoader that rejects a key given twice in one mapping.
+
+    PyYAML keeps the last of duplicate keys silently (``N: 60`` then
+    ``N: 6000`` runs with 6000); here the second one is an error naming its line.
+    """
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            self.flatten_mapping(node)
+            seen = {}
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    hash(key)
+                except TypeError:
+                    continue      # reported by the base class as unhashable
+                if key in seen:
+                    raise DuplicateKeyError(key, key_node.start_mark.line + 1, seen[key])
+                seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+def read_text(path, error=ConfigError, what: str = "file") -> str:
+    """The text of ``path`` as UTF-8; an unreadable or non-UTF-8 file is ``error``.
+
+    Parameters
+    ----------
+    path : path of the file
+    error : exception class raised (ConfigError or oed.io.DataError)
+    what : what the file is, for the message
+    """
+    path = Path(path)
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read file: {exc}") from exc
+        raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from exc
     try:
-        return yaml.safe_load(text)
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise error(f"{path}: line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at "
+                    f"offset {exc.start}); save the {what} as UTF-8") from exc
+
+
+def read_yaml(path: Path) -> Any:
+    """Load a YAML file safely: UTF-8 only, no duplicate keys; errors are ConfigError."""
+    text = read_text(path, ConfigError, "file")
+    try:
+        return yaml.load(text, Loader=UniqueKeyLoader)
+    except DuplicateKeyError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: invalid YAML: {exc}") from exc
+        msg = " ".join(str(exc).split())
+        raise ConfigError(f"{path}: invalid YAML: {msg}") from exc
+    except (ValueError, TypeError, OverflowError, RecursionError) as exc:
+        # e.g. an out-of-range timestamp or an unhashable key that PyYAML does not wrap
+        raise ConfigError(f"{path}: invalid YAML: {type(exc).__name__}: {exc}") from exc
+
+
+def read_json(path, what: str = "JSON file", error=ConfigError) -> Any:
+    """Load a JSON file strictly: UTF-8, no duplicate keys, no NaN/Infinity literals.
+
+    Raises ``error`` (ConfigError by default) naming the file, the line and the problem.
+    """
+    text = read_text(path, error, what)
+
+    def unique(pairs):
+        out = {}
+        for k, v in pairs:
+            if k in out:
+                raise ValueError(f"field {k!r}: duplicate key; each field may be given once")
+            out[k] = v
+        return out
+
+    def constant(name):
+        raise ValueError(f"{name} is not a JSON number (write a finite number)")
+
+    try:
+        return json.loads(text, object_pairs_hook=unique, parse_constant=constant)
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: line {exc.lineno}: invalid {what}: {exc.msg}") from exc
+    except (ValueError, RecursionError) as exc:
+        raise error(f"{path}: invalid {what}: {exc}") from exc

@@ -13,20 +13,40 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .config import load_model, load_study, load_theta
+from .config import ConfigError, load_model, load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
 from .design import (QCQPOptions, SCPOptions, build_problem, scaled_baseline, solve_qcqp,
                      successive_qp)
 from .experiment import Experiment
 from .io import (DataError, read_input_csv, read_numeric_csv, write_csv, write_input_csv,
                  write_json, write_text)
+from .outputs import OutputSet, check_output_dir, check_output_file, verify_set
+from .reader import read_json
 from .signals import autocorr
 
 __all__ = ["results_dir", "design_theta", "model_report", "fim_report", "run_design",
            "run_prelim", "run_trials_stage", "run_table", "run_fit", "read_trials_csv",
-           "trial_columns", "trials_frame"]
+           "trial_columns", "trials_frame", "read_estimates_csv", "MAX_DESIGN_N"]
 
 log = logging.getLogger(__name__)
+
+#: The files of each stage's output set (committed as one unit, see :mod:`oed.outputs`).
+DESIGN_FILES = ("input.csv", "baseline.csv", "history.csv", "summary.json", "figure4.png",
+                "figure5.png")
+PRELIM_FILES = ("trials.csv", "estimates.csv", "theta_hat.json")
+TRIALS_FILES = ("estimates.csv",)
+TABLE_FILES = ("variance.csv", "variance.md", "variance.png", "findings.json")
+FIT_FILES = ("estimates.csv", "theta.json")
+#: The largest N the design runs: its QP is dense (an (N, N) Toeplitz block per output
+#: limit, O(N^3) per iteration: 220 s at N = 1200 with qpOASES), see README "Performance".
+MAX_DESIGN_N = 2400
+
+
+def _finite_or_fail(values, where: str, what: str) -> None:
+    """DataError if ``values`` has a NaN or an infinity (an overflow), naming the cause."""
+    if not np.all(np.isfinite(np.asarray(values, dtype=float))):
+        raise DataError(f"{where}: {what} is not finite (an overflow: the numbers are too large "
+                        "or too small for double precision); use values of physical size")
 
 
 def results_dir(study_path, root="results") -> Path:
@@ -43,6 +63,7 @@ def design_theta(study, study_path, spec=None, root="results"):
     if spec is None:
         hat = results_dir(study_path, root) / "prelim" / "theta_hat.json"
         if hat.exists():
+            verify_set(hat.parent, ("theta_hat.json",), "oed prelim", study_path)
             log.info("design theta: %s", hat)
             return load_theta(str(hat), study.model), str(hat)
         log.info("design theta: the model's nominal values (no %s yet)", hat)
@@ -59,6 +80,8 @@ def model_report(model_path, theta_spec=None) -> dict:
     cfg = load_model(model_path)
     theta = load_theta(theta_spec, cfg)
     model = build_model(cfg)
+    model.check_stable(theta, str(theta_spec or "nominal"),
+                       "its DC gain and every result at this theta")
     A, B, C, D = model.matrices(theta)
     poles = model.poles(theta)
     return {
@@ -77,14 +100,19 @@ def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
     """The Fisher information of an input (default: the study's baseline PRBS)."""
     study = load_study(study_path)
     theta = load_theta(theta_spec, study.model)
-    exp = Experiment.from_study(study)
     if input_csv:
         u = read_input_csv(input_csv, study.N, study.T, study.model.input_name)
         source = str(input_csv)
-    else:
+    exp = Experiment.from_study(study)
+    exp.model.check_stable(theta, str(theta_spec or "nominal"),
+                           "the Fisher information (of an output that grows without bound)")
+    if not input_csv:
         u = exp.baseline()
         source = "baseline PRBS"
     rep = exp.fim_report(u, theta)
+    _finite_or_fail(rep["fim"], f"{source if input_csv else study_path}",
+                    f"the Fisher information (max |u| = {np.max(np.abs(u)):.3g}, sigma = "
+                    f"{study.noise} from field 'experiment.sigma' of {study_path})")
     rep["input"] = source
     rep["u"] = u              # the input itself (N,): so that others can recompute F
     rep["theta"] = dict(zip(study.model.names, rep["theta"]))
@@ -120,12 +148,20 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     from . import report
 
     study = load_study(study_path)
+    if study.N > MAX_DESIGN_N:
+        raise ConfigError(f"{study_path}: field 'experiment.N': value {study.N} is outside the "
+                          f"range the design runs, [8, {MAX_DESIGN_N}]: its QP is dense (an N x N "
+                          "Toeplitz block per output limit, O(N^3) per iteration, 220 s at "
+                          "N = 1200); `oed fim`, prelim, trials and fit take N up to 20000")
     theta, source = design_theta(study, study_path, theta_spec, root)
     out = Path(out_dir) if out_dir else results_dir(study_path, root) / "design"
+    check_output_dir(out, DESIGN_FILES, "oed design")
     exp = Experiment.from_study(study)
+    exp.model.check_stable(theta, source, "the design (the output limits of an unstable "
+                                          "model)")
     at = exp.maps.at(theta)
     u_prbs = exp.baseline()
-    problem = build_problem(at, study.design, u_prbs)
+    problem = build_problem(at, study.design, u_prbs, source=str(study_path))
     d = study.design
     opts = SCPOptions(solver=solver or d.solver, step_bound=d.step_bound,
                       stop_tolerance=d.stop_tolerance, max_iterations=d.max_iterations)
@@ -154,16 +190,16 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     y_opt = at.outputs(res.u)
     y_prbs = at.outputs(u_prbs)
     lags = np.arange(1, d.max_lag + 1)
-    out.mkdir(parents=True, exist_ok=True)
-    write_input_csv(out / "input.csv", res.u, study.T, study.model.input_name)
-    write_input_csv(out / "baseline.csv", u_prbs, study.T, study.model.input_name)
-    write_csv(out / "history.csv", hist)
-    report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit)
-    report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
-                   autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs,
-                   outputs=exp.model.outputs, units=exp.model.output_units,
-                   measured=exp.model.measured)
-    write_json(out / "summary.json", summary)
+    with OutputSet(out, DESIGN_FILES, "oed design") as s:
+        write_input_csv(s.path("input.csv"), res.u, study.T, study.model.input_name)
+        write_input_csv(s.path("baseline.csv"), u_prbs, study.T, study.model.input_name)
+        write_csv(s.path("history.csv"), hist)
+        report.figure4(t, res.u, u_prbs, hist, s.path("figure4.png"), input_limit=d.input_limit)
+        report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
+                       autocorr(u_prbs, d.max_lag), d.beta, s.path("figure5.png"),
+                       y_prbs=y_prbs, outputs=exp.model.outputs, units=exp.model.output_units,
+                       measured=exp.model.measured)
+        write_json(s.path("summary.json"), summary)
     log.info("design: trace F ratio %.4g (vs scaled PRBS %.4g) in %d iterations, %.2f s -> %s",
              summary["ratio"], summary["ratio_vs_scaled_prbs"], res.iterations, res.seconds, out)
     return summary
@@ -235,6 +271,32 @@ def read_trials_csv(path, N: int, T: float, model):
     return ids, np.array(inputs), np.array(outputs)
 
 
+def read_estimates_csv(path, names) -> pd.DataFrame:
+    """Read trials/estimates.csv for the table: the columns it needs, every value valid.
+
+    Raises
+    ------
+    DataError
+        Empty or header-only file, a missing column, a parameter value that is
+        not a finite number, or a ``converged`` value that is not true/false.
+    """
+    num = read_numeric_csv(path, ("trial", *names))
+    df = pd.read_csv(path)
+    for col in ("input", "set", "converged"):
+        if col not in df.columns:
+            raise DataError(f"{path}: missing column '{col}' (need input, set, trial, "
+                            f"{', '.join(names)}, converged)")
+    conv = df["converged"].astype(str).str.lower()
+    bad = ~conv.isin(["true", "false"])
+    if bad.any():
+        r = int(np.argmax(bad.to_numpy()))
+        raise DataError(f"{path}: row {r + 2}, column 'converged': {df['converged'].iloc[r]!r} "
+                        "is not true or false")
+    df[list(num.columns)] = num
+    df["converged"] = conv == "true"
+    return df
+
+
 def _estimates_frame(results, model) -> pd.DataFrame:
     rows = [r["row"] for r in results]
     cols = ["input", "set", "trial", *model.names, "cost", "converged", "seed", "hit_stops",
@@ -245,8 +307,7 @@ def _estimates_frame(results, model) -> pd.DataFrame:
 def _stage_inputs(exp, study, study_path, root: Path) -> dict:
     """The two inputs the trials compare: the baseline PRBS and the designed u*."""
     path = root / "design" / "input.csv"
-    if not path.exists():
-        raise DataError(f"{path}: missing; run `oed design {study_path}` first")
+    verify_set(path.parent, ("input.csv",), "oed design", study_path)
     return {"prbs": exp.baseline(),
             "optimal": read_input_csv(path, study.N, study.T, study.model.input_name)}
 
@@ -264,9 +325,11 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     study = load_study(study_path)
     names = study.model.names
     out = Path(out_dir) if out_dir else results_dir(study_path, root) / "prelim"
+    check_output_dir(out, PRELIM_FILES, "oed prelim")
     exp = Experiment.from_study(study)
     u = exp.baseline()
     theta_true = study.model.nominal
+    exp.model.check_stable(theta_true, "nominal", "the virtual subject (it would fall)")
     tr = study.trials
     tasks = [TrialTask("prbs", "prelim", i, trial_seed(tr.seed, "prelim", "prbs", "prelim", i))
              for i in range(tr.prelim_trials)]
@@ -275,16 +338,17 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     est = _estimates_frame(res, study.model).drop(columns=["input", "set"])
     ok = est[est["converged"]]
     if ok.empty:
-        raise RuntimeError("no preliminary fit converged; theta_hat cannot be formed")
+        raise DataError(f"{study_path}: none of the {len(est)} preliminary fits converged "
+                        "(field 'trials.prelim_trials'); theta_hat cannot be formed")
     theta_hat = ok[names].to_numpy().mean(axis=0)
     data = trials_frame([u] * len(res), [r["y"] for r in res], study.T, study.model)
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "trials.csv", data)
-    write_csv(out / "estimates.csv", est)
     summary = _theta_json(theta_hat, names, source="mean of the converged preliminary fits",
                           n_trials=len(est), n_converged=int(len(ok)),
                           theta_true=dict(zip(names, map(float, theta_true))))
-    write_json(out / "theta_hat.json", summary)
+    with OutputSet(out, PRELIM_FILES, "oed prelim") as s:
+        write_csv(s.path("trials.csv"), data)
+        write_csv(s.path("estimates.csv"), est)
+        write_json(s.path("theta_hat.json"), summary)
     log.info("prelim: %d/%d fits converged -> %s", len(ok), len(est), out / "theta_hat.json")
     return summary
 
@@ -301,8 +365,11 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     names = study.model.names
     root = results_dir(study_path, root)
     out = Path(out_dir) if out_dir else root / "trials"
+    check_output_dir(out, TRIALS_FILES, "oed trials")
     exp = Experiment.from_study(study)
     theta0, source = design_theta(study, study_path, None, root.parent)
+    exp.model.check_stable(study.model.nominal, "nominal", "the virtual subject (it would fall)")
+    exp.model.check_stable(theta0, source, "fits started there")
     inputs = _stage_inputs(exp, study, study_path, root)
     tr = study.trials
     tasks = [TrialTask(k, s, i, trial_seed(tr.seed, "trials", k, s, i))
@@ -311,8 +378,8 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
                      workers, progress=progress, desc="trials")
     est = _estimates_frame(res, study.model)
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "estimates.csv", est)
+    with OutputSet(out, TRIALS_FILES, "oed trials") as s:
+        write_csv(s.path("estimates.csv"), est)
     log.info("trials: %d fits (%d converged), fits started at %s -> %s", len(est),
              int(est["converged"].sum()), source, out / "estimates.csv")
     return est
@@ -329,12 +396,13 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     cfg = study.model
     root = results_dir(study_path, root)
     out = Path(out_dir) if out_dir else root / "table"
+    check_output_dir(out, TABLE_FILES, "oed table")
     est_path = root / "trials" / "estimates.csv"
-    if not est_path.exists():
-        raise DataError(f"{est_path}: missing; run `oed trials {study_path}` first")
-    est = pd.read_csv(est_path)
+    verify_set(est_path.parent, TRIALS_FILES, "oed trials", study_path)
+    est = read_estimates_csv(est_path, cfg.names)
     theta_hat, source = design_theta(study, study_path, None, root.parent)
     exp = Experiment.from_study(study)
+    exp.model.check_stable(theta_hat, source, "its Cramer-Rao bounds")
     at = exp.maps.at(theta_hat)
     inputs = _stage_inputs(exp, study, study_path, root)
     crb = {k: np.diag(cramer_rao(at.fim(u), theta_hat, study.scaling).covariance)
@@ -363,49 +431,62 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
                   f"{f['larger_bias']}. The CRB lies inside the 95 % interval of the "
                   f"measured variance for {f['crb_inside_ci_prbs']} (PRBS) and "
                   f"{f['crb_inside_ci_optimal']} (u*) parameters.\n")
-    table = pd.concat(tables, ignore_index=True)
+    table = pd.concat(tables, ignore_index=True) if tables else None
     big = est[est["set"] == ("montecarlo" if (est["set"] == "montecarlo").any() else "paper")]
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "variance.csv", table)
-    write_text(out / "variance.md", "\n".join(md))
-    report.variance_figure(big[big["converged"].astype(bool)], cfg.nominal, cfg.names,
-                           out / "variance.png", crb_var=crb, units=cfg.units)
-    write_json(out / "findings.json", facts)
-    _write_results_readme(root, study, "\n".join(md))
+    if not tables:
+        raise DataError(f"{est_path}: has no rows of the sets 'paper' or 'montecarlo' "
+                        "(column 'set'); rerun `oed trials`")
+    readme = _results_readme(root, study, "\n".join(md))
+    check_output_file(root / "README.md", "the results README")
+    with OutputSet(out, TABLE_FILES, "oed table") as s:
+        write_csv(s.path("variance.csv"), table)
+        write_text(s.path("variance.md"), "\n".join(md))
+        report.variance_figure(big[big["converged"].astype(bool)], cfg.nominal, cfg.names,
+                               s.path("variance.png"), crb_var=crb, units=cfg.units)
+        write_json(s.path("findings.json"), facts)
+    write_text(root / "README.md", readme)
     return facts
 
 
-def _write_results_readme(root: Path, study, variance_md: str) -> None:
-    """results/STUDY/README.md: what the run found, with the figures and the table."""
-    import json
-
+def _results_readme(root: Path, study, variance_md: str) -> str:
+    """The text of results/STUDY/README.md: what the run found, figures and table."""
     lines = [f"# Results of the study `{study.name}`", "",
              f"Written by `oed table` from the files of this directory (`make all "
              f"STUDY={study.source}`); regenerate them rather than editing by hand.", ""]
     summ = root / "design" / "summary.json"
     if summ.exists():
-        s = json.loads(summ.read_text())
-        sp = s["scaled_prbs"]
-        lines += ["## Input design", "",
-                  f"- trace F(u*) / trace F(PRBS) = **{s['ratio']:.3f}** ({s['solver']}, "
-                  f"{s['iterations']} iterations, {s['seconds']:.2f} s, {s['status']}); "
-                  f"design theta: {s['theta_source']}",
-                  f"- largest feasible PRBS scaling x{sp['alpha']:.3f} (bound by "
-                  f"{sp['binding']}); u* vs that scaled PRBS: "
-                  f"**{s['ratio_vs_scaled_prbs']:.3f}**",
-                  "- max violation: " + ", ".join(f"{k} {v:.2g}"
-                                                  for k, v in s["max_violation"].items()),
-                  "- active samples: " + ", ".join(f"{k} {v}" for k, v in s["active"].items())]
-        if s.get("qcqp"):
-            q = s["qcqp"]
-            lines.append(f"- Ipopt QCQP baseline: ratio {q['ratio']:.3f} (vs scaled PRBS "
-                         f"{q['ratio_vs_scaled_prbs']:.3f}), {q['iterations']} iterations, "
-                         f"{q['seconds']:.1f} s, {q['status']}, max violation "
-                         f"{max(q['max_violation'].values()):.2g}")
-        lines += ["", "![Fig. 4](design/figure4.png)", "", "![Fig. 5](design/figure5.png)", ""]
+        s = read_json(summ, "design summary", DataError)
+        try:
+            lines += _design_lines(s)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise DataError(f"{summ}: field {exc}: missing or malformed; rerun `oed design "
+                            f"{study.source}`") from None
     lines += ["## Identification", "", "![estimates](table/variance.png)", "",
               variance_md.replace("# Variance of the estimates", "## Variance of the estimates")]
-    write_text(root / "README.md", "\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
+
+
+def _design_lines(s: dict) -> list:
+    """The README lines of a design summary."""
+    sp = s["scaled_prbs"]
+    lines = ["## Input design", "",
+              f"- trace F(u*) / trace F(PRBS) = **{s['ratio']:.3f}** ({s['solver']}, "
+              f"{s['iterations']} iterations, {s['seconds']:.2f} s, {s['status']}); "
+              f"design theta: {s['theta_source']}",
+              f"- largest feasible PRBS scaling x{sp['alpha']:.3f} (bound by "
+              f"{sp['binding']}); u* vs that scaled PRBS: "
+              f"**{s['ratio_vs_scaled_prbs']:.3f}**",
+              "- max violation: " + ", ".join(f"{k} {v:.2g}"
+                                              for k, v in s["max_violation"].items()),
+              "- active samples: " + ", ".join(f"{k} {v}" for k, v in s["active"].items())]
+    if s.get("qcqp"):
+        q = s["qcqp"]
+        lines.append(f"- Ipopt QCQP baseline: ratio {q['ratio']:.3f} (vs scaled PRBS "
+                     f"{q['ratio_vs_scaled_prbs']:.3f}), {q['iterations']} iterations, "
+                     f"{q['seconds']:.1f} s, {q['status']}, max violation "
+                     f"{max(q['max_violation'].values()):.2g}")
+    lines += ["", "![Fig. 4](design/figure4.png)", "", "![Fig. 5](design/figure5.png)", ""]
+    return lines
 
 
 # ------------------------------------------------------------------ fit (lab data)
@@ -416,18 +497,21 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
     study = load_study(study_path)
     names = study.model.names
     ids, U, Y = read_trials_csv(data_path, study.N, study.T, study.model)
+    out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / Path(data_path).stem
+    check_output_dir(out, FIT_FILES, "oed fit")
     theta0, source = design_theta(study, study_path, theta_spec, root)
     exp = Experiment.from_study(study)
+    exp.model.check_stable(theta0, source, "fits started there")
     est = Estimator(exp.maps)
     rows = []
     for j, (u, y) in enumerate(zip(U, Y)):
         fit = est.fit(u, y, theta0=theta0, multistarts=study.trials.multistarts, seed=j)
+        _finite_or_fail(fit.cost, f"{data_path}: trial {ids[j]:g}",
+                        f"the fit's cost (max |{study.model.input_name}| = "
+                        f"{np.max(np.abs(u)):.3g})")
         rows.append({"trial": ids[j], **fit.to_dict()})
     joint = est.fit(U, Y, theta0=theta0, multistarts=study.trials.multistarts, seed=0)
     df = pd.DataFrame(rows)
-    out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / Path(data_path).stem
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "estimates.csv", df)
     ok = df[df["converged"]]
     summary = _theta_json(joint.theta, names, source=f"joint fit of all {len(ids)} trials",
                           cost=joint.cost, converged=bool(joint.converged),
@@ -435,5 +519,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
                           else None,
                           n_trials=len(ids), n_converged=int(len(ok)), start=source,
                           data=str(data_path))
-    write_json(out / "theta.json", summary)
+    with OutputSet(out, FIT_FILES, "oed fit") as s:
+        write_csv(s.path("estimates.csv"), df)
+        write_json(s.path("theta.json"), summary)
     return summary

@@ -157,7 +157,7 @@ def test_model_text_output(capsys):
 def test_model_theta_file_changes_A(capsys, tmp_path, model_json, nested):
     cfg = load_model(MODEL)
     theta = dict(zip(NAMES, cfg.nominal.tolist()))
-    theta.update(K1=-500.0, K3=-60.0, J1=3.0, tau=0.1)
+    theta.update(K1=-400.0, K3=-100.0, J1=3.0, tau=0.09)   # a stable closed loop
     f = write_theta(tmp_path / "theta.json", theta, nested)
     r = run_json(capsys, "model", MODEL, "--theta", f, "--json")
     assert r["parameters"] == pytest.approx(theta)
@@ -336,7 +336,7 @@ def test_fim_input_csv_doubled_prbs_gives_four_times_F(capsys, tmp_path, fim_jso
 def test_fim_theta_option(capsys, tmp_path, small):
     study, model, maps, u = small
     theta = dict(zip(NAMES, study.model.nominal.tolist()))
-    theta.update(K2=-600.0, l12=0.3)
+    theta.update(K2=-450.0, l12=0.28)   # a stable closed loop
     f = write_theta(tmp_path / "theta.json", theta)
     r = run_json(capsys, "fim", SMALL, "--theta", f, "--json")
     th = np.array([theta[n] for n in NAMES])

@@ -30,12 +30,14 @@ class DesignProblem:
     criterion : Criterion
     constraints : ConstraintSet
     u0 : (N,) start input (Nm)
+    source : the study file, named by the infeasible-start message
     """
 
     maps_at: MapsAt
     criterion: Criterion
     constraints: ConstraintSet
     u0: np.ndarray
+    source: str = "the study"
 
     @property
     def N(self) -> int:
@@ -58,13 +60,19 @@ class DesignProblem:
         bad = self.constraints.first_violated(self.u0)
         if bad is not None:
             name, amount = bad
+            c = self.constraints.report(self.u0)[name]
+            field = {"input": "design.input_limit",
+                     "autocorrelation": "design.autocorrelation.beta"}.get(
+                         name, f"design.output_limits.{name}")
             raise InfeasibleStartError(
-                f"the start input violates the '{name}' constraint by {amount:.4g} "
-                f"(bound {self.constraints.report(self.u0)[name]['bound']:g}); "
-                "the design needs a feasible start: lower the PRBS amplitude or relax the limit")
+                f"{self.source}: field '{field}': the start input (the baseline PRBS) violates "
+                f"the '{name}' constraint by {amount:.4g} (bound {c['bound']:g}, reached "
+                f"{c['max_abs']:.4g}); the design needs a feasible start: relax {field} or "
+                "lower baseline.amplitude")
 
 
-def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None) -> DesignProblem:
+def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None,
+                  source: str = "the study") -> DesignProblem:
     """Assemble the constraints of a study's ``design`` block at ``maps_at``.
 
     Parameters
@@ -72,6 +80,7 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     maps_at : MapsAt  maps at the design theta (derivatives needed for F)
     design : oed.config.DesignConfig
     u0 : (N,) start input, also the autocorrelation reference (the paper's PRBS)
+    source : the study file (named by the infeasible-start message)
     """
     u0 = np.asarray(u0, dtype=float)
     outputs = []
@@ -83,4 +92,4 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     band = AutocorrelationBand(autocorr(u0, design.max_lag), design.beta, design.gamma)
     cons = ConstraintSet(InputBox(design.input_limit), outputs, band, StepBound(design.step_bound))
     crit = make_criterion(criterion_name or design.criterion)
-    return DesignProblem(maps_at, crit, cons, u0)
+    return DesignProblem(maps_at, crit, cons, u0, str(source))
