@@ -66,6 +66,18 @@ def worker_maps(study_path: str) -> dict:
             "cold_total": time.perf_counter() - t0}
 
 
+def worker_memory(study_path: str) -> dict:
+    """`oed fim` (maps with the x0 derivatives, F of the PRBS): wall time and peak RSS."""
+    import resource
+
+    t0 = time.perf_counter()
+    from oed.stages import fim_report
+
+    r = fim_report(study_path)
+    return {"N": r["N"], "seconds": time.perf_counter() - t0, "trace": r["trace"],
+            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
 def worker_design(study_path: str, method: str) -> dict:
     t0 = time.perf_counter()
     from oed.config import load_study
@@ -111,7 +123,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.worker:
         kind, *rest = args.worker
-        res = worker_maps(*rest) if kind == "maps" else worker_design(*rest)
+        res = {"maps": worker_maps, "memory": worker_memory}.get(kind, worker_design)(*rest)
         print(json.dumps(res))
         return
 
@@ -128,6 +140,17 @@ def main() -> None:
                 continue
             print(f"{N:>6} {r['import']:8.3f} {r['build']:8.3f} {r['maps_eval']:8.3f} "
                   f"{r['fim']:8.4f} {r['Q']:8.4f} {r['cold_total']:11.3f}")
+        print()
+        print("== peak memory of `oed fim` against N (fresh process each; FFT products "
+              "above N = 1024) ==")
+        print(f"{'N':>6} {'seconds':>8} {'peak MB':>8}")
+        for N in ([300, 2000] if args.quick else [300, 2000, 5000, 10000, 20000]):
+            r = run_sub(["memory", str(studies.get(N) or study_for(N, tmp))], args.cap)
+            if "error" in r:
+                print(f"{N:>6} {r['error']}")
+                continue
+            print(f"{N:>6} {r['seconds']:8.2f} {r['peak_mb']:8.0f}")
+            sys.stdout.flush()
         print()
         print("== input design: successive QP (qpOASES, OSQP) vs Ipopt QCQP ==")
         print(f"{'N':>6} {'method':>8} {'wall(s)':>8} {'setup':>7} {'iters':>6} {'s/iter':>8} "

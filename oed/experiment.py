@@ -55,7 +55,10 @@ class Experiment:
         """F(u) at theta with the study's scaling and Sigma, its criteria and Cramer-Rao std."""
         theta = self.study.model.check_theta(theta)
         names = self.study.model.names
-        F = self.maps.at(theta).fim(u)
+        with np.errstate(over="ignore", invalid="ignore"):
+            F = self.maps.at(theta).fim(u)
+        if not np.all(np.isfinite(F)):
+            raise FloatingPointError("the Fisher information is not finite (an overflow)")
         w = np.linalg.eigvalsh(0.5 * (F + F.T))
         tol = max(w[-1], 0.0) * F.shape[0] * np.finfo(float).eps * 10
         rank = int(np.sum(w > tol))

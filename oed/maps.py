@@ -63,6 +63,27 @@ def _lower_toeplitz(col: np.ndarray) -> np.ndarray:
     return np.where(idx >= 0, col[np.clip(idx, 0, None)], 0.0)
 
 
+#: Above this N, outputs and sensitivities use FFT products (memory O(N p)) instead of
+#: the dense (N, N) Toeplitz matrix of the input (8 N^2 bytes: 3.2 GB at N = 20000).
+#: At and below it the dense product is kept: it is exact to the last bit and fast.
+DENSE_MAX_N = 1024
+
+
+def _causal_convolve(u: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """y[k] = sum_{j <= k} u[k - j] h[j] for u (N,) and h (N, c): (N, c).
+
+    Equals ``_lower_toeplitz(u) @ h``; for N > :data:`DENSE_MAX_N` it is
+    computed by FFT without forming the (N, N) matrix.
+    """
+    N = u.shape[0]
+    if N <= DENSE_MAX_N:
+        return _lower_toeplitz(u) @ h
+    nfft = 1 << int(np.ceil(np.log2(2 * N)))
+    Fu = np.fft.rfft(u, nfft)
+    Fh = np.fft.rfft(h, nfft, axis=0)
+    return np.fft.irfft(Fu[:, None] * Fh, nfft, axis=0)[:N]
+
+
 def _correlate_adjoint(h: np.ndarray, r: np.ndarray) -> np.ndarray:
     """g[a] = sum_c sum_{K >= a} r[K, c] h[K - a, c]: the adjoint of causal convolution.
 
@@ -264,8 +285,8 @@ class MapsAt:
     def outputs(self, u, x0=None) -> np.ndarray:
         """Noise-free outputs y_1..y_N of every model output for input u (N,): (N, ny)."""
         u = self._u(u)
-        Tu = _lower_toeplitz(u)                          # Tu[k, j] = u[k - j]
-        return Tu @ self.h + np.einsum("kjs,s->kj", self.O, self._x0(x0))
+        # Tu @ h with Tu[k, j] = u[k - j] (FFT for large N)
+        return _causal_convolve(u, self.h) + np.einsum("kjs,s->kj", self.O, self._x0(x0))
 
     def sensitivity(self, u, x0=None, whiten: bool = False) -> np.ndarray:
         """Measured-output sensitivities dy_k/dtheta (scaled): (N, m, p).
@@ -282,9 +303,8 @@ class MapsAt:
             idx = list(self.maps.groups["measured"])
             dh = self.dh[:, idx, :]
             dO = self.dO[:, idx, :, :] if with_x0 and self.dO is not None else None
-        Tu = _lower_toeplitz(u)
         N, m, p = dh.shape
-        S = (Tu @ dh.reshape(N, m * p)).reshape(N, m, p)
+        S = _causal_convolve(u, dh.reshape(N, m * p)).reshape(N, m, p)
         return S + self._x0_term(dO, x0)
 
     # ------------------------------------------------------------------ information

@@ -109,10 +109,12 @@ def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
     if not input_csv:
         u = exp.baseline()
         source = "baseline PRBS"
-    rep = exp.fim_report(u, theta)
-    _finite_or_fail(rep["fim"], f"{source if input_csv else study_path}",
-                    f"the Fisher information (max |u| = {np.max(np.abs(u)):.3g}, sigma = "
-                    f"{study.noise} from field 'experiment.sigma' of {study_path})")
+    try:
+        rep = exp.fim_report(u, theta)
+    except FloatingPointError:
+        _finite_or_fail(np.inf, f"{source if input_csv else study_path}",
+                        f"the Fisher information (max |u| = {np.max(np.abs(u)):.3g}, sigma = "
+                        f"{study.noise} from field 'experiment.sigma' of {study_path})")
     rep["input"] = source
     rep["u"] = u              # the input itself (N,): so that others can recompute F
     rep["theta"] = dict(zip(study.model.names, rep["theta"]))
