@@ -158,6 +158,14 @@ def _sigma(ex: Reader, model: ModelConfig) -> tuple:
     return tuple(o.noise for o in measured)
 
 
+def _finite(x) -> bool:
+    """True for a number that is a finite double (an int too large for a float is not)."""
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
 def _published(pr: Reader, model: ModelConfig) -> dict:
     """``trials.published``: {source: str, variances: {name: [var PRBS, var u*]}}."""
     if not pr.data:
@@ -170,7 +178,7 @@ def _published(pr: Reader, model: ModelConfig) -> dict:
             vr.fail(f"unknown parameter; estimable parameters of model {model.name!r}: "
                     f"{model.names}", str(name))
         ok = isinstance(v, list) and len(v) == 2 and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+            isinstance(x, (int, float)) and not isinstance(x, bool) and _finite(x)
             and x > 0 for x in v)
         if not ok:
             vr.fail(f"expected [variance under the PRBS, variance under u*], two numbers > 0, "
@@ -192,8 +200,12 @@ def load_study(path) -> StudyConfig:
     name = r.string("name", default=path.stem)
     model_rel = r.string("model")
     model_path = (path.parent / model_rel) if not Path(model_rel).is_absolute() else Path(model_rel)
-    if not model_path.exists():
-        r.fail(f"model file {str(model_path)!r} does not exist", "model")
+    try:
+        is_file = model_path.is_file()
+    except (OSError, ValueError) as exc:     # a name too long, a NUL byte
+        r.fail(f"cannot use {model_rel[:60]!r} as a model file: {exc}", "model")
+    if not is_file:
+        r.fail(f"model file {str(model_path)!r} does not exist or is not a file", "model")
     full = load_model(model_path)
     estimate = r.names("estimate", default=full.names)
     if not estimate:

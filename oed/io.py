@@ -130,6 +130,21 @@ def write_input_csv(path, u, T: float, column: str = "u") -> None:
     write_csv(path, pd.DataFrame({"t": np.arange(u.size) * T, column: u}))
 
 
+def _to_float(col: pd.Series) -> pd.Series:
+    """A column as floats; what is not a number becomes NaN (reported by the caller)."""
+    try:
+        return pd.to_numeric(col, errors="coerce").astype(float)
+    except (OverflowError, ValueError, TypeError):       # e.g. an integer of 400 digits
+
+        def one(v):
+            try:
+                return float(v)
+            except (ValueError, TypeError, OverflowError):
+                return np.nan
+
+        return col.map(one).astype(float)
+
+
 def read_numeric_csv(path, columns) -> pd.DataFrame:
     """Read a CSV and return its ``columns`` as floats, every value finite.
 
@@ -158,7 +173,7 @@ def read_numeric_csv(path, columns) -> pd.DataFrame:
     dup = [c for c in columns if f"{c}.1" in df.columns]
     if dup:
         raise DataError(f"{path}: column '{dup[0]}' is given twice in the header")
-    num = df[list(columns)].apply(pd.to_numeric, errors="coerce").astype(float)
+    num = df[list(columns)].apply(_to_float)
     bad = ~np.isfinite(num.to_numpy())
     if bad.any():
         r, c = np.argwhere(bad)[0]

@@ -21,6 +21,14 @@ class ConfigError(ValueError):
     """A configuration or data file is invalid; the message names file and field."""
 
 
+def _short(value, width: int = 24) -> str:
+    """A value for a message, long numbers shortened (``1000...000 (401 digits)``)."""
+    text = str(value)
+    if len(text) <= width:
+        return text
+    return f"{text[:8]}...{text[-4:]} ({len(text)} characters)"
+
+
 class Reader:
     """Typed access to a YAML mapping that reports ``file: field: problem``."""
 
@@ -58,7 +66,11 @@ class Reader:
         val = self.raw(key, default)
         if isinstance(val, bool) or not isinstance(val, (int, float)):
             self.fail(f"expected a number, got {val!r}", key)
-        val = float(val)
+        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        try:
+            val = float(val)
+        except OverflowError:
+            self.fail(f"value {_short(val)} is outside the allowed range {rng}", key)
         rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
         bad = (not math.isfinite(val) or val < lo or val > hi
                or (lo_open and val == lo) or (hi_open and val == hi))
@@ -71,7 +83,7 @@ class Reader:
         if isinstance(val, bool) or not isinstance(val, int):
             self.fail(f"expected an integer, got {val!r}", key)
         if val < lo or val > hi:
-            self.fail(f"value {val} is outside the allowed range [{lo}, {hi}]", key)
+            self.fail(f"value {_short(val)} is outside the allowed range [{lo}, {hi}]", key)
         return int(val)
 
     def choice(self, key, options, default=...):
