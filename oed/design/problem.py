@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -30,12 +30,29 @@ class DesignProblem:
     criterion : Criterion
     constraints : ConstraintSet
     u0 : (N,) start input (Nm)
+    reference : (N,) the input the design is compared with (the baseline PRBS,
+        also the autocorrelation reference); None: ``u0``.  A multistart run
+        starts elsewhere but keeps the PRBS as reference.
     """
 
     maps_at: MapsAt
     criterion: Criterion
     constraints: ConstraintSet
     u0: np.ndarray
+    reference: np.ndarray | None = None
+
+    @property
+    def u_ref(self) -> np.ndarray:
+        return self.u0 if self.reference is None else self.reference
+
+    def reference_values(self):
+        """(J, trace F) of the reference input: the denominators of the reported ratios."""
+        F = self.fim(self.u_ref)
+        return self.criterion.value(F), float(np.trace(F))
+
+    def with_start(self, u0) -> "DesignProblem":
+        """The same problem (constraints, reference) from another start input."""
+        return replace(self, u0=np.asarray(u0, dtype=float), reference=self.u_ref)
 
     @property
     def N(self) -> int:

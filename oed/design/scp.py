@@ -11,8 +11,16 @@ At the iterate ``u_bar``:
    constraint exactly -- the true quadratic autocorrelation band included --
    and lowers the true criterion; otherwise the radius is halved and the QP
    solved again.
-4. Stop when ``|J_new - J_old| / |J_old| < E_stop`` (converged) or at
-   ``max_iterations``; the reason is reported.
+4. Stop rule ``optimality`` (default): stop when the decrease that the QP
+   predicts at the full step bound, ``-g^T d / |J|``, is below
+   ``optimality_tolerance`` -- a stationarity measure of the linearized
+   problem, which does not stop while J still moves slowly.  Stop rule
+   ``relative_change`` (the paper's): stop when ``|J_new - J_old| / |J_old|
+   < E_stop``.  Either way at most ``max_iterations``; the reason is reported.
+5. Step bound: fixed at ``step_bound`` (the paper's), or with
+   ``adaptive_step`` doubled after a full step (the bound was active, no
+   rejection) up to ``max_step_bound`` and kept at the halved value after a
+   rejection, so that far from a solution the run takes large steps.
 """
 from __future__ import annotations
 
@@ -22,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ._blas import single_threaded_blas
 from .problem import DesignProblem
 from .subproblem import QPFailure, SubproblemSolver
 
@@ -34,9 +43,14 @@ log = logging.getLogger(__name__)
 class SCPOptions:
     """Options of the successive QP.
 
-    solver : 'qpoases' | 'osqp'
-    step_bound : Eq. 9 radius (Nm)
-    stop_tolerance : E_stop on the relative change of J
+    solver : 'dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp' (see :data:`.subproblem.QP_BACKENDS`)
+    step_bound : Eq. 9 radius (Nm); the start value when ``adaptive_step``
+    stop_rule : 'optimality' (predicted relative decrease at ``step_bound``
+        below ``optimality_tolerance``) | 'relative_change' (the paper's E_stop)
+    stop_tolerance : E_stop on the relative change of J (rule 'relative_change')
+    optimality_tolerance : bound on ``-g^T d / |J|`` (rule 'optimality')
+    adaptive_step : grow the step bound after full steps, shrink after rejections
+    max_step_bound : cap of the adaptive step bound (Nm)
     max_iterations : cap on accepted iterations
     prox : proximal weight relative to ||g||_inf / step_bound (keeps the QP strictly convex)
     margin : relative tightening of linear bounds in the QP, so that solver
@@ -45,13 +59,38 @@ class SCPOptions:
     max_shrinks : halvings of the radius tried before giving up at an iterate
     """
 
-    solver: str = "qpoases"
+    solver: str = "dual"
     step_bound: float = 0.5
+    stop_rule: str = "optimality"
     stop_tolerance: float = 1e-3
+    optimality_tolerance: float = 1e-6
+    adaptive_step: bool = True
+    max_step_bound: float = 4.0
     max_iterations: int = 200
     prox: float = 1e-3
     margin: float | None = None
     max_shrinks: int = 30
+
+    def __post_init__(self):
+        if self.stop_rule not in ("optimality", "relative_change"):
+            raise ValueError(f"unknown stop rule {self.stop_rule!r}; allowed: "
+                             "['optimality', 'relative_change']")
+
+    @classmethod
+    def from_config(cls, design, solver: str | None = None) -> "SCPOptions":
+        """The options of a study's ``design`` block (:class:`oed.config.DesignConfig`)."""
+        return cls(solver=solver or design.solver, step_bound=design.step_bound,
+                   stop_rule=design.stop_rule, stop_tolerance=design.stop_tolerance,
+                   optimality_tolerance=design.optimality_tolerance,
+                   adaptive_step=design.adaptive_step, max_step_bound=design.max_step_bound,
+                   max_iterations=design.max_iterations)
+
+    @classmethod
+    def paper(cls, **kw) -> "SCPOptions":
+        """The paper's setting: fixed step bound 0.5 Nm, relative-change stop E_stop = 1e-3."""
+        base = {"step_bound": 0.5, "stop_rule": "relative_change", "stop_tolerance": 1e-3,
+                "adaptive_step": False}
+        return cls(**{**base, **kw})
 
 
 @dataclass
@@ -73,6 +112,9 @@ class DesignResult:
     qp_solves: int = 0
     qp_seconds: float = 0.0
     shrinks: int = 0
+    optimality: float = float("nan")
+    qp_stats: dict = field(default_factory=dict)
+    multistart: dict | None = None
 
     @property
     def ratio(self) -> float:
@@ -100,44 +142,71 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     DesignResult
     """
     opt = options or SCPOptions()
+    with single_threaded_blas():
+        return _successive_qp(problem, opt, progress)
+
+
+def _successive_qp(problem, opt, progress):
     problem.check_start()
     cons = problem.constraints
     t0 = time.perf_counter()
     u = problem.u0.copy()
     J, g, F = problem.objective_and_gradient(u)
-    J0, trF0 = J, float(np.trace(F))
-    history = [_row(0, J, F, 0.0, cons, u, t0)]
+    J0, trF0 = problem.reference_values()
+    history = [_row(0, J, F, 0.0, cons, u, t0, opt.step_bound, float("nan"))]
     status = "max_iterations"
     qp_time, shrinks = 0.0, 0
-    log.info("iteration 0: J = %.6g, trace F = %.6g", J, trF0)
+    log.info("iteration 0: J = %.6g, trace F = %.6g", J, np.trace(F))
     # output limits that no input in the box can reach are dropped for good (exact)
     live = [c for c in cons.outputs if not c.can_never_bind(cons.box.limit)]
     A_fixed = np.vstack([c.G for c in live]) if live else np.zeros((0, problem.N))
     m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
     qp = SubproblemSolver(problem.N, A_fixed, m_var, opt.solver)
     margin = qp.backend.margin if opt.margin is None else opt.margin
+    r_ref = opt.step_bound                       # the "full" step bound of the stop rule
+    r_max = max(opt.max_step_bound, r_ref) if opt.adaptive_step else r_ref
+    radius0 = r_ref
+    chi = float("nan")
     it = 0
+
+    def qp_step(radius, box_lo, box_hi, var, gn):
+        lbd, ubd = np.maximum(box_lo, -radius), np.minimum(box_hi, radius)
+        rows = [c.all_rows(u, radius, margin) for c in live]
+        fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows])) \
+            if rows else None
+        return qp.solve(gn, opt.prox / radius, lbd, ubd, fixed, var)
+
     for it in range(1, opt.max_iterations + 1):
-        radius = opt.step_bound
+        radius = radius0 if opt.adaptive_step else r_ref
         accepted = None
+        converged = False
         # what does not depend on the step radius is computed once per iterate
         box_lo, box_hi = cons.box.step_bounds(u, margin)
         var = cons.autocorr.linearization(u) if cons.autocorr is not None else None
         # the QP is scale invariant in g: normalize it, so that the solvers'
         # tolerances act on numbers of order one
         gn = g / max(float(np.max(np.abs(g))), 1e-300)
+        first = True
         for _ in range(opt.max_shrinks + 1):
-            lbd, ubd = np.maximum(box_lo, -radius), np.minimum(box_hi, radius)
-            rows = [c.all_rows(u, radius, margin) for c in live]
-            fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows])) \
-                if rows else None
             tq = time.perf_counter()
             try:
-                d = qp.solve(gn, opt.prox / radius, lbd, ubd, fixed, var)
+                d = qp_step(radius, box_lo, box_hi, var, gn)
             except QPFailure as exc:
                 log.warning("iteration %d: %s; shrinking the step", it, exc)
                 d = None
             qp_time += time.perf_counter() - tq
+            if d is not None and first and opt.stop_rule == "optimality":
+                # predicted decrease of the linear model at the full step bound
+                chi = -float(g @ d) / max(abs(J), 1e-300)
+                if chi < opt.optimality_tolerance and radius < r_ref:
+                    tq = time.perf_counter()
+                    try:
+                        chi = -float(g @ qp_step(r_ref, box_lo, box_hi, var, gn)) / max(abs(J), 1e-300)
+                    except QPFailure:
+                        pass
+                    qp_time += time.perf_counter() - tq
+                converged = chi < opt.optimality_tolerance
+            first = False
             if d is not None:
                 v = u + d
                 Jv, gv, Fv = problem.objective_and_gradient(v)
@@ -156,25 +225,35 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
         v, Jv, gv, Fv, d = accepted
         rel = abs(Jv - J) / max(abs(J), 1e-300)
         u, J, g, F = v, Jv, gv, Fv
-        row = _row(it, J, F, float(np.max(np.abs(d))), cons, u, t0)
+        step = float(np.max(np.abs(d)))
+        row = _row(it, J, F, step, cons, u, t0, radius, chi)
         history.append(row)
-        log.info("iteration %d: J = %.6g, trace F = %.6g, step %.3g, rel. change %.2e",
-                 it, J, row["trace_F"], row["step"], rel)
+        log.info("iteration %d: J = %.6g, trace F = %.6g, step %.3g (bound %.3g), rel. change "
+                 "%.2e, predicted %.2e", it, J, row["trace_F"], step, radius, rel, chi)
         if progress is not None:
             progress(row, u)
-        if rel < opt.stop_tolerance:
+        if opt.adaptive_step:
+            # grow after a full step taken at the first try; keep a shrunk bound
+            full = step >= 0.99 * radius and radius == radius0
+            radius0 = min(2.0 * radius, r_max) if full else radius
+        if opt.stop_rule == "relative_change" and rel < opt.stop_tolerance:
+            status = "converged"
+            break
+        if converged:
             status = "converged"
             break
     seconds = time.perf_counter() - t0
+    trF = float(np.trace(F))
     log.info("successive QP (%s) stopped: %s after %d iterations, %.2f s (QP %.2f s); "
-             "trace F ratio %.4g", opt.solver, status, it, seconds, qp_time, np.trace(F) / trF0)
-    return DesignResult(u=u, J=J, J0=J0, trace_F=float(np.trace(F)), trace_F0=trF0, iterations=it,
+             "trace F ratio %.4g", opt.solver, status, it, seconds, qp_time, trF / trF0)
+    return DesignResult(u=u, J=J, J0=J0, trace_F=trF, trace_F0=trF0, iterations=it,
                         seconds=seconds, status=status, solver=opt.solver, history=history,
                         max_violation=cons.violations(u), active=cons.active_counts(u),
-                        qp_solves=qp.n_solves, qp_seconds=qp_time, shrinks=shrinks)
+                        qp_solves=qp.n_solves, qp_seconds=qp_time, shrinks=shrinks,
+                        optimality=chi, qp_stats=qp.stats)
 
 
-def _row(it, J, F, step, cons, u, t0) -> dict:
+def _row(it, J, F, step, cons, u, t0, radius=float("nan"), chi=float("nan")) -> dict:
     return {"iteration": it, "J": J, "trace_F": float(np.trace(F)), "step": step,
             "max_autocorr_violation": cons.autocorr.violation(u) if cons.autocorr else 0.0,
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0, "step_bound": radius, "optimality": chi}

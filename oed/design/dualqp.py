@@ -1,0 +1,174 @@
+"""A purpose-built exact solver for "identity Hessian + box + a few rows".
+
+The QP in the step ``d`` (N,) is
+
+    minimize    g^T d + (rho / 2) ||d||^2
+    subject to  l <= d <= u                 (box: handled by clipping)
+                A d <= b                    (m one-sided general rows, m << N)
+
+For multipliers ``mu >= 0`` (m,) of the rows the box-constrained minimizer
+of the Lagrangian is the clip ``d(mu) = clip(-(g + A^T mu) / rho, l, u)``,
+so only the m multipliers are unknown.  They maximize the dual
+
+    psi(mu) = g^T d(mu) + (rho / 2) ||d(mu)||^2 + mu^T (A d(mu) - b),   mu >= 0,
+
+a concave, continuously differentiable, piecewise-quadratic function with
+gradient ``A d(mu) - b`` and generalized Hessian ``-A_F A_F^T / rho`` (F:
+the coordinates that are not clipped).  A projected Newton method
+(Bertsekas 1982) with an Armijo search along the projection arc finds it:
+rows with ``mu_i = 0`` that are satisfied are held at zero, the Newton
+system of the others is one (m_R, m_R) Cholesky factorization, and on the
+final piece the full step is exact.  No N x N matrix is ever formed; each
+iteration costs a few (m, N) products.
+
+A point is returned only when the KKT conditions hold to ``tol`` (rows
+feasible to ``tol``, complementary, ``mu >= 0``; the box holds exactly by
+construction), so the answer is the exact solution up to ``tol``; otherwise
+:class:`DualQPFailure` is raised and the caller retries with a general
+solver.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+__all__ = ["DualQPFailure", "dual_active_set"]
+
+log = logging.getLogger(__name__)
+
+
+class DualQPFailure(RuntimeError):
+    """The dual Newton method did not reach a KKT point."""
+
+
+def dual_active_set(g, rho, l, u, A, b, mu0=None, tol=1e-10, max_iter=200):
+    """Solve the QP above; returns ``(d (N,), mu (m,), iterations)``.
+
+    Parameters
+    ----------
+    g : (N,) linear term;  rho : float > 0, the Hessian ``rho I``
+    l, u : (N,) box on d (l <= u)
+    A : (m, N) one-sided rows ``A d <= b``, best scaled to unit 2-norm
+        (``tol`` is absolute on ``A d``)
+    b : (m,) right-hand sides (finite)
+    mu0 : (m,) start multipliers >= 0 (a warm start), default zero
+    tol : KKT tolerance on the rows
+    max_iter : Newton iterations before :class:`DualQPFailure`
+
+    Raises
+    ------
+    DualQPFailure
+        No KKT point within ``max_iter`` iterations.
+    """
+    A = np.asarray(A, dtype=float)
+    g = np.asarray(g, dtype=float)
+    b = np.asarray(b, dtype=float)
+    m = A.shape[0]
+    mu = np.zeros(m) if mu0 is None else np.maximum(np.asarray(mu0, dtype=float), 0.0)
+
+    def evaluate(mu):
+        z = -(g + A.T @ mu) / rho
+        d = np.clip(z, l, u)
+        c = A @ d - b
+        return z, d, c, float(g @ d + 0.5 * rho * (d @ d) + mu @ c)
+
+    z, d, c, psi = evaluate(mu)
+    for it in range(1, max_iter + 1):
+        res = max(float(np.max(c, initial=0.0)),
+                  float(np.max(np.abs(c[mu > 0]), initial=0.0)))
+        if res <= tol:
+            return d, mu, it
+        free = (z > l) & (z < u)
+        # rows held at zero: mu_i = 0 and satisfied (the gradient points out of mu >= 0)
+        hold = (mu <= 0.0) & (c < 0.0)
+        step = _newton_step(A, c, rho, free, ~hold)
+        # rows at mu_i = 0 that the step would push negative are held too (once;
+        # components still negative at zero are then dropped from the direction)
+        bad = (mu <= 0.0) & (step < 0.0) & ~hold
+        if bad.any():
+            step = _newton_step(A, c, rho, free, ~(hold | bad))
+            step[(mu <= 0.0) & (step < 0.0)] = 0.0
+        if not float(step @ c) > 0.0:
+            # no ascent: the projected gradient (always an ascent direction here)
+            step = np.where((mu <= 0.0) & (c < 0.0), 0.0, c)
+        # exact search along the ray mu + a step, up to the first mu_i reaching zero
+        neg = step < 0
+        a_max = float(np.min(mu[neg] / -step[neg])) if neg.any() else np.inf
+        a = _ray_maximum(z, l, u, -(A.T @ step) / rho, rho, float(step @ c), a_max)
+        if not a > 0.0:
+            break
+        trial = mu + a * step
+        if a == a_max:
+            trial[neg & (mu + a_max * step <= 1e-15 * np.abs(mu))] = 0.0
+        trial = np.maximum(trial, 0.0)
+        zt, dt, ct, pt = evaluate(trial)
+        if np.array_equal(trial, mu):
+            break
+        mu, z, d, c, psi = trial, zt, dt, ct, pt
+    res = max(float(np.max(c, initial=0.0)), float(np.max(np.abs(c[mu > 0]), initial=0.0)))
+    if res <= tol:
+        return d, mu, max_iter
+    raise DualQPFailure(f"no KKT point after {max_iter} Newton iterations (residual {res:.3g})")
+
+
+def _newton_step(A, c, rho, free, rows):
+    """Newton direction of the dual on ``rows`` (bool, m): (A_RF A_RF^T / rho) x = c_R."""
+    step = np.zeros(c.size)
+    R = np.flatnonzero(rows)
+    if not R.size:
+        return step
+    ARF = A[R][:, free]
+    M = ARF @ ARF.T / rho
+    # rows scaled to unit norm: 1 / rho is the diagonal of a row with every
+    # coordinate free; the floor keeps the system solvable when few are
+    eps = max(1e-13 * float(np.trace(M)) / R.size, 1e-10 / rho)
+    M[np.diag_indices_from(M)] += eps
+    try:
+        cf = cho_factor(M, lower=True, check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        raise DualQPFailure(f"singular Newton system of {R.size} rows") from exc
+    x = cho_solve(cf, c[R], check_finite=False)
+    x += cho_solve(cf, c[R] - M @ x, check_finite=False)     # one refinement
+    step[R] = x
+    return step
+
+
+def _ray_maximum(z, l, u, dz, rho, slope0, a_max):
+    """Maximizer over [0, a_max] of psi along a ray, exactly.
+
+    Along ``mu + a step`` the dual's derivative is
+    ``phi'(a) = slope0 - rho sum_j dz_j (clip(z_j + a dz_j, l_j, u_j) - clip(z_j, l_j, u_j))``,
+    piecewise linear and nonincreasing in ``a``; its breakpoints are where a
+    coordinate enters or leaves the box.  Sweep them in order and return the
+    root (or ``a_max``).
+    """
+    if slope0 <= 0.0:
+        return 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = np.where(dz != 0, (l - z) / dz, np.inf)
+        t2 = np.where(dz != 0, (u - z) / dz, np.inf)
+    ta, tb = np.minimum(t1, t2), np.maximum(t1, t2)     # coordinate j free for a in (ta, tb)
+    w = rho * dz * dz                                   # slope contribution while free
+    # events: at ta the slope drops by w (if ta > 0), at tb it rises back by w
+    starts = np.where(ta > 0, ta, 0.0)
+    ok = (tb > 0) & (w > 0) & np.isfinite(tb)
+    ev_t = np.concatenate([starts[ok & (ta > 0)], tb[ok]])
+    ev_w = np.concatenate([-w[ok & (ta > 0)], w[ok]])
+    slope0_ = -float(np.sum(w[ok & (ta <= 0)]))          # slope of phi' at a = 0+
+    order = np.argsort(ev_t, kind="stable")
+    ev_t, ev_w = ev_t[order], ev_w[order]
+    keep = ev_t < a_max
+    ev_t, ev_w = ev_t[keep], ev_w[keep]
+    # slope on [t_(k-1), t_k] is slopes[k]; values at the breakpoints by cumulative sums
+    slopes = slope0_ + np.concatenate([[0.0], np.cumsum(ev_w)])
+    knots = np.concatenate([[0.0], ev_t])
+    vals = slope0 + np.concatenate([[0.0], np.cumsum(slopes[:-1] * np.diff(knots))])
+    hit = np.flatnonzero(vals[1:] <= 0.0)
+    if hit.size:
+        k = int(hit[0])                      # root on [knots[k], knots[k + 1]]
+        return float(knots[k] + vals[k] / -slopes[k]) if slopes[k] < 0 else float(knots[k])
+    if slopes[-1] < 0.0:
+        return float(min(knots[-1] + vals[-1] / -slopes[-1], a_max))
+    return a_max
