@@ -292,7 +292,7 @@ class PRBSConfig:
 @dataclass(frozen=True)
 class DesignConfig:
     criterion: str = "T"
-    solver: str = "qpoases"
+    solver: str = "dual"
     input_limit: float = 8.0
     output_limits: dict = field(default_factory=lambda: {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0})
     beta: float = 0.1
@@ -302,6 +302,15 @@ class DesignConfig:
     stop_tolerance: float = 1e-3
     max_iterations: int = 200
     qcqp_baseline: bool = True
+    stop_rule: str = "optimality"
+    optimality_tolerance: float = 1e-6
+    adaptive_step: bool = True
+    max_step_bound: float = 4.0
+    multistart: int = 1
+
+
+#: QP backends of the successive QP (oed.design.subproblem.QP_BACKENDS)
+DESIGN_SOLVERS = ["dual", "highs", "daqp", "qpoases", "osqp"]
 
 
 @dataclass(frozen=True)
@@ -367,7 +376,7 @@ def load_study(path) -> StudyConfig:
     prbs = PRBSConfig(amplitude, clock, bits, seed)
 
     d = r.sub("design", default={})
-    solver = d.choice("solver", ["qpoases", "osqp"], default="qpoases")
+    solver = d.choice("solver", DESIGN_SOLVERS, default="dual")
     input_limit = d.number("input_limit", lo=0.0, lo_open=True)
     if input_limit < amplitude:
         b.fail(f"value {amplitude:g} is outside the allowed range (0, {input_limit:g}] "
@@ -384,9 +393,15 @@ def load_study(path) -> StudyConfig:
     stop = d.number("stop_tolerance", lo=0.0, hi=1.0, lo_open=True)
     maxit = d.integer("max_iterations", default=200, lo=1, hi=100000)
     qcqp = d.boolean("qcqp_baseline", default=True)
+    stop_rule = d.choice("stop_rule", ["optimality", "relative_change"], default="optimality")
+    opt_tol = d.number("optimality_tolerance", default=1e-6, lo=0.0, hi=1.0, lo_open=True)
+    adaptive = d.boolean("adaptive_step", default=True)
+    max_step = d.number("max_step_bound", default=min(max(4.0, step), 2.0 * input_limit),
+                        lo=min(step, 2.0 * input_limit), hi=2.0 * input_limit)
+    starts = d.integer("multistart", default=1, lo=1, hi=64)
     d.done()
     design = DesignConfig(criterion, solver, input_limit, limits, beta, gamma, max_lag, step, stop,
-                          maxit, qcqp)
+                          maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts)
 
     t = r.sub("trials", default={})
     trials = TrialsConfig(

@@ -181,7 +181,7 @@ def _input_color(name: str, others: list[str]) -> str:
 
 
 # --------------------------------------------------------------------------- Fig. 4
-def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
+def figure4(t, u_opt, u_start, history, out_path, input_limit=None, multistart=None) -> Path:
     """Fig. 4 of the paper: the optimal input and the cost against the iteration.
 
     Parameters
@@ -201,6 +201,11 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
         Target PNG file; its parent directory is created if needed.
     input_limit : float, optional
         Input bound ``|u_k| <= input_limit`` (Nm), drawn as dashed lines.
+    multistart : dict, optional
+        ``DesignResult.multistart`` (keys ``starts``, ``ratios``, ``best``,
+        ``best_label``): with more than one start the ratio shown is the best
+        start's (against the PRBS) and the spread of all starts is listed;
+        ``history`` is then the best start's.
 
     Returns
     -------
@@ -244,7 +249,9 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
         # bottom: the cost per iteration
         it, J, trF = h["iteration"].to_numpy(), h["J"].to_numpy(), h["trace_F"].to_numpy()
         ax_j.plot(it, J, "o-", color=COLORS["optimal"], ms=4, lw=1.0, mfc="white", mew=1.2)
-        ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label="start (PRBS)")
+        start_label = "start (PRBS)" if not multistart or not multistart.get("best") else \
+            f"start ({multistart['best_label']})"
+        ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label=start_label)
         ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label=r"final $u^\star$")
         t_opt = bool(np.allclose(J, -trF, rtol=1e-9, atol=0.0))
         ax_j.set_ylabel(r"cost $J = -\mathrm{tr}\,F$" if t_opt else "cost $J$")
@@ -254,12 +261,17 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None) -> Path:
         if it.size > 1:
             ax_j.set_xlim(it[0] - 0.03 * (it[-1] - it[0]) - 0.5,
                           it[-1] + 0.03 * (it[-1] - it[0]) + 0.5)
+        ms = multistart if multistart and multistart.get("starts", 1) > 1 else None
         if trF[0] != 0.0:
-            ratio = trF[-1] / trF[0]
+            ratio = trF[-1] / trF[0] if ms is None else ms["ratios"][ms["best"]]
+            extra = "" if ms is None else (
+                f"\nbest of {ms['starts']} starts ({ms['best_label']}); all: "
+                + ", ".join(f"{r:.3g}" for r in ms["ratios"]))
             ax_j.text(0.98, 0.93,
                       r"$\mathrm{tr}\,F(u^\star)\,/\,\mathrm{tr}\,F(\mathrm{PRBS})$"
                       f" = {ratio:.3g}\n"
-                      f"{int(it[-1]) if float(it[-1]).is_integer() else it[-1]:g} iterations",
+                      f"{int(it[-1]) if float(it[-1]).is_integer() else it[-1]:g} iterations"
+                      + extra,
                       transform=ax_j.transAxes, ha="right", va="top",
                       bbox={"boxstyle": "round,pad=0.35", "fc": "white", "ec": "0.7"})
         ax_j.legend(**_OUTSIDE)

@@ -15,7 +15,8 @@ import pandas as pd
 
 from .config import load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
-from .design import (QCQPOptions, SCPOptions, build_problem, scaled_baseline, solve_qcqp,
+from .design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
+                     scaled_baseline, solve_qcqp,
                      successive_qp)
 from .experiment import Experiment
 from .io import (DataError, read_input_csv, read_numeric_csv, write_csv, write_input_csv,
@@ -69,7 +70,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     study_path : path of the study YAML
     theta_spec : 'nominal', a JSON file, or None (see :func:`design_theta`)
     out_dir : output directory (default results/STUDY/design)
-    solver : override of design.solver ('qpoases' | 'osqp')
+    solver : override of design.solver ('dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp')
     qcqp : override of design.qcqp_baseline (run the Ipopt QCQP too)
 
     Returns
@@ -86,9 +87,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     u_prbs = exp.baseline()
     problem = build_problem(at, study.design, u_prbs)
     d = study.design
-    opts = SCPOptions(solver=solver or d.solver, step_bound=d.step_bound,
-                      stop_tolerance=d.stop_tolerance, max_iterations=d.max_iterations)
-    res = successive_qp(problem, opts)
+    starts = prbs_starts(problem, study.prbs, d.multistart)
+    res = run_multistart(problem, successive_qp, SCPOptions.from_config(d, solver), starts)
     scaled = scaled_baseline(problem)
     summary = {
         "study": str(study_path), "theta_source": source,
@@ -101,7 +101,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
     if run_qcqp and problem.criterion.name == "T":
-        q = solve_qcqp(problem, QCQPOptions())
+        q = run_multistart(problem, solve_qcqp, QCQPOptions(), starts)   # the same starts
         summary["qcqp"] = _block(q, scaled)
     else:
         summary["qcqp"] = None
@@ -109,7 +109,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     # figures and tables, all computed before anything is written
     t = exp.times
     hist = pd.DataFrame(res.history, columns=["iteration", "J", "trace_F", "step",
-                                              "max_autocorr_violation", "seconds"])
+                                              "max_autocorr_violation", "seconds", "step_bound",
+                                              "optimality"])
     y_opt = at.outputs(res.u)
     y_prbs = at.outputs(u_prbs)
     lags = np.arange(1, d.max_lag + 1)
@@ -117,7 +118,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     write_input_csv(out / "input.csv", res.u, study.T)
     write_input_csv(out / "baseline.csv", u_prbs, study.T)
     write_csv(out / "history.csv", hist)
-    report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit)
+    report.figure4(t, res.u, u_prbs, hist, out / "figure4.png", input_limit=d.input_limit,
+                   multistart=res.multistart)
     report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
                    autocorr(u_prbs, d.max_lag), d.beta, out / "figure5.png", y_prbs=y_prbs)
     write_json(out / "summary.json", summary)
@@ -408,7 +410,7 @@ def _register_design(sub):
     p.add_argument("--theta", default=None,
                    help="'nominal' or a JSON file (default: prelim/theta_hat.json if present)")
     p.add_argument("--out", default=None, help="output directory (default results/STUDY/design)")
-    p.add_argument("--solver", choices=["qpoases", "osqp"], default=None,
+    p.add_argument("--solver", choices=["dual", "highs", "daqp", "qpoases", "osqp"], default=None,
                    help="QP solver (default: the study's design.solver)")
     p.add_argument("--no-qcqp", action="store_true", help="skip the Ipopt QCQP baseline")
     p.set_defaults(func=_design_cmd)

@@ -17,12 +17,17 @@ baseline:
   register_bits: 6    # maximum-length LFSR of period 63 clocks
   seed: 1             # initial register state (nonzero)
 design:
-  solver: qpoases     # qpoases | osqp
+  solver: dual        # dual | highs | daqp | qpoases | osqp
   input_limit: 8.0    # |u_k| <= 8 Nm
   output_limits: {a1: 0.26, a2: 0.26, delta: 0.5, u_h: 60.0}   # rad, rad, rad, Nm
   autocorrelation: {beta: 0.1, gamma: 0.01, max_lag: 150}
   step_bound: 0.5     # |u - u_bar|_inf <= 0.5 Nm per iteration
-  stop_tolerance: 1.0e-3
+  stop_rule: optimality       # optimality | relative_change (the paper's E_stop rule)
+  optimality_tolerance: 1.0e-6   # stop when the QP predicts < 1e-6 |J| at the 0.5 Nm bound
+  stop_tolerance: 1.0e-3      # E_stop of stop_rule: relative_change
+  adaptive_step: true         # double the bound after full steps (up to max_step_bound)
+  max_step_bound: 4.0         # Nm
+  multistart: 2               # the PRBS and a re-seeded PRBS, in parallel
   max_iterations: 200
   qcqp_baseline: true
 trials:

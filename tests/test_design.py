@@ -7,7 +7,6 @@ import pytest
 from oed.config import ConfigError, load_study
 from oed.design import (InfeasibleStartError, SCPOptions, build_problem, scaled_baseline,
                         solve_qcqp, successive_qp)
-from oed.design.subproblem import SubproblemSolver
 from oed.experiment import Experiment
 from oed.signals import autocorr
 
@@ -27,17 +26,26 @@ def _problem(small, criterion=None):
     return build_problem(at, study.design, exp.baseline(), criterion)
 
 
-def _run(problem, **kw):
+def _run(problem, paper=False, **kw):
     iterates = []
-    res = successive_qp(problem, SCPOptions(max_iterations=60, **kw),
-                        progress=lambda row, u: iterates.append(u.copy()))
+    opts = SCPOptions.paper(max_iterations=60, **kw) if paper else SCPOptions(max_iterations=60, **kw)
+    res = successive_qp(problem, opts, progress=lambda row, u: iterates.append(u.copy()))
     return res, iterates
 
 
-@pytest.mark.parametrize("solver", ["qpoases", "osqp"])
-def test_scp_monotone_and_feasible(small, solver):
-    problem = _problem(small)
-    res, iterates = _run(problem, solver=solver)
+@pytest.fixture(scope="module")
+def paper_runs(small):
+    """The paper's setting (fixed 0.5 Nm bound, E_stop = 1e-3) with every QP backend."""
+    out = {}
+    for solver in ("dual", "highs", "daqp", "qpoases", "osqp"):
+        problem = _problem(small)
+        out[solver] = (problem, *_run(problem, paper=True, solver=solver))
+    return out
+
+
+@pytest.mark.parametrize("solver", ["dual", "highs", "daqp", "qpoases", "osqp"])
+def test_scp_monotone_and_feasible(paper_runs, solver):
+    problem, res, iterates = paper_runs[solver]
     J = np.array([row["J"] for row in res.history])
     assert res.status == "converged"
     assert np.all(np.diff(J) <= 0.0), "J increased"
@@ -50,6 +58,41 @@ def test_scp_monotone_and_feasible(small, solver):
     assert np.all(steps <= 0.5 + 1e-12)      # Eq. 9
     # the history's trace F is the recomputed one
     assert res.history[-1]["trace_F"] == pytest.approx(np.trace(problem.fim(res.u)), rel=1e-12)
+
+
+@pytest.mark.parametrize("solver", ["dual", "highs", "daqp", "osqp"])
+def test_backends_reproduce_qpoases_in_the_paper_setting(paper_runs, solver):
+    """Same iterations and the same design as the qpOASES path (to the QP accuracy)."""
+    _, ref, _ = paper_runs["qpoases"]
+    _, res, _ = paper_runs[solver]
+    assert res.iterations == ref.iterations
+    tol = 1e-4 if solver == "osqp" else 1e-6      # OSQP: ADMM accuracy, margin 1e-5
+    assert res.ratio == pytest.approx(ref.ratio, rel=tol)
+    assert np.max(np.abs(res.u - ref.u)) < (1e-3 if solver == "osqp" else 1e-5)
+
+
+def test_optimality_stop_and_adaptive_step_go_further(small, paper_runs):
+    """The default (adaptive bound, optimality stop) ends at a stationary point past the paper's stop."""
+    problem = _problem(small)
+    res, iterates = _run(problem)
+    _, paper, _ = paper_runs["dual"]
+    assert res.status == "converged"
+    assert res.optimality < 1e-6
+    assert res.ratio > paper.ratio
+    J = np.array([row["J"] for row in res.history])
+    assert np.all(np.diff(J) <= 0.0)
+    for u in iterates:
+        assert problem.constraints.max_violation(u) == 0.0
+    steps = np.abs(np.diff(np.vstack([problem.u0] + iterates), axis=0)).max(axis=1)
+    assert steps.max() > 0.5 + 1e-9                # the bound grew ...
+    assert np.all(steps <= 4.0 * (1 + 1e-12))      # ... but never past max_step_bound
+    bounds = [row["step_bound"] for row in res.history[1:]]
+    assert all(b in (0.5 * 2.0 ** k for k in range(-30, 4)) for b in bounds)
+
+
+def test_bad_stop_rule():
+    with pytest.raises(ValueError, match="unknown stop rule 'sometime'"):
+        SCPOptions(stop_rule="sometime")
 
 
 def test_linearization_majorizes_T_criterion(small):
@@ -72,27 +115,6 @@ def test_linearization_majorizes_T_criterion(small):
         assert gap >= -1e-9 * abs(J)
     d = rng.uniform(-0.5, 0.5, problem.N)
     assert J + g @ d - problem.objective(u + d) > 0
-
-
-def test_qpoases_and_osqp_agree_on_a_subproblem(small):
-    problem = _problem(small)
-    cons = problem.constraints
-    u = problem.u0
-    J, g, _ = problem.objective_and_gradient(u)
-    lbd, ubd = cons.box.step_bounds(u)
-    lbd, ubd = np.maximum(lbd, -0.5), np.minimum(ubd, 0.5)
-    live = [c for c in cons.outputs if not c.can_never_bind(8.0)]
-    A_fixed = np.vstack([c.G for c in live])
-    rows = [c.all_rows(u, 0.5) for c in live]
-    fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows]))
-    var = cons.autocorr.linearization(u)
-    gn = g / np.abs(g).max()
-    sols = {s: SubproblemSolver(problem.N, A_fixed, 30, s).solve(gn, 1e-3 / 0.5, lbd, ubd, fixed, var)
-            for s in ("qpoases", "osqp")}
-    assert np.max(np.abs(sols["qpoases"] - sols["osqp"])) < 1e-6
-    # and it is the minimizer: no better feasible point along random feasible directions
-    obj = {s: gn @ d + 0.5 * 2e-3 * d @ d for s, d in sols.items()}
-    assert obj["qpoases"] == pytest.approx(obj["osqp"], rel=1e-7)
 
 
 def test_qcqp_baseline_is_feasible_and_improves(small):

@@ -5,11 +5,15 @@
 * :mod:`.scp`        -- the successive convex QP (the paper's Sec. 3.3)
 * :mod:`.qcqp`       -- the full nonconvex QCQP solved by Ipopt (baseline)
 * :mod:`.scaled`     -- the largest feasible scaling of the PRBS (a fair second baseline)
+* :mod:`.dualqp`     -- purpose-built exact QP solver (identity Hessian + box + few rows)
+* :mod:`.multistart` -- the design from several feasible starts, in parallel, best kept
 """
 from .problem import DesignProblem, InfeasibleStartError, build_problem
 from .scp import SCPOptions, DesignResult, successive_qp
 from .qcqp import QCQPOptions, solve_qcqp
 from .scaled import scaled_baseline
+from .multistart import prbs_starts, run_multistart
 
 __all__ = ["DesignProblem", "InfeasibleStartError", "build_problem", "SCPOptions", "DesignResult",
-           "successive_qp", "QCQPOptions", "solve_qcqp", "scaled_baseline"]
+           "successive_qp", "QCQPOptions", "solve_qcqp", "scaled_baseline", "prbs_starts",
+           "run_multistart"]

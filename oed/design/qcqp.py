@@ -57,12 +57,13 @@ def solve_qcqp(problem: DesignProblem, options: QCQPOptions | None = None) -> De
     Q = problem.maps_at.Q()
     n = Q.shape[0] - N
     Quu = Q[n:, n:]
-    J0 = -float(u0 @ Quu @ u0)
-    trF0 = float(np.trace(problem.fim(u0)))
+    u_ref = problem.u_ref
+    J0 = -float(u_ref @ Quu @ u_ref)
+    trF0 = float(np.trace(problem.fim(u_ref)))
 
     opti = ca.Opti()
     u = opti.variable(N)
-    opti.minimize(-ca.bilin(ca.DM(Quu), u, u) / abs(J0))
+    opti.minimize(-ca.bilin(ca.DM(Quu), u, u) / abs(J0))   # J0 of the reference, a scale
     L = cons.box.limit
     opti.subject_to(opti.bounded(-L, u, L))
     for c in cons.outputs:
@@ -71,7 +72,7 @@ def solve_qcqp(problem: DesignProblem, options: QCQPOptions | None = None) -> De
         opti.subject_to(opti.bounded(-c.limit, ca.mtimes(ca.DM(c.G), u) + ca.DM(c.c), c.limit))
     if cons.autocorr is not None:
         band = cons.autocorr
-        scale = float(u0 @ u0)
+        scale = float(u_ref @ u_ref)
         R0 = ca.sumsqr(u)
         R = ca.vertcat(*[ca.dot(u[: N - j], u[j:]) for j in range(1, band.max_lag + 1)])
         ref = ca.DM(band.rho_ref)

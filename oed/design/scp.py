@@ -114,6 +114,7 @@ class DesignResult:
     shrinks: int = 0
     optimality: float = float("nan")
     qp_stats: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
     multistart: dict | None = None
 
     @property
@@ -250,7 +251,7 @@ def _successive_qp(problem, opt, progress):
                         seconds=seconds, status=status, solver=opt.solver, history=history,
                         max_violation=cons.violations(u), active=cons.active_counts(u),
                         qp_solves=qp.n_solves, qp_seconds=qp_time, shrinks=shrinks,
-                        optimality=chi, qp_stats=qp.stats)
+                        optimality=chi, qp_stats=qp.stats, settings=asdict(opt))
 
 
 def _row(it, J, F, step, cons, u, t0, radius=float("nan"), chi=float("nan")) -> dict:
