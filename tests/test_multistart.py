@@ -1,0 +1,103 @@
+"""Multistart of the design, and the design block's new study fields."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from oed.config import ConfigError, load_study
+from oed.design import (SCPOptions, build_problem, prbs_starts, run_multistart, solve_qcqp,
+                        successive_qp)
+from oed.experiment import Experiment
+
+SMALL = Path(__file__).parent / "data" / "small.yaml"
+MODEL = Path(__file__).resolve().parents[1] / "models" / "seated_balance.yaml"
+
+
+@pytest.fixture(scope="module")
+def setup():
+    study = load_study(SMALL)
+    exp = Experiment.from_study(study)
+    at = exp.maps.at(study.model.nominal)
+    problem = build_problem(at, study.design, exp.baseline())
+    return study, problem
+
+
+def test_starts_are_feasible_distinct_and_deterministic(setup):
+    study, problem = setup
+    starts = prbs_starts(problem, study.prbs, 3)
+    assert [s[0] for s in starts][0] == "prbs"
+    assert len(starts) == 3
+    assert np.array_equal(starts[0][1], problem.u0)
+    for _, u in starts:
+        assert problem.constraints.max_violation(u) == 0.0
+        assert np.max(np.abs(u)) == pytest.approx(study.prbs.amplitude)
+    assert len({u.tobytes() for _, u in starts}) == 3
+    again = prbs_starts(problem, study.prbs, 3)
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(starts, again))
+    # asking for more than exist returns the feasible ones (and says so in the log)
+    assert len(prbs_starts(problem, study.prbs, 30)) < 30
+
+
+def test_multistart_is_independent_of_the_worker_count(setup):
+    study, problem = setup
+    starts = prbs_starts(problem, study.prbs, 3)
+    opts = SCPOptions(max_iterations=40)
+    one = run_multistart(problem, successive_qp, opts, starts, workers=1)
+    two = run_multistart(problem, successive_qp, opts, starts, workers=2)
+    assert np.array_equal(one.u, two.u)
+    assert one.multistart["ratios"] == two.multistart["ratios"]
+    ms = one.multistart
+    assert ms["starts"] == 3 and len(ms["ratios"]) == 3
+    assert one.ratio == max(ms["ratios"]) == ms["ratio_max"]
+    assert ms["spread"] == pytest.approx(ms["ratio_max"] - ms["ratio_min"])
+    # every start is measured against the study's PRBS, not against itself
+    ref = successive_qp(problem, opts)
+    assert ms["ratios"][0] == ref.ratio
+    assert one.trace_F0 == ref.trace_F0
+    assert max(one.max_violation.values()) == 0.0
+
+
+def test_qcqp_gets_the_same_starts(setup):
+    study, problem = setup
+    starts = prbs_starts(problem, study.prbs, 2)
+    q = run_multistart(problem, solve_qcqp, None, starts, workers=1)
+    assert q.multistart["labels"] == [s[0] for s in starts]
+    assert q.trace_F0 == pytest.approx(np.trace(problem.fim(problem.u0)), rel=1e-12)
+
+
+def _study_with(tmp_path, **design):
+    data = yaml.safe_load(SMALL.read_text())
+    data["model"] = str(MODEL)
+    data["design"].update(design)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_design_fields_load(tmp_path):
+    d = load_study(_study_with(tmp_path, solver="daqp", stop_rule="relative_change",
+                               optimality_tolerance=1e-7, adaptive_step=False,
+                               max_step_bound=2.0, multistart=3)).design
+    assert (d.solver, d.stop_rule, d.optimality_tolerance, d.adaptive_step, d.max_step_bound,
+            d.multistart) == ("daqp", "relative_change", 1e-7, False, 2.0, 3)
+    opts = SCPOptions.from_config(d)
+    assert (opts.solver, opts.stop_rule, opts.adaptive_step) == ("daqp", "relative_change", False)
+    dflt = load_study(SMALL).design
+    assert (dflt.stop_rule, dflt.adaptive_step, dflt.multistart) == ("optimality", True, 1)
+
+
+@pytest.mark.parametrize("field,value,pattern", [
+    ("stop_rule", "never", r"field 'design\.stop_rule': value 'never' is not one of"),
+    ("optimality_tolerance", 0.0, r"field 'design\.optimality_tolerance': value 0 is outside "
+                                  r"the allowed range \(0, 1\]"),
+    ("max_step_bound", 0.1, r"field 'design\.max_step_bound': value 0\.1 is outside the allowed "
+                            r"range \[0\.5, 16\]"),
+    ("multistart", 0, r"field 'design\.multistart': value 0 is outside the allowed range "
+                      r"\[1, 64\]"),
+    ("adaptive_step", "yes", r"field 'design\.adaptive_step'"),
+    ("solver", "gurobi", r"field 'design\.solver': value 'gurobi' is not one of .*'dual'"),
+])
+def test_bad_design_fields(tmp_path, field, value, pattern):
+    with pytest.raises(ConfigError, match=r"bad\.yaml: " + pattern):
+        load_study(_study_with(tmp_path, **{field: value}))
