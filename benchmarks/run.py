@@ -2,9 +2,16 @@
 
 Every measurement runs in a fresh subprocess, so "cold start" includes the
 Python and CasADi imports, and a run that exceeds its time cap is reported as
-such instead of stalling the benchmark.
+such instead of stalling the benchmark; a solver that hits the cap at one N
+is not run at the larger ones.
 
-    python benchmarks/run.py [--quick] [--cap SECONDS]
+The design solvers run in two settings: ``paper`` (fixed step bound 0.5 Nm,
+stop on the relative change of J below E_stop = 1e-3, as in the paper) and
+``default`` (the study's: optimality stop rule, adaptive step bound).  The
+growth exponent is the least-squares slope of log(time per iteration)
+against log N.
+
+    python benchmarks/run.py [--quick] [--cap SECONDS] [--sizes N ...]
 """
 from __future__ import annotations
 
@@ -66,10 +73,12 @@ def worker_maps(study_path: str) -> dict:
             "cold_total": time.perf_counter() - t0}
 
 
-def worker_design(study_path: str, method: str) -> dict:
+def worker_design(study_path: str, method: str, setting: str = "paper",
+                  starts: str = "1") -> dict:
     t0 = time.perf_counter()
     from oed.config import load_study
-    from oed.design import QCQPOptions, SCPOptions, build_problem, solve_qcqp, successive_qp
+    from oed.design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
+                            solve_qcqp, successive_qp)
     from oed.experiment import Experiment
 
     study = load_study(study_path)
@@ -77,19 +86,39 @@ def worker_design(study_path: str, method: str) -> dict:
     at = exp.maps.at(study.model.nominal)
     problem = build_problem(at, study.design, exp.baseline())
     t_setup = time.perf_counter() - t0
+    d = study.design
     if method == "ipopt":
-        res = solve_qcqp(problem, QCQPOptions())
+        solve, opts = solve_qcqp, QCQPOptions()
+    elif setting == "paper":
+        solve, opts = successive_qp, SCPOptions.paper(solver=method,
+                                                      max_iterations=d.max_iterations)
     else:
-        d = study.design
-        res = successive_qp(problem, SCPOptions(solver=method, step_bound=d.step_bound,
-                                                stop_tolerance=d.stop_tolerance,
-                                                max_iterations=d.max_iterations))
+        solve, opts = successive_qp, SCPOptions.from_config(d, solver=method)
+    if int(starts) > 1:
+        res = run_multistart(problem, solve, opts, prbs_starts(problem, study.prbs, int(starts)))
+    else:
+        res = solve(problem, opts)
     total = time.perf_counter() - t0
     per_it = res.seconds / max(res.iterations, 1)
-    return {"method": method, "N": study.N, "wall_incl_build": total, "setup": t_setup,
-            "solve": res.seconds, "iterations": res.iterations, "per_iteration": per_it,
-            "qp_seconds": res.qp_seconds, "ratio": res.ratio, "status": res.status,
-            "max_violation": max(res.max_violation.values())}
+    out = {"method": method, "setting": setting, "N": study.N, "wall_incl_build": total,
+           "setup": t_setup, "solve": res.seconds, "iterations": res.iterations,
+           "per_iteration": per_it, "qp_seconds": res.qp_seconds, "ratio": res.ratio,
+           "status": res.status, "max_violation": max(res.max_violation.values()),
+           "fallbacks": res.qp_stats.get("fallbacks", 0) if res.qp_stats else 0}
+    if res.multistart:
+        out["multistart"] = {k: res.multistart[k] for k in ("ratios", "labels", "wall_seconds")}
+    return out
+
+
+def growth_exponent(points) -> float:
+    """Slope of log(time per iteration) against log N (least squares); nan if < 2 points."""
+    import numpy as np
+
+    pts = [(n, t) for n, t in points if t > 0]
+    if len(pts) < 2:
+        return float("nan")
+    x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    return float(np.polyfit(x, y, 1)[0])
 
 
 def run_sub(args: list, cap: float) -> dict:
@@ -107,7 +136,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true", help="N = 150 and 300 only")
-    ap.add_argument("--cap", type=float, default=600.0, help="time cap per run (s)")
+    ap.add_argument("--cap", type=float, default=300.0, help="time cap per run (s)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=None, help="override the N list")
     args = ap.parse_args()
     if args.worker:
         kind, *rest = args.worker
@@ -115,7 +145,7 @@ def main() -> None:
         print(json.dumps(res))
         return
 
-    sizes = [150, 300] if args.quick else [150, 300, 600, 1200]
+    sizes = args.sizes or ([150, 300] if args.quick else [150, 300, 600, 1200, 2400])
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         studies = {N: study_for(N, tmp) for N in sizes}
@@ -129,19 +159,56 @@ def main() -> None:
             print(f"{N:>6} {r['import']:8.3f} {r['build']:8.3f} {r['maps_eval']:8.3f} "
                   f"{r['fim']:8.4f} {r['Q']:8.4f} {r['cold_total']:11.3f}")
         print()
-        print("== input design: successive QP (qpOASES, OSQP) vs Ipopt QCQP ==")
-        print(f"{'N':>6} {'method':>8} {'wall(s)':>8} {'setup':>7} {'iters':>6} {'s/iter':>8} "
-              f"{'QP s':>7} {'ratio':>7} {'max viol':>9}  status")
+        print(f"== input design (wall time incl. model build; cap {args.cap:g} s per run) ==")
+        print(f"{'N':>6} {'method':>8} {'setting':>8} {'wall(s)':>8} {'setup':>7} {'iters':>6} "
+              f"{'s/iter':>8} {'QP s':>7} {'ratio':>7} {'max viol':>9} {'fallb':>5}  status")
+        runs = [(m, "paper") for m in ("dual", "highs", "daqp", "qpoases", "osqp")] + \
+               [(m, "default") for m in ("dual", "highs", "daqp", "qpoases")] + [("ipopt", "-")]
+        timed_out: set = set()
+        per_it: dict = {}
+        last_wall: dict = {}
         for N in sizes:
-            for method in ("qpoases", "osqp", "ipopt"):
-                r = run_sub(["design", str(studies[N]), method], args.cap)
-                if "error" in r:
-                    print(f"{N:>6} {method:>8} {r['error']}")
+            for method, setting in runs:
+                key = (method, setting)
+                if key in timed_out:
+                    print(f"{N:>6} {method:>8} {setting:>8} skipped (hit the cap at a smaller N)")
                     continue
-                print(f"{N:>6} {method:>8} {r['wall_incl_build']:8.2f} {r['setup']:7.2f} "
-                      f"{r['iterations']:6d} {r['per_iteration']:8.3f} {r['qp_seconds']:7.2f} "
-                      f"{r['ratio']:7.4f} {r['max_violation']:9.2g}  {r['status']}")
+                prev = last_wall.get(key)
+                if prev is not None and 4 * prev[1] > args.cap:
+                    # even quadratic growth from the last N would exceed the cap
+                    print(f"{N:>6} {method:>8} {setting:>8} skipped ({prev[1]:.0f} s at N = "
+                          f"{prev[0]}; x4 for doubling N exceeds the cap)")
+                    timed_out.add(key)
+                    continue
+                r = run_sub(["design", str(studies[N]), method, setting], args.cap)
+                if "error" in r:
+                    print(f"{N:>6} {method:>8} {setting:>8} {r['error']}")
+                    if "timeout" in r["error"]:
+                        timed_out.add(key)
+                    continue
+                per_it.setdefault(key, []).append((N, r["per_iteration"]))
+                last_wall[key] = (N, r["wall_incl_build"])
+                print(f"{N:>6} {method:>8} {setting:>8} {r['wall_incl_build']:8.2f} "
+                      f"{r['setup']:7.2f} {r['iterations']:6d} {r['per_iteration']:8.3f} "
+                      f"{r['qp_seconds']:7.2f} {r['ratio']:7.4f} {r['max_violation']:9.2g} "
+                      f"{r['fallbacks']:5d}  {r['status']}")
                 sys.stdout.flush()
+        print()
+        print("== growth exponent of time per iteration in N (slope of log-log fit) ==")
+        for key, pts in per_it.items():
+            print(f"{key[0]:>8} {key[1]:>8}  {growth_exponent(pts):5.2f}   "
+                  f"(N = {', '.join(str(n) for n, _ in pts)})")
+        if 300 in sizes:
+            print()
+            print("== multistart: N = 300, default setting, dual, 4 starts on the available cores ==")
+            r = run_sub(["design", str(studies[300]), "dual", "default", "4"], args.cap)
+            if "error" in r:
+                print(r["error"])
+            else:
+                ms = r["multistart"]
+                print(f"wall {r['wall_incl_build']:.2f} s (starts {ms['wall_seconds']:.2f} s); "
+                      f"best ratio {r['ratio']:.4f}; all: "
+                      + ", ".join(f"{lab} {x:.4f}" for lab, x in zip(ms["labels"], ms["ratios"])))
 
 
 if __name__ == "__main__":

@@ -119,7 +119,7 @@ def _newton_step(A, c, rho, free, rows):
     R = np.flatnonzero(rows)
     if not R.size:
         return step
-    ARF = A[R][:, free]
+    ARF = A[np.ix_(R, np.flatnonzero(free))]
     M = ARF @ ARF.T / rho
     # rows scaled to unit norm: 1 / rho is the diagonal of a row with every
     # coordinate free; the floor keeps the system solvable when few are
