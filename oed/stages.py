@@ -396,6 +396,11 @@ def _design_cmd(args):
              f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
              f"{s['ratio_vs_scaled_prbs']:.4g}",
              "max violation: " + ", ".join(f"{k} {v:.2g}" for k, v in s["max_violation"].items())]
+    if s.get("multistart"):
+        ms = s["multistart"]
+        lines.append(f"multistart: {ms['starts']} starts, ratios "
+                     + ", ".join(f"{r:.4g}" for r in ms["ratios"])
+                     + f" (best: {ms['best_label']}; spread {ms['spread']:.3g})")
     if s["qcqp"]:
         q = s["qcqp"]
         lines.append(f"QCQP (Ipopt): {q['status']} after {q['iterations']} iterations, "

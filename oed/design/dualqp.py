@@ -14,12 +14,15 @@ so only the m multipliers are unknown.  They maximize the dual
 
 a concave, continuously differentiable, piecewise-quadratic function with
 gradient ``A d(mu) - b`` and generalized Hessian ``-A_F A_F^T / rho`` (F:
-the coordinates that are not clipped).  A projected Newton method
-(Bertsekas 1982) with an Armijo search along the projection arc finds it:
-rows with ``mu_i = 0`` that are satisfied are held at zero, the Newton
-system of the others is one (m_R, m_R) Cholesky factorization, and on the
-final piece the full step is exact.  No N x N matrix is ever formed; each
-iteration costs a few (m, N) products.
+the coordinates that are not clipped).  A projected Newton method finds
+it: rows with ``mu_i = 0`` that are satisfied (and rows the Newton step
+would push below zero) are held at zero, the Newton system of the others is
+one (m_R, m_R) Cholesky factorization (regularized where few coordinates
+are free), and the step length is the exact maximizer of the dual along the
+ray (:func:`_ray_maximum`: the derivative along a ray is piecewise linear,
+its breakpoints -- coordinates entering or leaving the box -- are sorted
+once).  On the final piece the full step is exact.  No N x N matrix is ever
+formed; each iteration costs a few (m, N) products.
 
 A point is returned only when the KKT conditions hold to ``tol`` (rows
 feasible to ``tol``, complementary, ``mu >= 0``; the box holds exactly by
@@ -45,6 +48,9 @@ class DualQPFailure(RuntimeError):
 
 def dual_active_set(g, rho, l, u, A, b, mu0=None, tol=1e-10, max_iter=200):
     """Solve the QP above; returns ``(d (N,), mu (m,), iterations)``.
+
+    Every array operation is vectorized over the N coordinates; the loop is
+    over Newton iterations (a few dozen).
 
     Parameters
     ----------

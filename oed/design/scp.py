@@ -95,7 +95,14 @@ class SCPOptions:
 
 @dataclass
 class DesignResult:
-    """Outcome of a design run (JSON-serializable through :meth:`summary`)."""
+    """Outcome of a design run (JSON-serializable through :meth:`summary`).
+
+    ``optimality``: the last predicted relative decrease ``-g^T d / |J|`` at
+    the full step bound (stop rule 'optimality'); ``qp_stats``: counters of
+    the constraint-generation backends (rounds, inner solves, fallbacks, the
+    largest working set); ``settings``: the SCPOptions used; ``multistart``:
+    see :func:`.multistart.run_multistart` (None for a single start).
+    """
 
     u: np.ndarray
     J: float
@@ -124,6 +131,8 @@ class DesignResult:
     def summary(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k not in ("u", "history")}
         d["ratio"] = self.ratio
+        if not np.isfinite(self.optimality):        # not measured (paper's rule, Ipopt)
+            d["optimality"] = None
         return d
 
 

@@ -139,6 +139,8 @@ class SubproblemSolver:
     * Hot-starting backends (qpOASES): ``A_fixed`` enters the QP as a
       constant and the structure never changes, so the solver restarts from
       the previous working set; one Opti function in all.
+    * Constraint-generation backends (dual, HiGHS, DAQP): see
+      :class:`ConstraintGeneration`; only the working rows reach the solver.
     * Other backends (OSQP): screened-out rows are removed and the remaining
       rows are a parameter matrix padded to a bucket of 32 rows (zero rows,
       infinite bounds), so that a handful of Opti functions serve the run.
@@ -148,7 +150,7 @@ class SubproblemSolver:
     N : int  number of input samples
     A_fixed : (m_f, N) array
     m_var : int  number of parameter rows
-    solver : 'qpoases' | 'osqp'
+    solver : 'dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp'
     """
 
     def __init__(self, N: int, A_fixed, m_var: int, solver: str = "qpoases"):
