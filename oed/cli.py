@@ -98,6 +98,11 @@ def _design_text(s: dict) -> str:
              f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
              f"{s['ratio_vs_scaled_prbs']:.4g}",
              "max violation: " + ", ".join(f"{k} {v:.2g}" for k, v in s["max_violation"].items())]
+    if s.get("multistart"):
+        ms = s["multistart"]
+        lines.append(f"multistart: {ms['starts']} starts, ratios "
+                     + ", ".join(f"{r:.4g}" for r in ms["ratios"])
+                     + f" (best: {ms['best_label']}; spread {ms['spread']:.3g})")
     if s["qcqp"]:
         q = s["qcqp"]
         lines.append(f"QCQP (Ipopt): {q['status']} after {q['iterations']} iterations, "
@@ -178,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--theta", default=None,
                    help=theta_help + " (default: prelim/theta_hat.json if present)")
     d.add_argument("--out", default=None, help="output directory (default results/STUDY/design)")
-    d.add_argument("--solver", choices=["qpoases", "osqp"], default=None,
+    d.add_argument("--solver", choices=["dual", "highs", "daqp", "qpoases", "osqp"], default=None,
                    help="QP solver (default: the study's design.solver)")
     d.add_argument("--no-qcqp", action="store_true", help="skip the Ipopt QCQP baseline")
 

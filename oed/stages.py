@@ -15,7 +15,8 @@ import pandas as pd
 
 from .config import ConfigError, load_model, load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
-from .design import (QCQPOptions, SCPOptions, build_problem, scaled_baseline, solve_qcqp,
+from .design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
+                     scaled_baseline, solve_qcqp,
                      successive_qp)
 from .baselines import LABELS, lab_signals, score_lab_baselines
 from .experiment import Experiment
@@ -150,7 +151,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     study_path : path of the study YAML
     theta_spec : 'nominal', a JSON file, or None (see :func:`design_theta`)
     out_dir : output directory (default results/STUDY/design)
-    solver : override of design.solver ('qpoases' | 'osqp')
+    solver : override of design.solver ('dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp')
     qcqp : override of design.qcqp_baseline (run the Ipopt QCQP too)
 
     Returns
@@ -176,9 +177,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     u_prbs = exp.baseline()
     problem = build_problem(at, study.design, u_prbs, source=str(study_path))
     d = study.design
-    opts = SCPOptions(solver=solver or d.solver, step_bound=d.step_bound,
-                      stop_tolerance=d.stop_tolerance, max_iterations=d.max_iterations)
-    res = successive_qp(problem, opts)
+    starts = prbs_starts(problem, study.prbs, d.multistart)
+    res = run_multistart(problem, successive_qp, SCPOptions.from_config(d, solver), starts)
     scaled = scaled_baseline(problem)
     lab_u, lab_summary = score_lab_baselines(problem, lab_signals(study), res.u, u_prbs)
     summary = {
@@ -193,7 +193,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
     if run_qcqp and problem.criterion.name == "T":
-        q = solve_qcqp(problem, QCQPOptions())
+        q = run_multistart(problem, solve_qcqp, QCQPOptions(), starts)   # the same starts
         summary["qcqp"] = _block(q, scaled)
     else:
         summary["qcqp"] = None
@@ -201,7 +201,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     # figures and tables, all computed before anything is written
     t = exp.times
     hist = pd.DataFrame(res.history, columns=["iteration", "J", "trace_F", "step",
-                                              "max_autocorr_violation", "seconds"])
+                                              "max_autocorr_violation", "seconds", "step_bound",
+                                              "optimality"])
     y_opt = at.outputs(res.u)
     y_prbs = at.outputs(u_prbs)
     lags = np.arange(1, d.max_lag + 1)
@@ -212,7 +213,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
             write_input_csv(s.path(f"{name}.csv"), u, study.T, study.model.input_name)
         write_csv(s.path("history.csv"), hist)
         report.figure4(t, res.u, u_prbs, hist, s.path("figure4.png"), input_limit=d.input_limit,
-                       input_name=study.model.input_name, input_unit=study.model.input_unit)
+                       multistart=res.multistart, input_name=study.model.input_name,
+                       input_unit=study.model.input_unit)
         report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
                        autocorr(u_prbs, d.max_lag), d.beta, s.path("figure5.png"),
                        y_prbs=y_prbs,

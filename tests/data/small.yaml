@@ -10,6 +10,8 @@ design:
   output_limits: {a1: 0.26, a2: 0.26, delta: 0.5, u_h: 60.0}
   autocorrelation: {beta: 0.1, gamma: 0.01, max_lag: 30}
   step_bound: 0.5
+  stop_rule: relative_change   # the paper's setting: E_stop on the change of J, fixed bound
+  adaptive_step: false
   stop_tolerance: 1.0e-3
   max_iterations: 60
   qcqp_baseline: true
