@@ -19,12 +19,17 @@ baseline:
   register_bits: 6    # maximum-length LFSR of period 63 clocks
   seed: 1             # initial register state (nonzero)
 design:
-  solver: qpoases     # qpoases | osqp
+  solver: dual        # dual | highs | daqp | qpoases | osqp
   input_limit: 8.0    # |u_k| <= 8 Nm
   output_limits: {a1: 0.26, a2: 0.26, delta: 0.5, u_h: 60.0}   # rad, rad, rad, Nm
   autocorrelation: {beta: 0.1, gamma: 0.01, max_lag: 150}
   step_bound: 0.5     # |u - u_bar|_inf <= 0.5 Nm per iteration
-  stop_tolerance: 1.0e-3
+  stop_rule: optimality       # optimality | relative_change (the paper's E_stop rule)
+  optimality_tolerance: 1.0e-6   # stop when the QP predicts < 1e-6 |J| at the 0.5 Nm bound
+  stop_tolerance: 1.0e-3      # E_stop of stop_rule: relative_change
+  adaptive_step: true         # double the bound after full steps (up to max_step_bound)
+  max_step_bound: 4.0         # Nm
+  multistart: 2               # the PRBS and a re-seeded PRBS, in parallel
   max_iterations: 200
   qcqp_baseline: true
 trials:
@@ -48,3 +53,20 @@ trials:
       l2: [0.004951, 0.0009266]
       tau: [0.0004225, 0.000375]
       T_w: [0.005771, 0.0004575]
+lab_baselines:           # the labs' own perturbations, scored beside the PRBS and u*
+  prts:                  # Peterka-style pseudo-random ternary sequence, levels {-a, 0, +a}
+    clock_period: 4      # samples per state (0.4 s)
+    register_digits: 4   # 3^4 - 1 = 80 states per period
+    seed: 1
+  multisine:             # equal-amplitude lines, Schroeder phases + crest-factor iterations
+    band: [0.03, 2.0]    # Hz: lines 1..60 of 1/(N T) = 1/30 Hz
+    crest_iterations: 200
+robot:
+  rate: 1000             # Hz: design/robot_input.csv holds u* at this rate (zero-order hold)
+recordings:              # how `oed fit --data FILE.c3d` maps the file's analog channels
+  c3d:
+    channels:
+      a1: {label: SeatAngle, unit: deg}
+      a2: {label: TrunkAngle, unit: deg}
+      u: {label: SeatTorque, unit: N.m}
+    resample: true       # decimate an analog rate that is a multiple of 1/T

@@ -10,12 +10,17 @@ experiment: {N: 300, T: 0.1, x0: zero}      # sensor noise: the model's (0.003 r
 information: {criterion: T, scaling: relative}
 baseline: {type: prbs, amplitude: 8.0, clock_period: 5, register_bits: 6, seed: 1}
 design:
-  solver: qpoases
+  solver: dual
   input_limit: 12.0                          # Nm
   output_limits: {a: 0.20, u_h: 60.0}        # rad, Nm
   autocorrelation: {beta: 0.1, gamma: 0.01, max_lag: 150}
   step_bound: 0.5
+  stop_rule: optimality
+  optimality_tolerance: 1.0e-6
   stop_tolerance: 1.0e-3
+  adaptive_step: true
+  max_step_bound: 4.0
+  multistart: 2
   max_iterations: 200
   qcqp_baseline: true
 trials: {prelim_trials: 10, paper_trials: 10, monte_carlo: 200, seed: 2015, motor_noise: 0.0,

@@ -10,12 +10,17 @@ experiment: {N: 300, T: 0.1, x0: zero}      # sensor noise: the model's (0.001 r
 information: {criterion: T, scaling: relative}
 baseline: {type: prbs, amplitude: 0.0175, clock_period: 5, register_bits: 6, seed: 1}
 design:
-  solver: qpoases
+  solver: dual
   input_limit: 0.035                         # rad (2 degrees)
   output_limits: {BS: 0.10, ankle: 0.10, u_h: 150.0}   # rad, rad, Nm
   autocorrelation: {beta: 0.1, gamma: 0.01, max_lag: 150}
-  step_bound: 0.0025                         # rad per iteration (the reference's 0.5/8 of the limit, x0.4)
+  step_bound: 0.0025                         # rad per iteration: about 1/16 of the input limit, as the reference
+  stop_rule: optimality
+  optimality_tolerance: 1.0e-6
   stop_tolerance: 1.0e-3
+  adaptive_step: true
+  max_step_bound: 0.0175                     # half the input limit, as the reference (4 of 8 Nm)
+  multistart: 2
   max_iterations: 200
   qcqp_baseline: true
 trials: {prelim_trials: 10, paper_trials: 10, monte_carlo: 200, seed: 2015, motor_noise: 0.0,
