@@ -70,7 +70,8 @@ def worker_maps(study_path: str) -> dict:
     t_q = time.perf_counter() - t4
     assert np.isfinite(F).all() and np.isfinite(Q).all()
     return {"import": t_import, "build": t_build, "maps_eval": t_eval, "fim": t_fim, "Q": t_q,
-            "cold_total": time.perf_counter() - t0}
+            "cold_total": time.perf_counter() - t0, "model": study.model.name,
+            "states": exp.model.n_states, "p": exp.model.n_params, "N": study.N}
 
 
 def worker_memory(study_path: str) -> dict:
@@ -170,6 +171,17 @@ def main() -> None:
                 continue
             print(f"{N:>6} {r['import']:8.3f} {r['build']:8.3f} {r['maps_eval']:8.3f} "
                   f"{r['fim']:8.4f} {r['Q']:8.4f} {r['cold_total']:11.3f}")
+        print()
+        print("== model file -> closed loop + maps, every shipped study (fresh process each) ==")
+        print(f"{'study':>18} {'model':>17} {'states':>6} {'p':>3} {'N':>5} {'build':>7} "
+              f"{'cold total':>11}")
+        for path in sorted((ROOT / "studies").glob("*.yaml")):
+            r = run_sub(["maps", str(path)], args.cap)
+            if "error" in r:
+                print(f"{path.stem:>18} {r['error']}")
+                continue
+            print(f"{path.stem:>18} {r['model']:>17} {r['states']:>6} {r['p']:>3} {r['N']:>5} "
+                  f"{r['build']:7.3f} {r['cold_total']:11.3f}")
         print()
         print("== peak memory of `oed fim` against N (fresh process each; FFT products "
               "above N = 1024) ==")
