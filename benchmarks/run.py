@@ -120,6 +120,8 @@ def main() -> None:
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true", help="N = 150 and 300 only")
     ap.add_argument("--cap", type=float, default=600.0, help="time cap per run (s)")
+    ap.add_argument("--only", choices=["maps", "memory", "design"],
+                    help="run one section only")
     args = ap.parse_args()
     if args.worker:
         kind, *rest = args.worker
@@ -131,26 +133,35 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         studies = {N: study_for(N, tmp) for N in sizes}
-        print("== model + experiment maps (fresh process each; seconds) ==")
-        print(f"{'N':>6} {'import':>8} {'build':>8} {'maps':>8} {'F(u)':>8} {'Q':>8} {'cold total':>11}")
-        for N in [n for n in (300, 1200) if n in sizes] or sizes:
+        if args.only in (None, "maps"):
+            print("== model + experiment maps (fresh process each; seconds) ==")
+            print(f"{'N':>6} {'import':>8} {'build':>8} {'maps':>8} {'F(u)':>8} {'Q':>8} "
+                  f"{'cold total':>11}")
+        for N in ([n for n in (300, 1200) if n in sizes] or sizes) if args.only in (None, "maps") \
+                else []:
             r = run_sub(["maps", str(studies[N])], args.cap)
             if "error" in r:
                 print(f"{N:>6} {r['error']}")
                 continue
             print(f"{N:>6} {r['import']:8.3f} {r['build']:8.3f} {r['maps_eval']:8.3f} "
                   f"{r['fim']:8.4f} {r['Q']:8.4f} {r['cold_total']:11.3f}")
-        print()
-        print("== peak memory of `oed fim` against N (fresh process each; FFT products "
-              "above N = 1024) ==")
-        print(f"{'N':>6} {'seconds':>8} {'peak MB':>8}")
-        for N in ([300, 2000] if args.quick else [300, 2000, 5000, 10000, 20000]):
+        if args.only not in (None, "memory"):
+            mem_sizes = []
+        else:
+            mem_sizes = [300, 2000] if args.quick else [300, 2000, 5000, 10000, 20000]
+            print()
+            print("== peak memory of `oed fim` against N (fresh process each; FFT products "
+                  "above N = 1024) ==")
+            print(f"{'N':>6} {'seconds':>8} {'peak MB':>8}")
+        for N in mem_sizes:
             r = run_sub(["memory", str(studies.get(N) or study_for(N, tmp))], args.cap)
             if "error" in r:
                 print(f"{N:>6} {r['error']}")
                 continue
             print(f"{N:>6} {r['seconds']:8.2f} {r['peak_mb']:8.0f}")
             sys.stdout.flush()
+        if args.only not in (None, "design"):
+            return
         print()
         print("== input design: successive QP (qpOASES, OSQP) vs Ipopt QCQP ==")
         print(f"{'N':>6} {'method':>8} {'wall(s)':>8} {'setup':>7} {'iters':>6} {'s/iter':>8} "
