@@ -9,7 +9,9 @@ takes well under a minute); ``HYPOTHESIS_PROFILE=long`` runs ten times more.
 """
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -30,13 +32,15 @@ REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "seated_balance.yaml"
 SMALL = REPO / "tests" / "data" / "small.yaml"
 
+# no example database: nothing is written into the repository
 settings.register_profile("default", max_examples=60, deadline=None, derandomize=True,
-                          suppress_health_check=[HealthCheck.too_slow])
-settings.register_profile("long", max_examples=400, deadline=None,
+                          database=None, suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("long", max_examples=400, deadline=None, database=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 TMP = Path(tempfile.mkdtemp(prefix="oed-fuzz-"))
+atexit.register(shutil.rmtree, TMP, ignore_errors=True)
 MODEL_CFG = load_model(MODEL)
 STUDY = load_study(SMALL)
 SMALL_TEXT = SMALL.read_text().replace("../../models", str(REPO / "models"))

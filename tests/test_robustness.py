@@ -114,6 +114,41 @@ def test_unstable_nominal_is_named_nominal(capsys, tmp_path):
     user_error(capsys, ["model", bad], "nominal", str(bad), "unstable")
 
 
+def test_unstable_start_stops_fit_and_trials(capsys, tmp_path):
+    f = theta_file(tmp_path, **UNSTABLE)
+    lab = tmp_path / "lab.csv"
+    from oed.stages import trials_frame
+
+    study = load_study(SMALL)
+    u = prbs(60, 6.0, 3, 5, 7)
+    trials_frame([u], [np.zeros((60, 2))], 0.1, study.model).to_csv(lab, index=False)
+    user_error(capsys, ["fit", SMALL, "--data", lab, "--theta", f, "--results", tmp_path / "r"],
+               str(f), "unstable")
+    assert not (tmp_path / "r").exists()
+    # trials start their fits at prelim/theta_hat.json: an unstable one is named
+    root = tmp_path / "res"
+    legacy_design(root)
+    hat = root / "small" / "prelim" / "theta_hat.json"
+    hat.parent.mkdir(parents=True)
+    hat.write_text(f.read_text())
+    user_error(capsys, ["trials", SMALL, "--results", root, "--workers", "1"], str(hat),
+               "unstable")
+    assert not (root / "small" / "trials").exists()
+
+
+def test_unstable_nominal_stops_prelim(capsys, tmp_path):
+    text = MODEL.read_text()
+    bad = tmp_path / "weak.yaml"
+    bad.write_text(text.replace("nominal: 0.08,", "nominal: 0.2,", 1)
+                   .replace("nominal: -330.0,", "nominal: -60.0,", 1)
+                   .replace("nominal: -430.0,", "nominal: -60.0,", 1))
+    v = small_variant(tmp_path, lambda s: s.replace(str(REPO / "models" / "seated_balance.yaml"),
+                                                    str(bad)))
+    user_error(capsys, ["prelim", v, "--results", tmp_path / "r", "--workers", "1"],
+               "nominal", str(bad), "unstable")
+    assert not (tmp_path / "r").exists()
+
+
 def test_estimator_never_reports_an_unstable_estimate_as_converged(model_cfg):
     from oed.estimate import Estimator
     from oed.maps import ExperimentMaps
