@@ -163,7 +163,13 @@ def _bounds(ax, limit: float, color: str = COLORS["bound"], label: str | None = 
 
 
 def _symmetric_ylim(ax, data_max: float, limit: float | None) -> None:
-    """Symmetric y range covering the data and the bound with a little head room."""
+    """Symmetric y range covering the data and the bound with a little head room.
+
+    A bound more than 100 times beyond the data (e.g. an input limit of 1e308) is left
+    off the chart: the data would be a flat line, and 1.12 x 1e308 overflows.
+    """
+    if limit and data_max > 0.0 and not limit <= 100.0 * data_max:
+        limit = None
     top = max(data_max, limit or 0.0)
     if top > 0.0:
         ax.set_ylim(-1.12 * top, 1.12 * top)

@@ -121,6 +121,27 @@ def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
     return rep
 
 
+def _check_start_information(at, u0, study, study_path) -> None:
+    """The design starts from the baseline PRBS: its F must be finite and carry information.
+
+    Raises
+    ------
+    DataError
+        F(u0) overflows, or trace F(u0) = 0 (e.g. T or the amplitude so small that every
+        sensitivity underflows): the ratio to the baseline would be undefined.
+    """
+    with np.errstate(all="ignore"):
+        tr = float(np.trace(at.fim(u0)))
+    fields = (f"experiment.T = {study.T:g} s, experiment.sigma = {study.noise}, "
+              f"baseline.amplitude = {study.prbs.amplitude:g}")
+    if not np.isfinite(tr):
+        raise DataError(f"{study_path}: the Fisher information of the baseline PRBS is not "
+                        f"finite (an overflow; {fields}); use values of physical size")
+    if not tr > 0:
+        raise DataError(f"{study_path}: the baseline PRBS carries no information (trace F = 0; "
+                        f"{fields}): the design has no start to improve on")
+
+
 def _block(res, scaled) -> dict:
     """A DesignResult as a summary.json block, with the scaled-PRBS comparison."""
     s = res.summary()
@@ -163,6 +184,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
                                           "model)")
     at = exp.maps.at(theta)
     u_prbs = exp.baseline()
+    _check_start_information(at, u_prbs, study, study_path)
     problem = build_problem(at, study.design, u_prbs, source=str(study_path))
     d = study.design
     opts = SCPOptions(solver=solver or d.solver, step_bound=d.step_bound,

@@ -457,3 +457,22 @@ def test_argparse_errors_are_one_line(capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("oed: error:"), err
+
+
+@pytest.mark.parametrize("old,new,needle", [
+    ("T: 0.1", "T: 1.0e-300", "carries no information"),
+    ("amplitude: 6.0", "amplitude: 1.0e-300", "carries no information"),
+    ("sigma: 0.003", "sigma: 1.0e-300", "not finite"),
+], ids=["T_tiny", "amplitude_tiny", "sigma_tiny"])
+def test_design_extreme_numbers_exit_2(capsys, tmp_path, old, new, needle):
+    v = small_variant(tmp_path, lambda s: s.replace(old, new))
+    user_error(capsys, ["design", v, "--theta", "nominal", "--no-qcqp", "--results",
+                        tmp_path / "r"], str(v), new.split(":")[0], needle)
+    assert not (tmp_path / "r").exists()
+
+
+def test_yaml_numbers_as_people_write_them(tmp_path):
+    """PyYAML (YAML 1.1) reads 1e-3 as a string; the study reader reads it as a number."""
+    v = small_variant(tmp_path, lambda s: s.replace("stop_tolerance: 1.0e-3",
+                                                    "stop_tolerance: 1e-3"))
+    assert load_study(v).design.stop_tolerance == 1e-3
