@@ -73,7 +73,7 @@ def _nearest_existing(path: Path) -> Path:
 def _probe_writable(directory: Path, target: Path, what: str) -> None:
     """Create and delete a file in ``directory``; DataError if that is impossible."""
     try:
-        fd, probe = tempfile.mkstemp(prefix=".oed-probe-", dir=directory)
+        fd, probe = tempfile.mkstemp(prefix=f".oed-probe.tmp-{os.getpid()}-", dir=directory)
     except OSError as exc:
         raise DataError(f"{target}: cannot write {what} here: {directory} is not writable "
                         f"({exc.strerror or exc}); choose another output path") from None
@@ -144,7 +144,7 @@ def recover(path) -> None:
         return
     for entry in sorted(parent.iterdir()):
         m = _STALE.match(entry.name)
-        if not m or m["name"] != path.name or _alive(int(m["pid"])):
+        if not m or m["name"] not in (path.name, "oed-probe") or _alive(int(m["pid"])):
             continue
         if m["kind"] == "old" and not path.exists() and entry.is_dir():
             log.warning("restoring the previous complete output set %s (a run was killed "

@@ -421,6 +421,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     root = results_dir(study_path, root)
     out = Path(out_dir) if out_dir else root / "table"
     check_output_dir(out, TABLE_FILES, "oed table")
+    check_output_file(root / "README.md", "the results README")
     est_path = root / "trials" / "estimates.csv"
     verify_set(est_path.parent, TRIALS_FILES, "oed trials", study_path)
     est = read_estimates_csv(est_path, cfg.names)
@@ -461,7 +462,6 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
         raise DataError(f"{est_path}: has no rows of the sets 'paper' or 'montecarlo' "
                         "(column 'set'); rerun `oed trials`")
     readme = _results_readme(root, study, "\n".join(md))
-    check_output_file(root / "README.md", "the results README")
     with OutputSet(out, TABLE_FILES, "oed table") as s:
         write_csv(s.path("variance.csv"), table)
         write_text(s.path("variance.md"), "\n".join(md))
