@@ -217,12 +217,18 @@ class OutputSet:
                                          encoding="utf-8")
         os.chmod(self.tmp, 0o777 & ~_umask())       # mkdtemp makes 0700
         old = None
-        if self.final.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.old-{os.getpid()}-",
-                                        dir=self.final.parent))
-            os.rmdir(old)
-            os.rename(self.final, old)
-        os.rename(self.tmp, self.final)
+        try:
+            if self.final.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.old-{os.getpid()}-",
+                                            dir=self.final.parent))
+                os.rmdir(old)
+                os.rename(self.final, old)
+            os.rename(self.tmp, self.final)
+        except BaseException:
+            # interrupted between the two renames: put the previous set back
+            if old is not None and old.exists() and not self.final.exists():
+                os.rename(old, self.final)
+            raise
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         log.info("%s: committed %d files to %s", self.stage, len(self.names), self.final)

@@ -1,5 +1,5 @@
-"""Property-based fuzzing of every reader (hypothesis): study, model, theta JSON, input CSV
-and trial CSV.
+"""Property-based fuzzing of every reader (hypothesis): study, model, theta JSON, input CSV,
+trial CSV, and the intermediate files later stages read (trials/estimates.csv, manifest.json).
 
 Arbitrary bytes, or arbitrary mutations of a valid file, give either a valid
 result or the library's error (:class:`~oed.reader.ConfigError` /
@@ -60,6 +60,16 @@ def _valid_trials_csv() -> bytes:
     return p.read_bytes()
 
 
+def _valid_estimates_csv() -> bytes:
+    names = STUDY.model.names
+    rows = ["input,set,trial," + ",".join(names) + ",cost,converged,seed,hit_stops,peak_a1"]
+    for k, (inp, st_) in enumerate([("prbs", "paper"), ("optimal", "paper"),
+                                    ("prbs", "montecarlo"), ("optimal", "montecarlo")]):
+        vals = ",".join(repr(float(v)) for v in STUDY.model.nominal)
+        rows.append(f"{inp},{st_},{k},{vals},12.5,{'True' if k % 2 else 'False'},7,False,0.1")
+    return ("\n".join(rows) + "\n").encode()
+
+
 VALID = {
     "study": SMALL_TEXT.encode(),
     "model": MODEL.read_bytes(),
@@ -68,6 +78,8 @@ VALID = {
               + "}}").encode(),
     "input": _valid_input_csv(),
     "trials": _valid_trials_csv(),
+    "estimates": _valid_estimates_csv(),
+    "manifest": b'{"stage": "oed design", "files": {"input.csv": "' + b"0" * 64 + b'"}}\n',
 }
 #: text that readers must survive when spliced in
 TOKENS = ["", "\n", ": ", "- ", "{", "}", "[", "]", ",", "'", '"', "#", "&a", "*a", "!!python/none",
@@ -159,6 +171,27 @@ def test_fuzz_trial_csv_reader(data):
     check(write("trials.csv", data), lambda p: read_trials_csv(p, STUDY.N, STUDY.T, STUDY.model))
 
 
+@given(files_of("estimates"))
+def test_fuzz_estimates_csv_reader(data):
+    """trials/estimates.csv as the table stage reads it."""
+    from oed.stages import read_estimates_csv
+
+    check(write("estimates.csv", data), lambda p: read_estimates_csv(p, STUDY.model.names))
+
+
+@given(files_of("manifest"))
+def test_fuzz_manifest_reader(data):
+    """An output set's manifest.json: a mismatch or a bad manifest is a DataError."""
+    from oed.outputs import MANIFEST, verify_set
+
+    d = TMP / "set"
+    d.mkdir(exist_ok=True)
+    (d / "input.csv").write_bytes(VALID["input"])
+    (d / MANIFEST).write_bytes(data)
+    check(d / MANIFEST, lambda p: verify_set(d, ("input.csv",), "oed design"),
+          also=(d, d / "input.csv"))
+
+
 def test_valid_files_are_read():
     """The unmutated files are valid, so the fuzzing starts from files that pass."""
     load_study(write("study.yaml", VALID["study"]))
@@ -168,3 +201,7 @@ def test_valid_files_are_read():
                                 STUDY.model)
     assert len(ids) == 2 and U.shape == (2, STUDY.N) and Y.shape == (2, STUDY.N, 2)
     assert trial_columns(STUDY.model) == ("trial", "t", "u", "a1", "a2")
+    from oed.stages import read_estimates_csv
+
+    est = read_estimates_csv(write("estimates.csv", VALID["estimates"]), STUDY.model.names)
+    assert est["converged"].tolist() == [False, True, False, True]

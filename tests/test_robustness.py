@@ -186,6 +186,31 @@ def test_output_set_commits_as_a_unit_and_keeps_the_old_set_on_failure(tmp_path)
         verify_set(out, ("a.txt",), "oed test")
 
 
+def test_signal_between_the_two_renames_keeps_the_previous_set(tmp_path, monkeypatch):
+    import oed.outputs as outputs
+
+    out = tmp_path / "design"
+    with OutputSet(out, ("a.txt",), "oed test") as s:
+        s.path("a.txt").write_text("previous")
+    calls = []
+    real = os.rename
+
+    def rename(a, b):
+        calls.append((a, b))
+        if len(calls) == 2:               # final -> old done, tmp -> final not yet
+            raise KeyboardInterrupt
+        return real(a, b)
+
+    monkeypatch.setattr(outputs.os, "rename", rename)
+    with pytest.raises(KeyboardInterrupt):
+        with OutputSet(out, ("a.txt",), "oed test") as s:
+            s.path("a.txt").write_text("new")
+    assert len(calls) == 3, "the previous set was not put back"
+    assert (out / "a.txt").read_text() == "previous"
+    assert [p.name for p in tmp_path.iterdir()] == ["design"]
+    verify_set(out, ("a.txt",), "oed test")
+
+
 def test_stale_temporaries_of_a_killed_run_are_cleaned(tmp_path):
     """A SIGKILLed run leaves .NAME.tmp-PID-*; one killed between the two renames leaves
     the previous set parked as .NAME.old-PID-*: the next run cleans / restores them."""
