@@ -206,7 +206,9 @@ def main(argv=None) -> int:
     level = logging.WARNING - 10 * min(args.verbose + 1, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     previous = {}
-    for sig in (signal.SIGTERM, signal.SIGHUP):
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is None:  # pragma: no cover (Windows has no SIGHUP)
+            continue
         try:
             previous[sig] = signal.signal(sig, _on_signal)
         except (ValueError, OSError, AttributeError):  # pragma: no cover (not main thread)
