@@ -73,7 +73,7 @@ def _nearest_existing(path: Path) -> Path:
 def _probe_writable(directory: Path, target: Path, what: str) -> None:
     """Create and delete a file in ``directory``; DataError if that is impossible."""
     try:
-        fd, probe = tempfile.mkstemp(prefix=".oed-probe-", dir=directory)
+        fd, probe = tempfile.mkstemp(prefix=f".oed-probe.tmp-{os.getpid()}-", dir=directory)
     except OSError as exc:
         raise DataError(f"{target}: cannot write {what} here: {directory} is not writable "
                         f"({exc.strerror or exc}); choose another output path") from None
@@ -144,7 +144,7 @@ def recover(path) -> None:
         return
     for entry in sorted(parent.iterdir()):
         m = _STALE.match(entry.name)
-        if not m or m["name"] != path.name or _alive(int(m["pid"])):
+        if not m or m["name"] not in (path.name, "oed-probe") or _alive(int(m["pid"])):
             continue
         if m["kind"] == "old" and not path.exists() and entry.is_dir():
             log.warning("restoring the previous complete output set %s (a run was killed "
@@ -217,12 +217,18 @@ class OutputSet:
                                          encoding="utf-8")
         os.chmod(self.tmp, 0o777 & ~_umask())       # mkdtemp makes 0700
         old = None
-        if self.final.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.old-{os.getpid()}-",
-                                        dir=self.final.parent))
-            os.rmdir(old)
-            os.rename(self.final, old)
-        os.rename(self.tmp, self.final)
+        try:
+            if self.final.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.old-{os.getpid()}-",
+                                            dir=self.final.parent))
+                os.rmdir(old)
+                os.rename(self.final, old)
+            os.rename(self.tmp, self.final)
+        except BaseException:
+            # interrupted between the two renames: put the previous set back
+            if old is not None and old.exists() and not self.final.exists():
+                os.rename(old, self.final)
+            raise
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         log.info("%s: committed %d files to %s", self.stage, len(self.names), self.final)

@@ -83,7 +83,12 @@ def test_design_fields_load(tmp_path):
             d.multistart) == ("daqp", "relative_change", 1e-7, False, 2.0, 3)
     opts = SCPOptions.from_config(d)
     assert (opts.solver, opts.stop_rule, opts.adaptive_step) == ("daqp", "relative_change", False)
-    dflt = load_study(SMALL).design
+    data = yaml.safe_load(SMALL.read_text())           # the defaults: without the fields
+    data["model"] = str(MODEL)
+    for k in ("stop_rule", "adaptive_step", "multistart"):
+        data["design"].pop(k, None)
+    (tmp_path / "plain.yaml").write_text(yaml.safe_dump(data))
+    dflt = load_study(tmp_path / "plain.yaml").design
     assert (dflt.stop_rule, dflt.adaptive_step, dflt.multistart) == ("optimality", True, 1)
 
 

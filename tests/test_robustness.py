@@ -116,6 +116,41 @@ def test_unstable_nominal_is_named_nominal(capsys, tmp_path):
     user_error(capsys, ["model", bad], "nominal", str(bad), "unstable")
 
 
+def test_unstable_start_stops_fit_and_trials(capsys, tmp_path):
+    f = theta_file(tmp_path, **UNSTABLE)
+    lab = tmp_path / "lab.csv"
+    from oed.stages import trials_frame
+
+    study = load_study(SMALL)
+    u = prbs(60, 6.0, 3, 5, 7)
+    trials_frame([u], [np.zeros((60, 2))], 0.1, study.model).to_csv(lab, index=False)
+    user_error(capsys, ["fit", SMALL, "--data", lab, "--theta", f, "--results", tmp_path / "r"],
+               str(f), "unstable")
+    assert not (tmp_path / "r").exists()
+    # trials start their fits at prelim/theta_hat.json: an unstable one is named
+    root = tmp_path / "res"
+    legacy_design(root)
+    hat = root / "small" / "prelim" / "theta_hat.json"
+    hat.parent.mkdir(parents=True)
+    hat.write_text(f.read_text())
+    user_error(capsys, ["trials", SMALL, "--results", root, "--workers", "1"], str(hat),
+               "unstable")
+    assert not (root / "small" / "trials").exists()
+
+
+def test_unstable_nominal_stops_prelim(capsys, tmp_path):
+    text = MODEL.read_text()
+    bad = tmp_path / "weak.yaml"
+    bad.write_text(text.replace("nominal: 0.08,", "nominal: 0.2,", 1)
+                   .replace("nominal: -330.0,", "nominal: -60.0,", 1)
+                   .replace("nominal: -430.0,", "nominal: -60.0,", 1))
+    v = small_variant(tmp_path, lambda s: s.replace(str(REPO / "models" / "seated_balance.yaml"),
+                                                    str(bad)))
+    user_error(capsys, ["prelim", v, "--results", tmp_path / "r", "--workers", "1"],
+               "nominal", str(bad), "unstable")
+    assert not (tmp_path / "r").exists()
+
+
 def test_estimator_never_reports_an_unstable_estimate_as_converged(model_cfg):
     from oed.estimate import Estimator
     from oed.maps import ExperimentMaps
@@ -151,6 +186,31 @@ def test_output_set_commits_as_a_unit_and_keeps_the_old_set_on_failure(tmp_path)
     (out / "a.txt").write_text("2")                  # a mixed set
     with pytest.raises(DataError, match=r"a\.txt: does not match manifest\.json"):
         verify_set(out, ("a.txt",), "oed test")
+
+
+def test_signal_between_the_two_renames_keeps_the_previous_set(tmp_path, monkeypatch):
+    import oed.outputs as outputs
+
+    out = tmp_path / "design"
+    with OutputSet(out, ("a.txt",), "oed test") as s:
+        s.path("a.txt").write_text("previous")
+    calls = []
+    real = os.rename
+
+    def rename(a, b):
+        calls.append((a, b))
+        if len(calls) == 2:               # final -> old done, tmp -> final not yet
+            raise KeyboardInterrupt
+        return real(a, b)
+
+    monkeypatch.setattr(outputs.os, "rename", rename)
+    with pytest.raises(KeyboardInterrupt):
+        with OutputSet(out, ("a.txt",), "oed test") as s:
+            s.path("a.txt").write_text("new")
+    assert len(calls) == 3, "the previous set was not put back"
+    assert (out / "a.txt").read_text() == "previous"
+    assert [p.name for p in tmp_path.iterdir()] == ["design"]
+    verify_set(out, ("a.txt",), "oed test")
 
 
 def test_stale_temporaries_of_a_killed_run_are_cleaned(tmp_path):
@@ -426,3 +486,29 @@ def test_argparse_errors_are_one_line(capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("oed: error:"), err
+
+
+def _without_lab_baselines(text: str) -> str:
+    """The small study without its lab baselines and robot rate (whose own checks, e.g. a
+    multisine band that holds no DFT line when T is 1e-300, would fire first)."""
+    a, b = text.index("lab_baselines:"), text.index("recordings:")
+    return text[:a] + text[b:]
+
+
+@pytest.mark.parametrize("old,new,needle", [
+    ("T: 0.1", "T: 1.0e-300", "carries no information"),
+    ("amplitude: 6.0", "amplitude: 1.0e-300", "carries no information"),
+    ("sigma: 0.003", "sigma: 1.0e-300", "not finite"),
+], ids=["T_tiny", "amplitude_tiny", "sigma_tiny"])
+def test_design_extreme_numbers_exit_2(capsys, tmp_path, old, new, needle):
+    v = small_variant(tmp_path, lambda s: _without_lab_baselines(s.replace(old, new)))
+    user_error(capsys, ["design", v, "--theta", "nominal", "--no-qcqp", "--results",
+                        tmp_path / "r"], str(v), new.split(":")[0], needle)
+    assert not (tmp_path / "r").exists()
+
+
+def test_yaml_numbers_as_people_write_them(tmp_path):
+    """PyYAML (YAML 1.1) reads 1e-3 as a string; the study reader reads it as a number."""
+    v = small_variant(tmp_path, lambda s: s.replace("stop_tolerance: 1.0e-3",
+                                                    "stop_tolerance: 1e-3"))
+    assert load_study(v).design.stop_tolerance == 1e-3
