@@ -153,7 +153,7 @@ def _dask_client_of(scheduler, workers, Client, LocalCluster):
         # profiler: sampling the stacks every 10 ms slowed these Python-heavy fits by ~1.5x
         with _one_blas_thread(), dask.config.set({"distributed.worker.profile.enabled": False}), \
                 LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                             dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                             dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
                 Client(cluster) as client:
             log.info("Dask: LocalCluster with %d workers at %s", workers,
                      cluster.scheduler_address)

@@ -702,7 +702,7 @@ def test_trials_on_a_dask_cluster_are_byte_identical_to_the_process_pool(capsys,
     estimates.csv, byte for byte, as the process pool of the chain."""
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address=":0") as cluster:
         rc, stdout, err = run_cli(capsys, "trials", SMALL, "--scheduler", cluster.scheduler_address,
                                   "--results", chain.root, "--out", tmp_path / "dask")
     assert rc == 0, err
