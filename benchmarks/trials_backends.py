@@ -5,13 +5,18 @@
 Each configuration runs the same ``--fits`` PRBS trials of the study (virtual
 subject + multistart fit, the work of `oed trials`) from a cold start: the
 time includes starting the workers (process pool) or the cluster (Dask) and
-each worker's model build, as a user of `oed trials` sees it.  The
-estimates of every configuration are checked to be identical.
+each worker's model build, as a user of `oed trials` sees it.  Beside the
+wall time it reports the CPU time per fit, summed over this process and every
+process it started (getrusage of the reaped children: the pool's workers, the
+cluster's nannies and workers), which a shared machine disturbs much less than
+the wall time.  The estimates of every configuration are checked to be
+identical.
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import resource
 import sys
 import time
 from pathlib import Path
@@ -40,23 +45,33 @@ def main(argv=None) -> int:
     rows, ref = [], None
     for backend, scheduler in (("process pool", None), ("Dask LocalCluster", "local")):
         for w in args.workers:
+            c0 = _cpu()
             t0 = time.perf_counter()
             res = run_trials(args.study, tasks, {"prbs": u}, study.model.nominal,
                              study.model.nominal, tr.multistarts, workers=w, progress=False,
                              scheduler=scheduler)
             dt = time.perf_counter() - t0
+            cpu = (_cpu() - c0) / args.fits
             out = [r["row"] for r in res]
             same = ref is None or out == ref
             ref = ref or out
-            rows.append((backend, w, dt, args.fits / dt, same))
+            rows.append((backend, w, dt, args.fits / dt, cpu, same))
             print(f"{backend:18s} workers={w}: {dt:7.2f} s, {args.fits / dt:6.2f} fits/s, "
-                  f"identical={same}", flush=True)
+                  f"{cpu:5.2f} CPU s/fit, identical={same}", flush=True)
     print()
-    print(f"| backend | workers | wall time ({args.fits} fits, N = {study.N}) | fits/s |")
-    print("|---|---|---|---|")
-    for b, w, dt, fps, _ in rows:
-        print(f"| {b} | {w} | {dt:.1f} s | {fps:.2f} |")
-    return 0 if all(r[4] for r in rows) else 1
+    print(f"| backend | workers | wall time ({args.fits} fits, N = {study.N}) | fits/s | "
+          "CPU s per fit |")
+    print("|---|---|---|---|---|")
+    for b, w, dt, fps, cpu, _ in rows:
+        print(f"| {b} | {w} | {dt:.1f} s | {fps:.2f} | {cpu:.2f} |")
+    return 0 if all(r[5] for r in rows) else 1
+
+
+def _cpu() -> float:
+    """User + system CPU seconds of this process and of its reaped descendants."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 if __name__ == "__main__":
