@@ -260,7 +260,8 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
 # ------------------------------------------------------------------ trials
 def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
                      root="results", scheduler=None) -> pd.DataFrame:
-    """Simulated trials of the PRBS and of u* (paper set and Monte-Carlo set), each fitted.
+    """Simulated trials of the PRBS, of u* and of the study's lab baselines (paper set and
+    Monte-Carlo set), each fitted; ``scheduler``: see :func:`oed.identification.run_trials`.
 
     Fits start from prelim/theta_hat.json (or nominal without it); the subject is
     theta_true = the model's nominal values. Writes trials/estimates.csv.

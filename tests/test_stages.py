@@ -710,9 +710,12 @@ def test_trials_on_a_dask_cluster_are_byte_identical_to_the_process_pool(capsys,
                        shallow=False)
 
 
-def test_prelim_on_a_local_dask_cluster_of_one_worker_is_byte_identical(capsys, chain, tmp_path):
+def test_prelim_on_a_local_dask_cluster_of_one_worker_is_byte_identical(capsys, chain, tmp_path,
+                                                                       monkeypatch):
+    """OED_SCHEDULER=local: a LocalCluster of --workers 1, the same files as the pool."""
     pytest.importorskip("distributed")
-    rc, stdout, err = run_cli(capsys, "prelim", SMALL, "--scheduler", "local", "--workers", "1",
+    monkeypatch.setenv("OED_SCHEDULER", "local")
+    rc, stdout, err = run_cli(capsys, "prelim", SMALL, "--workers", "1",
                               "--results", tmp_path / "res")
     assert rc == 0, err
     for f in ("trials.csv", "estimates.csv", "theta_hat.json"):
