@@ -302,9 +302,11 @@ class DesignConfig:
     stop_tolerance: float = 1e-3
     max_iterations: int = 200
     qcqp_baseline: bool = True
-    stop_rule: str = "optimality"
+    # absent from a study file: the paper's algorithm (fixed bound, relative-change
+    # stop), so older study files reproduce; the reference study opts in to the rest
+    stop_rule: str = "relative_change"
     optimality_tolerance: float = 1e-6
-    adaptive_step: bool = True
+    adaptive_step: bool = False
     max_step_bound: float = 4.0
     multistart: int = 1
 
@@ -393,9 +395,9 @@ def load_study(path) -> StudyConfig:
     stop = d.number("stop_tolerance", lo=0.0, hi=1.0, lo_open=True)
     maxit = d.integer("max_iterations", default=200, lo=1, hi=100000)
     qcqp = d.boolean("qcqp_baseline", default=True)
-    stop_rule = d.choice("stop_rule", ["optimality", "relative_change"], default="optimality")
+    stop_rule = d.choice("stop_rule", ["optimality", "relative_change"], default="relative_change")
     opt_tol = d.number("optimality_tolerance", default=1e-6, lo=0.0, hi=1.0, lo_open=True)
-    adaptive = d.boolean("adaptive_step", default=True)
+    adaptive = d.boolean("adaptive_step", default=False)
     max_step = d.number("max_step_bound", default=min(max(4.0, step), 2.0 * input_limit),
                         lo=min(step, 2.0 * input_limit), hi=2.0 * input_limit)
     starts = d.integer("multistart", default=1, lo=1, hi=64)

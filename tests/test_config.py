@@ -72,7 +72,7 @@ def test_study_file_loads():
     assert s.model.names == list(PARAMETER_ORDER)
     assert (s.prbs.amplitude, s.prbs.clock_period, s.prbs.register_bits, s.prbs.seed) == (6.0, 5, 6, 1)
     d = s.design
-    assert d.criterion == "T" and d.solver == "qpoases" and d.input_limit == 8.0
+    assert d.criterion == "T" and d.solver == "dual" and d.input_limit == 8.0
     assert d.output_limits == {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0}
     assert (d.beta, d.gamma, d.max_lag) == (0.1, 0.01, 150)
     assert (d.step_bound, d.stop_tolerance) == (0.5, 1e-3)

@@ -84,7 +84,11 @@ def test_design_fields_load(tmp_path):
     opts = SCPOptions.from_config(d)
     assert (opts.solver, opts.stop_rule, opts.adaptive_step) == ("daqp", "relative_change", False)
     dflt = load_study(SMALL).design
-    assert (dflt.stop_rule, dflt.adaptive_step, dflt.multistart) == ("optimality", True, 1)
+    # fields absent: the paper's algorithm (older study files reproduce), the fast QP
+    assert (dflt.solver, dflt.stop_rule, dflt.adaptive_step, dflt.multistart) == \
+        ("qpoases", "relative_change", False, 1)              # small.yaml names qpoases
+    ref = load_study(Path(__file__).resolve().parents[1] / "studies" / "priess2015.yaml").design
+    assert (ref.solver, ref.stop_rule, ref.adaptive_step) == ("dual", "optimality", True)
 
 
 @pytest.mark.parametrize("field,value,pattern", [
