@@ -43,6 +43,10 @@ log = logging.getLogger(__name__)
 class SCPOptions:
     """Options of the successive QP.
 
+    The defaults are the fast setting (dual QP, optimality stop, adaptive
+    step bound); :meth:`paper` is the paper's (fixed 0.5 Nm, E_stop = 1e-3)
+    and :meth:`from_config` a study's ``design`` block.
+
     solver : 'dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp' (see :data:`.subproblem.QP_BACKENDS`)
     step_bound : Eq. 9 radius (Nm); the start value when ``adaptive_step``
     stop_rule : 'optimality' (predicted relative decrease at ``step_bound``
