@@ -396,7 +396,7 @@ def _design_cmd(args):
              f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
              f"{s['ratio_vs_scaled_prbs']:.4g}",
              "max violation: " + ", ".join(f"{k} {v:.2g}" for k, v in s["max_violation"].items())]
-    if s.get("multistart"):
+    if s.get("multistart") and s["multistart"]["starts"] > 1:
         ms = s["multistart"]
         lines.append(f"multistart: {ms['starts']} starts, ratios "
                      + ", ".join(f"{r:.4g}" for r in ms["ratios"])

@@ -27,7 +27,7 @@ design:
   stop_tolerance: 1.0e-3      # E_stop of stop_rule: relative_change
   adaptive_step: true         # double the bound after full steps (up to max_step_bound)
   max_step_bound: 4.0         # Nm
-  multistart: 2               # the PRBS and a re-seeded PRBS, in parallel
+  multistart: 1               # k > 1: also k-1 re-seeded PRBSs, in parallel (best kept)
   max_iterations: 200
   qcqp_baseline: true
 trials:
