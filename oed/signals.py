@@ -111,6 +111,17 @@ def _lagged(u: np.ndarray, max_lag: int) -> np.ndarray:
     return sliding_window_view(np.pad(u, pad), max_lag + 1, axis=-1)[..., :n, :]
 
 
+def _clocked(n_samples, clock_period, amplitude):
+    """Validated (n_samples, clock_period, amplitude) of a clocked sequence and its number
+    of clocks ceil(n_samples / clock_period)."""
+    n_samples = _int_arg("n_samples", n_samples, 1)
+    clock_period = _int_arg("clock_period", clock_period, 1)
+    amplitude = float(amplitude)
+    if not (np.isfinite(amplitude) and amplitude > 0.0):
+        raise ValueError(f"amplitude must be a finite number > 0 (Nm), got {amplitude!r}")
+    return n_samples, clock_period, amplitude, -(-n_samples // clock_period)
+
+
 # --------------------------------------------------------------------------- PRBS
 def prbs(n_samples: int, amplitude: float, clock_period: int, register_bits: int,
          seed: int) -> np.ndarray:
@@ -148,16 +159,10 @@ def prbs(n_samples: int, amplitude: float, clock_period: int, register_bits: int
     ValueError
         If an argument is out of range; the message names it and the range.
     """
-    n_samples = _int_arg("n_samples", n_samples, 1)
-    clock_period = _int_arg("clock_period", clock_period, 1)
+    n_samples, clock_period, amplitude, n_clocks = _clocked(n_samples, clock_period, amplitude)
     register_bits = _int_arg("register_bits", register_bits, min(PRBS_TAPS), max(PRBS_TAPS))
     period = 2**register_bits - 1
     seed = _int_arg("seed", seed, 1, period)
-    amplitude = float(amplitude)
-    if not (np.isfinite(amplitude) and amplitude > 0.0):
-        raise ValueError(f"amplitude must be a finite number > 0 (Nm), got {amplitude!r}")
-
-    n_clocks = -(-n_samples // clock_period)          # ceil(n_samples / clock_period)
     n_bits = min(n_clocks, period)                    # then repeat with the period
     taps = PRBS_TAPS[register_bits]
     mask, out_stage = period, register_bits - 1
@@ -235,16 +240,10 @@ def prts(n_samples: int, amplitude: float, clock_period: int, register_digits: i
     ValueError
         If an argument is out of range; the message names it and the range.
     """
-    n_samples = _int_arg("n_samples", n_samples, 1)
-    clock_period = _int_arg("clock_period", clock_period, 1)
+    n_samples, clock_period, amplitude, n_clocks = _clocked(n_samples, clock_period, amplitude)
     n = _int_arg("register_digits", register_digits, min(PRTS_TAPS), max(PRTS_TAPS))
     period = 3**n - 1
     seed = _int_arg("seed", seed, 1, period)
-    amplitude = float(amplitude)
-    if not (np.isfinite(amplitude) and amplitude > 0.0):
-        raise ValueError(f"amplitude must be a finite number > 0 (Nm), got {amplitude!r}")
-
-    n_clocks = -(-n_samples // clock_period)
     n_digits = min(n_clocks, period)
     digits = np.empty(max(n_digits, n), dtype=np.int64)
     digits[:n] = [(seed // 3**i) % 3 for i in range(n)]
