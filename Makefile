@@ -8,7 +8,8 @@ STUDY  ?= studies/priess2015.yaml
 NAME   := $(basename $(notdir $(STUDY)))
 OUT    := results/$(NAME)
 # the model file the study names (its `model:` field, relative to the study file)
-MODEL  := $(dir $(STUDY))$(shell sed -n 's/^model:[[:space:]]*\([^[:space:]#]*\).*/\1/p' $(STUDY))
+MODEL_FIELD := $(shell sed -nE "s/^model:[[:space:]]*[\"']?([^\"'[:space:]\#]+).*/\1/p" $(STUDY))
+MODEL  := $(if $(filter /%,$(MODEL_FIELD)),$(MODEL_FIELD),$(dir $(STUDY))$(MODEL_FIELD))
 SRC    := $(shell find oed -name '*.py')
 
 .PHONY: all test bench clean model fim prelim design trials table
