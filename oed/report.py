@@ -75,6 +75,39 @@ _SHORT_LABELS = {"prbs": "PRBS", "optimal": "optimal", "prts": "PRTS", "multisin
 _OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxespad": 0.0}
 
 
+# --------------------------------------------------------------------------- several at once
+_DRAW: dict = {}
+
+
+def _draw_one(i: int):
+    fn, args, kwargs = _DRAW["jobs"][i]
+    return fn(*args, **kwargs)
+
+
+def draw(jobs, workers: int = 1) -> list:
+    """Draw several figures: ``jobs`` = [(function, args, kwargs), ...] of this module.
+
+    With ``workers > 1`` (and the fork start method) the figures are drawn in
+    forked processes at the same time -- they are independent, and matplotlib's
+    layout and rasterizing dominate a design run's wall time otherwise; the PNGs
+    are the same as drawn here.  Returns the functions' results in job order;
+    an exception in any job is raised here.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = list(jobs)
+    workers = max(1, min(int(workers), len(jobs)))
+    if workers == 1 or "fork" not in mp.get_all_start_methods():
+        return [fn(*a, **k) for fn, a, k in jobs]
+    _DRAW["jobs"] = jobs
+    try:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+            return list(pool.map(_draw_one, range(len(jobs))))
+    finally:
+        _DRAW.clear()
+
+
 # --------------------------------------------------------------------------- validation
 def _vector(name: str, x, n: int | None = None, min_len: int = 1) -> np.ndarray:
     """``x`` as a finite float vector (of length ``n`` if given), else ValueError."""

@@ -15,6 +15,7 @@ import pandas as pd
 
 from .config import ConfigError, load_model, load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
+from .design.multistart import design_workers
 from .design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
                      scaled_baseline, solve_qcqp,
                      successive_qp)
@@ -234,26 +235,30 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         for name, u in lab_u.items():
             write_input_csv(s.path(f"{name}.csv"), u, study.T, study.model.input_name)
         write_csv(s.path("history.csv"), hist)
-        report.figure4(t, res.u, u_prbs, hist, s.path("figure4.png"), input_limit=d.input_limit,
-                       multistart=res.multistart, input_name=study.model.input_name,
-                       input_unit=study.model.input_unit)
-        report.figure5(t + study.T, y_opt, d.output_limits, lags, autocorr(res.u, d.max_lag),
-                       autocorr(u_prbs, d.max_lag), d.beta, s.path("figure5.png"),
-                       y_prbs=y_prbs,
-                       rho_others={k: autocorr(v, d.max_lag) for k, v in lab_u.items()},
-                       outputs=exp.model.outputs, units=exp.model.output_units,
-                       measured=exp.model.measured)
+        jobs = [
+            (report.figure4, (t, res.u, u_prbs, hist, s.path("figure4.png")),
+             dict(input_limit=d.input_limit, multistart=res.multistart,
+                  input_name=study.model.input_name, input_unit=study.model.input_unit)),
+            (report.figure5, (t + study.T, y_opt, d.output_limits, lags,
+                              autocorr(res.u, d.max_lag), autocorr(u_prbs, d.max_lag), d.beta,
+                              s.path("figure5.png")),
+             dict(y_prbs=y_prbs,
+                  rho_others={k: autocorr(v, d.max_lag) for k, v in lab_u.items()},
+                  outputs=exp.model.outputs, units=exp.model.output_units,
+                  measured=exp.model.measured))]
         if lab_u:
             compare = {"prbs": u_prbs, **lab_u, "optimal": res.u}
             seat = exp.model.measured[0]             # the first measured output (the seat angle)
-            report.baselines_figure(
+            jobs.append((report.baselines_figure, (
                 t, compare, {k: at.outputs(v)[:, exp.model.outputs.index(seat)]
                              for k, v in compare.items()},
                 {"prbs": 1.0, **{k: v["ratio"] for k, v in lab_summary.items()},
                  "optimal": summary["ratio"]},
-                d.input_limit, d.output_limits.get(seat), s.path("baselines.png"),
-                output_name=seat, input_name=study.model.input_name,
-                input_unit=study.model.input_unit, output_unit=study.model.output(seat).unit)
+                d.input_limit, d.output_limits.get(seat), s.path("baselines.png")),
+                dict(output_name=seat, input_name=study.model.input_name,
+                     input_unit=study.model.input_unit,
+                     output_unit=study.model.output(seat).unit)))
+        report.draw(jobs, workers=design_workers())      # the figures at the same time
         write_json(s.path("summary.json"), summary)
         write_robot_input(s.tmp, res.u, study, theta, source, summary)
     log.info("design: trace F ratio %.4g (vs scaled PRBS %.4g) in %d iterations, %.2f s -> %s",

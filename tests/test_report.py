@@ -288,3 +288,20 @@ def test_units_length_checked(tmp_path, var_args):
 
 def test_colors_are_shared():
     assert report.COLORS["prbs"] != report.COLORS["optimal"]
+
+
+def test_draw_in_forked_processes_gives_the_same_pngs(tmp_path, fig4_args, fig5_args):
+    """report.draw with 2 workers writes byte-identical PNGs to drawing them here, and an
+    exception in a job reaches the caller."""
+    from oed.report import draw
+
+    for sub, workers in (("seq", 1), ("par", 2)):
+        d = tmp_path / sub
+        d.mkdir()
+        draw([(figure4, (), dict(fig4_args, out_path=d / "f4.png")),
+              (figure5, (), dict(fig5_args, out_path=d / "f5.png"))], workers=workers)
+    for name in ("f4.png", "f5.png"):
+        assert (tmp_path / "par" / name).read_bytes() == (tmp_path / "seq" / name).read_bytes()
+    with pytest.raises(ValueError):
+        draw([(figure5, (), dict(fig5_args, beta=0.0, out_path=tmp_path / "x.png")),
+              (figure4, (), dict(fig4_args, out_path=tmp_path / "y.png"))], workers=2)

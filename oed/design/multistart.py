@@ -32,17 +32,10 @@ log = logging.getLogger(__name__)
 
 
 def design_workers() -> int:
-    """Worker processes: $OED_WORKERS, else the number of usable cores."""
-    env = os.environ.get("OED_WORKERS")
-    if env:
-        n = int(env)
-        if n < 1:
-            raise ValueError(f"OED_WORKERS must be >= 1, got {env!r}")
-        return n
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover
-        return max(1, os.cpu_count() or 1)
+    """Worker processes: $OED_WORKERS (checked), else the number of usable cores."""
+    from ..workers import default_workers
+
+    return default_workers()
 
 
 def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
