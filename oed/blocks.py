@@ -17,7 +17,7 @@ import numpy as np
 import scipy.linalg as sla
 
 __all__ = ["Block", "connect", "static_gain", "first_order_lag", "pade_coefficients", "pade",
-           "robot", "from_plant"]
+           "SISO", "SISO_KINDS", "siso_block"]
 
 
 @dataclass
@@ -110,18 +110,6 @@ def pade(name, inp, out, tau, order: int = 5) -> Block:
     states = [f"{name}{i + 1}" for i in range(order)]
     return Block(name, ca.SX(ca.DM(A1)) / tau, ca.SX(ca.DM(B1)) / tau, ca.DM(C1), ca.DM(D1),
                  [inp], [out], states)
-
-
-def robot(k_r, c_r) -> Block:
-    """The robot's virtual spring-damper: ``u_r = u - k_r a1 - c_r a1'``."""
-    return static_gain("robot", ["u", "a1", "da1"], ["u_r"], ca.DM([[1.0, -k_r, -c_r]]))
-
-
-def from_plant(plant) -> Block:
-    """The linearized plant as a block: inputs (u_r, u_h), outputs the full state z."""
-    names = ["a1", "a2", "da1", "da2"]
-    return Block("plant", plant.A, plant.B, ca.DM.eye(4), ca.DM.zeros(4, 2), ["u_r", "u_h"], names,
-                 names)
 
 
 def _selection(signals, producer, yoff, ny_all, inputs, what):
@@ -234,35 +222,29 @@ class SISO:
         return not (ca.SX(self.D).is_zero())
 
 
-def _static(spec, inp):
+def _static(inp):
     return inp, ca.SX(0, 0), ca.SX(0, 1), ca.SX(1, 0), ca.SX(1.0), []
 
 
 def _siso_static(spec, ex):
-    return _static(spec, ex(spec.fields["expression"]))
+    return _static(ex(spec.fields["expression"]))
 
 
 def _siso_gain(spec, ex):
     terms = [ex(g) * ex(s) for s, g in spec.fields["gains"].items()]
-    total = terms[0]
-    for t in terms[1:]:
-        total = total + t
-    return _static(spec, total)
+    return _static(sum(terms[1:], terms[0]))
 
 
 def _siso_spring_damper(spec, ex):
     f = spec.fields
     inp = ex(f["input"]) - ex(f["stiffness"]) * ex(f["angle"]) - ex(f["damping"]) * ex(f["rate"])
-    return _static(spec, inp)
+    return _static(inp)
 
 
 def _siso_delay(spec, ex):
-    order = spec.fields.get("pade_order", 5)
-    tau = ex(spec.fields["time"])
-    A1, B1, C1, D1 = _balanced_unit_pade(order)
-    states = [f"{spec.name}{i + 1}" for i in range(order)]
-    return (ex(spec.fields["input"]), ca.SX(ca.DM(A1)) / tau, ca.SX(ca.DM(B1)) / tau,
-            ca.SX(ca.DM(C1)), ca.SX(ca.DM(D1)), states)
+    blk = pade(spec.name, "input", spec.output, ex(spec.fields["time"]),
+               spec.fields.get("pade_order", 5))
+    return ex(spec.fields["input"]), blk.A, blk.B, blk.C, blk.D, blk.states
 
 
 def _siso_lag(spec, ex):

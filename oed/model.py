@@ -229,7 +229,7 @@ def _subst(expr, sig_syms, vals):
                          ca.vertcat(*[vals[s] for s in names]))
 
 
-def _assemble(config, mech, blocks, sig_syms, theta_syms, par, u, w, cut: bool):
+def _assemble(config, mech, blocks, sig_syms, par, u, w, cut: bool):
     """x, xdot, y (and, cut, the delay symbols and inputs) of the loop."""
     where = config.source
     known = {n: mech.q[i] for i, n in enumerate(mech.coordinates)}
@@ -299,7 +299,7 @@ def build_model(config: ModelConfig) -> ClosedLoopModel:
     blocks = [siso_block(spec, symbols) for spec in config.blocks]
     u, w = ca.SX.sym("u"), ca.SX.sym("w")
 
-    x, names, xdot, y, _, _, _ = _assemble(config, mech, blocks, sig_syms, theta, par, u, w,
+    x, names, xdot, y, _, _, _ = _assemble(config, mech, blocks, sig_syms, par, u, w,
                                            cut=False)
     args = [x, u, w, theta]
     f = ca.Function("f", args, [xdot], ["x", "u", "w", "theta"], ["xdot"])
@@ -321,7 +321,7 @@ def build_model(config: ModelConfig) -> ClosedLoopModel:
     pts += [("a random", lo + (hi - lo) * rng.random(lo.size)) for _ in range(3)]
     _check_equilibrium(config, f0, pts)
 
-    xc, cnames, xcdot, yc, d, vin, dnames = _assemble(config, mech, blocks, sig_syms, theta,
+    xc, cnames, xcdot, yc, d, vin, dnames = _assemble(config, mech, blocks, sig_syms,
                                                       par, u, w, cut=True)
     if d.numel() and _depends(vin, d):
         raise ConfigError(f"{config.source}: field 'loop': the input of a delay block "

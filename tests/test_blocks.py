@@ -311,7 +311,24 @@ def test_connect_rejects_double_producer_and_unknown_output():
         connect([a], inputs=["u"], outputs=["nope"])
 
 
-def test_robot_block():
-    r = blocks.robot(100.0, 20.0)
-    assert r.inputs == ["u", "a1", "da1"] and r.outputs == ["u_r"]
-    np.testing.assert_array_equal(numeric(r)[3], [[1.0, -100.0, -20.0]])
+def test_robot_block(model_cfg):
+    """The seated model's robot: a spring_damper block u_r = u - k_r a1 - c_r da1, static."""
+    spec = model_cfg.blocks[0]
+    assert (spec.type, spec.output) == ("spring_damper", "u_r")
+    sym = {n: ca.SX.sym(n) for n in ("u", "a1", "da1")}
+    b = blocks.siso_block(spec, {**{k: ca.SX(v) for k, v in model_cfg.fixed.items()}, **sym})
+    assert b.n_states == 0 and b.feedthrough
+    grad = ca.Function("g", [ca.vertcat(*sym.values())],
+                       [ca.jacobian(b.input, ca.vertcat(*sym.values()))])
+    np.testing.assert_array_equal(np.array(grad([0.3, -0.2, 0.1])), [[1.0, -100.0, -20.0]])
+
+
+def test_delay_block_of_a_model_file_is_the_pade_block(model_cfg):
+    """The model file's delay block is blocks.pade (the realization tested above)."""
+    spec = next(b for b in model_cfg.blocks if b.type == "delay")
+    tau = 0.08
+    b = blocks.siso_block(spec, {"tau": ca.SX(tau), "v": ca.SX.sym("v")})
+    ref = pade("d", "v", "w", tau, 5)
+    for got, want in zip((b.A, b.B, b.C, b.D), (ref.A, ref.B, ref.C, ref.D)):
+        np.testing.assert_array_equal(np.array(ca.DM(got)), np.array(ca.DM(want)))
+    assert b.states == ["delay1", "delay2", "delay3", "delay4", "delay5"]
