@@ -239,8 +239,7 @@ class VirtualSubject:
         self._stop_index = [model.outputs.index(n) for n in self.stop_outputs]
         self.taus = np.array(model.cut.tau(self.theta)).reshape(-1)
         if substeps is None:
-            substeps = choose_substeps(self.T, self.taus, max_step) if self.taus.size else \
-                max(1, math.ceil(self.T / max_step - 1e-9))
+            substeps = choose_substeps(self.T, self.taus, max_step)   # no delay: T / max_step
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
         self.substeps = int(substeps)
@@ -256,7 +255,7 @@ class VirtualSubject:
             raise ValueError(f"the internal step dt = {self.dt:g} s must not exceed "
                              f"tau = {self.taus.min():g} s; increase substeps")
         self.delay_steps = r
-        #: length of each history buffer (values, right and left derivatives)
+        #: length of each delay's history buffers (one-sided values and derivatives)
         self.history = [int(math.floor(ri)) + 2 for ri in r]
         self.nx = len(model.cut.states)
         self.n_state = self.nx + 4 * sum(self.history)
@@ -321,8 +320,11 @@ class VirtualSubject:
         vfun = ca.Function("v", [xs, u, w], [v_expr])
         vdot = ca.Function("vdot", [xs, u, w, xd], [ca.jtimes(v_expr, xs, xd)])
 
+        def dvec(dd):
+            return ca.vertcat(*dd) if nd else zd
+
         def f(xx, dd):
-            return cut.f(xx, u, w, ca.vertcat(*dd) if nd else zd, th)
+            return cut.f(xx, u, w, dvec(dd), th)
 
         def delayed(k, i, tap):
             """Delayed input of delay k at the stage time of step i, by Hermite taps."""
@@ -367,13 +369,13 @@ class VirtualSubject:
                 VL[k].append(vl[k])
                 DL[k].append(dvl[k])
             if peaks:
-                yi = cut.y(x, u, w, ca.vertcat(*d1) if nd else zd, th)
+                yi = cut.y(x, u, w, dvec(d1), th)
                 peaks = [ca.fmax(p, ca.fabs(yi[j])) for p, j in zip(peaks, self._stop_index)]
         hist = []
         for k, B in enumerate(self.history):
             hist += [*V[k][-B:], *DR[k][-B:], *VL[k][-B:], *DL[k][-B:]]
         S_next = ca.vertcat(x, *hist)
-        y = cut.y(x, u, w, ca.vertcat(*d1) if nd else zd, th)
+        y = cut.y(x, u, w, dvec(d1), th)
         pk = ca.vertcat(*peaks) if peaks else ca.SX(0, 1)
         return ca.Function("virtual_subject_sample", [S, u, w], [S_next, y, pk],
                            ["s", "u", "w"], ["s_next", "y", "peak"])
