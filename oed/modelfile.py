@@ -172,6 +172,11 @@ class ModelConfig:
     def measured(self) -> list[str]:
         return [o.name for o in self.outputs if o.measured]
 
+    @property
+    def stops(self) -> dict:
+        """The outputs with mechanical stops: {name: limit}, in model order."""
+        return {o.name: o.stops for o in self.outputs if o.stops is not None}
+
     def output(self, name: str) -> OutputSpec:
         for o in self.outputs:
             if o.name == name:

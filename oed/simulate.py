@@ -234,8 +234,8 @@ class VirtualSubject:
         self.motor_noise = self._nonneg("motor_noise", motor_noise)
         if self.motor_noise > 0 and self.config.motor_noise_signal is None:
             raise ValueError(f"model {self.config.name!r} names no motor_noise signal")
-        self.stop_outputs = tuple(o.name for o in self.config.outputs if o.stops is not None)
-        self.stops = np.array([self.config.output(n).stops for n in self.stop_outputs])
+        self.stop_outputs = tuple(self.config.stops)
+        self.stops = np.array(list(self.config.stops.values()))
         self._stop_index = [model.outputs.index(n) for n in self.stop_outputs]
         self.taus = np.array(model.cut.tau(self.theta)).reshape(-1)
         if substeps is None:

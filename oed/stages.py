@@ -361,7 +361,7 @@ def read_estimates_csv(path, names) -> pd.DataFrame:
 def _estimates_frame(results, model) -> pd.DataFrame:
     rows = [r["row"] for r in results]
     cols = ["input", "set", "trial", *model.names, "cost", "converged", "seed", "hit_stops",
-            *(f"peak_{o.name}" for o in model.outputs if o.stops is not None)]
+            *(f"peak_{name}" for name in model.stops)]
     return pd.DataFrame(rows)[cols]
 
 
@@ -581,8 +581,7 @@ def _read_recorded(path, study):
 
         signals = {model.input_name: model.input_unit,
                    **{n: model.output(n).unit for n in model.measured}}
-        stops = {n: model.output(n).stops for n in model.measured
-                 if model.output(n).stops is not None}
+        stops = {n: v for n, v in model.stops.items() if n in model.measured}
         u, y = read_c3d_trial(path, study.recordings, study.source, signals, study.N, study.T,
                               stops)
         return [0], u[None, :], y[None, :, :]
