@@ -42,8 +42,8 @@ ROBOT_FILES = ("robot_input.csv", "robot_input.json")
 TRIALS_FILES = ("estimates.csv",)
 TABLE_FILES = ("variance.csv", "variance.md", "variance.png", "findings.json")
 FIT_FILES = ("estimates.csv", "theta.json")
-#: The largest N the design runs: its QP is dense (an (N, N) Toeplitz block per output
-#: limit, O(N^3) per iteration: 220 s at N = 1200 with qpOASES), see README "Performance".
+#: The largest N the design runs: its QP data is dense (an (N, N) Toeplitz block per output
+#: limit; N = 2400 takes 87 s with the default dual backend), see README "Performance".
 MAX_DESIGN_N = 2400
 
 
@@ -185,9 +185,9 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     study = load_study(study_path)
     if study.N > MAX_DESIGN_N:
         raise ConfigError(f"{study_path}: field 'experiment.N': value {study.N} is outside the "
-                          f"range the design runs, [8, {MAX_DESIGN_N}]: its QP is dense (an N x N "
-                          "Toeplitz block per output limit, O(N^3) per iteration, 220 s at "
-                          "N = 1200); `oed fim`, prelim, trials and fit take N up to 20000")
+                          f"range the design runs, [8, {MAX_DESIGN_N}]: its QP data is dense (an "
+                          "N x N Toeplitz block per output limit; N = 2400 takes 87 s with the "
+                          "dual backend); `oed fim`, prelim, trials and fit take N up to 20000")
     theta, source = design_theta(study, study_path, theta_spec, root)
     out = Path(out_dir) if out_dir else results_dir(study_path, root) / "design"
     files = design_files(study)
