@@ -15,7 +15,6 @@ import pandas as pd
 
 from .config import ConfigError, load_model, load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
-from .design.multistart import design_workers
 from .design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
                      scaled_baseline, solve_qcqp,
                      successive_qp)
@@ -24,6 +23,7 @@ from .experiment import Experiment
 from .export import write_robot_input
 from .io import (DataError, read_input_csv, read_numeric_csv, write_csv, write_input_csv,
                  write_json, write_text)
+from .workers import default_workers
 from .outputs import OutputSet, check_output_dir, check_output_file, verify_set
 from .reader import read_json
 from .signals import autocorr
@@ -258,7 +258,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
                 dict(output_name=seat, input_name=study.model.input_name,
                      input_unit=study.model.input_unit,
                      output_unit=study.model.output(seat).unit)))
-        report.draw(jobs, workers=design_workers())      # the figures at the same time
+        report.draw(jobs, workers=default_workers())      # the figures at the same time
         write_json(s.path("summary.json"), summary)
         write_robot_input(s.tmp, res.u, study, theta, source, summary)
     log.info("design: trace F ratio %.4g (vs scaled PRBS %.4g) in %d iterations, %.2f s -> %s",

@@ -24,18 +24,12 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from ..signals import prbs
+from ..workers import default_workers
 from .problem import DesignProblem
 
-__all__ = ["prbs_starts", "run_multistart", "design_workers"]
+__all__ = ["prbs_starts", "run_multistart"]
 
 log = logging.getLogger(__name__)
-
-
-def design_workers() -> int:
-    """Worker processes: $OED_WORKERS (checked), else the number of usable cores."""
-    from ..workers import default_workers
-
-    return default_workers()
 
 
 def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
@@ -84,7 +78,7 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
     problem : DesignProblem  (its ``u_ref`` stays the reference)
     solve : callable(DesignProblem, options) -> DesignResult (successive_qp or solve_qcqp)
     starts : list of (label, u (N,)) from :func:`prbs_starts`
-    workers : processes (default :func:`design_workers`); 1 runs here
+    workers : processes (default :func:`oed.workers.default_workers`); 1 runs here
 
     Returns
     -------
@@ -93,7 +87,7 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
     spread, wall_seconds, workers}
     """
     t0 = time.perf_counter()
-    workers = design_workers() if workers is None else int(workers)
+    workers = default_workers() if workers is None else int(workers)
     workers = max(1, min(workers, len(starts)))
     _JOB.update(problem=problem, solve=solve, options=options, starts=starts)
     try:
