@@ -9,7 +9,6 @@ a study picks the model, the parameters it estimates and the experiment.
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path

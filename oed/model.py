@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .blocks import SISO, siso_block
+from .blocks import siso_block
 from .expressions import parse
 from .mechanics import Mechanics, derive_mechanics, parameter_symbols
 from .modelfile import ModelConfig

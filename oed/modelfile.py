@@ -353,7 +353,7 @@ def load_model(path) -> ModelConfig:
     defs, def_syms = [], {}
     for dname, text in m.mapping("definitions", default={}).items():
         _check_name(m.sub("definitions", default={}), dname, dname, taken, "a definition")
-        dr = Reader({dname: text}, r.file, f"mechanics.definitions")
+        dr = Reader({dname: text}, r.file, "mechanics.definitions")
         _expr(dr, dname, {**par_syms, **signal_syms, **def_syms})
         def_syms[dname] = sym(dname)
         defs.append((dname, str(text)))

@@ -68,7 +68,6 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .modelfile import ModelConfig
 from .model import ClosedLoopModel, build_model
 
 __all__ = ["VirtualSubject", "Trial", "choose_substeps"]

@@ -430,7 +430,6 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     theta_true = the model's nominal values. Writes trials/estimates.csv.
     """
     study = load_study(study_path)
-    names = study.model.names
     root = results_dir(study_path, root)
     out = Path(out_dir) if out_dir else root / "trials"
     check_output_dir(out, TRIALS_FILES, "oed trials")

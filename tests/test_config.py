@@ -2,7 +2,6 @@
 bad file is a ConfigError that names the file and the field."""
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 

@@ -17,11 +17,8 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-
-import numpy as np
 
 from ..signals import prbs
 from ..workers import default_workers
