@@ -188,6 +188,17 @@ class StudyConfig:
     lab_baselines: LabBaselinesConfig = field(default_factory=LabBaselinesConfig)
     robot_rate: float | None = None          # Hz; None: 1/T
     recordings: RecordingsConfig = field(default_factory=RecordingsConfig)
+    #: the estimator of `oed fit`, the preliminary fits and the trials: 'nonlinear' | 'linear'
+    estimator: str = "nonlinear"
+    #: further estimators the trials also fit every trial with (the table compares them)
+    compare_estimators: tuple = ()
+    #: integrating-factor RK4 steps per sample of the nonlinear predictor
+    substeps: int = 2
+
+    @property
+    def estimators(self) -> tuple:
+        """The trials' estimators: the study's estimator first, then the compared ones."""
+        return (self.estimator, *self.compare_estimators)
 
     @property
     def noise(self):
@@ -201,6 +212,10 @@ class StudyConfig:
         """The maps' noise argument: sigma (float) if all channels agree, else diag(sigma^2)."""
         s = np.asarray(self.sigma, dtype=float)
         return float(s[0]) if np.all(s == s[0]) else np.diag(s ** 2)
+
+
+#: The estimators a study can use (oed.estimate): the nonlinear closed loop, the linearized one.
+ESTIMATORS = ("nonlinear", "linear")
 
 
 def _sigma(ex: Reader, model: ModelConfig) -> tuple:
@@ -261,7 +276,8 @@ def load_study(path) -> StudyConfig:
     path = Path(path)
     r = Reader(read_yaml(path), str(path))
     r.only(("name", "model", "estimate", "held", "experiment", "information", "baseline",
-            "design", "trials", "lab_baselines", "robot", "recordings"))
+            "design", "trials", "lab_baselines", "robot", "recordings", "estimator",
+            "estimation"))
     name = r.string("name", default=path.stem)
     model_rel = r.string("model")
     model_path = (path.parent / model_rel) if not Path(model_rel).is_absolute() else Path(model_rel)
@@ -348,10 +364,20 @@ def load_study(path) -> StudyConfig:
                "motor noise needs one", "motor_noise")
     t.done()
     lab, robot_rate, recordings = _lab_sections(r, N, T)
+    estimator = r.choice("estimator", list(ESTIMATORS), default="nonlinear")
+    es = r.sub("estimation", default={})
+    compare = tuple(es.names("compare", default=[]))
+    for k in compare:
+        if k not in ESTIMATORS or k == estimator:
+            es.fail(f"{k!r} is not allowed: list estimators other than the study's "
+                    f"estimator {estimator!r}, from {list(ESTIMATORS)}", "compare")
+    substeps = es.integer("substeps", default=2, lo=1, hi=64)
+    es.done()
     r.done()
     return StudyConfig(name=name, model=model, N=N, T=T, sigma=sigma, scaling=scaling, prbs=prbs,
                        design=design, trials=trials, source=str(path), full_model=full, lab_baselines=lab,
-                       robot_rate=robot_rate, recordings=recordings)
+                       robot_rate=robot_rate, recordings=recordings, estimator=estimator,
+                       compare_estimators=compare, substeps=substeps)
 
 
 def _lab_sections(r: Reader, N: int, T: float):

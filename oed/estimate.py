@@ -165,8 +165,10 @@ class OutputErrorProblem:
     optimizer uses). ``cost = 0.5 r.r``.
     """
 
-    def __init__(self, maps: ExperimentMaps, inputs, outputs, lower, upper, theta_ref):
+    def __init__(self, maps: ExperimentMaps, inputs, outputs, lower, upper, theta_ref,
+                 predictor=None):
         self.maps = maps
+        self.predictor = predictor
         self.inputs, self.outputs = check_data(maps.N, inputs, outputs, maps.model.measured)
         self.m = self.inputs.shape[0]
         self.p = maps.p
@@ -183,6 +185,8 @@ class OutputErrorProblem:
         self.trial_input = self.trial_input.reshape(-1)
         self._cache_key = None
         self._cache_at = None
+        self._nl_key = None
+        self._nl = None
         self.n_residual_evals = 0
         self.n_jacobian_evals = 0
 
@@ -206,10 +210,34 @@ class OutputErrorProblem:
         self._cache_key, self._cache_at = key, at
         return at
 
+    def _nonlinear(self, theta, derivatives):
+        """(yhat (n_unique, N, c), whitened sensitivities (n_unique, N, c, p) or None)
+        of the nonlinear predictor at theta, cached for the last theta."""
+        key = theta.tobytes()
+        if self._nl_key == key and (self._nl[1] is not None or not derivatives):
+            return self._nl
+        idx = list(self.maps.groups["measured"])
+        P = self.predictor
+        if derivatives:
+            pairs = [P.outputs_and_sensitivity(theta, u, whiten=True)
+                     for u in self.unique_inputs]
+            Y = np.stack([y[:, idx] for y, _ in pairs])
+            S = np.stack([s for _, s in pairs])
+            if P.scaling != "relative":
+                S = S * theta                    # d/dln(theta) = theta d/dtheta
+        else:
+            Y = np.stack([P.outputs(theta, u)[:, idx] for u in self.unique_inputs])
+            S = None
+        self._nl_key, self._nl = key, (Y, S)
+        return self._nl
+
     def predict(self, theta) -> np.ndarray:
         """Noise-free measured outputs of every trial at theta: (m, N, c)."""
-        at = self._at(np.asarray(theta, dtype=float), derivatives=False)
+        theta = np.asarray(theta, dtype=float)
         with np.errstate(all="ignore"):
+            if self.predictor is not None:
+                return self._nonlinear(theta, derivatives=False)[0][self.trial_input]
+            at = self._at(theta, derivatives=False)
             idx = list(self.maps.groups["measured"])
             yu = np.stack([at.outputs(u)[:, idx] for u in self.unique_inputs])
         return yu[self.trial_input]
@@ -226,6 +254,9 @@ class OutputErrorProblem:
         """Whitened d yhat / d z for every distinct input: (n_unique, 2 N, p)."""
         self.n_jacobian_evals += 1
         theta = self.to_theta(z)
+        if self.predictor is not None:
+            S = self._nonlinear(theta, derivatives=True)[1]
+            return S.reshape(S.shape[0], -1, self.p)
         at = self._at(theta, derivatives=True)
         S = np.stack([at.sensitivity(u, whiten=True) for u in self.unique_inputs])
         if self.maps.scaling != "relative":
@@ -506,14 +537,30 @@ class Estimator:
     max_iterations, max_nfev : budget per start (default 200 and 100 p + 100)
     step_tol : the final Gauss-Newton step check (relative change of theta)
     spread : log half-width of the multistart perturbations
+    predictor : None or :class:`oed.nonlinear.NonlinearPredictor`
+        None: the linear estimator (predictions from the maps' linearized model);
+        a predictor built for the same model, N, T and Sigma: the nonlinear one.
+
+    Attributes
+    ----------
+    kind : 'linear' or 'nonlinear'
     """
 
     def __init__(self, maps: ExperimentMaps, lower=None, upper=None, theta_ref=None,
                  method: str = "lm", ftol: float = 1e-14, xtol: float = 1e-12,
                  gtol: float = 1e-12, max_iterations: int = 200, max_nfev: int | None = None,
-                 step_tol: float = 1e-6, spread: float = DEFAULT_SPREAD):
+                 step_tol: float = 1e-6, spread: float = DEFAULT_SPREAD, predictor=None):
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        if predictor is not None:
+            if predictor.N != maps.N or predictor.T != maps.T or predictor.p != maps.p:
+                raise ValueError(
+                    f"the predictor (N = {predictor.N}, T = {predictor.T:g}, p = {predictor.p})"
+                    f" does not match the maps (N = {maps.N}, T = {maps.T:g}, p = {maps.p})")
+            if not np.allclose(predictor.whitener, maps.whitener, rtol=1e-12, atol=0):
+                raise ValueError("the predictor's sensor noise Sigma differs from the maps'")
+        self.predictor = predictor
+        self.kind = "linear" if predictor is None else "nonlinear"
         cfg = maps.model.config
         self.maps = maps
         self.names = tuple(cfg.names)
@@ -550,7 +597,7 @@ class Estimator:
     def problem(self, inputs, outputs) -> OutputErrorProblem:
         """The least-squares problem of these data (validated)."""
         return OutputErrorProblem(self.maps, inputs, outputs, self.lower, self.upper,
-                                  self.theta_ref)
+                                  self.theta_ref, self.predictor)
 
     def check_theta(self, theta, where="theta0") -> np.ndarray:
         theta = np.asarray(theta, dtype=float).reshape(-1)
@@ -639,10 +686,12 @@ class Estimator:
         return result
 
     def fisher(self, theta, inputs, scaling: str = "none") -> np.ndarray:
-        return fisher(self.maps, theta, inputs, scaling)
+        """Fisher information of this estimator's model (see :func:`fisher`)."""
+        return fisher(self.maps, theta, inputs, scaling, self.predictor)
 
     def covariance(self, theta, inputs) -> np.ndarray:
-        return covariance(self.maps, theta, inputs)
+        """Cramer-Rao covariance of this estimator's model (see :func:`covariance`)."""
+        return covariance(self.maps, theta, inputs, self.predictor)
 
 
 def fit(maps: ExperimentMaps, inputs, outputs, theta0=None, multistarts: int = 3, seed: int = 0,
@@ -668,23 +717,34 @@ def _inputs(maps, inputs) -> np.ndarray:
     return u
 
 
-def fisher(maps: ExperimentMaps, theta, inputs, scaling: str = "none") -> np.ndarray:
+def fisher(maps: ExperimentMaps, theta, inputs, scaling: str = "none",
+           predictor=None) -> np.ndarray:
     """Fisher information of all trials together, ``sum_j F(u_j)`` (p, p), in
-    ``scaling`` ('none': raw theta; 'relative': ln theta), whatever the maps' scaling."""
+    ``scaling`` ('none': raw theta; 'relative': ln theta), whatever the maps' scaling.
+
+    ``predictor``: None for the linearized model's F (the maps'), or a
+    :class:`oed.nonlinear.NonlinearPredictor` for the F of the nonlinear closed loop
+    along its trajectories (the sensitivities of the nonlinear estimator).
+    """
     if scaling not in ("none", "relative"):
         raise ValueError(f"scaling must be 'none' or 'relative', got {scaling!r}")
     theta = np.asarray(theta, dtype=float).reshape(-1)
     u = _inputs(maps, inputs)
-    at = maps.at(theta, derivatives=True)
     uniq, counts = np.unique(u, axis=0, return_counts=True)
-    F = sum(c * at.fim(uj) for uj, c in zip(uniq, counts))
-    if maps.scaling != scaling:
+    if predictor is None:
+        at = maps.at(theta, derivatives=True)
+        F = sum(c * at.fim(uj) for uj, c in zip(uniq, counts))
+        own = maps.scaling
+    else:
+        F = sum(c * predictor.fim(theta, uj) for uj, c in zip(uniq, counts))
+        own = predictor.scaling
+    if own != scaling:
         d = theta if scaling == "relative" else 1.0 / theta
         F = F * np.outer(d, d)
     return 0.5 * (F + F.T)
 
 
-def covariance(maps: ExperimentMaps, theta, inputs) -> np.ndarray:
+def covariance(maps: ExperimentMaps, theta, inputs, predictor=None) -> np.ndarray:
     """Cramer-Rao covariance of the raw parameters, ``F_raw^-1`` (p, p), for the
     trials ``inputs`` ((N,) or (m, N)) together, at theta, with the maps' Sigma.
 
@@ -693,4 +753,5 @@ def covariance(maps: ExperimentMaps, theta, inputs) -> np.ndarray:
     numerically singular (parameters not locally identifiable from these inputs).
     """
     theta = np.asarray(theta, dtype=float).reshape(-1)
-    return cramer_rao(fisher(maps, theta, inputs, scaling="relative"), theta, "relative").covariance
+    F = fisher(maps, theta, inputs, scaling="relative", predictor=predictor)
+    return cramer_rao(F, theta, "relative").covariance

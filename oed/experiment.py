@@ -31,6 +31,7 @@ class Experiment:
     model: ClosedLoopModel
     maps: ExperimentMaps
     build_seconds: float = field(default=0.0)
+    _predictor: object = field(default=None, repr=False)
 
     @classmethod
     def from_study(cls, study: StudyConfig) -> "Experiment":
@@ -40,6 +41,32 @@ class Experiment:
         dt = time.perf_counter() - t0
         log.info("built model and maps for N = %d, T = %g s in %.2f s", study.N, study.T, dt)
         return cls(study, model, maps, dt)
+
+    def predictor(self, compile: bool | None = None):
+        """The study's :class:`oed.nonlinear.NonlinearPredictor` (built on first use, kept).
+
+        ``compile``: generate and compile C (cached on disk); default True unless the
+        environment sets ``OED_COMPILE=0``.
+        """
+        if self._predictor is None:
+            from .nonlinear import NonlinearPredictor, compile_default
+
+            self._predictor = NonlinearPredictor(
+                self.model, self.study.N, self.study.T, sigma=self.study.Sigma,
+                scaling=self.study.scaling, substeps=self.study.substeps,
+                compile=compile_default() if compile is None else compile)
+        return self._predictor
+
+    def estimator(self, kind: str | None = None, **options):
+        """An :class:`oed.estimate.Estimator` of kind 'nonlinear' or 'linear' (default: the
+        study's estimator); ``options`` go to the Estimator."""
+        from .estimate import Estimator
+
+        kind = self.study.estimator if kind is None else kind
+        if kind not in ("nonlinear", "linear"):
+            raise ValueError(f"estimator must be 'nonlinear' or 'linear', got {kind!r}")
+        pred = self.predictor() if kind == "nonlinear" else None
+        return Estimator(self.maps, predictor=pred, **options)
 
     @property
     def times(self) -> np.ndarray:

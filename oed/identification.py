@@ -56,14 +56,15 @@ _CTX: dict = {}
 
 
 def _make_context(study, theta_true, theta0, inputs: dict, multistarts: int,
-                  keep_data: bool) -> dict:
-    """What a worker needs to run trials: the subject, the estimator and the inputs.
+                  keep_data: bool, estimators=None) -> dict:
+    """What a worker needs to run trials: the subject, the estimators and the inputs.
 
     ``study`` is a study file path or an already loaded StudyConfig (what a Dask
     worker gets, so that it needs no access to the study's files).
+    ``estimators``: kinds ('nonlinear', 'linear') each trial is fitted with, the
+    first being the study's; default ``(study.estimator,)``.
     """
     from .config import StudyConfig, load_study
-    from .estimate import Estimator
     from .experiment import Experiment
     from .simulate import VirtualSubject
 
@@ -71,10 +72,11 @@ def _make_context(study, theta_true, theta0, inputs: dict, multistarts: int,
     logging.getLogger("oed.simulate").setLevel(logging.ERROR)
     study = study if isinstance(study, StudyConfig) else load_study(study)
     exp = Experiment.from_study(study)
+    kinds = (study.estimator,) if estimators is None else tuple(estimators)
     return dict(
         study=study,
         subject=VirtualSubject.from_study(study, theta=np.asarray(theta_true)),
-        estimator=Estimator(exp.maps),
+        estimators={k: exp.estimator(k) for k in kinds},
         theta0=np.asarray(theta0), inputs={k: np.asarray(v) for k, v in inputs.items()},
         multistarts=multistarts, keep_data=keep_data)
 
@@ -107,12 +109,16 @@ def _run_task(task: TrialTask, ctx: dict | None = None) -> dict:
     c = _CTX if ctx is None else ctx
     u = c["inputs"][task.input_name]
     trial = c["subject"].simulate(u, seed=task.seed)
-    fit = c["estimator"].fit(u, trial.y, theta0=c["theta0"], multistarts=c["multistarts"],
-                             seed=task.index)
-    row = {"input": task.input_name, "set": task.set_name, "trial": task.index,
-           "seed": task.seed, **fit.to_dict(), "hit_stops": bool(trial.hit_stops),
-           **{f"peak_{n}": float(v) for n, v in zip(c["subject"].stop_outputs, trial.peak)}}
-    out = {"row": row}
+    rows = []
+    for kind, est in c["estimators"].items():
+        fit = est.fit(u, trial.y, theta0=c["theta0"], multistarts=c["multistarts"],
+                      seed=task.index)
+        rows.append({"input": task.input_name, "set": task.set_name, "trial": task.index,
+                     "estimator": kind, "seed": task.seed, **fit.to_dict(),
+                     "seconds": fit.seconds, "hit_stops": bool(trial.hit_stops),
+                     **{f"peak_{n}": float(v)
+                        for n, v in zip(c["subject"].stop_outputs, trial.peak)}})
+    out = {"row": rows[0], "rows": rows}
     if c["keep_data"]:
         out["y"] = trial.y
     return out
@@ -214,7 +220,8 @@ def _one_blas_thread():
 # ------------------------------------------------------------------ parent side
 def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts: int,
                workers: int | None = None, keep_data: bool = False, progress: bool = True,
-               desc: str = "trials", scheduler: str | None = None) -> list:
+               desc: str = "trials", scheduler: str | None = None,
+               estimators=None) -> list:
     """Simulate and fit every task; returns the results in task order.
 
     Parameters
@@ -226,31 +233,41 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
     multistarts : starts per fit
     workers : processes (default :func:`default_workers`); 1 runs in this process
     keep_data : also return the simulated noisy angles ``y`` (N, 2)
+    estimators : kinds each trial is fitted with (default: the study's estimator);
+        every fit of a trial sees the same simulated data
     scheduler : None (default: $OED_SCHEDULER, else the local process pool), ``'local'``
         (a Dask LocalCluster of ``workers`` processes) or the address of a Dask
         scheduler (``tcp://host:port``); the results are the same in every case
 
     Returns
     -------
-    list of dict with key ``row`` (the estimates.csv row) and optionally ``y``
+    list of dict with keys ``rows`` (one estimates.csv row per estimator), ``row``
+    (the first estimator's) and optionally ``y``
     """
     from tqdm import tqdm
 
+    from .config import load_study
+
     tasks = list(tasks)
+    study = load_study(study_path)
+    estimators = (study.estimator,) if estimators is None else tuple(estimators)
+    if "nonlinear" in estimators:
+        # compile (or load from the cache) once here, before the workers would all do it
+        from .experiment import Experiment
+
+        Experiment.from_study(study).predictor()
     workers = default_workers() if workers is None else parse_workers(workers)
     workers = max(1, min(workers, len(tasks)))
     init_args = (str(study_path), np.asarray(theta_true).tolist(), np.asarray(theta0).tolist(),
                  {k: np.asarray(v).tolist() for k, v in inputs.items()}, int(multistarts),
-                 keep_data)
+                 keep_data, estimators)
     bar = tqdm(total=len(tasks), desc=desc, unit="fit", disable=not progress, leave=False)
     results: list = [None] * len(tasks)
     scheduler = default_scheduler() if scheduler is None else scheduler
     try:
         if scheduler:
-            from .config import load_study
-
             # the workers get the loaded study, not its path: they need no access to its files
-            dask_args = (load_study(study_path), *init_args[1:])
+            dask_args = (study, *init_args[1:])
             results = _run_dask(dask_args, tasks, scheduler, workers, bar)
         elif workers == 1:
             _init_worker(*init_args)
@@ -283,7 +300,8 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
                         "to %s; flagged in hit_stops; not clipped)", desc, len(hits),
                         sum(t.input_name == name for t in tasks), name,
                         ", ".join(f"|{k[5:]}| = {v:.4g}" for k, v in peaks.items()))
-    n_bad = sum(not r["row"]["converged"] for r in results)
+    fits = [row for r in results for row in r["rows"]]
+    n_bad = sum(not row["converged"] for row in fits)
     if n_bad:
-        log.warning("%s: %d of %d fits did not converge", desc, n_bad, len(results))
+        log.warning("%s: %d of %d fits did not converge", desc, n_bad, len(fits))
     return results

@@ -35,7 +35,8 @@ from matplotlib.ticker import MaxNLocator
 
 from oed.io import atomic_path
 
-__all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "COLORS"]
+__all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "estimator_figure",
+           "COLORS"]
 
 log = logging.getLogger(__name__)
 
@@ -732,4 +733,97 @@ def baselines_figure(t, inputs: dict, seat: dict, ratios: dict, input_limit, sea
         fig.suptitle("The compared inputs: the PRBS at its study amplitude, the labs' "
                      "baselines at their largest feasible amplitude, u*\n"
                      f"(input limit ±{lim_u:g} {input_unit} and output limit dashed)", fontsize=12)
+        return _save(fig, out_path)
+
+
+# --------------------------------------------------------------------------- estimators
+#: estimator styles of :func:`estimator_figure` (hatching is the second cue in grey print)
+_ESTIMATOR_STYLE = {"linear": {"hatch": "////", "alpha": 0.25, "label": "linear (Padé, linearized)"},
+                    "nonlinear": {"hatch": "", "alpha": 0.55, "label": "nonlinear closed loop"}}
+
+
+def estimator_figure(estimates, theta_true, names, out_path, units=None,
+                     inputs=("prbs", "optimal")) -> Path:
+    """The estimate distributions of each estimator against the truth, per input.
+
+    One panel per parameter: the relative error ``estimate / true - 1`` in
+    percent, a box per (input, estimator) with the trials overlaid, grouped by
+    input (PRBS left, u* right), the linear estimator hatched; zero (the truth)
+    is the black line, and each box is labelled with its mean squared error
+    relative to the truth's square (``rMSE``, %^2 as ``rmse`` in %).
+
+    Parameters
+    ----------
+    estimates : DataFrame with columns ``input``, ``estimator`` and one per name
+    theta_true : (p,) the virtual subject's parameters
+    names : sequence of p parameter names; units : optional p units
+    out_path : target PNG
+    inputs : the inputs to show, in order (those present)
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    names = [str(n) for n in names]
+    p = len(names)
+    for c in ("input", "estimator", *names):
+        if c not in estimates.columns:
+            raise ValueError(f"estimates lacks the column {c!r}")
+    theta_true = _vector("theta_true", theta_true, p)
+    kinds = [k for k in ("linear", "nonlinear") if (estimates["estimator"] == k).any()]
+    shown = [k for k in inputs if (estimates["input"] == k).any()]
+    if not kinds or not shown:
+        raise ValueError("estimates has no rows of the shown inputs and estimators")
+    ncols = 4
+    nrows = math.ceil((p + 1) / ncols)
+    rng = np.random.default_rng(0)       # jitter of the overlaid points (cosmetic only)
+    width = 0.8 / len(kinds)
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(10, 2.45 * nrows + 0.6), layout="constrained")
+        axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+        for i, name in enumerate(names):
+            ax = axes[i]
+            for gi, inp in enumerate(shown):
+                for ki, kind in enumerate(kinds):
+                    sel = (estimates["input"] == inp) & (estimates["estimator"] == kind)
+                    x = estimates.loc[sel, name].to_numpy(dtype=float)
+                    x = 100.0 * (x[np.isfinite(x)] / theta_true[i] - 1.0)
+                    if x.size == 0:
+                        continue
+                    pos = gi + (ki - (len(kinds) - 1) / 2) * width
+                    st = _ESTIMATOR_STYLE[kind]
+                    bp = ax.boxplot([x], positions=[pos], widths=0.8 * width, patch_artist=True,
+                                    showfliers=False, manage_ticks=False,
+                                    medianprops={"color": "black", "lw": 1.1},
+                                    whiskerprops={"lw": 0.8}, capprops={"lw": 0.8})
+                    c = COLORS.get(inp, COLORS["optimal"])
+                    for patch in bp["boxes"]:
+                        patch.set_facecolor(c)
+                        patch.set_alpha(st["alpha"])
+                        patch.set_edgecolor(c)
+                        patch.set_hatch(st["hatch"])
+                    xj = pos + rng.uniform(-0.18, 0.18, x.size) * width
+                    ax.plot(xj, x, "o", ms=1.8, color=c, alpha=0.6, mew=0, zorder=3)
+                    rmse = math.sqrt(float(np.mean(x ** 2)))
+                    ax.annotate(f"{rmse:.2g}", (pos, 1.0), xycoords=("data", "axes fraction"),
+                                ha="center", va="top", fontsize=7, color="0.25")
+            ax.axhline(0.0, color=COLORS["true"], lw=1.1, zorder=2)
+            ax.set_xticks(range(len(shown)), [_SHORT_LABELS.get(k, k) for k in shown])
+            ax.set_xlim(-0.6, len(shown) - 0.4)
+            ax.grid(axis="x", visible=False)
+            title = name if units is None or not units[i] else f"{name} ({_unit(units[i])})"
+            ax.set_title(title, fontsize=10.5, loc="left")
+            ax.set_ylabel("error (%)" if i % ncols == 0 else "")
+        for ax in axes[p:]:
+            ax.set_axis_off()
+        handles = [Patch(fc="0.6", ec="0.3", alpha=_ESTIMATOR_STYLE[k]["alpha"] + 0.1,
+                         hatch=_ESTIMATOR_STYLE[k]["hatch"], label=_ESTIMATOR_STYLE[k]["label"])
+                   for k in kinds]
+        handles += [Patch(fc=COLORS.get(k, COLORS["optimal"]), alpha=0.5,
+                          label=_INPUT_LABELS.get(k, k)) for k in shown]
+        handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
+        handles.append(Line2D([], [], ls="none", label="numbers: RMS error (%)"))
+        axes[p].legend(handles=handles, loc="center", frameon=False, fontsize=9)
+        fig.suptitle("Estimates of each estimator against the virtual subject "
+                     "(relative error, %)", fontsize=12)
         return _save(fig, out_path)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .config import ConfigError, load_model, load_study, load_theta
+from .config import ESTIMATORS, ConfigError, load_model, load_study, load_theta
 from .identification import TrialTask, run_trials, trial_seed
 from .design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
                      scaled_baseline, solve_qcqp,
@@ -39,8 +39,9 @@ DESIGN_FILES = ("input.csv", "baseline.csv", "history.csv", "summary.json", "fig
                 "figure5.png")
 PRELIM_FILES = ("trials.csv", "estimates.csv", "theta_hat.json")
 ROBOT_FILES = ("robot_input.csv", "robot_input.json")
-TRIALS_FILES = ("estimates.csv",)
-TABLE_FILES = ("variance.csv", "variance.md", "variance.png", "findings.json")
+TRIALS_FILES = ("estimates.csv", "fits.json")
+TABLE_FILES = ("variance.csv", "variance.md", "variance.png", "findings.json",
+               "estimators.png")
 FIT_FILES = ("estimates.csv", "theta.json")
 #: The largest N the design runs: its QP data is dense (an (N, N) Toeplitz block per output
 #: limit; N = 2400 takes 87 s with the default dual backend), see README "Performance".
@@ -355,14 +356,38 @@ def read_estimates_csv(path, names) -> pd.DataFrame:
                         "is not true or false")
     df[list(num.columns)] = num
     df["converged"] = conv == "true"
+    if "estimator" not in df.columns:
+        df.insert(3, "estimator", "linear")      # files written before the nonlinear estimator
+    bad = ~df["estimator"].isin(ESTIMATORS)
+    if bad.any():
+        r = int(np.argmax(bad.to_numpy()))
+        raise DataError(f"{path}: row {r + 2}, column 'estimator': {df['estimator'].iloc[r]!r} "
+                        f"is not one of {list(ESTIMATORS)}")
     return df
 
 
 def _estimates_frame(results, model) -> pd.DataFrame:
-    rows = [r["row"] for r in results]
-    cols = ["input", "set", "trial", *model.names, "cost", "converged", "seed", "hit_stops",
-            *(f"peak_{name}" for name in model.stops)]
+    """One row per trial and estimator (the timings go to fits.json: they are not
+    reproducible to the bit, the estimates are)."""
+    rows = [row for r in results for row in r["rows"]]
+    cols = ["input", "set", "trial", "estimator", *model.names, "cost", "converged", "seed",
+            "hit_stops", *(f"peak_{name}" for name in model.stops)]
     return pd.DataFrame(rows)[cols]
+
+
+def _fit_times(results, study) -> dict:
+    """Per estimator: fits, converged, median / mean / max wall time per fit (s)."""
+    out = {}
+    for k in study.estimators:
+        rows = [row for r in results for row in r["rows"] if row["estimator"] == k]
+        if not rows:
+            continue
+        t = np.array([row["seconds"] for row in rows])
+        out[k] = {"fits": len(rows), "converged": int(sum(row["converged"] for row in rows)),
+                  "median_seconds": float(np.median(t)), "mean_seconds": float(t.mean()),
+                  "max_seconds": float(t.max()), "multistarts": study.trials.multistarts}
+    return {"estimators": out, "note": "wall time per fit (all starts) in the worker "
+            "processes, on this machine"}
 
 
 def _stage_inputs(exp, study, study_path, root: Path) -> dict:
@@ -401,7 +426,7 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
              for i in range(tr.prelim_trials)]
     res = run_trials(study_path, tasks, {"prbs": u}, theta_true, study.model.nominal,
                      tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim",
-                     scheduler=scheduler)
+                     scheduler=scheduler, estimators=(study.estimator,))
     est = _estimates_frame(res, study.model).drop(columns=["input", "set"])
     ok = est[est["converged"]]
     if ok.empty:
@@ -410,6 +435,7 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     theta_hat = ok[names].to_numpy().mean(axis=0)
     data = trials_frame([u] * len(res), [r["y"] for r in res], study.T, study.model)
     summary = _theta_json(theta_hat, names, source="mean of the converged preliminary fits",
+                          estimator=study.estimator,
                           n_trials=len(est), n_converged=int(len(ok)),
                           theta_true=dict(zip(names, map(float, theta_true))))
     with OutputSet(out, PRELIM_FILES, "oed prelim") as s:
@@ -443,10 +469,17 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
              for s, n in (("paper", tr.paper_trials), ("montecarlo", tr.monte_carlo))
              for k in inputs for i in range(n)]
     res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
-                     workers, progress=progress, desc="trials", scheduler=scheduler)
+                     workers, progress=progress, desc="trials", scheduler=scheduler,
+                     estimators=study.estimators)
     est = _estimates_frame(res, study.model)
+    fits = _fit_times(res, study)
+    for k, v in fits["estimators"].items():
+        log.info("trials: %s estimator: %d fits, %d converged, %.3f s per fit (median; "
+                 "max %.3f s)", k, v["fits"], v["converged"], v["median_seconds"],
+                 v["max_seconds"])
     with OutputSet(out, TRIALS_FILES, "oed trials") as s:
         write_csv(s.path("estimates.csv"), est)
+        write_json(s.path("fits.json"), fits)
     log.info("trials: %d fits (%d converged), fits started at %s -> %s", len(est),
              int(est["converged"].sum()), source, out / "estimates.csv")
     return est
@@ -454,10 +487,11 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
 
 # ------------------------------------------------------------------ table
 def run_table(study_path, out_dir=None, root="results") -> dict:
-    """table/variance.csv, table/variance.md and table/variance.png from trials/estimates.csv."""
+    """table/variance.csv, variance.md, variance.png, estimators.png and findings.json from
+    trials/estimates.csv: one table per estimator and trial set (findings.json:
+    ``{estimator: {set: findings}}``)."""
     from . import report
-    from .information import cramer_rao
-    from .variance import findings, to_markdown, variance_table
+    from .variance import findings, summary_line, to_markdown, variance_table
 
     study = load_study(study_path)
     cfg = study.model
@@ -466,61 +500,86 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     check_output_dir(out, TABLE_FILES, "oed table")
     check_output_file(root / "README.md", "the results README")
     est_path = root / "trials" / "estimates.csv"
-    verify_set(est_path.parent, TRIALS_FILES, "oed trials", study_path)
+    verify_set(est_path.parent, ("estimates.csv",), "oed trials", study_path)
     est = read_estimates_csv(est_path, cfg.names)
     theta_hat, source = design_theta(study, study_path, None, root.parent)
     exp = Experiment.from_study(study)
     exp.model.check_stable(theta_hat, source, "its Cramer-Rao bounds")
-    at = exp.maps.at(theta_hat)
     inputs = _stage_inputs(exp, study, study_path, root)
-    crb = {k: np.diag(cramer_rao(at.fim(u), theta_hat, study.scaling).covariance)
-           for k, u in inputs.items()}
+    truth = cfg.nominal
+    kinds = [k for k in (*study.estimators, *ESTIMATORS) if (est["estimator"] == k).any()]
+    kinds = list(dict.fromkeys(kinds))
+    crbs = {k: _crb_variances(exp, k, theta_hat, inputs) for k in kinds}
     tables, md, facts = [], [f"# Variance of the estimates: {study.name}", "",
                              f"Virtual subject theta_true = the nominal model; fits start at "
-                             f"theta_hat ({source}); Cramer-Rao variances at theta_hat.", ""], {}
+                             f"theta_hat ({source}); Cramer-Rao variances at theta_hat, from "
+                             f"the Fisher information of each estimator's model.", ""], {}
     tr = study.trials
-    for set_name, title in (("paper", f"{tr.paper_trials} trials each (as the paper's Table 1)"),
-                            ("montecarlo", f"{tr.monte_carlo} Monte-Carlo trials each")):
-        sub = est[est["set"] == set_name]
-        if sub.empty:
-            continue
-        t = variance_table(sub, cfg.names, cfg.units, cfg.nominal, crb,
-                           published=tr.published)
-        t.insert(0, "table", set_name)
-        tables.append(t)
-        facts[set_name] = findings(t)
-        f = facts[set_name]
-        md.append(to_markdown(t, title, tr.published_source))
-        md.append(f"u* lowers the variance of {f['lower_variance']} of {f['n_parameters']} "
-                  f"parameters ({f['significantly_lower']} with the 95 % interval of the ratio "
-                  f"below 1); the Cramer-Rao bound predicts {f['crb_predicts_lower']}; median "
-                  f"ratio {f['median_ratio']:.3g}; the mean squared error (bias included) is "
-                  f"lower for {f['lower_mse']}, and the bias larger under u* for "
-                  f"{f['larger_bias']}. The CRB lies inside the 95 % interval of the "
-                  f"measured variance for {f['crb_inside_ci_prbs']} (PRBS) and "
-                  f"{f['crb_inside_ci_optimal']} (u*) parameters.\n")
-        for k, b in f.get("lab_baselines", {}).items():
-            md.append(f"Against the {LABELS.get(k, k)}: u* lowers the variance of "
-                      f"{b['optimal_lower_variance']} of {f['n_parameters']} parameters "
-                      f"({b['optimal_significantly_lower']} significantly; the Cramer-Rao bound "
-                      f"predicts {b['crb_predicts_optimal_lower']}), median ratio "
-                      f"{b['median_ratio_optimal_vs']:.3g}; the {LABELS.get(k, k)} itself has a "
-                      f"lower variance than the PRBS for {b['lower_variance_than_prbs']} "
-                      f"(median ratio {b['median_ratio_vs_prbs']:.3g}).\n")
-    table = pd.concat(tables, ignore_index=True) if tables else None
-    big = est[est["set"] == ("montecarlo" if (est["set"] == "montecarlo").any() else "paper")]
+    for kind in kinds:
+        ek = est[est["estimator"] == kind]
+        if len(kinds) > 1:
+            md += [f"## The {kind} estimator", ""]
+        facts[kind] = {}
+        for set_name, title in (
+                ("paper", f"{tr.paper_trials} trials each (as the paper's Table 1)"),
+                ("montecarlo", f"{tr.monte_carlo} Monte-Carlo trials each")):
+            sub = ek[ek["set"] == set_name]
+            if sub.empty:
+                continue
+            t = variance_table(sub, cfg.names, cfg.units, truth, crbs[kind],
+                               published=tr.published)
+            t.insert(0, "estimator", kind)
+            t.insert(0, "table", set_name)
+            tables.append(t)
+            facts[kind][set_name] = f = findings(t)
+            md.append(to_markdown(t, f"{title}, {kind} estimator", tr.published_source))
+            md.append(f"**Summary ({kind} estimator, {set_name}):** " + summary_line(f) + "\n")
+            md.append(f"u* lowers the variance of {f['lower_variance']} of {f['n_parameters']} "
+                      f"parameters ({f['significantly_lower']} with the 95 % interval of the "
+                      f"ratio below 1); the Cramer-Rao bound predicts "
+                      f"{f['crb_predicts_lower']}; median ratio {f['median_ratio']:.3g}; the "
+                      f"bias is larger under u* for {f['larger_bias']}.\n")
+            for k, b in f.get("lab_baselines", {}).items():
+                md.append(f"Against the {LABELS.get(k, k)}: u* lowers the variance of "
+                          f"{b['optimal_lower_variance']} of {f['n_parameters']} parameters "
+                          f"({b['optimal_significantly_lower']} significantly; the Cramer-Rao "
+                          f"bound predicts {b['crb_predicts_optimal_lower']}), median ratio "
+                          f"{b['median_ratio_optimal_vs']:.3g}; the {LABELS.get(k, k)} itself "
+                          f"has a lower variance than the PRBS for "
+                          f"{b['lower_variance_than_prbs']} (median ratio "
+                          f"{b['median_ratio_vs_prbs']:.3g}).\n")
     if not tables:
         raise DataError(f"{est_path}: has no rows of the sets 'paper' or 'montecarlo' "
                         "(column 'set'); rerun `oed trials`")
+    table = pd.concat(tables, ignore_index=True)
+    big_set = "montecarlo" if (est["set"] == "montecarlo").any() else "paper"
+    big = est[(est["set"] == big_set) & est["converged"].astype(bool)]
+    primary = kinds[0]
     readme = _results_readme(root, study, "\n".join(md))
     with OutputSet(out, TABLE_FILES, "oed table") as s:
         write_csv(s.path("variance.csv"), table)
         write_text(s.path("variance.md"), "\n".join(md))
-        report.variance_figure(big[big["converged"].astype(bool)], cfg.nominal, cfg.names,
-                               s.path("variance.png"), crb_var=crb, units=cfg.units)
+        report.variance_figure(big[big["estimator"] == primary], truth, cfg.names,
+                               s.path("variance.png"), crb_var=crbs[primary], units=cfg.units)
+        report.estimator_figure(big, truth, cfg.names, s.path("estimators.png"),
+                                units=cfg.units)
         write_json(s.path("findings.json"), facts)
     write_text(root / "README.md", readme)
     return facts
+
+
+def _crb_variances(exp, kind: str, theta, inputs: dict) -> dict:
+    """{input: (p,) Cramer-Rao variances of one trial} from the Fisher information of
+    the ``kind`` estimator's model (linearized maps, or the nonlinear closed loop along
+    its trajectory) at theta, sensor noise only."""
+    from .information import cramer_rao
+
+    pred = exp.predictor() if kind == "nonlinear" else None
+    out = {}
+    for name, u in inputs.items():
+        F = exp.maps.at(theta).fim(u) if pred is None else pred.fim(theta, u)
+        out[name] = np.diag(cramer_rao(F, theta, exp.study.scaling).covariance)
+    return out
 
 
 def _results_readme(root: Path, study, variance_md: str) -> str:
@@ -537,6 +596,7 @@ def _results_readme(root: Path, study, variance_md: str) -> str:
             raise DataError(f"{summ}: field {exc}: missing or malformed; rerun `oed design "
                             f"{study.source}`") from None
     lines += ["## Identification", "", "![estimates](table/variance.png)", "",
+              "![the estimators against the truth](table/estimators.png)", "",
               variance_md.replace("# Variance of the estimates", "## Variance of the estimates")]
     return "\n".join(lines) + "\n"
 
@@ -588,13 +648,12 @@ def _read_recorded(path, study):
 
 
 def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results") -> dict:
-    """Fit recorded trials with the study's estimator: estimates.csv and theta.json.
+    """Fit recorded trials with the study's estimator (``estimator:``, default the nonlinear
+    one): estimates.csv and theta.json.
 
     ``data_path``: a CSV (trial, t, u, a1, a2) or a C3D file of one trial, or a list of
     such files, fitted together (then estimates.csv has a ``file`` column).
     """
-    from .estimate import Estimator
-
     study = load_study(study_path)
     names = study.model.names
     paths = [data_path] if isinstance(data_path, (str, Path)) else list(data_path)
@@ -609,7 +668,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
     theta0, source = design_theta(study, study_path, theta_spec, root)
     exp = Experiment.from_study(study)
     exp.model.check_stable(theta0, source, "fits started there")
-    est = Estimator(exp.maps)
+    est = exp.estimator()
     rows = []
     for j, (u, y) in enumerate(zip(U, Y)):
         fit = est.fit(u, y, theta0=theta0, multistarts=study.trials.multistarts, seed=j)
@@ -622,6 +681,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
     df = pd.DataFrame(rows)
     ok = df[df["converged"]]
     summary = _theta_json(joint.theta, names, source=f"joint fit of all {len(ids)} trials",
+                          estimator=est.kind,
                           cost=joint.cost, converged=bool(joint.converged),
                           mean_of_trials=dict(zip(names, ok[names].mean().tolist())) if len(ok)
                           else None,

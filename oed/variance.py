@@ -3,7 +3,10 @@
 Plain pandas/numpy over an estimates frame; no files.  Confidence intervals
 on a sample variance use the chi-square law of ``(n - 1) s^2 / sigma^2`` and
 on a ratio of two independent sample variances the F law (both assume
-normally distributed estimates, which the Cramer-Rao regime implies).
+normally distributed estimates, which the Cramer-Rao regime implies); on a
+bias (mean - truth) Student's t; on the ratio of two mean squared errors a
+percentile bootstrap (:data:`BOOTSTRAP` resamples of each input's trials,
+fixed seed, so the table is reproducible to the bit).
 """
 from __future__ import annotations
 
@@ -11,13 +14,34 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-__all__ = ["variance_table", "to_markdown", "findings", "baseline_names"]
+__all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line"]
+
+#: Bootstrap resamples of the MSE-ratio interval, and their seed.
+BOOTSTRAP = 2000
+_BOOTSTRAP_SEED = 0
+
 
 def _var_ci(s2, n, level):
     a = 1.0 - level
     lo = (n - 1) * s2 / stats.chi2.ppf(1 - a / 2, n - 1)
     hi = (n - 1) * s2 / stats.chi2.ppf(a / 2, n - 1)
     return lo, hi
+
+
+def _mse_ratio_ci(x_num, x_den, truth, level):
+    """Percentile-bootstrap interval of mse(x_num) / mse(x_den) about ``truth``."""
+    if x_num.size < 2 or x_den.size < 2:
+        return np.nan, np.nan
+    rng = np.random.default_rng(_BOOTSTRAP_SEED)
+    a = (x_num - truth) ** 2
+    b = (x_den - truth) ** 2
+    ia = rng.integers(0, a.size, (BOOTSTRAP, a.size))
+    ib = rng.integers(0, b.size, (BOOTSTRAP, b.size))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = a[ia].mean(axis=1) / b[ib].mean(axis=1)
+    q = 0.5 * (1.0 - level)
+    lo, hi = np.quantile(r, [q, 1.0 - q])
+    return float(lo), float(hi)
 
 
 def _ratio_ci(r, n_num, n_den, level):
@@ -66,6 +90,9 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
             if row["n_optimal"] > 1 and row["n_prbs"] > 1 else (np.nan, np.nan))
         row["crb_ratio"] = row["crb_var_optimal"] / row["crb_var_prbs"]
         row["mse_ratio"] = row["mse_optimal"] / row["mse_prbs"]
+        row["mse_ratio_ci_low"], row["mse_ratio_ci_high"] = _mse_ratio_ci(
+            groups["optimal"][name].to_numpy(dtype=float),
+            groups["prbs"][name].to_numpy(dtype=float), row["true"], level)
         pv = (published or {}).get(name)
         row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
         for k in extra:
@@ -89,6 +116,10 @@ def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_va
     row[f"n_{k}"] = n
     row[f"mean_{k}"] = float(np.mean(x)) if n else np.nan
     row[f"bias_{k}"] = row[f"mean_{k}"] - row["true"]
+    half = stats.t.ppf(0.5 + level / 2, n - 1) * np.std(x, ddof=1) / np.sqrt(n) \
+        if n > 1 else np.nan
+    row[f"bias_{k}_ci_low"], row[f"bias_{k}_ci_high"] = row[f"bias_{k}"] - half, \
+        row[f"bias_{k}"] + half
     row[f"mse_{k}"] = float(np.mean((x - row["true"]) ** 2)) if n else np.nan
     s2 = float(np.var(x, ddof=1)) if n > 1 else np.nan
     row[f"var_{k}"] = s2
@@ -112,9 +143,15 @@ def findings(table: pd.DataFrame) -> dict:
              (table["crb_var_prbs"] <= table["var_prbs_ci_high"])
     within_opt = (table["var_optimal_ci_low"] <= table["crb_var_optimal"]) & \
                  (table["crb_var_optimal"] <= table["var_optimal_ci_high"])
+    unbiased = {k: int(((table[f"bias_{k}_ci_low"] <= 0) & (table[f"bias_{k}_ci_high"] >= 0))
+                       .sum()) for k in ("prbs", "optimal")}
     return {
         "n_parameters": int(len(table)),
         "lower_mse": int((table["mse_ratio"] < 1).sum()),
+        "significantly_lower_mse": int((table["mse_ratio_ci_high"] < 1).sum()),
+        "significantly_higher_mse": int((table["mse_ratio_ci_low"] > 1).sum()),
+        "bias_not_significant_prbs": unbiased["prbs"],
+        "bias_not_significant_optimal": unbiased["optimal"],
         "larger_bias": int((table["bias_optimal"].abs() > table["bias_prbs"].abs()).sum()),
         "lower_variance": int(lower.sum()),
         "significantly_lower": int(sig.sum()),
@@ -135,12 +172,25 @@ def findings(table: pd.DataFrame) -> dict:
     }
 
 
+def summary_line(f: dict) -> str:
+    """The one line a lab reads first (from :func:`findings`)."""
+    n = f["n_parameters"]
+    return (f"u* gives a lower MSE for **{f['lower_mse']} of {n}** parameters "
+            f"({f['significantly_lower_mse']} significantly, {f['significantly_higher_mse']} "
+            f"significantly higher); the bias is not significant for "
+            f"{f['bias_not_significant_prbs']} (PRBS) and {f['bias_not_significant_optimal']} "
+            f"(u*) of {n}; the Cramer-Rao variance lies inside the 95 % interval of the "
+            f"Monte-Carlo variance for {f['crb_inside_ci_prbs']} (PRBS) and "
+            f"{f['crb_inside_ci_optimal']} (u*).")
+
+
 def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> str:
     """A readable Markdown table (no extra dependency)."""
-    cols = [("parameter", "param"), ("true", "true"), ("mean_prbs", "mean PRBS"),
-            ("var_prbs", "var PRBS"), ("mean_optimal", "mean u*"), ("var_optimal", "var u*"),
+    cols = [("parameter", "param"), ("true", "true"), ("bias_prbs", "bias PRBS (95% CI)"),
+            ("var_prbs", "var PRBS"), ("bias_optimal", "bias u* (95% CI)"),
+            ("var_optimal", "var u*"),
             ("ratio", "ratio u*/PRBS"), ("ratio_ci", "95% CI"), ("crb_ratio", "CRB ratio"),
-            ("mse_ratio", "MSE ratio"),
+            ("mse_ratio", "MSE ratio (95% CI)"),
             ("crb_var_prbs", "CRB var PRBS"), ("crb_var_optimal", "CRB var u*"),
             ("paper_ratio", "paper ratio")]
     has_paper = bool(table["paper_ratio"].notna().any())
@@ -155,14 +205,22 @@ def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> 
                 cells.append(f"{r['parameter']} ({r['unit']})" if r["unit"] else r["parameter"])
             elif key == "ratio_ci":
                 cells.append(f"[{r['ratio_ci_low']:.3g}, {r['ratio_ci_high']:.3g}]")
+            elif key in ("bias_prbs", "bias_optimal"):
+                sig = not (r[f"{key}_ci_low"] <= 0 <= r[f"{key}_ci_high"])
+                cell = (f"{r[key]:.3g} [{r[f'{key}_ci_low']:.3g}, {r[f'{key}_ci_high']:.3g}]")
+                cells.append(f"**{cell}**" if sig else cell)
+            elif key == "mse_ratio":
+                cells.append(f"{r['mse_ratio']:.3g} [{r['mse_ratio_ci_low']:.3g}, "
+                             f"{r['mse_ratio_ci_high']:.3g}]")
             else:
                 cells.append(f"{r[key]:.4g}")
         lines.append("| " + " | ".join(cells) + " |")
     n = int(table["n_prbs"].iloc[0]), int(table["n_optimal"].iloc[0])
     lines += ["", f"{n[0]} PRBS and {n[1]} optimal-input fits (converged only). ratio = variance "
               "under u* / variance under the PRBS (< 1: u* is better); CRB = Cramer-Rao variance "
-              "of one trial predicted by F at theta_hat; MSE ratio = mean squared error about the "
-              "true value (variance + bias^2), u* / PRBS"
+              "of one trial predicted by F at theta_hat; bias = mean - true value, bold where its "
+              "95 % interval excludes 0; MSE ratio = mean squared error about the "
+              "true value (variance + bias^2), u* / PRBS, with a bootstrap 95 % interval"
               + (f"; paper ratio = {published_source or 'the published variances'}."
                  if has_paper else ".")]
     extra = baseline_names(table)

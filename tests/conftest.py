@@ -1,6 +1,7 @@
 """Shared fixtures: the nominal model file, its closed loop and a few points of the box."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +9,11 @@ import pytest
 
 from oed.config import load_model
 from oed.model import build_model
+
+# The nonlinear predictor runs in CasADi's virtual machine in the tests (each new N would
+# otherwise compile C for ~10 s on a fresh machine); tests/test_nonlinear.py compiles on
+# purpose, into a temporary cache.
+os.environ.setdefault("OED_COMPILE", "0")
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL_FILE = REPO / "models" / "seated_balance.yaml"

@@ -8,6 +8,7 @@ variances) with code that does not go through the stage under test.
 from __future__ import annotations
 
 import filecmp
+import itertools
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -16,6 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from scipy import stats
 
 from oed.cli import main
 from oed.config import load_study
@@ -23,6 +25,7 @@ from oed.design import InfeasibleStartError
 from oed.io import to_jsonable
 from oed.maps import ExperimentMaps
 from oed.model import build_model
+from oed.nonlinear import NonlinearPredictor
 from oed.signals import prbs
 from oed.stages import run_design, run_prelim, run_table, run_trials_stage
 
@@ -48,6 +51,19 @@ def maps(study):
     """Independent maps of the small study (built here, not by a stage)."""
     return ExperimentMaps(build_model(study.model), study.N, study.T, sigma=study.sigma,
                           scaling=study.scaling)
+
+
+_PREDICTORS: dict = {}
+
+
+def fim_of(kind, maps, theta, u):
+    """F(u) of the linear maps, or of an independently built nonlinear predictor."""
+    if kind == "linear":
+        return maps.at(theta).fim(u)
+    if maps not in _PREDICTORS:
+        _PREDICTORS[maps] = NonlinearPredictor(maps.model, maps.N, maps.T, sigma=maps.sigma,
+                                               scaling=maps.scaling, compile=False)
+    return _PREDICTORS[maps].fim(theta, u)
 
 
 @pytest.fixture(scope="module")
@@ -192,16 +208,23 @@ def test_design_files_follow_the_contract(chain, study, u_prbs):
 def test_trials_estimates_follow_the_contract(chain, study):
     est = pd.read_csv(chain.trials_dir / "estimates.csv")
     no_temp_files(chain.trials_dir)
-    for c in ["input", "trial", *NAMES, "cost", "converged"]:
+    for c in ["input", "trial", "estimator", *NAMES, "cost", "converged"]:
         assert c in est.columns, c
     inputs = {"prbs", "optimal", *LAB}                   # small.yaml asks for both lab baselines
     assert set(est["input"]) == inputs
-    counts = est.groupby(["set", "input"]).size().to_dict()
+    kinds = ("nonlinear", "linear")                      # and both estimators
+    counts = est.groupby(["set", "input", "estimator"]).size().to_dict()
     n_paper, n_mc = study.trials.paper_trials, study.trials.monte_carlo
-    assert counts == {**{("paper", k): n_paper for k in inputs},
-                      **{("montecarlo", k): n_mc for k in inputs}}
-    for (_, _), g in est.groupby(["set", "input"]):
+    assert counts == {**{("paper", k, e): n_paper for k in inputs for e in kinds},
+                      **{("montecarlo", k, e): n_mc for k in inputs for e in kinds}}
+    for (_, _, _), g in est.groupby(["set", "input", "estimator"]):
         assert sorted(g["trial"]) == list(range(len(g)))
+    # both estimators fit the same simulated trial (same seed)
+    a, b = (est[est["estimator"] == e].reset_index(drop=True) for e in kinds)
+    assert a[["set", "input", "trial", "seed"]].equals(b[["set", "input", "trial", "seed"]])
+    fits = json.loads((chain.trials_dir / "fits.json").read_text())["estimators"]
+    assert sorted(fits) == sorted(kinds)
+    assert all(f["fits"] == len(est) // 2 and f["median_seconds"] > 0 for f in fits.values())
     assert est["converged"].dtype == bool
     assert est["converged"].mean() >= 0.8
     P = est[NAMES].to_numpy()
@@ -209,6 +232,9 @@ def test_trials_estimates_follow_the_contract(chain, study):
     assert np.all(np.isfinite(est["cost"]))
     # every trial has its own noise: no two fits are identical
     assert not est.duplicated(subset=NAMES).any()
+    # the nonlinear estimator (the subject's own model but for the exact delay) fits the
+    # data better than the linearized one, trial by trial, on most trials
+    assert (a["cost"] < b["cost"]).mean() > 0.9
     # the estimates cluster around the virtual subject (theta_true = nominal)
     ok = est[est["converged"]]
     rel = np.abs(np.median(ok[NAMES].to_numpy(), axis=0) / study.model.nominal - 1)
@@ -227,8 +253,8 @@ def test_table_files_follow_the_contract(chain):
         assert c in v.columns, c
     assert [c for c in v.columns if "ci" in c], "no confidence intervals in variance.csv"
     md = (d / "variance.md").read_text()
-    # both sets, every row; each set has the PRBS/u* table and the lab-baselines table
-    assert md.count("| K1") == 4 and md.count("| T_w") == 4
+    # both estimators and sets, every row; each has the PRBS/u* and lab-baselines tables
+    assert md.count("| K1") == 8 and md.count("| T_w") == 8
     assert "Monte-Carlo" in md
 
 
@@ -537,18 +563,18 @@ def test_variance_table_recomputed(chain, study, maps, u_prbs):
     assert sorted(v["table"].unique()) == ["montecarlo", "paper"]
     hat = theta_vec(read_json(chain.prelim_dir / "theta_hat.json")["theta"])
     u_opt = pd.read_csv(chain.design_dir / "input.csv")["u"].to_numpy()
-    at = maps.at(hat)
-    crb = {}
-    for k, u in (("prbs", u_prbs), ("optimal", u_opt)):
-        Finv = np.linalg.inv(at.fim(u))
-        crb[k] = np.diag(np.diag(hat) @ Finv @ np.diag(hat))
-    for set_name in ("paper", "montecarlo"):
-        t = v[v["table"] == set_name]
+    assert sorted(v["estimator"].unique()) == ["linear", "nonlinear"]
+    assert sorted(est["estimator"].unique()) == ["linear", "nonlinear"]
+    for kind, set_name in itertools.product(("linear", "nonlinear"), ("paper", "montecarlo")):
+        crb = {k: np.diag(np.diag(hat) @ np.linalg.inv(fim_of(kind, maps, hat, u))
+                          @ np.diag(hat)) for k, u in (("prbs", u_prbs), ("optimal", u_opt))}
+        t = v[(v["table"] == set_name) & (v["estimator"] == kind)]
         assert list(t["parameter"]) == NAMES, set_name
         np.testing.assert_allclose(t["true"], study.model.nominal, rtol=1e-15)
         np.testing.assert_allclose(t["ratio"], t["var_optimal"] / t["var_prbs"], rtol=1e-12)
         for k in ("prbs", "optimal"):
-            g = est[(est["set"] == set_name) & (est["input"] == k) & est["converged"]]
+            g = est[(est["set"] == set_name) & (est["input"] == k) & est["converged"]
+                    & (est["estimator"] == kind)]
             x = g[NAMES].to_numpy()
             assert (t[f"n_{k}"] == len(g)).all()
             np.testing.assert_allclose(t[f"var_{k}"], np.var(x, axis=0, ddof=1), rtol=1e-10)
@@ -556,13 +582,20 @@ def test_variance_table_recomputed(chain, study, maps, u_prbs):
             np.testing.assert_allclose(t[f"crb_var_{k}"], crb[k], rtol=1e-8)
             lo, hi = t[f"var_{k}_ci_low"].to_numpy(), t[f"var_{k}_ci_high"].to_numpy()
             assert np.all(lo < t[f"var_{k}"]) and np.all(t[f"var_{k}"] < hi)
+            # the bias interval: Student's t, recomputed
+            half = stats.t.ppf(0.975, len(g) - 1) * x.std(axis=0, ddof=1) / np.sqrt(len(g))
+            bias = x.mean(axis=0) - study.model.nominal
+            np.testing.assert_allclose(t[f"bias_{k}_ci_low"], bias - half, rtol=1e-9)
+            np.testing.assert_allclose(t[f"bias_{k}_ci_high"], bias + half, rtol=1e-9)
+        lo, hi = t["mse_ratio_ci_low"].to_numpy(), t["mse_ratio_ci_high"].to_numpy()
+        assert np.all(lo <= t["mse_ratio"]) and np.all(t["mse_ratio"] <= hi)
 
 
 def test_variance_md_titles_state_the_real_trial_counts(chain, study):
     """The small study has paper_trials = 4: its table must not be titled 'Ten trials'."""
     md = (chain.table_dir / "variance.md").read_text()
     titles = [ln for ln in md.splitlines() if ln.startswith("###")]
-    assert len(titles) == 2, titles
+    assert len(titles) == 4, titles            # two sets per estimator
     if study.trials.paper_trials != 10:
         assert "Ten trials" not in titles[0], titles[0]
     assert f"{study.trials.paper_trials} PRBS and {study.trials.paper_trials} optimal" in md
@@ -579,11 +612,20 @@ def test_table_cli_reproduces_the_table(capsys, chain, tmp_path):
 
 def test_table_findings_match_the_table(chain):
     v = pd.read_csv(chain.table_dir / "variance.csv")
-    for set_name, f in chain.facts.items():
-        t = v[v["table"] == set_name]
-        assert f["n_parameters"] == len(NAMES)
-        assert f["lower_variance"] == int((t["ratio"] < 1).sum())
-        assert f["median_ratio"] == pytest.approx(float(np.median(t["ratio"])), rel=1e-12)
+    assert sorted(chain.facts) == ["linear", "nonlinear"]
+    for kind, sets in chain.facts.items():
+        for set_name, f in sets.items():
+            t = v[(v["table"] == set_name) & (v["estimator"] == kind)]
+            assert f["n_parameters"] == len(NAMES)
+            assert f["lower_variance"] == int((t["ratio"] < 1).sum())
+            assert f["median_ratio"] == pytest.approx(float(np.median(t["ratio"])), rel=1e-12)
+            assert f["lower_mse"] == int((t["mse_ratio"] < 1).sum())
+            assert f["significantly_lower_mse"] == int((t["mse_ratio_ci_high"] < 1).sum())
+            inside = (t["bias_optimal_ci_low"] <= 0) & (t["bias_optimal_ci_high"] >= 0)
+            assert f["bias_not_significant_optimal"] == int(inside.sum())
+    md = (chain.table_dir / "variance.md").read_text()
+    assert "## The nonlinear estimator" in md and "## The linear estimator" in md
+    assert_png(chain.table_dir / "estimators.png")
 
 
 def test_stage_order_errors_exit_2(capsys, tmp_path):
@@ -638,19 +680,21 @@ def test_lab_baselines_in_trials_and_table(chain, study, maps):
     v = pd.read_csv(chain.table_dir / "variance.csv")
     est = pd.read_csv(chain.trials_dir / "estimates.csv")
     hat = theta_vec(read_json(chain.prelim_dir / "theta_hat.json")["theta"])
-    at = maps.at(hat)
+    kind = "nonlinear"
+    v = v[v["estimator"] == kind]
     for k in LAB:
         u = pd.read_csv(chain.design_dir / f"{k}.csv")["u"].to_numpy()
-        crb = np.diag(np.diag(hat) @ np.linalg.inv(at.fim(u)) @ np.diag(hat))
+        crb = np.diag(np.diag(hat) @ np.linalg.inv(fim_of(kind, maps, hat, u)) @ np.diag(hat))
         for set_name in ("paper", "montecarlo"):
             t = v[v["table"] == set_name]
-            g = est[(est["set"] == set_name) & (est["input"] == k) & est["converged"]]
+            g = est[(est["set"] == set_name) & (est["input"] == k) & est["converged"]
+                    & (est["estimator"] == kind)]
             x = g[NAMES].to_numpy()
             np.testing.assert_allclose(t[f"var_{k}"], np.var(x, axis=0, ddof=1), rtol=1e-10)
             np.testing.assert_allclose(t[f"ratio_optimal_vs_{k}"], t["var_optimal"] / t[f"var_{k}"],
                                        rtol=1e-12)
             np.testing.assert_allclose(t[f"crb_var_{k}"], crb, rtol=1e-8)
-            f = chain.facts[set_name]["lab_baselines"][k]
+            f = chain.facts[kind][set_name]["lab_baselines"][k]
             assert f["optimal_lower_variance"] == int((t["var_optimal"] < t[f"var_{k}"]).sum())
     # the existing PRBS / u* trials are unchanged by adding inputs: seeds are per input
     seeds = est.groupby("input")["seed"].apply(set)

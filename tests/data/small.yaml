@@ -19,6 +19,8 @@ trials: {prelim_trials: 4, paper_trials: 4, monte_carlo: 20, seed: 11, motor_noi
 lab_baselines:
   prts: {clock_period: 3, register_digits: 3, seed: 1}
   multisine: {band: [0.1, 2.0], crest_iterations: 100}
+estimator: nonlinear
+estimation: {compare: [linear]}   # the trials fit each trial with both
 robot: {rate: 1000}
 recordings:
   c3d:
