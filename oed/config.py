@@ -100,6 +100,33 @@ DESIGN_SOLVERS = ["dual", "highs", "daqp", "qpoases", "osqp"]
 
 
 @dataclass(frozen=True)
+class TruthConfig:
+    """Who the virtual subject is (``trials.truth``), resolved.
+
+    ``kind``: ``nominal`` (the model's nominal values), ``values`` (given in the
+    study file) or ``draw`` (one subject of :func:`oed.population.draw_subjects`
+    with per-parameter ``cv`` and ``seed``).  ``theta``: the resolved values of
+    the estimated parameters, in the model's order (empty for ``nominal``).
+    """
+
+    kind: str = "nominal"
+    theta: tuple = ()
+    cv: tuple = ()
+    seed: int | None = None
+
+    def describe(self, names=()) -> str:
+        """One line for reports: where the truth comes from."""
+        if self.kind == "draw":
+            cvs = sorted(set(self.cv))
+            cv = f"{cvs[0]:g}" if len(cvs) == 1 else ", ".join(
+                f"{n} {c:g}" for n, c in zip(names, self.cv))
+            return (f"drawn from a log-normal population around the nominal (median = nominal, "
+                    f"CV {cv}, seed {self.seed})")
+        return "the values given in the study file" if self.kind == "values" else \
+            "the model's nominal values"
+
+
+@dataclass(frozen=True)
 class TrialsConfig:
     prelim_trials: int = 10
     paper_trials: int = 10
@@ -110,6 +137,7 @@ class TrialsConfig:
     #: variances a publication reports, {name: (under the PRBS, under u*)}, and its source
     published: dict = field(default_factory=dict)
     published_source: str = ""
+    truth: TruthConfig = field(default_factory=TruthConfig)
 
 
 @dataclass(frozen=True)
@@ -202,6 +230,13 @@ class StudyConfig:
         s = np.asarray(self.sigma, dtype=float)
         return float(s[0]) if np.all(s == s[0]) else np.diag(s ** 2)
 
+    @property
+    def theta_true(self) -> np.ndarray:
+        """The virtual subject (``trials.truth``): the estimated parameters, (p,), in the
+        model's order and units (the model's nominal values unless the study says otherwise)."""
+        t = self.trials.truth.theta
+        return np.array(t, dtype=float) if t else self.model.nominal.copy()
+
 
 def _sigma(ex: Reader, model: ModelConfig) -> tuple:
     """Sensor noise per measured output: the study's ``experiment.sigma`` (a number for
@@ -251,6 +286,57 @@ def _published(pr: Reader, model: ModelConfig) -> dict:
         out[name] = (float(v[0]), float(v[1]))
     pr.done(allowed_extra=("variances",))
     return {"published": out, "published_source": source}
+
+
+def _truth(t: Reader, model: ModelConfig) -> TruthConfig:
+    """``trials.truth``: ``nominal`` (default), ``{param: value}`` for every estimated
+    parameter, or ``{draw: {cv: c | {param: c}, seed: int}}``; the subject must be stable."""
+    from .model import build_model
+    from .population import MAX_CV, PopulationError, cv_vector, draw_subjects
+
+    raw = t.raw("truth", default="nominal")
+    if raw == "nominal":
+        return TruthConfig()
+    if not isinstance(raw, dict):
+        t.fail(f"expected 'nominal', a mapping {{parameter: value}} of every estimated "
+               f"parameter {model.names}, or {{draw: {{cv: ..., seed: ...}}}}; got {raw!r}",
+               "truth")
+    tr = t.sub("truth")
+    if "draw" in raw:
+        tr.only(("draw",))
+        d = tr.sub("draw")
+        seed = d.integer("seed", lo=0, hi=2**63 - 1)
+        if d.has("cv") and isinstance(d.data["cv"], dict):
+            cr = d.sub("cv")
+            for k in cr.data:
+                if k not in model.names:
+                    cr.fail(f"unknown parameter; estimated parameters: {model.names}", str(k))
+            cv = {k: cr.number(k, lo=0.0, hi=MAX_CV) for k in model.names if cr.has(k)}
+            cr.done()
+        else:
+            cv = d.number("cv", lo=0.0, hi=MAX_CV)
+        d.done()
+        try:
+            c = cv_vector(model, cv)
+            theta = draw_subjects(model, c, 1, seed)[0]
+        except PopulationError as exc:
+            d.fail(str(exc))
+        return TruthConfig("draw", tuple(map(float, theta)), tuple(map(float, c)), seed)
+    for k in raw:
+        if k not in model.names:
+            held = model.fixed.get(k) if isinstance(k, str) else None
+            why = (f"not estimated: fixed at {held:g} (by the model or the study's 'held'), "
+                   "which is its truth" if held is not None else "unknown parameter")
+            tr.fail(f"{why}; the truth names each estimated parameter: {model.names}", str(k))
+    values = []
+    for p in model.params:
+        values.append(tr.number(p.name, lo=p.lower, hi=p.upper))
+    tr.done()
+    theta = np.array(values)
+    if not build_model(model).is_stable(theta):
+        t.fail("the closed loop of this subject is unstable (the virtual subject would fall); "
+               "give values with a stable closed loop", "truth")
+    return TruthConfig("values", tuple(values))
 
 
 def load_study(path) -> StudyConfig:
@@ -342,6 +428,7 @@ def load_study(path) -> StudyConfig:
         motor_noise=t.number("motor_noise", default=0.0, lo=0.0),
         multistarts=t.integer("multistarts", default=3, lo=1, hi=100),
         **_published(t.sub("published", default={}), full),
+        truth=_truth(t, model),
     )
     if trials.motor_noise > 0 and model.motor_noise_signal is None:
         t.fail(f"model {model.name!r} ({model.source}) names no motor_noise signal; "

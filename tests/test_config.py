@@ -410,3 +410,100 @@ def test_sigma_per_output_and_from_the_model(tmp_path):
     np.testing.assert_array_equal(s.Sigma, np.diag([0.002**2, 0.003**2]))
     d["experiment"].pop("sigma")
     assert load_study(write(tmp_path, d, "s2.yaml")).sigma == (0.003, 0.003)
+
+
+# --------------------------------------------------------------------------- trials.truth
+def test_truth_nominal_default(tmp_path):
+    d = base_study()
+    d["trials"].pop("truth", None)
+    s = load_study(write(tmp_path, d, "s.yaml"))
+    assert s.trials.truth.kind == "nominal"
+    np.testing.assert_array_equal(s.theta_true, s.model.nominal)
+    d["trials"]["truth"] = "nominal"
+    np.testing.assert_array_equal(load_study(write(tmp_path, d, "s2.yaml")).theta_true,
+                                  s.model.nominal)
+
+
+def test_truth_explicit_values(tmp_path):
+    d = base_study()
+    values = {n: float(v) for n, v in zip(PARAMETER_ORDER, load_model(MODEL_FILE).nominal)}
+    values["K1"] = -360.0
+    d["trials"]["truth"] = values
+    s = load_study(write(tmp_path, d, "s.yaml"))
+    assert s.trials.truth.kind == "values" and s.theta_true[0] == -360.0
+    np.testing.assert_array_equal(s.theta_true[1:], s.model.nominal[1:])
+    # a subset study: the truth names the estimated parameters only
+    d["estimate"] = ["K1", "K2"]
+    d["trials"].pop("published")
+    d["trials"]["truth"] = {"K1": -300.0, "K2": -450.0}
+    s = load_study(write(tmp_path, d, "s2.yaml"))
+    np.testing.assert_array_equal(s.theta_true, [-300.0, -450.0])
+
+
+def test_truth_draw(tmp_path):
+    from oed.population import draw_subjects
+
+    d = base_study()
+    d["trials"]["truth"] = {"draw": {"cv": 0.2, "seed": 5}}
+    s = load_study(write(tmp_path, d, "s.yaml"))
+    assert s.trials.truth.kind == "draw" and s.trials.truth.seed == 5
+    np.testing.assert_array_equal(s.theta_true, draw_subjects(s.model, 0.2, 1, 5)[0])
+    assert "CV 0.2, seed 5" in s.trials.truth.describe(s.model.names)
+    d["trials"]["truth"] = {"draw": {"cv": {"K1": 0.3, "tau": 0.1}, "seed": 5}}
+    s = load_study(write(tmp_path, d, "s2.yaml"))
+    np.testing.assert_array_equal(s.theta_true,
+                                  draw_subjects(s.model, {"K1": 0.3, "tau": 0.1}, 1, 5)[0])
+    assert "K1 0.3" in s.trials.truth.describe(s.model.names)
+
+
+def _truth(value):
+    return lambda d: d["trials"].update(truth=value)
+
+
+_NOM = dict(zip(PARAMETER_ORDER, (-330.0, -430.0, -85.0, -125.0, 2.5, 2.0, 0.1, 0.25, 0.3, 0.08, 0.1)))
+BAD_TRUTHS = [
+    ("a string", _truth("prior"), ["trials.truth", "expected 'nominal'"]),
+    ("a number", _truth(3.0), ["trials.truth", "expected 'nominal'"]),
+    ("a value missing", _truth({k: v for k, v in _NOM.items() if k != "J2"}),
+     ["trials.truth.J2", "missing"]),
+    ("outside the box", _truth({**_NOM, "K2": -2000.0}),
+     ["trials.truth.K2", "outside the allowed range [-1500, -50]"]),
+    ("wrong sign", _truth({**_NOM, "tau": -0.08}), ["trials.truth.tau", "[0.02, 0.2]"]),
+    ("unknown parameter", _truth({**_NOM, "K9": 1.0}), ["trials.truth.K9", "unknown parameter"]),
+    ("a fixed parameter", _truth({**_NOM, "M1": 40.0}), ["trials.truth.M1", "fixed at 40"]),
+    ("unstable subject", _truth({**_NOM, "K1": -50.0, "K2": -50.0}),
+     ["trials.truth", "unstable"]),
+    ("draw and values", _truth({"draw": {"cv": 0.2, "seed": 1}, "K1": -330.0}),
+     ["trials.truth.K1", "unknown field"]),
+    ("draw without a seed", _truth({"draw": {"cv": 0.2}}), ["trials.truth.draw.seed", "missing"]),
+    ("draw without a cv", _truth({"draw": {"seed": 1}}), ["trials.truth.draw.cv", "missing"]),
+    ("negative cv", _truth({"draw": {"cv": -0.1, "seed": 1}}),
+     ["trials.truth.draw.cv", "outside the allowed range [0, 2]"]),
+    ("cv too large", _truth({"draw": {"cv": {"K1": 5.0}, "seed": 1}}),
+     ["trials.truth.draw.cv.K1", "outside the allowed range [0, 2]"]),
+    ("cv of an unknown parameter", _truth({"draw": {"cv": {"K9": 0.1}, "seed": 1}}),
+     ["trials.truth.draw.cv.K9", "unknown parameter"]),
+    ("negative seed", _truth({"draw": {"cv": 0.2, "seed": -1}}),
+     ["trials.truth.draw.seed", "outside the allowed range"]),
+    ("misspelt draw field", _truth({"draw": {"cv": 0.2, "seed": 1, "n": 3}}),
+     ["trials.truth.draw.n", "unknown field"]),
+]
+
+
+@pytest.mark.parametrize("label,mutate,fragments", BAD_TRUTHS, ids=[b[0] for b in BAD_TRUTHS])
+def test_bad_truth(tmp_path, label, mutate, fragments):
+    msg = expect_error(load_study, write(tmp_path, _smut(mutate)), *fragments)
+    assert "\n" not in msg
+
+
+def test_truth_draw_without_a_stable_subject(tmp_path, monkeypatch):
+    import oed.population as population
+
+    d = base_study()
+    d["trials"]["truth"] = {"draw": {"cv": 2.0, "seed": 0}}
+    # cv 2.0: most draws are unstable; with the default attempts one is found
+    assert load_study(write(tmp_path, d, "s.yaml")).trials.truth.kind == "draw"
+    monkeypatch.setattr(population, "MAX_ATTEMPTS", 1)
+    msg = expect_error(load_study, write(tmp_path, d, "s2.yaml"), "trials.truth.draw",
+                       "no stable closed loop in 1 draws", "lower the cv")
+    assert "\n" not in msg
