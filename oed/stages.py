@@ -394,11 +394,12 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     check_output_dir(out, PRELIM_FILES, "oed prelim")
     exp = Experiment.from_study(study)
     u = exp.baseline()
-    theta_true = study.model.nominal
-    exp.model.check_stable(theta_true, "nominal", "the virtual subject (it would fall)")
+    theta_true = study.theta_true          # the virtual subject (trials.truth)
+    exp.model.check_stable(theta_true, "trials.truth", "the virtual subject (it would fall)")
     tr = study.trials
     tasks = [TrialTask("prbs", "prelim", i, trial_seed(tr.seed, "prelim", "prbs", "prelim", i))
              for i in range(tr.prelim_trials)]
+    # the fits start at the model's nominal (a lab's literature prior), never at the truth
     res = run_trials(study_path, tasks, {"prbs": u}, theta_true, study.model.nominal,
                      tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim",
                      scheduler=scheduler)
@@ -411,7 +412,8 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     data = trials_frame([u] * len(res), [r["y"] for r in res], study.T, study.model)
     summary = _theta_json(theta_hat, names, source="mean of the converged preliminary fits",
                           n_trials=len(est), n_converged=int(len(ok)),
-                          theta_true=dict(zip(names, map(float, theta_true))))
+                          theta_true=dict(zip(names, map(float, theta_true))),
+                          truth=study.trials.truth.describe(names))
     with OutputSet(out, PRELIM_FILES, "oed prelim") as s:
         write_csv(s.path("trials.csv"), data)
         write_csv(s.path("estimates.csv"), est)
@@ -427,7 +429,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     Monte-Carlo set), each fitted; ``scheduler``: see :func:`oed.identification.run_trials`.
 
     Fits start from prelim/theta_hat.json (or nominal without it); the subject is
-    theta_true = the model's nominal values. Writes trials/estimates.csv.
+    theta_true = the study's ``trials.truth``. Writes trials/estimates.csv.
     """
     study = load_study(study_path)
     root = results_dir(study_path, root)
@@ -435,14 +437,15 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     check_output_dir(out, TRIALS_FILES, "oed trials")
     exp = Experiment.from_study(study)
     theta0, source = design_theta(study, study_path, None, root.parent)
-    exp.model.check_stable(study.model.nominal, "nominal", "the virtual subject (it would fall)")
+    theta_true = study.theta_true
+    exp.model.check_stable(theta_true, "trials.truth", "the virtual subject (it would fall)")
     exp.model.check_stable(theta0, source, "fits started there")
     inputs = _stage_inputs(exp, study, study_path, root)
     tr = study.trials
     tasks = [TrialTask(k, s, i, trial_seed(tr.seed, "trials", k, s, i))
              for s, n in (("paper", tr.paper_trials), ("montecarlo", tr.monte_carlo))
              for k in inputs for i in range(n)]
-    res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
+    res = run_trials(study_path, tasks, inputs, theta_true, theta0, tr.multistarts,
                      workers, progress=progress, desc="trials", scheduler=scheduler)
     est = _estimates_frame(res, study.model)
     with OutputSet(out, TRIALS_FILES, "oed trials") as s:
@@ -476,7 +479,8 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     crb = {k: np.diag(cramer_rao(at.fim(u), theta_hat, study.scaling).covariance)
            for k, u in inputs.items()}
     tables, md, facts = [], [f"# Variance of the estimates: {study.name}", "",
-                             f"Virtual subject theta_true = the nominal model; fits start at "
+                             f"Virtual subject theta_true = "
+                             f"{study.trials.truth.describe(cfg.names)}; fits start at "
                              f"theta_hat ({source}); Cramer-Rao variances at theta_hat.", ""], {}
     tr = study.trials
     for set_name, title in (("paper", f"{tr.paper_trials} trials each (as the paper's Table 1)"),
@@ -484,7 +488,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
         sub = est[est["set"] == set_name]
         if sub.empty:
             continue
-        t = variance_table(sub, cfg.names, cfg.units, cfg.nominal, crb,
+        t = variance_table(sub, cfg.names, cfg.units, study.theta_true, crb,
                            published=tr.published)
         t.insert(0, "table", set_name)
         tables.append(t)
@@ -516,7 +520,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     with OutputSet(out, TABLE_FILES, "oed table") as s:
         write_csv(s.path("variance.csv"), table)
         write_text(s.path("variance.md"), "\n".join(md))
-        report.variance_figure(big[big["converged"].astype(bool)], cfg.nominal, cfg.names,
+        report.variance_figure(big[big["converged"].astype(bool)], study.theta_true, cfg.names,
                                s.path("variance.png"), crb_var=crb, units=cfg.units)
         write_json(s.path("findings.json"), facts)
     write_text(root / "README.md", readme)
