@@ -1,5 +1,7 @@
 # The reference study: the case study of Priess et al. 2015 (J. Dyn. Sys., Meas., Control),
-# with the numbers its supplement holds pinned in shared/spec/study-priess2015.md.
+# with the numbers its supplement holds pinned in shared/spec/study-priess2015.md, on a
+# virtual subject who is not the prior and carries motor noise (trials.truth, motor_noise).
+# studies/priess2015-nominal.yaml is the paper's reproduction (nominal subject, no motor noise).
 name: priess2015
 model: ../models/seated_balance.yaml
 experiment:
@@ -35,7 +37,25 @@ trials:
   paper_trials: 10
   monte_carlo: 200
   seed: 2015
-  motor_noise: 0.0
+  # The virtual subject is not the prior: one subject drawn from a log-normal population
+  # around the model's nominal (median = nominal, CV 20 % on every parameter, clipped into
+  # the box, redrawn until the closed loop is stable; oed/population.py). Seed 4 draws
+  #   K1 -450.85  K2 -457.83  K3 -94.044  K4 -93.001  (Nm/rad, Nms/rad)
+  #   J1 3.9057  J2 1.3686 (kg m^2)  l1 0.12438  l12 0.23419  l2 0.25199 (m)
+  #   tau 0.07025  T_w 0.08754 (s)
+  # (slowest closed-loop pole -0.91 1/s). Seeds 1-3 (and 8) were passed over: the 6 Nm PRBS
+  # takes those subjects' seat past its 0.26 rad stops (a1 peaks 0.43-0.55 rad). Under the
+  # PRBS this subject's a1 peaks at 0.186 rad (a2 0.148 rad) without motor noise, at most
+  # 0.202 rad (a2 0.167 rad) in 100 trials with it. The fits start at the nominal (the
+  # lab's literature prior), never at this truth.
+  truth: {draw: {cv: 0.2, seed: 4}}
+  # Human motor noise inside the loop, which the estimator does not model: w_k ~ N(0, 1 Nm^2)
+  # i.i.d. per sample, held over the sample, added to the muscle input (the delayed command,
+  # the model's motor_noise.signal). 1 Nm RMS is an assumed order of magnitude for the
+  # torque-command noise of balance control, not a value taken from a publication. At this
+  # subject it moves the angles by about 0.005 rad (a1) and 0.006 rad (a2) RMS, about twice
+  # the 0.003 rad sensor noise (oed/noise.py).
+  motor_noise: 1.0
   multistarts: 3
   published:          # compared in the variance table (its "paper ratio" column)
     source: the paper's Table 1 (measured on a real subject, 10 trials each)

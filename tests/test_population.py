@@ -110,3 +110,28 @@ def test_redraws_unstable_and_fails_clearly(model_cfg, model):
         draw_subjects(model_cfg, cv, 1, 0, max_attempts=1)
     with pytest.raises(PopulationError, match="n:"):
         draw_subjects(model_cfg, cv, 0, 0)
+
+
+def test_reference_study_subject_as_documented():
+    """studies/priess2015.yaml: the drawn subject its comment states, stable, and the PRBS keeps
+    its seat inside the 0.26 rad stops; priess2015-nominal.yaml is nominal without motor noise."""
+    from pathlib import Path
+
+    from oed.config import load_study
+    from oed.experiment import Experiment
+    from oed.simulate import VirtualSubject
+
+    studies = Path(__file__).resolve().parents[1] / "studies"
+    s = load_study(studies / "priess2015.yaml")
+    stated = [-450.85, -457.83, -94.044, -93.001, 3.9057, 1.3686, 0.12438, 0.23419, 0.25199,
+              0.07025, 0.08754]
+    np.testing.assert_allclose(s.theta_true, stated, rtol=1e-4)
+    assert s.trials.truth.cv == (0.2,) * 11 and s.trials.motor_noise == 1.0
+    exp = Experiment.from_study(s)
+    assert exp.model.is_stable(s.theta_true)
+    clean, peak = VirtualSubject(exp.model, s.theta_true, s.T).simulate_clean(exp.baseline())
+    assert peak[0] < 0.2 and np.abs(clean[:, :2]).max() < 0.2
+    n = load_study(studies / "priess2015-nominal.yaml")
+    np.testing.assert_array_equal(n.theta_true, n.model.nominal)
+    assert n.trials.motor_noise == 0.0 and n.trials.truth.kind == "nominal"
+    assert (n.N, n.T, n.sigma, n.prbs, n.design) == (s.N, s.T, s.sigma, s.prbs, s.design)
