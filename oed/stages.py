@@ -395,7 +395,9 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     exp = Experiment.from_study(study)
     u = exp.baseline()
     theta_true = study.theta_true          # the virtual subject (trials.truth)
-    exp.model.check_stable(theta_true, "trials.truth", "the virtual subject (it would fall)")
+    exp.model.check_stable(theta_true, "nominal" if study.trials.truth.kind == "nominal"
+                           else f"{study_path}: field 'trials.truth'",
+                           "the virtual subject (it would fall)")
     tr = study.trials
     tasks = [TrialTask("prbs", "prelim", i, trial_seed(tr.seed, "prelim", "prbs", "prelim", i))
              for i in range(tr.prelim_trials)]
@@ -438,7 +440,9 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     exp = Experiment.from_study(study)
     theta0, source = design_theta(study, study_path, None, root.parent)
     theta_true = study.theta_true
-    exp.model.check_stable(theta_true, "trials.truth", "the virtual subject (it would fall)")
+    exp.model.check_stable(theta_true, "nominal" if study.trials.truth.kind == "nominal"
+                           else f"{study_path}: field 'trials.truth'",
+                           "the virtual subject (it would fall)")
     exp.model.check_stable(theta0, source, "fits started there")
     inputs = _stage_inputs(exp, study, study_path, root)
     tr = study.trials
