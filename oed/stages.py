@@ -419,11 +419,14 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     check_output_dir(out, PRELIM_FILES, "oed prelim")
     exp = Experiment.from_study(study)
     u = exp.baseline()
-    theta_true = study.model.nominal
-    exp.model.check_stable(theta_true, "nominal", "the virtual subject (it would fall)")
+    theta_true = study.theta_true          # the virtual subject (trials.truth)
+    exp.model.check_stable(theta_true, "nominal" if study.trials.truth.kind == "nominal"
+                           else f"{study_path}: field 'trials.truth'",
+                           "the virtual subject (it would fall)")
     tr = study.trials
     tasks = [TrialTask("prbs", "prelim", i, trial_seed(tr.seed, "prelim", "prbs", "prelim", i))
              for i in range(tr.prelim_trials)]
+    # the fits start at the model's nominal (a lab's literature prior), never at the truth
     res = run_trials(study_path, tasks, {"prbs": u}, theta_true, study.model.nominal,
                      tr.multistarts, workers, keep_data=True, progress=progress, desc="prelim",
                      scheduler=scheduler, estimators=(study.estimator,))
@@ -437,7 +440,8 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     summary = _theta_json(theta_hat, names, source="mean of the converged preliminary fits",
                           estimator=study.estimator,
                           n_trials=len(est), n_converged=int(len(ok)),
-                          theta_true=dict(zip(names, map(float, theta_true))))
+                          theta_true=dict(zip(names, map(float, theta_true))),
+                          truth=study.trials.truth.describe(names))
     with OutputSet(out, PRELIM_FILES, "oed prelim") as s:
         write_csv(s.path("trials.csv"), data)
         write_csv(s.path("estimates.csv"), est)
@@ -453,7 +457,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     Monte-Carlo set), each fitted; ``scheduler``: see :func:`oed.identification.run_trials`.
 
     Fits start from prelim/theta_hat.json (or nominal without it); the subject is
-    theta_true = the model's nominal values. Writes trials/estimates.csv.
+    theta_true = the study's ``trials.truth``. Writes trials/estimates.csv.
     """
     study = load_study(study_path)
     root = results_dir(study_path, root)
@@ -461,14 +465,17 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     check_output_dir(out, TRIALS_FILES, "oed trials")
     exp = Experiment.from_study(study)
     theta0, source = design_theta(study, study_path, None, root.parent)
-    exp.model.check_stable(study.model.nominal, "nominal", "the virtual subject (it would fall)")
+    theta_true = study.theta_true
+    exp.model.check_stable(theta_true, "nominal" if study.trials.truth.kind == "nominal"
+                           else f"{study_path}: field 'trials.truth'",
+                           "the virtual subject (it would fall)")
     exp.model.check_stable(theta0, source, "fits started there")
     inputs = _stage_inputs(exp, study, study_path, root)
     tr = study.trials
     tasks = [TrialTask(k, s, i, trial_seed(tr.seed, "trials", k, s, i))
              for s, n in (("paper", tr.paper_trials), ("montecarlo", tr.monte_carlo))
              for k in inputs for i in range(n)]
-    res = run_trials(study_path, tasks, inputs, study.model.nominal, theta0, tr.multistarts,
+    res = run_trials(study_path, tasks, inputs, theta_true, theta0, tr.multistarts,
                      workers, progress=progress, desc="trials", scheduler=scheduler,
                      estimators=study.estimators)
     est = _estimates_frame(res, study.model)
@@ -506,14 +513,21 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     exp = Experiment.from_study(study)
     exp.model.check_stable(theta_hat, source, "its Cramer-Rao bounds")
     inputs = _stage_inputs(exp, study, study_path, root)
-    truth = cfg.nominal
+    truth = study.theta_true
+    exp.model.check_stable(truth, "the study's virtual subject", "its Cramer-Rao bounds")
     kinds = [k for k in (*study.estimators, *ESTIMATORS) if (est["estimator"] == k).any()]
     kinds = list(dict.fromkeys(kinds))
-    crbs = {k: _crb_variances(exp, k, theta_hat, inputs) for k in kinds}
+    crbs, bounds = {}, {}
+    for k in kinds:
+        # at the truth: the variances the Monte-Carlo trials should show (the design's own
+        # prediction, at theta_hat, is in design/summary.json)
+        crbs[k], bounds[k] = _crb_variances(exp, k, truth, inputs)
     tables, md, facts = [], [f"# Variance of the estimates: {study.name}", "",
-                             f"Virtual subject theta_true = the nominal model; fits start at "
-                             f"theta_hat ({source}); Cramer-Rao variances at theta_hat, from "
-                             f"the Fisher information of each estimator's model.", ""], {}
+                             f"Virtual subject theta_true = "
+                             f"{study.trials.truth.describe(cfg.names)}; fits start at "
+                             f"theta_hat ({source}). The predicted variances (Cramer-Rao, and "
+                             f"with motor noise the sandwich) are at the truth, from the "
+                             f"sensitivities of each estimator's model.", ""], {}
     tr = study.trials
     for kind in kinds:
         ek = est[est["estimator"] == kind]
@@ -527,7 +541,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
             if sub.empty:
                 continue
             t = variance_table(sub, cfg.names, cfg.units, truth, crbs[kind],
-                               published=tr.published)
+                               published=tr.published, bounds=bounds[kind])
             t.insert(0, "estimator", kind)
             t.insert(0, "table", set_name)
             tables.append(t)
@@ -568,18 +582,39 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     return facts
 
 
-def _crb_variances(exp, kind: str, theta, inputs: dict) -> dict:
-    """{input: (p,) Cramer-Rao variances of one trial} from the Fisher information of
-    the ``kind`` estimator's model (linearized maps, or the nonlinear closed loop along
-    its trajectory) at theta, sensor noise only."""
-    from .information import cramer_rao
+def _crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
+    """Predicted variances of one trial per input, at theta, for the ``kind`` estimator.
 
+    Returns ``(crb, bounds)``: ``crb = {input: (p,)}`` the Cramer-Rao variances from
+    the Fisher information of the estimator's model (the linearized maps, or the
+    nonlinear closed loop along its trajectory), sensor noise only; ``bounds`` =
+    ``{'crb_total': {...}, 'sandwich': {...}}`` when the study simulates motor noise:
+    the Cramer-Rao variances with the output covariance the motor noise adds
+    (:func:`oed.noise.fisher_total`) and the estimator's asymptotic variance under
+    it (:func:`oed.noise.sandwich`), from the same sensitivities.
+    """
+    from .information import cramer_rao
+    from .noise import motor_output_covariance, noise_bounds, total_output_covariance
+
+    study = exp.study
     pred = exp.predictor() if kind == "nonlinear" else None
-    out = {}
+    q = study.trials.motor_noise
+    tot = None
+    if q > 0:
+        motor = motor_output_covariance(exp.model, theta, study.T, study.N, q)
+        tot = total_output_covariance(study.Sigma, study.N, motor,
+                                      len(exp.model.measured))
+    crb, bounds = {}, {"crb_total": {}, "sandwich": {}} if q > 0 else {}
+    at = exp.maps.at(theta) if pred is None else None
     for name, u in inputs.items():
-        F = exp.maps.at(theta).fim(u) if pred is None else pred.fim(theta, u)
-        out[name] = np.diag(cramer_rao(F, theta, exp.study.scaling).covariance)
-    return out
+        F = at.fim(u) if pred is None else pred.fim(theta, u)
+        crb[name] = np.diag(cramer_rao(F, theta, study.scaling).covariance)
+        if tot is not None:
+            S = at.sensitivity(u) if pred is None else pred.sensitivity(theta, u)
+            nb = noise_bounds(S, theta, study.Sigma, tot, study.scaling)
+            bounds["crb_total"][name] = np.diag(nb.total)
+            bounds["sandwich"][name] = np.diag(nb.sandwich)
+    return crb, bounds
 
 
 def _results_readme(root: Path, study, variance_md: str) -> str:

@@ -52,7 +52,8 @@ def _ratio_ci(r, n_num, n_den, level):
 
 
 def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: dict,
-                   level: float = 0.95, published: dict | None = None) -> pd.DataFrame:
+                   level: float = 0.95, published: dict | None = None,
+                   bounds: dict | None = None) -> pd.DataFrame:
     """Per parameter: true value, mean and variance under each input, ratios and intervals.
 
     Parameters
@@ -82,7 +83,7 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
     for i, (name, unit) in enumerate(zip(names, units)):
         row = {"parameter": name, "unit": unit, "true": float(theta_true[i])}
         for k, g in groups.items():
-            _input_columns(row, g, k, name, i, crb_var, level)
+            _input_columns(row, g, k, name, i, crb_var, level, bounds)
         r = row["var_optimal"] / row["var_prbs"]
         row["ratio"] = r
         row["ratio_ci_low"], row["ratio_ci_high"] = (
@@ -96,7 +97,7 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
         pv = (published or {}).get(name)
         row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
         for k in extra:
-            _input_columns(row, extra[k], k, name, i, crb_var, level)
+            _input_columns(row, extra[k], k, name, i, crb_var, level, bounds)
             r = row["var_optimal"] / row[f"var_{k}"]
             row[f"ratio_optimal_vs_{k}"] = r
             row[f"ratio_optimal_vs_{k}_ci_low"], row[f"ratio_optimal_vs_{k}_ci_high"] = (
@@ -109,7 +110,7 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
 
 
 def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_var: dict,
-                   level: float) -> None:
+                   level: float, bounds: dict | None = None) -> None:
     """Mean, bias, MSE, variance with its interval and the CRB of one input, into ``row``."""
     x = g[name].to_numpy(dtype=float)
     n = x.size
@@ -126,6 +127,8 @@ def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_va
     lo, hi = _var_ci(s2, n, level) if n > 1 else (np.nan, np.nan)
     row[f"var_{k}_ci_low"], row[f"var_{k}_ci_high"] = lo, hi
     row[f"crb_var_{k}"] = float(crb_var[k][i])
+    for b, per_input in (bounds or {}).items():
+        row[f"{b}_var_{k}"] = float(per_input[k][i]) if k in per_input else np.nan
 
 
 def baseline_names(table: pd.DataFrame) -> list:
@@ -143,6 +146,13 @@ def findings(table: pd.DataFrame) -> dict:
              (table["crb_var_prbs"] <= table["var_prbs_ci_high"])
     within_opt = (table["var_optimal_ci_low"] <= table["crb_var_optimal"]) & \
                  (table["crb_var_optimal"] <= table["var_optimal_ci_high"])
+    extra_bounds = sorted({c[:-len("_var_prbs")] for c in table.columns
+                           if c.endswith("_var_prbs") and c not in ("crb_var_prbs",)
+                           and not c.startswith(("var_", "mean_"))})
+    inside = {f"{b}_inside_ci_{k}": int(((table[f"var_{k}_ci_low"] <= table[f"{b}_var_{k}"])
+                                        & (table[f"{b}_var_{k}"] <= table[f"var_{k}_ci_high"]))
+                                       .sum())
+              for b in extra_bounds for k in ("prbs", "optimal")}
     unbiased = {k: int(((table[f"bias_{k}_ci_low"] <= 0) & (table[f"bias_{k}_ci_high"] >= 0))
                        .sum()) for k in ("prbs", "optimal")}
     return {
@@ -160,6 +170,7 @@ def findings(table: pd.DataFrame) -> dict:
         "geometric_mean_ratio": float(np.exp(np.mean(np.log(table["ratio"])))),
         "crb_inside_ci_prbs": int(within.sum()),
         "crb_inside_ci_optimal": int(within_opt.sum()),
+        **inside,
         "paper_lower_variance": int((table["paper_ratio"] < 1).sum()),
         **({"lab_baselines": {k: {
             "optimal_lower_variance": int((table[f"ratio_optimal_vs_{k}"] < 1).sum()),
@@ -181,7 +192,15 @@ def summary_line(f: dict) -> str:
             f"{f['bias_not_significant_prbs']} (PRBS) and {f['bias_not_significant_optimal']} "
             f"(u*) of {n}; the Cramer-Rao variance lies inside the 95 % interval of the "
             f"Monte-Carlo variance for {f['crb_inside_ci_prbs']} (PRBS) and "
-            f"{f['crb_inside_ci_optimal']} (u*).")
+            f"{f['crb_inside_ci_optimal']} (u*)"
+            + "".join(f"; the {_BOUND_WORDS.get(b, b)} for {f[f'{b}_inside_ci_prbs']} (PRBS) "
+                      f"and {f[f'{b}_inside_ci_optimal']} (u*)"
+                      for b in _BOUND_WORDS if f"{b}_inside_ci_prbs" in f) + ".")
+
+
+#: How the summary line names the further bounds of :func:`variance_table`.
+_BOUND_WORDS = {"crb_total": "Cramer-Rao variance with the motor noise's output covariance",
+                "sandwich": "estimator's predicted (sandwich) variance"}
 
 
 def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> str:
@@ -196,6 +215,11 @@ def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> 
     has_paper = bool(table["paper_ratio"].notna().any())
     if not has_paper:
         cols = cols[:-1]
+    for b, head in (("crb_total", "CRB+motor"), ("sandwich", "sandwich")):
+        if f"{b}_var_prbs" in table.columns:
+            at = len(cols) - (1 if has_paper else 0)
+            cols[at:at] = [(f"{b}_var_prbs", f"{head} var PRBS"),
+                           (f"{b}_var_optimal", f"{head} var u*")]
     lines = [f"### {title}", "", "| " + " | ".join(h for _, h in cols) + " |",
              "|" + "|".join("---" for _ in cols) + "|"]
     for _, r in table.iterrows():
@@ -218,7 +242,9 @@ def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> 
     n = int(table["n_prbs"].iloc[0]), int(table["n_optimal"].iloc[0])
     lines += ["", f"{n[0]} PRBS and {n[1]} optimal-input fits (converged only). ratio = variance "
               "under u* / variance under the PRBS (< 1: u* is better); CRB = Cramer-Rao variance "
-              "of one trial predicted by F at theta_hat; bias = mean - true value, bold where its "
+              "of one trial predicted by F at the virtual subject (sensor noise only); CRB+motor = the same with "
+              "the output covariance the motor noise adds (through the linearized loop); "
+              "sandwich = the output-error estimator's predicted variance under that noise; bias = mean - true value, bold where its "
               "95 % interval excludes 0; MSE ratio = mean squared error about the "
               "true value (variance + bias^2), u* / PRBS, with a bootstrap 95 % interval"
               + (f"; paper ratio = {published_source or 'the published variances'}."

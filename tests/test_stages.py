@@ -561,13 +561,14 @@ def test_variance_table_recomputed(chain, study, maps, u_prbs):
     v = pd.read_csv(chain.table_dir / "variance.csv")
     est = pd.read_csv(chain.trials_dir / "estimates.csv")
     assert sorted(v["table"].unique()) == ["montecarlo", "paper"]
-    hat = theta_vec(read_json(chain.prelim_dir / "theta_hat.json")["theta"])
     u_opt = pd.read_csv(chain.design_dir / "input.csv")["u"].to_numpy()
     assert sorted(v["estimator"].unique()) == ["linear", "nonlinear"]
     assert sorted(est["estimator"].unique()) == ["linear", "nonlinear"]
     for kind, set_name in itertools.product(("linear", "nonlinear"), ("paper", "montecarlo")):
-        crb = {k: np.diag(np.diag(hat) @ np.linalg.inv(fim_of(kind, maps, hat, u))
-                          @ np.diag(hat)) for k, u in (("prbs", u_prbs), ("optimal", u_opt))}
+        # the predicted variances are at the virtual subject (small.yaml: the nominal)
+        tru = study.theta_true
+        crb = {k: np.diag(np.diag(tru) @ np.linalg.inv(fim_of(kind, maps, tru, u))
+                          @ np.diag(tru)) for k, u in (("prbs", u_prbs), ("optimal", u_opt))}
         t = v[(v["table"] == set_name) & (v["estimator"] == kind)]
         assert list(t["parameter"]) == NAMES, set_name
         np.testing.assert_allclose(t["true"], study.model.nominal, rtol=1e-15)
@@ -679,12 +680,12 @@ def test_lab_baselines_in_trials_and_table(chain, study, maps):
     """The variance table's lab-baseline columns, recomputed from estimates.csv."""
     v = pd.read_csv(chain.table_dir / "variance.csv")
     est = pd.read_csv(chain.trials_dir / "estimates.csv")
-    hat = theta_vec(read_json(chain.prelim_dir / "theta_hat.json")["theta"])
+    tru = study.theta_true
     kind = "nonlinear"
     v = v[v["estimator"] == kind]
     for k in LAB:
         u = pd.read_csv(chain.design_dir / f"{k}.csv")["u"].to_numpy()
-        crb = np.diag(np.diag(hat) @ np.linalg.inv(fim_of(kind, maps, hat, u)) @ np.diag(hat))
+        crb = np.diag(np.diag(tru) @ np.linalg.inv(fim_of(kind, maps, tru, u)) @ np.diag(tru))
         for set_name in ("paper", "montecarlo"):
             t = v[v["table"] == set_name]
             g = est[(est["set"] == set_name) & (est["input"] == k) & est["converged"]
