@@ -93,6 +93,11 @@ class DesignConfig:
     adaptive_step: bool = False
     max_step_bound: float = 4.0
     multistart: int = 1
+    #: extra room per limited output {name: margin} (output units); the design
+    #: enforces limit - margin
+    output_margin: dict = field(default_factory=dict)
+    #: enforce the output limits on the nonlinear closed loop (oed.design.nonlinear)
+    nonlinear_check: bool = True
 
 
 #: QP backends of the successive QP (oed.design.subproblem.QP_BACKENDS)
@@ -329,9 +334,12 @@ def load_study(path) -> StudyConfig:
     max_step = d.number("max_step_bound", default=min(max(4.0, step), 2.0 * input_limit),
                         lo=min(step, 2.0 * input_limit), hi=2.0 * input_limit)
     starts = d.integer("multistart", default=1, lo=1, hi=64)
+    margins = _output_margin(d, limits)
+    nonlinear_check = d.boolean("nonlinear_check", default=True)
     d.done()
     design = DesignConfig(criterion, solver, input_limit, limits, beta, gamma, max_lag, step, stop,
-                          maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts)
+                          maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts, margins,
+                          nonlinear_check)
 
     t = r.sub("trials", default={})
     trials = TrialsConfig(
@@ -352,6 +360,34 @@ def load_study(path) -> StudyConfig:
     return StudyConfig(name=name, model=model, N=N, T=T, sigma=sigma, scaling=scaling, prbs=prbs,
                        design=design, trials=trials, source=str(path), full_model=full, lab_baselines=lab,
                        robot_rate=robot_rate, recordings=recordings)
+
+
+def _output_margin(d: Reader, limits: dict) -> dict:
+    """``design.output_margin``: {output: margin}, or one number for every limited output.
+
+    A margin is in its output's unit and must lie in [0, limit); the design
+    then enforces ``limit - margin``.  Only outputs with an output limit take a
+    margin.  Returns {name: margin} for every limited output (0 where not given).
+    """
+    if not d.has("output_margin"):
+        return {k: 0.0 for k in limits}
+    raw = d.raw("output_margin")
+    if raw is None or isinstance(raw, dict):
+        m = d.sub("output_margin")
+        for k in m.data:
+            if k not in limits:
+                m.fail(f"not a limited output (misspelt?); outputs with a limit in "
+                       f"design.output_limits: {list(limits)}", str(k))
+        out = {k: (m.number(k, lo=0.0, hi=v, hi_open=True) if m.has(k) else 0.0)
+               for k, v in limits.items()}
+        m.done()
+        return out
+    if not limits:
+        d.fail("there is no output limit to take a margin off (design.output_limits is empty)",
+               "output_margin")
+    # one number for every limited output, each in its own unit
+    value = d.number("output_margin", lo=0.0, hi=min(limits.values()), hi_open=True)
+    return {k: value for k in limits}
 
 
 def _lab_sections(r: Reader, N: int, T: float):

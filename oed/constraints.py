@@ -91,15 +91,33 @@ class OutputLimit:
         """True if no input in the box |u| <= input_limit can reach the limit (exact)."""
         return bool(np.all(np.abs(self.c) + input_limit * self._norm1 <= self.limit))
 
-    def all_rows(self, u, radius: float, margin: float = 0.0):
+    def all_rows(self, u, radius: float, margin: float = 0.0, shift=None, tighten: float = 0.0):
         """Every row as (G, lo, hi) on the step d; rows that cannot bind get infinite bounds.
 
         Screening is exact: a row with ``|y_i(u)| + radius ||G_i||_1 <= limit``
         cannot be violated by any step with ``|d|_inf <= radius``.  Keeping the
         row set fixed lets the QP solver hot-start from the previous working set.
+
+        Parameters
+        ----------
+        u : (N,) current iterate
+        radius : step bound (input unit)
+        margin : relative tightening of the limit (solver round-off)
+        shift : (N,) or None
+            Added to the linear outputs at ``u`` (the nonlinear-minus-linear
+            difference of :mod:`oed.design.nonlinear`): the rows then model
+            ``y(u + d) ~ G (u + d) + c + shift``.
+        tighten : float >= 0
+            Subtracted from the limit (output unit).  A row that the tightened
+            limit would put beyond ``|y_i(u) + shift_i|`` keeps that value as its
+            bound (it must not move outwards), so that d = 0 stays feasible.
         """
         y = self.values(u)
+        if shift is not None:
+            y = y + shift
         L = self.limit * (1.0 - margin)
+        if tighten > 0.0:
+            L = np.maximum(L - tighten, np.minimum(np.abs(y), L))
         keep = np.abs(y) + radius * self._norm1 > L
         return self.G, np.where(keep, -L - y, -np.inf), np.where(keep, L - y, np.inf)
 

@@ -211,7 +211,12 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         "N": study.N, "T": study.T, "model_build_seconds": exp.build_seconds,
         **_block(res, scaled),
         "scaled_prbs": {k: scaled[k] for k in ("alpha", "binding", "trace_F", "J", "alphas")},
-        "constraints": problem.constraints.report(res.u),
+        "constraints": problem.report(res.u),
+        # per limited output: limit, margin, linear and nonlinear peak (the design's
+        # criterion stays the linear trace F, reported as trace_F_opt)
+        "output_limits": res.outputs,
+        "nonlinear_check": res.nonlinear,
+        "trace_F": res.trace_F,
         "lab_baselines": lab_summary,
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp

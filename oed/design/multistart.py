@@ -50,7 +50,7 @@ def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
             break
         seed = (p.seed - 1 + k) % period + 1
         u = prbs(problem.N, p.amplitude, p.clock_period, p.register_bits, seed)
-        if problem.constraints.max_violation(u) <= 0.0:
+        if problem.max_violation(u) <= 0.0:       # nonlinear outputs too, if checked
             starts.append((f"prbs seed {seed}", u))
     if len(starts) < count:
         log.warning("multistart: only %d of %d requested starts are feasible", len(starts), count)

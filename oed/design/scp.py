@@ -8,9 +8,21 @@ At the iterate ``u_bar``:
 2. The convex QP of :mod:`.subproblem` gives a step ``d`` with
    ``|d|_inf <= radius`` (Eq. 9).
 3. The candidate ``u_bar + d`` is accepted only if it satisfies every
-   constraint exactly -- the true quadratic autocorrelation band included --
-   and lowers the true criterion; otherwise the radius is halved and the QP
-   solved again.
+   constraint exactly -- the true quadratic autocorrelation band included,
+   and with the nonlinear check (:mod:`.nonlinear`, the default of a study)
+   the output limits on the noise-free nonlinear closed loop -- and lowers
+   the true criterion; otherwise the radius is halved and the QP solved
+   again.  With the nonlinear check the output rows of step 1 are the linear
+   rows shifted by the nonlinear-minus-linear outputs at ``u_bar`` (exact at
+   d = 0, first order in d), tightened by the inter-sample overshoot of the
+   outputs with stops, and, after a candidate failed the check, by the
+   violation it showed (halved again after every accepted step); a
+   rejected candidate also moves the shift to its own nonlinear-minus-linear
+   difference (a second-order correction).  The inter-sample overshoot is
+   modelled as a constant, so an iterate that reaches a limit between two
+   samples can pin the loop there: it then stops with status
+   ``stalled_at_nonlinear_limit`` (feasible, at a lower trace F than the
+   linear design).
 4. Stop rule ``optimality`` (default): stop when the decrease that the QP
    predicts at the full step bound, ``-g^T d / |J|``, is below
    ``optimality_tolerance`` -- a stationarity measure of the linearized
@@ -31,7 +43,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._blas import single_threaded_blas
-from .problem import DesignProblem
+from .nonlinear import ROW_GAMMA
+from .problem import DesignProblem, live_outputs
 from .subproblem import QPFailure, SubproblemSolver
 
 __all__ = ["SCPOptions", "DesignResult", "successive_qp"]
@@ -105,7 +118,10 @@ class DesignResult:
     the full step bound (stop rule 'optimality'); ``qp_stats``: counters of
     the constraint-generation backends (rounds, inner solves, fallbacks, the
     largest working set); ``settings``: the SCPOptions used; ``multistart``:
-    see :func:`.multistart.run_multistart` (None for a single start).
+    see :func:`.multistart.run_multistart` (None for a single start);
+    ``outputs``: per limited output its limit, margin, linear and nonlinear
+    peak (:meth:`.problem.DesignProblem.output_summary`); ``nonlinear``: the
+    nonlinear check's counters (None without it).
     """
 
     u: np.ndarray
@@ -127,6 +143,8 @@ class DesignResult:
     qp_stats: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     multistart: dict | None = None
+    outputs: dict = field(default_factory=dict)
+    nonlinear: dict | None = None
 
     @property
     def ratio(self) -> float:
@@ -171,8 +189,20 @@ def _successive_qp(problem, opt, progress):
     status = "max_iterations"
     qp_time, shrinks = 0.0, 0
     log.info("iteration 0: J = %.6g, trace F = %.6g", J, np.trace(F))
-    # output limits that no input in the box can reach are dropped for good (exact)
-    live = [c for c in cons.outputs if not c.can_never_bind(cons.box.limit)]
+    # output limits that no input in the box can reach are dropped for good
+    live = live_outputs(problem)
+    nl = problem.nonlinear
+    nl_count0, nl_seconds0 = (nl.evaluations, nl.seconds) if nl is not None else (0, 0.0)
+    state = problem.nonlinear_state(u)           # the nonlinear outputs at the iterate
+    backoff = {c.name: 0.0 for c in live}        # output rows tightened after a failed check
+
+    def correction(at_u, st):
+        """Row shifts y_nl - G u and inter-sample gaps of the nonlinear state st at at_u."""
+        return ({c.name: st.y[c.name] - c.values(at_u) for c in live},
+                {c.name: st.gap[c.name] for c in live})
+
+    shift, gap = correction(u, state) if state is not None else ({}, {})
+    nl_rejections = 0
     A_fixed = np.vstack([c.G for c in live]) if live else np.zeros((0, problem.N))
     m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
     qp = SubproblemSolver(problem.N, A_fixed, m_var, opt.solver)
@@ -185,7 +215,12 @@ def _successive_qp(problem, opt, progress):
 
     def qp_step(radius, box_lo, box_hi, var, gn):
         lbd, ubd = np.maximum(box_lo, -radius), np.minimum(box_hi, radius)
-        rows = [c.all_rows(u, radius, margin) for c in live]
+        if state is None:
+            rows = [c.all_rows(u, radius, margin) for c in live]
+        else:
+            rows = [c.all_rows(u, radius, margin, shift=shift[c.name],
+                               tighten=gap[c.name] + backoff[c.name] + ROW_GAMMA * c.limit)
+                    for c in live]
         fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows])) \
             if rows else None
         return qp.solve(gn, opt.prox / radius, lbd, ubd, fixed, var)
@@ -224,21 +259,48 @@ def _successive_qp(problem, opt, progress):
             if d is not None:
                 v = u + d
                 Jv, gv, Fv = problem.objective_and_gradient(v)
-                viol = cons.max_violation(v)
+                sv = None
+                if nl is None:
+                    viol = cons.max_violation(v)
+                else:
+                    # the linear output rows are not constraints here, only the nonlinear loop
+                    vv = cons.violations(v)
+                    viol = max(vv[c.name] for c in cons.all() if c.name not in nl.limits)
+                    if viol <= 0.0 and Jv <= J:          # simulate only a candidate that can pass
+                        sv = nl.evaluate(v)
+                        nv = nl.violations(sv)
+                        viol = max(nv.values())
+                        if viol > 0.0:
+                            # second-order correction: the rows take the nonlinear-minus-
+                            # linear difference at the candidate (it holds along d), plus
+                            # a back-off of half the violation seen
+                            nl_rejections += 1
+                            shift, gap = correction(v, sv)
+                            for name, amount in nv.items():
+                                if amount > 0.0 and name in backoff:
+                                    backoff[name] = max(backoff[name], 0.5 * amount)
+                            log.debug("iteration %d: nonlinear outputs beyond their limits: %s",
+                                      it, {k: f"{a:.3g}" for k, a in nv.items() if a > 0})
                 if viol <= 0.0 and Jv <= J and np.max(np.abs(d)) <= radius * (1 + 1e-12):
-                    accepted = (v, Jv, gv, Fv, d)
+                    accepted = (v, Jv, gv, Fv, d, sv)
                     break
                 log.debug("iteration %d: candidate rejected (violation %.3g, dJ %.3g); "
                           "radius %.3g -> %.3g", it, viol, Jv - J, radius, radius / 2)
             radius /= 2
             shrinks += 1
         if accepted is None:
-            status = "step_too_small"
+            # no step lowers J feasibly; if the QP's prediction was already below the
+            # tolerance, that is the optimality stop, else the step became too small
+            status = "converged" if converged else "step_too_small"
             it -= 1
             break
-        v, Jv, gv, Fv, d = accepted
+        v, Jv, gv, Fv, d, sv = accepted
         rel = abs(Jv - J) / max(abs(J), 1e-300)
         u, J, g, F = v, Jv, gv, Fv
+        if sv is not None:
+            state = sv
+            shift, gap = correction(u, state)
+            backoff = {k: 0.5 * b for k, b in backoff.items()}
         step = float(np.max(np.abs(d)))
         row = _row(it, J, F, step, cons, u, t0, radius, chi)
         history.append(row)
@@ -250,6 +312,11 @@ def _successive_qp(problem, opt, progress):
             # grow after a full step taken at the first try; keep a shrunk bound
             full = step >= 0.99 * radius and radius == radius0
             radius0 = min(2.0 * radius, r_max) if full else radius
+        if nl is not None and rel < 1e-9 and radius < 1e-6 * r_ref:
+            # pinned on a nonlinear limit: the shifted rows no longer predict the
+            # loop well enough for any step of useful size (see the module docstring)
+            status = "stalled_at_nonlinear_limit"
+            break
         if opt.stop_rule == "relative_change" and rel < opt.stop_tolerance:
             status = "converged"
             break
@@ -258,13 +325,21 @@ def _successive_qp(problem, opt, progress):
             break
     seconds = time.perf_counter() - t0
     trF = float(np.trace(F))
+    nl_info = None
+    if nl is not None:
+        nl_info = {"evaluations": nl.evaluations - nl_count0,
+                   "seconds": nl.seconds - nl_seconds0, "rejections": nl_rejections,
+                   "backoff": backoff, "live_outputs": [c.name for c in live]}
+        log.info("nonlinear check: %d simulations (%.2f s), %d candidates rejected by it",
+                 nl_info["evaluations"], nl_info["seconds"], nl_rejections)
     log.info("successive QP (%s) stopped: %s after %d iterations, %.2f s (QP %.2f s); "
              "trace F ratio %.4g", opt.solver, status, it, seconds, qp_time, trF / trF0)
     return DesignResult(u=u, J=J, J0=J0, trace_F=trF, trace_F0=trF0, iterations=it,
                         seconds=seconds, status=status, solver=opt.solver, history=history,
-                        max_violation=cons.violations(u), active=cons.active_counts(u),
+                        max_violation=problem.violations(u, state), active=cons.active_counts(u),
                         qp_solves=qp.n_solves, qp_seconds=qp_time, shrinks=shrinks,
-                        optimality=chi, qp_stats=qp.stats, settings=asdict(opt))
+                        optimality=chi, qp_stats=qp.stats, settings=asdict(opt),
+                        outputs=problem.output_summary(u), nonlinear=nl_info)
 
 
 def _row(it, J, F, step, cons, u, t0, radius=float("nan"), chi=float("nan")) -> dict:

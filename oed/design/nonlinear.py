@@ -1,0 +1,131 @@
+"""Output limits on the nonlinear subject: the check and the first-order row correction.
+
+The design's output-limit rows are linear in u through the Toeplitz part of
+the linearized Pade closed loop (:class:`oed.constraints.OutputLimit`).  The
+virtual subject is the model's *nonlinear* closed loop with the exact delay
+(:class:`oed.simulate.VirtualSubject`), and at the amplitudes of an optimal
+input the two differ by a few mrad -- enough for a design that meets its
+limits on the linear model to pass the seat's mechanical stops.
+
+:class:`NonlinearOutputs` evaluates, for an input u (N,), the noise-free
+nonlinear closed loop at the design theta (one compiled ``mapaccum``, built
+once per design and reused) and gives
+
+* the exact check: for every limited output the largest |y| at the samples
+  and, for outputs with mechanical stops, on the simulator's internal grid
+  (``peak``), against the effective limit ``limit - margin``;
+* the correction of the QP rows about the current iterate u_bar: each linear
+  row is shifted by the nonlinear-minus-linear difference at u_bar,
+
+      y_nl(u_bar + d) ~ G (u_bar + d) + [y_nl(u_bar) - G u_bar],
+
+  and, for outputs with stops, tightened by the gap between the grid peak
+  and the largest sample value at u_bar (what the samples do not see);
+  the correction is exact at d = 0, so the current iterate stays feasible in
+  the QP, and first order in d.
+
+The successive QP (:mod:`.scp`) accepts a step only if this check passes;
+otherwise it halves the radius and tightens the offending output's rows by
+the violation it saw (a back-off that absorbs the first-order error of the
+shift, as gamma does for the autocorrelation band).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["NonlinearOutputs", "NonlinearState", "SCREEN_FACTOR", "ROW_GAMMA"]
+
+log = logging.getLogger(__name__)
+
+#: The QP's nonlinear output rows aim at ``limit (1 - ROW_GAMMA)``, the check
+#: accepts up to ``limit``: the room absorbs the first-order error of the
+#: shifted rows (the nonlinear loop's Jacobian is not the linear G), so that an
+#: iterate never sits exactly on a limit it cannot move along (the role gamma
+#: plays for the autocorrelation band).
+ROW_GAMMA = 1e-3
+
+#: With the nonlinear check, an output limit is screened out for good only if
+#: SCREEN_FACTOR times its worst linear |y| over the input box stays inside the
+#: limit (the nonlinear loop may exceed the linear worst case).
+SCREEN_FACTOR = 2.0
+
+
+@dataclass
+class NonlinearState:
+    """The nonlinear outputs at one input.
+
+    Attributes
+    ----------
+    y : dict name -> (N,) nonlinear output at the samples t = kT, k = 1..N (output unit)
+    peak : dict name -> float, max |y| on the samples and, for outputs with
+        stops, on the simulator's internal grid (output unit)
+    gap : dict name -> float >= 0, peak minus the largest |sample| (0 without stops)
+    finite : bool, the trajectory stayed finite
+    """
+
+    y: dict
+    peak: dict
+    gap: dict
+    finite: bool
+
+
+class NonlinearOutputs:
+    """The design's limited outputs on the noise-free nonlinear closed loop.
+
+    Parameters
+    ----------
+    model : ModelConfig or ClosedLoopModel
+        The study's model.
+    theta : (p,) array
+        The design theta (the model's order).
+    T : float
+        Sample time (s).
+    limits : dict name -> float
+        Effective output limits (``limit - margin``, in the output's unit).
+
+    Attributes
+    ----------
+    subject : VirtualSubject (sigma = 0), built once
+    evaluations : int, nonlinear simulations run
+    seconds : float, wall time spent in them (s)
+    """
+
+    def __init__(self, model, theta, T: float, limits: dict):
+        from ..simulate import VirtualSubject
+
+        t0 = time.perf_counter()
+        self.subject = VirtualSubject(model, theta, T, sigma=0.0)
+        outputs = list(self.subject.model.outputs)
+        self.limits = {k: float(v) for k, v in limits.items()}
+        self.index = {k: outputs.index(k) for k in self.limits}
+        stops = list(self.subject.stop_outputs)
+        self.peak_index = {k: stops.index(k) for k in self.limits if k in stops}
+        self.evaluations = 0
+        self.seconds = 0.0
+        self.build_seconds = time.perf_counter() - t0
+
+    def evaluate(self, u) -> NonlinearState:
+        """Simulate u (N,) (Nm) and collect every limited output; see :class:`NonlinearState`."""
+        t0 = time.perf_counter()
+        clean, pk = self.subject.simulate_clean(u)
+        self.evaluations += 1
+        self.seconds += time.perf_counter() - t0
+        finite = bool(np.all(np.isfinite(clean)) and np.all(np.isfinite(pk)))
+        y, peak, gap = {}, {}, {}
+        for name, j in self.index.items():
+            yk = clean[:, j]
+            top = float(np.max(np.abs(yk))) if finite else np.inf
+            grid = float(pk[self.peak_index[name]]) if name in self.peak_index and finite else top
+            y[name] = yk
+            peak[name] = max(top, grid)
+            gap[name] = max(0.0, grid - top)
+        return NonlinearState(y, peak, gap, finite)
+
+    def violations(self, state: NonlinearState) -> dict:
+        """Per limited output: max(0, peak - effective limit) (inf if the loop diverged)."""
+        return {k: (max(0.0, state.peak[k] - L) if state.finite else np.inf)
+                for k, L in self.limits.items()}
