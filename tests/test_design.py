@@ -21,9 +21,9 @@ def small():
     return study, exp, at
 
 
-def _problem(small, criterion=None):
+def _problem(small, criterion=None, nonlinear=None):
     study, exp, at = small
-    return build_problem(at, study.design, exp.baseline(), criterion)
+    return build_problem(at, study.design, exp.baseline(), criterion, nonlinear=nonlinear)
 
 
 def _run(problem, paper=False, **kw):
@@ -35,10 +35,14 @@ def _run(problem, paper=False, **kw):
 
 @pytest.fixture(scope="module")
 def paper_runs(small):
-    """The paper's setting (fixed 0.5 Nm bound, E_stop = 1e-3) with every QP backend."""
+    """The paper's setting (fixed 0.5 Nm bound, E_stop = 1e-3) with every QP backend.
+
+    On the linear output limits: the backends solve the same QPs only there (the
+    nonlinear check's rejections depend on the last digits of each step).
+    """
     out = {}
     for solver in ("dual", "highs", "daqp", "qpoases", "osqp"):
-        problem = _problem(small)
+        problem = _problem(small, nonlinear=False)
         out[solver] = (problem, *_run(problem, paper=True, solver=solver))
     return out
 
@@ -51,7 +55,7 @@ def test_scp_monotone_and_feasible(paper_runs, solver):
     assert np.all(np.diff(J) <= 0.0), "J increased"
     assert res.ratio > 1.5
     for u in iterates:                       # every accepted iterate, true autocorrelation too
-        assert problem.constraints.max_violation(u) == 0.0
+        assert problem.max_violation(u) == 0.0
         assert np.max(np.abs(autocorr(u, 30) - autocorr(problem.u0, 30))) <= 0.1
         assert np.max(np.abs(u)) <= 8.0
     steps = np.abs(np.diff(np.vstack([problem.u0] + iterates), axis=0)).max(axis=1)
@@ -82,7 +86,7 @@ def test_optimality_stop_and_adaptive_step_go_further(small, paper_runs):
     J = np.array([row["J"] for row in res.history])
     assert np.all(np.diff(J) <= 0.0)
     for u in iterates:
-        assert problem.constraints.max_violation(u) == 0.0
+        assert problem.max_violation(u) == 0.0
     steps = np.abs(np.diff(np.vstack([problem.u0] + iterates), axis=0)).max(axis=1)
     assert steps.max() > 0.5 + 1e-9                # the bound grew ...
     assert np.all(steps <= 4.0 * (1 + 1e-12))      # ... but never past max_step_bound
@@ -147,7 +151,7 @@ def test_other_criteria_decrease_true_criterion(small, crit):
     assert np.all(np.diff(J) <= 0.0)
     assert J[-1] < J[0]
     for u in iterates:
-        assert problem.constraints.max_violation(u) == 0.0
+        assert problem.max_violation(u) == 0.0
     assert problem.criterion.value(problem.fim(res.u)) == pytest.approx(res.J, rel=1e-12)
 
 

@@ -30,7 +30,7 @@ def test_starts_are_feasible_distinct_and_deterministic(setup):
     assert len(starts) == 3
     assert np.array_equal(starts[0][1], problem.u0)
     for _, u in starts:
-        assert problem.constraints.max_violation(u) == 0.0
+        assert problem.max_violation(u) == 0.0
         assert np.max(np.abs(u)) == pytest.approx(study.prbs.amplitude)
     assert len({u.tobytes() for _, u in starts}) == 3
     again = prbs_starts(problem, study.prbs, 3)
