@@ -309,16 +309,27 @@ def test_design_input_satisfies_every_constraint(design_check, study, u_prbs):
     assert np.max(np.abs(u)) <= d.input_limit
     y = design_check.at.outputs(u)                           # (N, 4): a1, a2, delta, u_h
     np.testing.assert_allclose(y[:, 2], y[:, 1] - y[:, 0], rtol=1e-9, atol=1e-12)
+    # the limits hold on the nonlinear subject (an independent simulation), grid peak of a1 too
+    from oed.simulate import VirtualSubject
+    vs = VirtualSubject(study.model, design_check.at.theta, study.T, sigma=0.0)
+    y_nl, peak = vs.simulate_clean(u)
+    nl_peak = np.max(np.abs(y_nl), axis=0)
+    nl_peak[0] = max(nl_peak[0], peak[0])                      # a1 has stops
     for j, name in enumerate(OUTPUTS):
-        assert np.max(np.abs(y[:, j])) <= d.output_limits[name] * (1 + 1e-9), name
+        assert nl_peak[j] <= d.output_limits[name], name
     dev = normalized_autocorr(u, d.max_lag) - normalized_autocorr(u_prbs, d.max_lag)
     assert np.max(np.abs(dev)) <= d.beta + 1e-12
     # the summary reports the same numbers
     c = design_check.s["constraints"]
     assert c["input"]["max_abs"] == pytest.approx(np.max(np.abs(u)), rel=1e-12)
     for j, name in enumerate(OUTPUTS):
-        assert c[name]["max_abs"] == pytest.approx(np.max(np.abs(y[:, j])), rel=1e-9), name
+        assert c[name]["linear_max_abs"] == pytest.approx(np.max(np.abs(y[:, j])), rel=1e-9), name
+        assert c[name]["max_abs"] == pytest.approx(nl_peak[j], rel=1e-9), name
         assert c[name]["bound"] == d.output_limits[name]
+        o = design_check.s["output_limits"][name]
+        assert o["nonlinear_peak"] == pytest.approx(nl_peak[j], rel=1e-9)
+        assert o["linear_peak"] == pytest.approx(np.max(np.abs(y[:, j])), rel=1e-9)
+        assert o["margin"] == 0.0
     assert c["autocorrelation"]["max_abs"] == pytest.approx(np.max(np.abs(dev)), rel=1e-9)
     assert all(v == 0.0 for v in design_check.s["max_violation"].values())
     # active rows: slack below 1e-4 of the bound
