@@ -98,6 +98,42 @@ class DesignConfig:
     output_margin: dict = field(default_factory=dict)
     #: enforce the output limits on the nonlinear closed loop (oed.design.nonlinear)
     nonlinear_check: bool = True
+    #: robust design over the study's prior (oed.design.robust); None: the local design
+    robust: "RobustConfig | None" = None
+
+
+#: Robust modes of a design over a prior (oed.design.robust.ROBUST_MODES)
+ROBUST_MODES = ("expected", "worst_case")
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    """``design.robust``: the criterion over the prior's samples.
+
+    ``mode``: ``expected`` (the mean over the samples of the study's criterion)
+    or ``worst_case`` (the worst sample's, max-min in epigraph form);
+    ``include_design_theta``: the design theta (theta_hat) is one more sample.
+    """
+
+    mode: str = "expected"
+    include_design_theta: bool = True
+
+
+@dataclass(frozen=True)
+class PriorConfig:
+    """``prior``: where the robust design's parameter samples come from.
+
+    ``kind``: ``draw`` (``samples`` subjects of :func:`oed.population.draw_subjects`
+    around the model's nominal with per-parameter ``cv`` and ``seed``) or ``file``
+    (a CSV or JSON of parameter samples, ``file`` resolved against the study
+    file; ``samples``: the first that many, 0 = all).
+    """
+
+    kind: str = "draw"
+    samples: int = 10
+    cv: tuple = ()
+    seed: int = 0
+    file: str | None = None
 
 
 #: QP backends of the successive QP (oed.design.subproblem.QP_BACKENDS)
@@ -227,6 +263,8 @@ class StudyConfig:
     compare_estimators: tuple = ()
     #: integrating-factor RK4 steps per sample of the nonlinear predictor
     substeps: int = 2
+    #: the prior a robust design averages or guards over (``prior:``); None: no prior
+    prior: PriorConfig | None = None
 
     @property
     def estimators(self) -> tuple:
@@ -368,7 +406,7 @@ def load_study(path) -> StudyConfig:
     r = Reader(read_yaml(path), str(path))
     r.only(("name", "model", "estimate", "held", "experiment", "information", "baseline",
             "design", "trials", "lab_baselines", "robot", "recordings", "estimator",
-            "estimation"))
+            "estimation", "prior"))
     name = r.string("name", default=path.stem)
     model_rel = r.string("model")
     model_path = (path.parent / model_rel) if not Path(model_rel).is_absolute() else Path(model_rel)
@@ -438,10 +476,11 @@ def load_study(path) -> StudyConfig:
     starts = d.integer("multistart", default=1, lo=1, hi=64)
     margins = _output_margin(d, limits)
     nonlinear_check = d.boolean("nonlinear_check", default=True)
+    robust = _robust(d) if d.has("robust") else None
     d.done()
     design = DesignConfig(criterion, solver, input_limit, limits, beta, gamma, max_lag, step, stop,
                           maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts, margins,
-                          nonlinear_check)
+                          nonlinear_check, robust)
 
     t = r.sub("trials", default={})
     trials = TrialsConfig(
@@ -468,11 +507,61 @@ def load_study(path) -> StudyConfig:
                     f"estimator {estimator!r}, from {list(ESTIMATORS)}", "compare")
     substeps = es.integer("substeps", default=2, lo=1, hi=64)
     es.done()
+    prior = _prior(r.sub("prior"), model, path) if r.has("prior") else None
+    if robust is not None and prior is None:
+        d.fail("a robust design needs the study's 'prior' section (cv and seed, or a file of "
+               "parameter samples)", "robust")
     r.done()
     return StudyConfig(name=name, model=model, N=N, T=T, sigma=sigma, scaling=scaling, prbs=prbs,
                        design=design, trials=trials, source=str(path), full_model=full, lab_baselines=lab,
                        robot_rate=robot_rate, recordings=recordings, estimator=estimator,
-                       compare_estimators=compare, substeps=substeps)
+                       compare_estimators=compare, substeps=substeps, prior=prior)
+
+
+#: Most samples a prior may give a robust design (each costs a set of maps and, with the
+#: nonlinear check, a nonlinear simulation per candidate step).
+MAX_PRIOR_SAMPLES = 200
+
+
+def _robust(d: Reader) -> RobustConfig:
+    """``design.robust``: ``{mode: expected | worst_case, include_design_theta: bool}``."""
+    rb = d.sub("robust")
+    out = RobustConfig(rb.choice("mode", list(ROBUST_MODES)),
+                       rb.boolean("include_design_theta", default=True))
+    rb.done()
+    return out
+
+
+def _prior(p: Reader, model: ModelConfig, path: Path) -> PriorConfig:
+    """``prior``: ``{cv: c | {param: c}, seed: int, samples: K}`` or ``{file: F, samples: K}``.
+
+    A drawn prior is validated here (the CV range); a file is only named here and read
+    when a design uses it (it may be written by an earlier stage, e.g. prelim/estimates.csv).
+    """
+    from .population import MAX_CV
+
+    if p.has("file"):
+        p.only(("file", "samples"))
+        rel = p.string("file")
+        f = Path(rel) if Path(rel).is_absolute() else path.parent / rel
+        out = PriorConfig("file", p.integer("samples", default=0, lo=0, hi=MAX_PRIOR_SAMPLES),
+                          file=str(f))
+        p.done()
+        return out
+    if p.has("cv") and isinstance(p.data["cv"], dict):
+        cr = p.sub("cv")
+        for k in cr.data:
+            if k not in model.names:
+                cr.fail(f"unknown parameter; estimated parameters: {model.names}", str(k))
+        cv = tuple(cr.number(n, lo=0.0, hi=MAX_CV) if cr.has(n) else 0.0 for n in model.names)
+        cr.done()
+    else:
+        c = p.number("cv", lo=0.0, hi=MAX_CV)
+        cv = tuple(c for _ in model.names)
+    out = PriorConfig("draw", p.integer("samples", default=10, lo=1, hi=MAX_PRIOR_SAMPLES),
+                      cv, p.integer("seed", lo=0, hi=2**63 - 1))
+    p.done()
+    return out
 
 
 def _output_margin(d: Reader, limits: dict) -> dict:

@@ -201,6 +201,13 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     _check_start_information(at, u_prbs, study, study_path)
     problem = build_problem(at, study.design, u_prbs, source=str(study_path))
     d = study.design
+    prior_desc = None
+    if d.robust is not None:          # robust over the study's prior (oed.design.robust)
+        from .design.robust import build_robust_problem
+        from .prior import prior_samples
+
+        thetas, prior_desc = prior_samples(study, theta)
+        problem = build_robust_problem(problem, exp.maps, thetas, d.robust.mode)
     starts = prbs_starts(problem, study.prbs, d.multistart)
     res = run_multistart(problem, successive_qp, SCPOptions.from_config(d, solver), starts)
     scaled = scaled_baseline(problem)
@@ -219,9 +226,10 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         "nonlinear_check": res.nonlinear,
         "trace_F": res.trace_F,
         "lab_baselines": lab_summary,
+        "robust": None if d.robust is None else {**problem.summary(res.u), "prior": prior_desc},
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
-    if run_qcqp and problem.criterion.name == "T":
+    if run_qcqp and problem.criterion.name == "T" and d.robust is None:
         q = run_multistart(problem, solve_qcqp, QCQPOptions(), starts)   # the same starts
         summary["qcqp"] = _block(q, scaled)
     else:

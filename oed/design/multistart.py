@@ -20,6 +20,8 @@ import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
+
 from ..signals import prbs
 from ..workers import default_workers
 from .problem import DesignProblem
@@ -43,7 +45,10 @@ def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
     list of (label, u (N,)) with label 'prbs' or 'prbs seed S'
     """
     p = prbs_config
-    starts = [("prbs", problem.u_ref.copy())]
+    # the start of the problem: the PRBS, or its feasible scaling (a robust design whose
+    # prior holds subjects the PRBS takes past a limit, see .robust.feasible_start)
+    same = np.array_equal(problem.u0, problem.u_ref)
+    starts = [("prbs" if same else "scaled prbs", problem.u0.copy())]
     period = 2 ** p.register_bits - 1
     for k in range(1, period):
         if len(starts) >= count:

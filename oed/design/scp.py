@@ -45,6 +45,7 @@ import numpy as np
 from ._blas import single_threaded_blas
 from .nonlinear import ROW_GAMMA
 from .problem import DesignProblem, live_outputs
+from .robust import EpigraphQP, Pieces
 from .subproblem import QPFailure, SubproblemSolver
 
 __all__ = ["SCPOptions", "DesignResult", "successive_qp"]
@@ -205,7 +206,10 @@ def _successive_qp(problem, opt, progress):
     nl_rejections = 0
     A_fixed = np.vstack([c.G for c in live]) if live else np.zeros((0, problem.N))
     m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
-    qp = SubproblemSolver(problem.N, A_fixed, m_var, opt.solver)
+    # the worst case of a robust design gives pieces, solved in epigraph form (.robust)
+    pieces = isinstance(g, Pieces)
+    qp = EpigraphQP(problem.N, A_fixed, m_var, g.values.size, opt.solver) if pieces else \
+        SubproblemSolver(problem.N, A_fixed, m_var, opt.solver)
     margin = qp.backend.margin if opt.margin is None else opt.margin
     r_ref = opt.step_bound                       # the "full" step bound of the stop rule
     r_max = max(opt.max_step_bound, r_ref) if opt.adaptive_step else r_ref
@@ -234,7 +238,7 @@ def _successive_qp(problem, opt, progress):
         var = cons.autocorr.linearization(u) if cons.autocorr is not None else None
         # the QP is scale invariant in g: normalize it, so that the solvers'
         # tolerances act on numbers of order one
-        gn = g / max(float(np.max(np.abs(g))), 1e-300)
+        gn = g.normalized() if pieces else g / max(float(np.max(np.abs(g))), 1e-300)
         first = True
         for _ in range(opt.max_shrinks + 1):
             tq = time.perf_counter()
@@ -246,11 +250,12 @@ def _successive_qp(problem, opt, progress):
             qp_time += time.perf_counter() - tq
             if d is not None and first and opt.stop_rule == "optimality":
                 # predicted decrease of the linear model at the full step bound
-                chi = -float(g @ d) / max(abs(J), 1e-300)
+                chi = _decrease(g, d) / max(abs(J), 1e-300)
                 if chi < opt.optimality_tolerance and radius < r_ref:
                     tq = time.perf_counter()
                     try:
-                        chi = -float(g @ qp_step(r_ref, box_lo, box_hi, var, gn)) / max(abs(J), 1e-300)
+                        chi = _decrease(g, qp_step(r_ref, box_lo, box_hi, var, gn)) / \
+                            max(abs(J), 1e-300)
                     except QPFailure:
                         pass
                     qp_time += time.perf_counter() - tq
@@ -340,6 +345,11 @@ def _successive_qp(problem, opt, progress):
                         qp_solves=qp.n_solves, qp_seconds=qp_time, shrinks=shrinks,
                         optimality=chi, qp_stats=qp.stats, settings=asdict(opt),
                         outputs=problem.output_summary(u), nonlinear=nl_info)
+
+
+def _decrease(g, d) -> float:
+    """The decrease of J that the QP's linear model predicts for the step d."""
+    return g.decrease(d) if isinstance(g, Pieces) else -float(g @ d)
 
 
 def _row(it, J, F, step, cons, u, t0, radius=float("nan"), chi=float("nan")) -> dict:
