@@ -149,6 +149,18 @@ def cmd_fit(a) -> None:
                                a.theta, root=a.results))
 
 
+def cmd_sequential(a) -> None:
+    from .stages_sequential import run_sequential_stage
+
+    _print_json(run_sequential_stage(a.study, a.rounds, a.criterion, a.out, root=a.results))
+
+
+def cmd_next(a) -> None:
+    from .stages_sequential import run_next
+
+    _print_json(run_next(a.study, a.data, a.criterion, a.out, a.theta, root=a.results))
+
+
 # ------------------------------------------------------------------ parser
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="oed", description=__doc__.splitlines()[0])
@@ -211,7 +223,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="default results/STUDY/fit/DATA")
     s.add_argument("--theta", default=None, help="first start: " + theta_help +
                    " (default: prelim/theta_hat.json if present)")
+    s = stage("sequential", "sequential redesign on the virtual subject, against repeating "
+                            "u* and the PRBS", cmd_sequential)
+    s.add_argument("--rounds", type=_rounds, default=3,
+                   help="designed rounds after the PRBS trial, 1..20 (default 3)")
+    s.add_argument("--criterion", choices=["T", "D", "A", "E"], default=None,
+                   help="criterion of the redesign (default: the study's)")
+    s.add_argument("--out", default=None, help="default results/STUDY/sequential")
+
+    s = stage("next", "fit the recorded trials and write the next input (designed with "
+                      "their information as a prior)", cmd_next)
+    s.add_argument("--data", required=True, metavar="FILE",
+                   help="CSV of the recorded trials, the format of `oed fit`")
+    s.add_argument("--criterion", choices=["T", "D", "A", "E"], default=None,
+                   help="criterion of the design (default: the study's)")
+    s.add_argument("--theta", default=None, help="start of the fit: " + theta_help +
+                   " (default: prelim/theta_hat.json if present)")
+    s.add_argument("--out", default=None, help="default results/STUDY/next")
     return p
+
+
+def _rounds(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 20:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, 20], got {text!r}")
+    return n
 
 
 def main(argv=None) -> int:

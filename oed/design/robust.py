@@ -409,7 +409,7 @@ def feasible_start(problem: DesignProblem, shrink: float = 0.97, tries: int = 60
     for _ in range(tries):
         if problem.max_violation(alpha * u) <= 0.0:
             worst = max(viol, key=viol.get)
-            log.warning("the start input passes %s by %.3g on a sample of the prior: the robust "
+            log.warning("the start input passes %s by %.3g at a theta of the design: the "
                         "design starts from it scaled by %.4g", worst, viol[worst], alpha)
             return problem.with_start(alpha * u)
         alpha *= shrink
