@@ -12,7 +12,7 @@ MODEL_FIELD := $(shell sed -nE "s/^model:[[:space:]]*[\"']?([^\"'[:space:]\#]+).
 MODEL  := $(if $(filter /%,$(MODEL_FIELD)),$(MODEL_FIELD),$(dir $(STUDY))$(MODEL_FIELD))
 SRC    := $(shell find oed -name '*.py')
 
-.PHONY: all test bench clean model fim prelim design trials table
+.PHONY: all test bench bench-robust sequential clean model fim prelim design trials table
 
 # the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
 all: model fim table
@@ -28,6 +28,15 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	MPLBACKEND=Agg $(PY) benchmarks/run.py
+
+# cost of a robust design against the number of prior samples K (benchmarks/robust.py)
+bench-robust: $(STAMP)
+	$(PY) benchmarks/robust.py --study $(STUDY)
+
+# sequential redesign on the study's virtual subject (3 rounds after a PRBS trial)
+sequential: $(OUT)/sequential/summary.json
+$(OUT)/sequential/summary.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
+	MPLBACKEND=Agg $(OED) sequential $(STUDY) --rounds 3
 
 model: $(OUT)/model.json
 $(OUT)/model.json: $(STAMP) $(MODEL) $(SRC)

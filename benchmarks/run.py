@@ -151,7 +151,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="N = 150 and 300 only")
     ap.add_argument("--cap", type=float, default=300.0, help="time cap per run (s)")
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="override the N list")
-    ap.add_argument("--only", choices=["maps", "memory", "design"],
+    ap.add_argument("--only", choices=["maps", "memory", "design", "robust"],
                     help="run one section only")
     args = ap.parse_args()
     if args.worker:
@@ -160,6 +160,10 @@ def main() -> None:
         print(json.dumps(res))
         return
 
+    if args.only == "robust":               # the robust design's cost against K (robust.py)
+        subprocess.run([sys.executable, str(Path(__file__).parent / "robust.py"), "--study",
+                        str(STUDY)] + (["--K", "1", "5"] if args.quick else []), check=True)
+        return
     sizes = args.sizes or ([150, 300] if args.quick else [150, 300, 600, 1200, 2400])
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
