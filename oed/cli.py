@@ -77,8 +77,8 @@ def _model_text(r: dict) -> str:
 
 
 def _fim_text(r: dict) -> str:
-    lines = [f"Fisher information of {r['input']} (N = {r['N']}, T = {r['T']} s, "
-             f"sigma = {r['sigma']}, scaling = {r['scaling']})",
+    lines = [f"Fisher information of {r['input']} ({r['estimator']} model; N = {r['N']}, "
+             f"T = {r['T']} s, sigma = {r['sigma']}, scaling = {r['scaling']})",
              f"trace F = {r['trace']:.6g}   log det F = "
              + (f"{r['logdet']:.6g}" if r["logdet"] is not None else
                 f"-inf (rank {r['rank']} of {len(r['parameters'])}: not identifiable)")]
@@ -121,7 +121,7 @@ def cmd_model(a) -> None:
 def cmd_fim(a) -> None:
     if a.out:
         check_output_file(a.out, "the FIM JSON")
-    _emit(stages.fim_report(a.study, a.input, a.theta), a.json, a.out, _fim_text)
+    _emit(stages.fim_report(a.study, a.input, a.theta, a.estimator), a.json, a.out, _fim_text)
 
 
 def cmd_design(a) -> None:
@@ -168,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--input", help="input CSV with columns t and the model's input "
                                    "(default: the baseline PRBS)")
     f.add_argument("--theta", default="nominal", help=theta_help)
+    f.add_argument("--estimator", choices=("nonlinear", "linear"),
+                   help="F of the nonlinear closed loop or of the linearized model "
+                        "(default: the study's estimator)")
     f.add_argument("--json", action="store_true", help="print JSON")
     f.add_argument("--out", help="also write the JSON to this file")
     f.set_defaults(func=cmd_fim)

@@ -78,12 +78,19 @@ class Experiment:
         p = self.study.prbs
         return prbs(self.study.N, p.amplitude, p.clock_period, p.register_bits, p.seed)
 
-    def fim_report(self, u, theta) -> dict:
-        """F(u) at theta with the study's scaling and Sigma, its criteria and Cramer-Rao std."""
+    def fim_report(self, u, theta, estimator: str = "linear") -> dict:
+        """F(u) at theta with the study's scaling and Sigma, its criteria and Cramer-Rao std.
+
+        ``estimator``: 'linear' (the linearized model's F, the design's) or 'nonlinear'
+        (F from the sensitivities of the nonlinear closed loop along its trajectory).
+        """
         theta = self.study.model.check_theta(theta)
         names = self.study.model.names
+        if estimator not in ("linear", "nonlinear"):
+            raise ValueError(f"estimator must be 'linear' or 'nonlinear', got {estimator!r}")
         with np.errstate(over="ignore", invalid="ignore"):
-            F = self.maps.at(theta).fim(u)
+            F = self.maps.at(theta).fim(u) if estimator == "linear" else \
+                self.predictor().fim(theta, u)
         if not np.all(np.isfinite(F)):
             raise FloatingPointError("the Fisher information is not finite (an overflow)")
         w = np.linalg.eigvalsh(0.5 * (F + F.T))
@@ -101,6 +108,7 @@ class Experiment:
             cond = float(w[-1] / w[0])
         return {
             "parameters": self.study.model.names,
+            "estimator": estimator,
             "theta": theta,
             "scaling": self.study.scaling,
             "sigma": self.study.noise,

@@ -109,9 +109,11 @@ def model_report(model_path, theta_spec=None) -> dict:
     }
 
 
-def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
-    """The Fisher information of an input (default: the study's baseline PRBS)."""
+def fim_report(study_path, input_csv=None, theta_spec=None, estimator=None) -> dict:
+    """The Fisher information of an input (default: the study's baseline PRBS), of the
+    ``estimator``'s model ('linear' or 'nonlinear'; default: the study's estimator)."""
     study = load_study(study_path)
+    estimator = study.estimator if estimator is None else estimator
     theta = load_theta(theta_spec, study.model)
     if input_csv:
         u = read_input_csv(input_csv, study.N, study.T, study.model.input_name)
@@ -123,7 +125,7 @@ def fim_report(study_path, input_csv=None, theta_spec=None) -> dict:
         u = exp.baseline()
         source = "baseline PRBS"
     try:
-        rep = exp.fim_report(u, theta)
+        rep = exp.fim_report(u, theta, estimator)
     except FloatingPointError:
         _finite_or_fail(np.inf, f"{source if input_csv else study_path}",
                         f"the Fisher information (max |u| = {np.max(np.abs(u)):.3g}, sigma = "
