@@ -387,13 +387,15 @@ class VirtualSubject:
         return f
 
     # ------------------------------------------------------------------ simulation
-    def simulate_clean(self, u, motor=None):
+    def simulate_clean(self, u, motor=None, per_interval: bool = False):
         """Noise-free outputs for input u (N,) and an optional motor-noise sequence (N,).
 
         Returns
         -------
         clean : (N, ny)  every model output at t = kT, k = 1..N
-        peak : (s,)  max |y| on the internal grid of each output with stops
+        peak : (s,)  max |y| on the internal grid of each output with stops; with
+            ``per_interval``, (s, N): column k is the max over ((k)T, (k+1)T], the
+            interval that ends at sample k + 1 (row k of ``clean``)
         """
         u = np.asarray(u, dtype=float).reshape(-1)
         N = u.size
@@ -406,6 +408,8 @@ class VirtualSubject:
         _, y, pk = f(np.zeros(self.n_state), u.reshape(1, N), w.reshape(1, N))
         clean = np.array(y).T
         pk = np.array(pk)
+        if per_interval:
+            return clean, pk.reshape(len(self._stop_index), N)
         peak = pk.max(axis=1) if pk.size else np.zeros(0)
         return clean, peak
 

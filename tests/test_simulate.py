@@ -243,3 +243,16 @@ def test_time_per_trial(cfg, ref_input):
     print(f"build {build:.3f} s, time per 30 s trial {np.median(times) * 1e3:.1f} ms")
     assert np.median(times) < 2.0
     assert build < 20.0
+
+
+def test_per_interval_peaks(subject, ref_input):
+    """Column k of the per-interval peaks (over (kT, (k+1)T]) bounds |y| at the sample that
+    ends the interval, and their max is the trial peak."""
+    clean, peak = subject.simulate_clean(ref_input)
+    _, pk = subject.simulate_clean(ref_input, per_interval=True)
+    assert pk.shape == (len(subject.stop_outputs), ref_input.size)
+    np.testing.assert_array_equal(pk.max(axis=1), peak)
+    for j, name in enumerate(subject.stop_outputs):
+        y = np.abs(clean[:, subject.model.outputs.index(name)])
+        assert np.all(pk[j] >= y - 1e-15)
+        assert np.any(pk[j] > y + 1e-6)                  # it sees between the samples

@@ -109,20 +109,30 @@ class NonlinearOutputs:
         self.build_seconds = time.perf_counter() - t0
 
     def evaluate(self, u) -> NonlinearState:
-        """Simulate u (N,) (Nm) and collect every limited output; see :class:`NonlinearState`."""
+        """Simulate u (N,) (Nm) and collect every limited output; see :class:`NonlinearState`.
+
+        For an output with stops, ``y`` is its *interval* value: at sample k the
+        signed extreme of the trajectory over the interval that ends there (the
+        internal-grid peak, with the sign of the larger end sample), so that each
+        QP row is shifted by what happens between the samples next to it, not by
+        one trial-wide gap.
+        """
         t0 = time.perf_counter()
-        clean, pk = self.subject.simulate_clean(u)
+        clean, pk = self.subject.simulate_clean(u, per_interval=True)
         self.evaluations += 1
         self.seconds += time.perf_counter() - t0
         finite = bool(np.all(np.isfinite(clean)) and np.all(np.isfinite(pk)))
         y, peak, gap = {}, {}, {}
         for name, j in self.index.items():
             yk = clean[:, j]
+            if name in self.peak_index and finite:
+                prev = np.concatenate([[0.0], yk[:-1]])
+                sign = np.where(np.abs(yk) >= np.abs(prev), np.sign(yk), np.sign(prev))
+                yk = sign * np.maximum(np.abs(yk), pk[self.peak_index[name]])
             top = float(np.max(np.abs(yk))) if finite else np.inf
-            grid = float(pk[self.peak_index[name]]) if name in self.peak_index and finite else top
             y[name] = yk
-            peak[name] = max(top, grid)
-            gap[name] = max(0.0, grid - top)
+            peak[name] = top
+            gap[name] = 0.0
         return NonlinearState(y, peak, gap, finite)
 
     def violations(self, state: NonlinearState) -> dict:

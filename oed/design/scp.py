@@ -14,15 +14,19 @@ At the iterate ``u_bar``:
    the true criterion; otherwise the radius is halved and the QP solved
    again.  With the nonlinear check the output rows of step 1 are the linear
    rows shifted by the nonlinear-minus-linear outputs at ``u_bar`` (exact at
-   d = 0, first order in d), tightened by the inter-sample overshoot of the
-   outputs with stops, and, after a candidate failed the check, by the
-   violation it showed (halved again after every accepted step); a
-   rejected candidate also moves the shift to its own nonlinear-minus-linear
-   difference (a second-order correction).  The inter-sample overshoot is
-   modelled as a constant, so an iterate that reaches a limit between two
-   samples can pin the loop there: it then stops with status
-   ``stalled_at_nonlinear_limit`` (feasible, at a lower trace F than the
-   linear design).
+   d = 0, first order in d; for an output with stops the row of sample k
+   takes the extreme of the trajectory over the interval ending at k, so the
+   overshoot between samples is shifted row by row), and, after a candidate
+   failed the check, tightened by the violation it showed (halved again after
+   every accepted step); a rejected candidate also moves the shift to its own
+   nonlinear-minus-linear difference (a second-order correction).  The rows
+   keep the linear model's gradient, which differs from the nonlinear loop's
+   by some 10 % at these amplitudes, so once the iterate sits on a nonlinear
+   limit the accepted steps become tiny: the run then stops with status
+   ``stalled_at_nonlinear_limit`` when the criterion moved by less than
+   ``optimality_tolerance`` (relative) over the last :data:`STALL_WINDOW`
+   accepted steps (feasible, at a somewhat lower trace F than the linear
+   design reaches when it ignores the nonlinear outputs).
 4. Stop rule ``optimality`` (default): stop when the decrease that the QP
    predicts at the full step bound, ``-g^T d / |J|``, is below
    ``optimality_tolerance`` -- a stationarity measure of the linearized
@@ -50,6 +54,10 @@ from .subproblem import QPFailure, SubproblemSolver
 __all__ = ["SCPOptions", "DesignResult", "successive_qp"]
 
 log = logging.getLogger(__name__)
+
+#: With the nonlinear check: stop as stalled when J moved by less than the optimality
+#: tolerance (relative) over this many accepted steps after the check rejected a candidate.
+STALL_WINDOW = 5
 
 
 @dataclass
@@ -312,11 +320,13 @@ def _successive_qp(problem, opt, progress):
             # grow after a full step taken at the first try; keep a shrunk bound
             full = step >= 0.99 * radius and radius == radius0
             radius0 = min(2.0 * radius, r_max) if full else radius
-        if nl is not None and rel < 1e-9 and radius < 1e-6 * r_ref:
-            # pinned on a nonlinear limit: the shifted rows no longer predict the
-            # loop well enough for any step of useful size (see the module docstring)
-            status = "stalled_at_nonlinear_limit"
-            break
+        if nl is not None and nl_rejections and len(history) > STALL_WINDOW:
+            J_then = history[-1 - STALL_WINDOW]["J"]
+            if abs(J - J_then) <= opt.optimality_tolerance * max(abs(J), 1e-300):
+                # pinned on a nonlinear limit: the shifted rows no longer predict the
+                # loop well enough for any step of useful size (see the module docstring)
+                status = "stalled_at_nonlinear_limit"
+                break
         if opt.stop_rule == "relative_change" and rel < opt.stop_tolerance:
             status = "converged"
             break
