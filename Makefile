@@ -28,6 +28,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	MPLBACKEND=Agg $(PY) benchmarks/run.py
+	$(PY) benchmarks/nonlinear_fit.py
 
 model: $(OUT)/model.json
 $(OUT)/model.json: $(STAMP) $(MODEL) $(SRC)
