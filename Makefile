@@ -28,6 +28,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	MPLBACKEND=Agg $(PY) benchmarks/run.py
+	$(PY) benchmarks/nonlinear_fit.py
 
 # cost of a robust design against the number of prior samples K (benchmarks/robust.py)
 bench-robust: $(STAMP)
