@@ -174,3 +174,26 @@ def test_bad_solver_name(small, tmp_path):
     bad.write_text(text)
     with pytest.raises(ConfigError, match=r"bad\.yaml: field 'design\.solver'.*'cplex'"):
         load_study(bad)
+
+
+#: A compliant subject (the reference study's theta_hat of its drawn subject): its optimal
+#: input rides the autocorrelation band, which the linearized QP rows follow tangentially.
+COMPLIANT = np.array([-488.408, -506.501, -116.908, -120.400, 4.10886, 1.55562, 0.138333,
+                      0.219289, 0.250665, 0.0627942, 0.127793])
+
+
+def test_band_second_order_correction_keeps_the_step(small):
+    """On the band edge the QP's linear rows let a step leave the true band by O(d^2); the
+    second-order correction keeps the step radius from collapsing (before it: 67 shrinks
+    and 'step_too_small' at ratio 5.0 here), so the run gets close to Ipopt's QCQP."""
+    from dataclasses import replace
+
+    study, exp, _ = small
+    des = replace(study.design, adaptive_step=True, stop_rule="optimality")
+    problem = build_problem(exp.maps.at(COMPLIANT), des, exp.baseline(), nonlinear=False)
+    res = successive_qp(problem, SCPOptions.from_config(des))
+    q = solve_qcqp(problem)
+    assert res.status == "converged", res.status
+    assert max(res.max_violation.values()) == 0.0
+    assert res.ratio >= 0.9 * q.ratio, (res.ratio, q.ratio)
+    assert res.shrinks <= 30

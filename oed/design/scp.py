@@ -4,7 +4,13 @@ At the iterate ``u_bar``:
 
 1. ``g = dJ/du(u_bar)``; output-limit rows that cannot bind within the step
    radius are screened out (exactly, by a 1-norm bound); the autocorrelation
-   band is linearized about ``u_bar`` and shrunk by gamma (Eq. 8).
+   band is linearized about ``u_bar`` and shrunk by gamma (Eq. 8).  A lag
+   that an accepted step left closer than gamma to the band edge may only not
+   move outwards, so the QP can follow the edge tangentially and leave the
+   true band at second order; after a candidate left it, the band rows carry
+   the observed second-order error ``rho(v) - rho(u) - J d`` (Fletcher's
+   second-order correction), scaled with the square of the step radius, so
+   that the radius does not collapse to nothing against the band.
 2. The convex QP of :mod:`.subproblem` gives a step ``d`` with
    ``|d|_inf <= radius`` (Eq. 9).
 3. The candidate ``u_bar + d`` is accepted only if it satisfies every
@@ -221,7 +227,18 @@ def _successive_qp(problem, opt, progress):
     chi = float("nan")
     it = 0
 
-    def qp_step(radius, box_lo, box_hi, var, gn):
+    soc = None            # second-order correction of the band rows: (error e, its radius)
+
+    def band_rows(var, radius):
+        """The linearized band, corrected by the last observed second-order error
+        ``e = rho(v) - rho(u) - J d``, scaled as the square of the step radius."""
+        if var is None or soc is None:
+            return var
+        e = soc[0] * (radius / soc[1]) ** 2
+        return var[0], var[1] - e, var[2] - e
+
+    def qp_step(radius, box_lo, box_hi, var, gn, corrected=True):
+        var = band_rows(var, radius) if corrected else var
         lbd, ubd = np.maximum(box_lo, -radius), np.minimum(box_hi, radius)
         if state is None:
             rows = [c.all_rows(u, radius, margin) for c in live]
@@ -253,12 +270,14 @@ def _successive_qp(problem, opt, progress):
                 d = None
             qp_time += time.perf_counter() - tq
             if d is not None and first and opt.stop_rule == "optimality":
-                # predicted decrease of the linear model at the full step bound
-                chi = -float(g @ d) / max(abs(J), 1e-300)
-                if chi < opt.optimality_tolerance and radius < r_ref:
+                # predicted decrease of the linear model at the full step bound (of the
+                # uncorrected linearization: the stationarity measure of the problem)
+                chi = -float(g @ d) / max(abs(J), 1e-300) if soc is None else 0.0
+                if chi < opt.optimality_tolerance and (radius < r_ref or soc is not None):
                     tq = time.perf_counter()
                     try:
-                        chi = -float(g @ qp_step(r_ref, box_lo, box_hi, var, gn)) / max(abs(J), 1e-300)
+                        chi = -float(g @ qp_step(r_ref, box_lo, box_hi, var, gn, False)) / \
+                            max(abs(J), 1e-300)
                     except QPFailure:
                         pass
                     qp_time += time.perf_counter() - tq
@@ -289,6 +308,11 @@ def _successive_qp(problem, opt, progress):
                                     backoff[name] = max(backoff[name], 0.5 * amount)
                             log.debug("iteration %d: nonlinear outputs beyond their limits: %s",
                                       it, {k: f"{a:.3g}" for k, a in nv.items() if a > 0})
+                if var is not None and cons.autocorr.violation(v) > 0.0:
+                    # second-order correction (Fletcher): the next QPs see the band's
+                    # curvature along this step; it shrinks with the radius squared
+                    e = cons.autocorr.deviation(v) - cons.autocorr.deviation(u) - var[0] @ d
+                    soc = (e, max(float(np.max(np.abs(d))), 1e-300))
                 if viol <= 0.0 and Jv <= J and np.max(np.abs(d)) <= radius * (1 + 1e-12):
                     accepted = (v, Jv, gv, Fv, d, sv)
                     break
