@@ -218,13 +218,14 @@ def small():
 
 @pytest.fixture(scope="module")
 def fim_json():
-    """`oed fim tests/data/small.yaml --json` (in-process, once)."""
+    """`oed fim tests/data/small.yaml --estimator linear --json` (in-process, once): the
+    linearized model's F, which these tests check against its explicit maps."""
     import contextlib
     import io
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["fim", str(SMALL), "--json"])
+        rc = main(["fim", str(SMALL), "--estimator", "linear", "--json"])
     assert rc == 0
     return json.loads(buf.getvalue())
 
@@ -321,10 +322,10 @@ def test_fim_input_csv_doubled_prbs_gives_four_times_F(capsys, tmp_path, fim_jso
     study, _, _, u = small
     t = (np.arange(study.N) * study.T).tolist()
     same = write_input(tmp_path / "prbs.csv", t, u.tolist())
-    r1 = run_json(capsys, "fim", SMALL, "--input", same, "--json")
+    r1 = run_json(capsys, "fim", SMALL, "--estimator", "linear", "--input", same, "--json")
     np.testing.assert_allclose(np.array(r1["fim"]), np.array(fim_json["fim"]), rtol=1e-12)
     doubled = write_input(tmp_path / "prbs2.csv", t, (2 * u).tolist())
-    r2 = run_json(capsys, "fim", SMALL, "--input", doubled, "--json")
+    r2 = run_json(capsys, "fim", SMALL, "--estimator", "linear", "--input", doubled, "--json")
     F1, F2 = np.array(fim_json["fim"]), np.array(r2["fim"])
     np.testing.assert_allclose(F2, 4 * F1, rtol=1e-10, atol=1e-12 * np.abs(F1).max())
     assert r2["trace"] == pytest.approx(4 * fim_json["trace"], rel=1e-10)
@@ -338,7 +339,7 @@ def test_fim_theta_option(capsys, tmp_path, small):
     theta = dict(zip(NAMES, study.model.nominal.tolist()))
     theta.update(K2=-450.0, l12=0.28)   # a stable closed loop
     f = write_theta(tmp_path / "theta.json", theta)
-    r = run_json(capsys, "fim", SMALL, "--theta", f, "--json")
+    r = run_json(capsys, "fim", SMALL, "--estimator", "linear", "--theta", f, "--json")
     th = np.array([theta[n] for n in NAMES])
     F_ref = fim_from_explicit_H(maps, th, u, study.Sigma)
     np.testing.assert_allclose(np.array(r["fim"]), F_ref, rtol=1e-8,
@@ -365,7 +366,7 @@ def test_fim_bad_input_csv_exits_2(capsys, tmp_path, small, case):
     lines = [header] + [f"{float(a)!r},{b if isinstance(b, str) else repr(float(b))}"
                         for a, b in zip(t, uu)]
     path.write_text("\n".join(lines) + "\n")
-    assert_user_error(capsys, ["fim", SMALL, "--input", path, "--json"], path, needle)
+    assert_user_error(capsys, ["fim", SMALL, "--estimator", "linear", "--input", path, "--json"], path, needle)
 
 
 def _input_file(path: Path, N: int, T: float, u) -> Path:
@@ -379,7 +380,7 @@ def test_fim_all_zero_input_does_not_crash(capsys, tmp_path, small):
     study = small[0]
     path = _input_file(tmp_path / "zeros.csv", study.N, study.T, np.zeros(study.N))
     try:
-        rc = main(["fim", str(SMALL), "--input", str(path), "--json"])
+        rc = main(["fim", str(SMALL), "--estimator", "linear", "--input", str(path), "--json"])
     except Exception as exc:  # noqa: BLE001 - the point of the test
         pytest.fail(f"oed fim crashed on an all-zero input: {type(exc).__name__}: {exc}")
     out, err = capsys.readouterr()
@@ -400,7 +401,7 @@ def test_fim_rank_deficient_input_reports_singular_F(capsys, tmp_path, small):
     u = np.zeros(study.N)
     u[-1] = 1.0
     path = _input_file(tmp_path / "last_impulse.csv", study.N, study.T, u)
-    rc, out, err = run(capsys, "fim", SMALL, "--input", path, "--json")
+    rc, out, err = run(capsys, "fim", SMALL, "--estimator", "linear", "--input", path, "--json")
     if rc == 2:
         assert str(path) in error_line(err)
         return
@@ -416,13 +417,13 @@ def test_fim_rank_deficient_input_reports_singular_F(capsys, tmp_path, small):
 
 def test_fim_missing_input_file_exits_2(capsys, tmp_path):
     path = tmp_path / "nope.csv"
-    assert_user_error(capsys, ["fim", SMALL, "--input", path], path)
+    assert_user_error(capsys, ["fim", SMALL, "--estimator", "linear", "--input", path], path)
 
 
 def test_fim_out_writes_json_atomically(capsys, tmp_path, fim_json):
     out = tmp_path / "sub" / "fim.json"
     out.parent.mkdir()
-    rc, stdout, err = run(capsys, "fim", SMALL, "--json", "--out", out)
+    rc, stdout, err = run(capsys, "fim", SMALL, "--estimator", "linear", "--json", "--out", out)
     assert rc == 0, err
     assert out.is_file()
     assert [p.name for p in out.parent.iterdir()] == ["fim.json"]     # no temp leftovers
@@ -431,13 +432,13 @@ def test_fim_out_writes_json_atomically(capsys, tmp_path, fim_json):
     np.testing.assert_array_equal(np.array(written["fim"]), np.array(fim_json["fim"]))
     # --out alone prints nothing on stdout and still writes the file
     out2 = tmp_path / "sub" / "fim2.json"
-    rc, stdout, err = run(capsys, "fim", SMALL, "--out", out2)
+    rc, stdout, err = run(capsys, "fim", SMALL, "--estimator", "linear", "--out", out2)
     assert rc == 0 and stdout == "" and json.loads(out2.read_text())["trace"] == \
         pytest.approx(fim_json["trace"], rel=1e-12)
 
 
 def test_fim_text_output(capsys):
-    rc, out, err = run(capsys, "fim", SMALL)
+    rc, out, err = run(capsys, "fim", SMALL, "--estimator", "linear")
     assert rc == 0, err
     assert "trace F" in out
     for n in NAMES:
