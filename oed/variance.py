@@ -127,6 +127,10 @@ def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_va
     lo, hi = _var_ci(s2, n, level) if n > 1 else (np.nan, np.nan)
     row[f"var_{k}_ci_low"], row[f"var_{k}_ci_high"] = lo, hi
     row[f"crb_var_{k}"] = float(crb_var[k][i])
+    # robust statistics: the median and 1.4826 x the median absolute deviation (the std of
+    # a normal law), which a tail of far-off fits does not inflate
+    row[f"median_{k}"] = float(np.median(x)) if n else np.nan
+    row[f"robust_sd_{k}"] = float(1.4826 * np.median(np.abs(x - np.median(x)))) if n else np.nan
     for b, per_input in (bounds or {}).items():
         row[f"{b}_var_{k}"] = float(per_input[k][i]) if k in per_input else np.nan
 
@@ -153,6 +157,10 @@ def findings(table: pd.DataFrame) -> dict:
                                         & (table[f"{b}_var_{k}"] <= table[f"var_{k}_ci_high"]))
                                        .sum())
               for b in extra_bounds for k in ("prbs", "optimal")}
+    # the median's standard error is sqrt(pi / 2) sigma / sqrt(n) for a normal law
+    median_ok = {k: int((np.abs(table[f"median_{k}"] - table["true"])
+                         <= 1.96 * np.sqrt(np.pi / 2) * table[f"robust_sd_{k}"]
+                         / np.sqrt(table[f"n_{k}"])).sum()) for k in ("prbs", "optimal")}
     unbiased = {k: int(((table[f"bias_{k}_ci_low"] <= 0) & (table[f"bias_{k}_ci_high"] >= 0))
                        .sum()) for k in ("prbs", "optimal")}
     return {
@@ -162,6 +170,8 @@ def findings(table: pd.DataFrame) -> dict:
         "significantly_higher_mse": int((table["mse_ratio_ci_low"] > 1).sum()),
         "bias_not_significant_prbs": unbiased["prbs"],
         "bias_not_significant_optimal": unbiased["optimal"],
+        "median_bias_not_significant_prbs": median_ok["prbs"],
+        "median_bias_not_significant_optimal": median_ok["optimal"],
         "larger_bias": int((table["bias_optimal"].abs() > table["bias_prbs"].abs()).sum()),
         "lower_variance": int(lower.sum()),
         "significantly_lower": int(sig.sum()),
@@ -190,7 +200,9 @@ def summary_line(f: dict) -> str:
             f"({f['significantly_lower_mse']} significantly, {f['significantly_higher_mse']} "
             f"significantly higher); the bias is not significant for "
             f"{f['bias_not_significant_prbs']} (PRBS) and {f['bias_not_significant_optimal']} "
-            f"(u*) of {n}; the Cramer-Rao variance lies inside the 95 % interval of the "
+            f"(u*) of {n} (of the median: {f['median_bias_not_significant_prbs']} and "
+            f"{f['median_bias_not_significant_optimal']}); the Cramer-Rao variance lies "
+            f"inside the 95 % interval of the "
             f"Monte-Carlo variance for {f['crb_inside_ci_prbs']} (PRBS) and "
             f"{f['crb_inside_ci_optimal']} (u*)"
             + "".join(f"; the {_BOUND_WORDS.get(b, b)} for {f[f'{b}_inside_ci_prbs']} (PRBS) "

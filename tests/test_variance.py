@@ -65,3 +65,21 @@ def test_mse_ratio_interval_is_reproducible_and_covers():
     # true MSE ratios: a, c: 0.25; b: (0.05^2 + 0.3^2) / 0.1^2 = 9.25
     truth = np.array([0.25, 9.25, 0.25])
     assert np.all((a["mse_ratio_ci_low"] < truth) & (truth < a["mse_ratio_ci_high"]))
+
+
+def test_robust_statistics_ignore_a_tail():
+    """5 % far-off fits inflate the std and the mean, not the median and the MAD-based sd."""
+    est = _estimates(n=400, seed=5)
+    sel = est.index[(est["input"] == "prbs")][:20]
+    est.loc[sel, "a"] = TRUE[0] + 3.0                  # 20 of 400 PRBS fits far off
+    crb = {"prbs": np.full(3, 0.01), "optimal": np.full(3, 0.0025)}
+    t = variance_table(est, NAMES, UNITS, TRUE, crb)
+    x = est[est["input"] == "prbs"]["a"].to_numpy()
+    assert t["median_prbs"][0] == np.median(x)
+    np.testing.assert_allclose(t["robust_sd_prbs"][0],
+                               1.4826 * np.median(np.abs(x - np.median(x))))
+    assert np.sqrt(t["var_prbs"][0]) > 5 * 0.1          # the tail dominates the std
+    assert abs(t["robust_sd_prbs"][0] - 0.1) < 0.015     # but not the robust sd
+    f = findings(t)
+    assert f["bias_not_significant_prbs"] <= 2           # the mean of a is pulled off
+    assert f["median_bias_not_significant_prbs"] >= 2    # its median hardly moves
