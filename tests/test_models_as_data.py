@@ -111,7 +111,7 @@ def test_a_model_written_in_the_test_runs_fim_design_and_fit(pendulum, tmp_path,
 
     # fim, through the command line
     out = tmp_path / "fim.json"
-    assert main(["fim", str(pendulum), "--json", "--out", str(out)]) == 0
+    assert main(["fim", str(pendulum), "--estimator", "linear", "--json", "--out", str(out)]) == 0
     fim = json.loads(out.read_text())
     assert fim["parameters"] == ["L", "K", "D", "tau", "Tm"] and fim["rank"] == 5
     F = np.array(fim["fim"])

@@ -134,4 +134,10 @@ def test_reference_study_subject_as_documented():
     n = load_study(studies / "priess2015-nominal.yaml")
     np.testing.assert_array_equal(n.theta_true, n.model.nominal)
     assert n.trials.motor_noise == 0.0 and n.trials.truth.kind == "nominal"
-    assert (n.N, n.T, n.sigma, n.prbs, n.design) == (s.N, s.T, s.sigma, s.prbs, s.design)
+    # the same experiment and design but the margin below the stops: the reference's covers
+    # its motor noise (0.02 rad), the nominal's only theta_hat's error (0.005 rad)
+    from dataclasses import replace
+
+    assert (n.N, n.T, n.sigma, n.prbs) == (s.N, s.T, s.sigma, s.prbs)
+    assert replace(n.design, output_margin=s.design.output_margin) == s.design
+    assert s.design.output_margin["a1"] == 0.02 and n.design.output_margin["a1"] == 0.005
