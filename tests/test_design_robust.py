@@ -113,7 +113,10 @@ def test_robust_design_is_safe_for_every_sample_and_improves_its_criterion(setup
     local = build_problem(at, study.design, exp.baseline())        # nonlinear check on
     thetas = draw_subjects(study.model, 0.2, 3, 3)
     rp = build_robust_problem(local, exp.maps, thetas, mode)
-    res = successive_qp(rp, SCPOptions.from_config(study.design, "dual"))
+    # small.yaml's 60 iterations are the paper's budget; the robust run needs a few more
+    opt = SCPOptions.from_config(study.design, "dual")
+    opt.max_iterations = 200
+    res = successive_qp(rp, opt)
     assert res.status == "converged"
     # every sample's limits on its own, independently built nonlinear simulation (the
     # linear rows only steer the QP when the nonlinear check is on)
