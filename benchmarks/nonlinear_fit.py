@@ -72,19 +72,24 @@ def main() -> None:
         start = np.clip(th * np.exp(0.1 * rng.standard_normal(th.size)), study.model.lower,
                         study.model.upper)
         times = {"nonlinear": [], "linear": []}
+        cpu = {"nonlinear": [], "linear": []}
         its = {"nonlinear": [], "linear": []}
         for i in range(args.trials):
             y = subject.simulate(u, seed=i).y
             for kind in times:
+                c0 = time.process_time()
                 r = exp.estimator(kind).fit(u, y, theta0=start, multistarts=1)
+                cpu[kind].append(time.process_time() - c0)
                 times[kind].append(r.seconds)
                 its[kind].append(r.n_iterations)
         print(f"== one fit, one start (PRBS trials of the study's subject, motor noise "
               f"{study.trials.motor_noise:g}) ==")
         for kind in times:
             t = times[kind]
-            print(f"{kind:>10}: median {statistics.median(t):.3f} s, max {max(t):.3f} s, "
-                  f"{statistics.median(its[kind]):.0f} iterations (median of {len(t)})")
+            print(f"{kind:>10}: median {statistics.median(t):.3f} s wall "
+                  f"({statistics.median(cpu[kind]):.3f} s CPU: the wall time on an idle core), "
+                  f"max {max(t):.3f} s, {statistics.median(its[kind]):.0f} iterations "
+                  f"(median of {len(t)})")
 
 
 if __name__ == "__main__":
