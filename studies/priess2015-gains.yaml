@@ -30,7 +30,6 @@ design:
   adaptive_step: true         # double the bound after full steps (up to max_step_bound)
   max_step_bound: 4.0         # Nm
   multistart: 2               # the PRBS and a re-seeded PRBS, in parallel
-  output_margin: {a1: 0.005, a2: 0.005}   # rad: room for theta_hat's error on the nonlinear subject
   max_iterations: 200
   qcqp_baseline: true
 trials:
@@ -39,7 +38,7 @@ trials:
   monte_carlo: 200
   seed: 2015
   motor_noise: 0.0
-  multistarts: 1      # one start per fit, at theta_hat
+  multistarts: 3
   published:          # compared in the variance table (its "paper ratio" column)
     source: the paper's Table 1 (measured on a real subject, 10 trials each)
     variances:        # name: [variance under the PRBS, variance under u*]
@@ -62,9 +61,6 @@ lab_baselines:           # the labs' own perturbations, scored beside the PRBS a
   multisine:             # equal-amplitude lines, Schroeder phases + crest-factor iterations
     band: [0.03, 2.0]    # Hz: lines 1..60 of 1/(N T) = 1/30 Hz
     crest_iterations: 200
-estimator: nonlinear     # the fits predict with the model's nonlinear closed loop
-estimation:
-  compare: [linear]      # the trials also fit every trial with the linearized model
 robot:
   rate: 1000             # Hz: design/robot_input.csv holds u* at this rate (zero-order hold)
 recordings:              # how `oed fit --data FILE.c3d` maps the file's analog channels

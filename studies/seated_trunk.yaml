@@ -24,4 +24,4 @@ design:
   max_iterations: 200
   qcqp_baseline: true
 trials: {prelim_trials: 10, paper_trials: 10, monte_carlo: 200, seed: 2015, motor_noise: 0.0,
-         multistarts: 1}     # one start per fit, at theta_hat
+         multistarts: 3}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import filecmp
 import itertools
 import json
+import os
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -76,10 +77,20 @@ def u_prbs(study):
 def chain(tmp_path_factory):
     """prelim -> design (with the QCQP baseline) -> trials -> table in a temporary root."""
     root = tmp_path_factory.mktemp("results")
-    prelim = run_prelim(SMALL, workers=2, progress=False, root=root)
-    design = run_design(SMALL, root=root)
-    trials = run_trials_stage(SMALL, workers=2, progress=False, root=root)
-    facts = run_table(SMALL, root=root)
+    # the chain's ~400 nonlinear fits run compiled (one ~10 s compilation, cached in
+    # ~/.cache/oed), about ten times faster than in CasADi's virtual machine
+    saved = os.environ.get("OED_COMPILE")
+    os.environ["OED_COMPILE"] = "1"
+    try:
+        prelim = run_prelim(SMALL, workers=2, progress=False, root=root)
+        design = run_design(SMALL, root=root)
+        trials = run_trials_stage(SMALL, workers=2, progress=False, root=root)
+        facts = run_table(SMALL, root=root)
+    finally:
+        if saved is None:
+            os.environ.pop("OED_COMPILE", None)
+        else:
+            os.environ["OED_COMPILE"] = saved
     d = root / "small"
     return SimpleNamespace(root=root, dir=d, prelim=prelim, design=design, trials=trials,
                            facts=facts, prelim_dir=d / "prelim", design_dir=d / "design",
