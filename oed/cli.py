@@ -155,6 +155,19 @@ def cmd_sequential(a) -> None:
     _print_json(run_sequential_stage(a.study, a.rounds, a.criterion, a.out, root=a.results))
 
 
+def cmd_population(a) -> None:
+    from .population_study import run_population_stage
+
+    s = run_population_stage(a.study, a.subjects, a.trials, a.prelim_trials, a.workers, a.seed,
+                             a.out, root=a.results, progress=not a.no_progress)
+    print(json_text({k: s[k] for k in ("settings", "checks")}), end="")
+    for d, v in s["designs"].items():
+        print(f"{d:>18}: trace F at truth median {v['trace_F']['median']:.4g}, min "
+              f"{v['trace_F']['min']:.4g}; past stops {v['subjects_past_stops_clean']} "
+              f"(noise-free), {v['subjects_with_trial_past_stops']} (noisy trials) of "
+              f"{v['subjects']}; median RMS relative error {v['rms_relmse_median']:.3g}")
+
+
 def cmd_next(a) -> None:
     from .stages_sequential import run_next
 
@@ -243,7 +256,37 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--theta", default=None, help="start of the fit: " + theta_help +
                    " (default: prelim/theta_hat.json if present)")
     s.add_argument("--out", default=None, help="default results/STUDY/next")
+
+    s = stage("population", "compare the PRBS, the local and the robust designs on virtual "
+                            "subjects drawn from the study's prior", cmd_population)
+    s.add_argument("--subjects", type=_int_range("--subjects", 1, 1000), default=50,
+                   help="virtual subjects, 1..1000 (default 50)")
+    s.add_argument("--trials", type=_int_range("--trials", 1, 100), default=4,
+                   help="noisy trials per subject and design, 1..100 (default 4)")
+    s.add_argument("--prelim-trials", type=_int_range("--prelim-trials", 1, 20), default=3,
+                   help="PRBS trials of each subject's prelim session, 1..20 (default 3)")
+    s.add_argument("--seed", type=_int_range("--seed", 0, 2 ** 32 - 1), default=None,
+                   help="the population's seed (default: trials.seed; not the prior's)")
+    s.add_argument("--workers", type=_workers, default=None,
+                   help="processes, an integer >= 1 (default: $OED_WORKERS, else all cores)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--out", default=None, help="default results/STUDY/population")
     return p
+
+
+def _int_range(name: str, lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi] (the message names the range)."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = lo - 1
+        if not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(f"expected an integer in [{lo}, {hi}], got "
+                                             f"{text!r}")
+        return n
+    parse.__name__ = name
+    return parse
 
 
 def _rounds(text: str) -> int:

@@ -73,6 +73,11 @@ trials:
       l2: [0.004951, 0.0009266]
       tau: [0.0004225, 0.000375]
       T_w: [0.005771, 0.0004575]
+# The prior the robust designs (design.robust, oed population) serve: 10 draws of the same
+# log-normal population as the truth (CV 20 %, median = nominal), seed 7 (the truth is seed
+# 4, `oed population` draws its subjects with trials.seed 2015).  The study's own design
+# stays local (no design.robust).
+prior: {cv: 0.2, seed: 7, samples: 10}
 lab_baselines:           # the labs' own perturbations, scored beside the PRBS and u*
   prts:                  # Peterka-style pseudo-random ternary sequence, levels {-a, 0, +a}
     clock_period: 4      # samples per state (0.4 s)

@@ -1,0 +1,600 @@
+"""The population comparison: which input serves a subject the lab has not met yet?
+
+On ``n`` virtual subjects drawn from the study's prior population
+(:func:`oed.population.draw_subjects` with the prior's CV and a seed of their
+own, distinct from the prior samples' seed), five inputs are compared:
+
+* ``prbs``              -- the study's baseline PRBS;
+* ``local_nominal``     -- the local design at the model's nominal (one u* for everyone);
+* ``local_theta_hat``   -- the local design at each subject's own theta_hat, from a short
+  per-subject preliminary session: ``prelim_trials`` PRBS trials fitted jointly with the
+  study's estimator, started at the nominal;
+* ``robust_expected``, ``robust_worst_case`` -- the robust designs over the prior's K
+  samples (and the nominal, ``design.robust.include_design_theta``), :mod:`oed.design.robust`.
+
+Per subject and input:
+
+* the study's criterion and trace F of the linear maps at the subject's TRUE theta
+  (:meth:`oed.maps.MapsAt.fim`; cheap, noise-free);
+* the noise-free nonlinear simulation of the subject (:meth:`oed.simulate.VirtualSubject.
+  simulate_clean`): its peaks on the outputs with stops and whether it passes them;
+* ``trials`` noisy trials (sensor and the study's motor noise), each fitted alone with the
+  study's estimator, started at the subject's theta_hat (what the lab holds after the
+  prelim session); the relative error ``est / truth - 1`` per parameter and the trials'
+  ``hit_stops``.  The trial ``j`` of subject ``i`` has the same noise under every input
+  (common random numbers), so the inputs differ only by the input.
+
+Seeds: subject ``i``'s prelim trial ``k`` uses ``SeedSequence([seed, i, 0, k])`` and its
+trial ``j`` ``SeedSequence([seed, i, 1, j])``; every fit has a fixed start set.  Each
+subject is one task, so the results are the same bit for bit for any number of worker
+processes.
+
+Library code: it logs; :func:`run_population_stage` writes the files, the CLI prints.
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .config import ConfigError, load_study
+from .design import SCPOptions, build_problem, prbs_starts, run_multistart, successive_qp
+from .design.problem import InfeasibleStartError
+from .design.robust import build_robust_problem, feasible_start
+from .information import criterion as make_criterion
+from .io import write_csv, write_json
+from .outputs import OutputSet, check_output_dir
+from .population import draw_subjects
+from .workers import bind_to_parent, default_workers, parse_workers
+
+__all__ = ["DESIGNS", "POPULATION_FILES", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
+           "check_population_args", "population_subjects", "local_design", "shared_designs",
+           "evaluate_subject", "run_population", "run_population_stage", "summarize"]
+
+log = logging.getLogger(__name__)
+
+#: The compared inputs, in the order of the tables and figures
+DESIGNS = ("prbs", "local_nominal", "local_theta_hat", "robust_expected", "robust_worst_case")
+#: The files of results/STUDY/population/
+POPULATION_FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv", "per_subject.csv",
+                    "trials.csv", "summary.json", "criterion.png", "errors.png", "README.md")
+MAX_SUBJECTS, MAX_TRIALS, MAX_PRELIM = 1000, 100, 20
+
+
+# ------------------------------------------------------------------ arguments
+def _int_in(name: str, value, lo: int, hi: int) -> int:
+    ok = not isinstance(value, bool) and isinstance(value, (int, np.integer))
+    if not ok or not lo <= int(value) <= hi:
+        raise ConfigError(f"{name}: value {value!r} is outside the allowed range [{lo}, {hi}] "
+                          "(an integer)")
+    return int(value)
+
+
+def check_population_args(study, subjects: int, trials: int, prelim_trials: int,
+                          seed) -> int:
+    """Validate the population's size and seed against the study; the seed to use.
+
+    Parameters
+    ----------
+    study : StudyConfig
+    subjects : 1..MAX_SUBJECTS; trials : 1..MAX_TRIALS; prelim_trials : 1..MAX_PRELIM
+    seed : int >= 0 or None (default: ``trials.seed``)
+
+    Raises
+    ------
+    ConfigError
+        A value out of range; no drawn prior (the population's CV); the population seed
+        equal to the prior's (the subjects would be the prior's samples).
+    """
+    _int_in("--subjects", subjects, 1, MAX_SUBJECTS)
+    _int_in("--trials", trials, 1, MAX_TRIALS)
+    _int_in("--prelim-trials", prelim_trials, 1, MAX_PRELIM)
+    prior = study.prior
+    if prior is None:
+        raise ConfigError(f"{study.source}: field 'prior': is missing (the population is drawn "
+                          "from it and the robust designs use its samples)")
+    if prior.kind != "draw":
+        raise ConfigError(f"{study.source}: field 'prior': the population comparison needs a "
+                          "drawn prior {cv, seed, samples} (its cv draws the population); a "
+                          "file prior has no cv")
+    seed = study.trials.seed if seed is None else seed
+    _int_in("--seed", seed, 0, 2 ** 32 - 1)
+    if int(seed) == int(prior.seed):
+        raise ConfigError(f"--seed: value {seed} equals the prior's seed (field 'prior.seed'); "
+                          "the population must be drawn apart from the design's samples")
+    return int(seed)
+
+
+def population_subjects(study, n: int, seed: int) -> np.ndarray:
+    """The ``n`` virtual subjects (n, p): draws of the prior's population with ``seed``."""
+    return draw_subjects(study.model, np.asarray(study.prior.cv), n, seed)
+
+
+# ------------------------------------------------------------------ designs
+def _design_info(res) -> dict:
+    return {"status": res.status, "iterations": int(res.iterations),
+            "seconds": float(res.seconds), "ratio": float(res.ratio)}
+
+
+def local_design(exp, theta, solver=None, workers: int = 1):
+    """The local design of the study at ``theta`` (the study's design settings and starts).
+
+    Parameters
+    ----------
+    exp : oed.experiment.Experiment
+    theta : (p,) the design theta (stable)
+    solver : override of design.solver
+    workers : processes of the multistart (1: in this process)
+
+    Returns
+    -------
+    (u (N,) in the model's input unit, info dict: status, iterations, seconds, ratio)
+
+    When the PRBS itself passes an output limit at ``theta``, the design starts from
+    its largest feasible scaling (:func:`oed.design.robust.feasible_start`).
+    """
+    study = exp.study
+    prob = build_problem(exp.maps.at(theta), study.design, exp.baseline(),
+                         source=str(study.source))
+    prob = feasible_start(prob)
+    starts = prbs_starts(prob, study.prbs, study.design.multistart)
+    res = run_multistart(prob, successive_qp, SCPOptions.from_config(study.design, solver),
+                         starts, workers=workers)
+    return res.u, _design_info(res)
+
+
+def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, dict]:
+    """The inputs every subject gets: PRBS, local at the nominal, robust expected and worst case.
+
+    Returns
+    -------
+    (inputs {name: (N,)}, info {name: dict}); the robust designs' info holds the prior's
+    description, K and each mode's criterion over its samples.
+    """
+    from .prior import prior_samples
+
+    study = exp.study
+    nominal = study.model.nominal
+    u_prbs = exp.baseline()
+    inputs, info = {"prbs": u_prbs}, {"prbs": {"status": "baseline"}}
+    inputs["local_nominal"], info["local_nominal"] = local_design(exp, nominal, solver, workers)
+    thetas, desc = prior_samples(study, nominal)
+    local = build_problem(exp.maps.at(nominal), study.design, u_prbs, source=str(study.source))
+    for mode in ("expected", "worst_case"):
+        prob = build_robust_problem(local, exp.maps, thetas, mode)
+        starts = prbs_starts(prob, study.prbs, study.design.multistart)
+        res = run_multistart(prob, successive_qp, SCPOptions.from_config(study.design, solver),
+                             starts, workers=workers)
+        rs = prob.summary(res.u)
+        alpha = float(np.max(np.abs(prob.u0)) / max(np.max(np.abs(u_prbs)), 1e-300))
+        info[f"robust_{mode}"] = {**_design_info(res), "prior": desc, "K": int(len(thetas)),
+                                  "start_scale_of_prbs": alpha,
+                                  "J_mean": rs["J_mean"], "J_worst": rs["J_worst"],
+                                  "J_prbs_mean": rs["J_prbs_mean"],
+                                  "J_prbs_worst": rs["J_prbs_worst"]}
+        inputs[f"robust_{mode}"] = res.u
+        log.info("robust %s design over %d samples: %s, %d iterations", mode, len(thetas),
+                 res.status, res.iterations)
+    return inputs, info
+
+
+# ------------------------------------------------------------------ one subject
+_CTX: dict = {}
+
+
+def _context(study_path: str) -> dict:
+    """The per-process model, maps, estimator and criterion (built once per process)."""
+    if _CTX.get("path") != study_path:
+        from .experiment import Experiment
+
+        study = load_study(study_path)
+        exp = Experiment.from_study(study)
+        _CTX.clear()
+        _CTX.update(path=study_path, study=study, exp=exp, est=exp.estimator(),
+                    crit=make_criterion(study.design.criterion))
+    return _CTX
+
+
+def _init_worker(parent: int, study_path: str) -> None:
+    bind_to_parent(parent)
+    logging.getLogger("oed").setLevel(logging.ERROR)     # the parent summarizes
+    _context(study_path)
+
+
+def evaluate_subject(study_path, index: int, theta_true, inputs: dict, seed: int,
+                     trials: int, prelim_trials: int, solver=None) -> dict:
+    """Everything the comparison measures on one virtual subject.
+
+    Parameters
+    ----------
+    study_path : the study YAML (loaded once per process)
+    index : the subject's index i (its seeds are ``(seed, i, ...)``)
+    theta_true : (p,) the subject
+    inputs : {design name: (N,)} the shared inputs (every name of :data:`DESIGNS` but
+        ``local_theta_hat``, which is designed here)
+    seed : the population seed
+    trials : noisy trials per input; prelim_trials : PRBS trials of the prelim session
+
+    Returns
+    -------
+    dict with ``subject`` (one subjects.csv row), ``rows`` (one per_subject.csv row per
+    design, without the summary columns), ``trials`` (one trials.csv row per fit) and
+    ``u_theta_hat`` (N,)
+    """
+    from .simulate import VirtualSubject
+
+    c = _context(str(study_path))
+    study, exp, est, crit = c["study"], c["exp"], c["est"], c["crit"]
+    names = study.model.names
+    theta_true = np.asarray(theta_true, dtype=float)
+    t0 = time.perf_counter()
+    subject = VirtualSubject.from_study(study, theta_true, motor_noise=study.trials.motor_noise)
+    u_prbs = inputs["prbs"]
+    # the prelim session: PRBS trials, one joint fit from the nominal
+    ys = [subject.simulate(u_prbs, seed=np.random.SeedSequence([seed, index, 0, k])).y
+          for k in range(prelim_trials)]
+    pre = est.fit(np.array([u_prbs] * prelim_trials), np.array(ys), theta0=study.model.nominal,
+                  multistarts=study.trials.multistarts, seed=0)
+    theta_hat, hat_ok = pre.theta, bool(np.all(np.isfinite(pre.theta))
+                                        and exp.model.is_stable(pre.theta))
+    if not hat_ok:
+        theta_hat = study.model.nominal.copy()
+    try:
+        u_hat, dinfo = local_design(exp, theta_hat, solver, workers=1)
+    except InfeasibleStartError as exc:      # no feasible scaling of the PRBS at theta_hat
+        u_hat, dinfo = u_prbs, {"status": f"infeasible start ({exc}); the PRBS is used",
+                                "iterations": 0, "seconds": 0.0, "ratio": 1.0}
+    all_inputs = {**inputs, "local_theta_hat": u_hat}
+    at_true = exp.maps.at(theta_true)
+    stops = dict(zip(subject.stop_outputs, subject.stops))
+    noisy = [np.random.SeedSequence([seed, index, 1, j]) for j in range(trials)]
+    rows, fits = [], []
+    for d in DESIGNS:
+        u = all_inputs[d]
+        F = at_true.fim(u)
+        clean, peak = subject.simulate_clean(u)
+        past = bool(not np.all(np.isfinite(clean)) or np.any(peak > subject.stops))
+        errs, hits, conv = [], 0, 0
+        for j, ss in enumerate(noisy):
+            tr = subject.simulate(u, seed=ss)
+            f = est.fit(u, tr.y, theta0=theta_hat, multistarts=study.trials.multistarts, seed=j)
+            rel = f.theta / theta_true - 1.0
+            errs.append(rel)
+            hits += bool(tr.hit_stops)
+            conv += bool(f.converged)
+            fits.append({"subject": index, "design": d, "trial": j,
+                         **dict(zip(names, map(float, f.theta))),
+                         **{f"relerr_{n}": float(v) for n, v in zip(names, rel)},
+                         "converged": bool(f.converged), "cost": float(f.cost),
+                         "hit_stops": bool(tr.hit_stops),
+                         **{f"peak_{n}": float(v) for n, v in zip(subject.stop_outputs,
+                                                                   tr.peak)}})
+        errs = np.array(errs)
+        rows.append({"subject": index, "design": d,
+                     "criterion_at_truth": float(crit.value(F)),
+                     "trace_F_at_truth": float(np.trace(F)),
+                     **{f"clean_peak_{n}": float(v) for n, v in zip(stops, peak)},
+                     "clean_past_stops": past, "trials": trials,
+                     "trials_hit_stops": int(hits), "trials_converged": int(conv),
+                     **{f"relmse_{n}": float(v) for n, v in zip(names,
+                                                                  np.mean(errs ** 2, axis=0))},
+                     "rms_relmse": float(np.sqrt(np.mean(errs ** 2)))})
+    sub = {"subject": index, **{n: float(v) for n, v in zip(names, theta_true)},
+           **{f"theta_hat_{n}": float(v) for n, v in zip(names, theta_hat)},
+           "prelim_trials": prelim_trials, "prelim_converged": bool(pre.converged),
+           "theta_hat_used": bool(hat_ok),
+           "local_design_status": dinfo["status"], "local_design_ratio": dinfo["ratio"]}
+    log.info("subject %d evaluated in %.1f s", index, time.perf_counter() - t0)
+    return {"subject": sub, "rows": rows, "trials": fits, "u_theta_hat": np.asarray(u_hat)}
+
+
+def _stop_pool(pool) -> None:
+    from .identification import _stop_pool as stop
+
+    stop(pool)
+
+
+def run_population(study_path, subjects: np.ndarray, inputs: dict, seed: int, trials: int,
+                   prelim_trials: int, workers: int | None = None, progress: bool = True,
+                   solver=None) -> list:
+    """:func:`evaluate_subject` of every subject, in subject order, on a process pool.
+
+    ``workers`` = 1 runs here; otherwise a spawn pool with one BLAS thread per process.
+    Each subject is one task with its own seeds, so the results do not depend on
+    ``workers``.
+    """
+    from tqdm import tqdm
+
+    from .identification import _one_blas_thread
+
+    study_path = str(study_path)
+    workers = default_workers() if workers is None else parse_workers(workers)
+    workers = max(1, min(workers, len(subjects)))
+    shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
+    args = [(study_path, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver)
+            for i, th in enumerate(subjects)]
+    results: list = [None] * len(args)
+    bar = tqdm(total=len(args), desc="population", unit="subject", disable=not progress,
+               leave=False)
+    try:
+        if workers == 1:
+            quiet = logging.getLogger("oed.simulate")
+            level = quiet.level
+            quiet.setLevel(logging.ERROR)
+            try:
+                for i, a in enumerate(args):
+                    results[i] = evaluate_subject(*a)
+                    bar.update()
+            finally:
+                quiet.setLevel(level)
+        else:
+            with _one_blas_thread():
+                ctx = mp.get_context("spawn")
+                with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                         initargs=(os.getpid(), study_path)) as pool:
+                    try:
+                        futures = {pool.submit(evaluate_subject, *a): i
+                                   for i, a in enumerate(args)}
+                        for fut in as_completed(futures):
+                            results[futures[fut]] = fut.result()
+                            bar.update()
+                    except BaseException:
+                        _stop_pool(pool)
+                        raise
+    finally:
+        bar.close()
+    return results
+
+
+# ------------------------------------------------------------------ summary
+def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
+    """Per design: the criterion's distribution over the subjects, the relative MSE per
+    parameter (mean and median over the subjects) and the stop counts; and the two
+    checks of the issue's done-means.
+
+    Parameters
+    ----------
+    per_subject : the per_subject.csv frame (one row per subject and design)
+    names : the estimated parameters
+    criterion : the study's criterion name (T: J = -trace F)
+    """
+    out = {}
+    for d in DESIGNS:
+        g = per_subject[per_subject["design"] == d]
+        tr, J = g["trace_F_at_truth"].to_numpy(), g["criterion_at_truth"].to_numpy()
+        out[d] = {
+            "subjects": int(len(g)),
+            "trace_F": {"median": float(np.median(tr)), "min": float(np.min(tr)),
+                        "q25": float(np.quantile(tr, 0.25)), "q75": float(np.quantile(tr, 0.75)),
+                        "max": float(np.max(tr))},
+            "criterion": {"median": float(np.median(J)), "worst": float(np.max(J)),
+                          "best": float(np.min(J))},
+            "relmse_mean": {n: float(g[f"relmse_{n}"].mean()) for n in names},
+            "relmse_median": {n: float(g[f"relmse_{n}"].median()) for n in names},
+            "rms_relmse_median": float(g["rms_relmse"].median()),
+            "subjects_past_stops_clean": int(g["clean_past_stops"].sum()),
+            "subjects_with_trial_past_stops": int((g["trials_hit_stops"] > 0).sum()),
+            "trials_past_stops": int(g["trials_hit_stops"].sum()),
+            "trials": int(g["trials"].sum()),
+            "fits_converged": int(g["trials_converged"].sum()),
+        }
+    worst = {d: out[d]["criterion"]["worst"] for d in DESIGNS}
+    local_worst = min(worst["local_nominal"], worst["local_theta_hat"])
+    checks = {
+        "worst_case_worst_criterion_at_least_local": {
+            "holds": bool(worst["robust_worst_case"] <= local_worst),
+            "robust_worst_case": worst["robust_worst_case"],
+            "local_nominal": worst["local_nominal"], "local_theta_hat": worst["local_theta_hat"],
+            "note": f"criterion {criterion} to be minimized (T: -trace F); 'at least' = the "
+                    "robust worst-case design's worst subject is no worse than the better of "
+                    "the two local designs' worst subjects"},
+        "robust_designs_keep_population_inside_stops": {
+            "holds": bool(all(out[d]["subjects_past_stops_clean"] == 0
+                              and out[d]["subjects_with_trial_past_stops"] == 0
+                              for d in ("robust_expected", "robust_worst_case"))),
+            **{d: {"clean": out[d]["subjects_past_stops_clean"],
+                   "noisy_trials": out[d]["subjects_with_trial_past_stops"]}
+               for d in ("robust_expected", "robust_worst_case")}},
+    }
+    return {"designs": out, "checks": checks}
+
+
+# ------------------------------------------------------------------ figures
+def _figures(per_subject: pd.DataFrame, names, summary: dict, crit_path, err_path) -> None:
+    from matplotlib.figure import Figure
+
+    labels = {"prbs": "PRBS", "local_nominal": "local @ nominal",
+              "local_theta_hat": "local @ own θ̂", "robust_expected": "robust expected",
+              "robust_worst_case": "robust worst case"}
+    colors = ["0.6", "tab:blue", "tab:cyan", "tab:green", "tab:red"]
+    s = summary["designs"]
+    n_sub = s[DESIGNS[0]]["subjects"]
+    fig = Figure(figsize=(11, 4.2))
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.6, 1]})
+    data = [per_subject.loc[per_subject["design"] == d, "trace_F_at_truth"].to_numpy()
+            for d in DESIGNS]
+    bp = ax1.boxplot(data, whis=(0, 100), patch_artist=True, widths=0.6)
+    for patch, col in zip(bp["boxes"], colors):
+        patch.set_facecolor(col)
+        patch.set_alpha(0.6)
+    for k, v in enumerate(data):
+        ax1.plot(np.full(v.size, k + 1) + np.linspace(-0.15, 0.15, v.size), v, ".", ms=3,
+                 color="k", alpha=0.5)
+    ax1.set_yscale("log")
+    ax1.set_xticks(range(1, len(DESIGNS) + 1),
+                   [f"{labels[d]}\n{s[d]['subjects_past_stops_clean']}/{n_sub} past stops"
+                    for d in DESIGNS], fontsize=8)
+    ax1.set(ylabel="trace F at the subject's true θ (log)",
+            title=f"information over {n_sub} subjects (whiskers: min-max)")
+    x = np.arange(len(DESIGNS))
+    clean = [s[d]["subjects_past_stops_clean"] for d in DESIGNS]
+    noisy = [s[d]["subjects_with_trial_past_stops"] for d in DESIGNS]
+    ax2.bar(x - 0.2, clean, 0.4, color=colors, label="noise-free simulation")
+    ax2.bar(x + 0.2, noisy, 0.4, color=colors, alpha=0.45, hatch="//",
+            label="≥ 1 noisy trial")
+    for xi, (a, b) in enumerate(zip(clean, noisy)):
+        ax2.text(xi - 0.2, a, str(a), ha="center", va="bottom", fontsize=8)
+        ax2.text(xi + 0.2, b, str(b), ha="center", va="bottom", fontsize=8)
+    ax2.set_xticks(x, [labels[d] for d in DESIGNS], rotation=30, ha="right", fontsize=8)
+    ax2.set(ylabel="subjects taken past the stops", ylim=(0, n_sub * 1.08),
+            title="safety")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(crit_path, dpi=110)
+
+    p = len(names)
+    cols = 4
+    rows = -(-p // cols)
+    fig = Figure(figsize=(12, 2.6 * rows + 0.6))
+    axes = np.atleast_1d(fig.subplots(rows, cols, sharey=True)).ravel()
+    for ax, n in zip(axes, names):
+        vals = [np.sqrt(per_subject.loc[per_subject["design"] == d, f"relmse_{n}"].to_numpy())
+                for d in DESIGNS]
+        bp = ax.boxplot(vals, whis=(5, 95), patch_artist=True, widths=0.6, showfliers=False)
+        for patch, col in zip(bp["boxes"], colors):
+            patch.set_facecolor(col)
+            patch.set_alpha(0.6)
+        ax.set_yscale("log")
+        ax.set_title(n, fontsize=9)
+        ax.set_xticks(range(1, len(DESIGNS) + 1), [""] * len(DESIGNS))
+        ax.grid(axis="y", alpha=0.3)
+    for ax in axes[p:]:
+        ax.axis("off")
+    handles = [__import__("matplotlib.patches", fromlist=["Patch"]).Patch(
+        facecolor=c, alpha=0.6, label=labels[d]) for d, c in zip(DESIGNS, colors)]
+    axes[p if p < axes.size else -1].legend(handles=handles, loc="center", fontsize=8)
+    for ax in axes[::cols]:
+        ax.set_ylabel("relative RMS error", fontsize=8)
+    fig.suptitle("per subject: sqrt(mean over its trials of (estimate / truth - 1)^2); "
+                 "boxes: quartiles, whiskers 5-95 % of the subjects", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(err_path, dpi=110)
+
+
+def _readme(summary: dict, names, command: str) -> str:
+    s = summary["designs"]
+    st = summary["settings"]
+    lines = [f"# Population comparison of {st['study']}", "",
+             f"`{command}`: {st['subjects']} virtual subjects (CV {st['cv']}, seed "
+             f"{st['seed']}), {st['prelim_trials']} prelim PRBS trials each (joint fit from "
+             f"the nominal), {st['trials']} noisy trials per subject and input (fits started "
+             f"at the subject's theta_hat); wall time {st['wall_seconds']:.0f} s with "
+             f"{st['workers']} worker(s).", "",
+             "| design | trace F at truth: median | min | subjects past stops (noise-free) "
+             "| subjects with a noisy trial past stops | median over subjects of RMS relative "
+             "error |", "|---|---|---|---|---|---|"]
+    for d in DESIGNS:
+        v = s[d]
+        lines.append(f"| {d} | {v['trace_F']['median']:.4g} | {v['trace_F']['min']:.4g} | "
+                     f"{v['subjects_past_stops_clean']} | "
+                     f"{v['subjects_with_trial_past_stops']} | {v['rms_relmse_median']:.3g} |")
+    lines += ["", "Relative MSE per parameter, mean over subjects of mean over trials of "
+              "(estimate / truth - 1)^2:", "",
+              "| design | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for d in DESIGNS:
+        lines.append(f"| {d} | " + " | ".join(f"{s[d]['relmse_mean'][n]:.3g}" for n in names)
+                     + " |")
+    c = summary["checks"]
+    a, b = c["worst_case_worst_criterion_at_least_local"], \
+        c["robust_designs_keep_population_inside_stops"]
+    lines += ["", "Checks of the issue's done-means:", "",
+              f"* robust worst case's worst criterion no worse than the local designs': "
+              f"**{'holds' if a['holds'] else 'does not hold'}** (worst J: robust worst case "
+              f"{a['robust_worst_case']:.4g}, local nominal {a['local_nominal']:.4g}, local "
+              f"theta_hat {a['local_theta_hat']:.4g}; J = {st['criterion']} criterion, lower "
+              "is better)",
+              f"* no subject past the stops under either robust design: "
+              f"**{'holds' if b['holds'] else 'does not hold'}** (expected: "
+              f"{b['robust_expected']['clean']} noise-free, {b['robust_expected']['noisy_trials']}"
+              f" with a noisy trial; worst case: {b['robust_worst_case']['clean']} / "
+              f"{b['robust_worst_case']['noisy_trials']})", "",
+              "![criterion](criterion.png)", "", "![errors](errors.png)", ""]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ the stage
+def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
+                         prelim_trials: int = 3, workers=None, seed=None, out_dir=None,
+                         root="results", progress: bool = True, solver=None) -> dict:
+    """The population comparison of a study; writes results/STUDY/population/.
+
+    Parameters
+    ----------
+    study_path : the study YAML (with a drawn ``prior``)
+    subjects : number of virtual subjects; trials : noisy trials per subject and input;
+    prelim_trials : PRBS trials of each subject's prelim session
+    workers : processes (default $OED_WORKERS, else all cores)
+    seed : the population's seed (default: ``trials.seed``; must differ from ``prior.seed``)
+    out_dir : default results/STUDY/population
+
+    Returns
+    -------
+    dict : the summary written to summary.json
+    """
+    from .experiment import Experiment
+    from .stages import results_dir
+
+    t0 = time.perf_counter()
+    study = load_study(study_path)
+    seed = check_population_args(study, subjects, trials, prelim_trials, seed)
+    workers = default_workers() if workers is None else parse_workers(workers)
+    out = Path(out_dir) if out_dir else results_dir(study_path, root) / "population"
+    check_output_dir(out, POPULATION_FILES, "oed population")
+    names = study.model.names
+    exp = Experiment.from_study(study)
+    if study.estimator == "nonlinear":
+        exp.predictor()                    # compile (or load) once, before the workers
+    thetas = population_subjects(study, subjects, seed)
+    t_design = time.perf_counter()
+    inputs, info = shared_designs(exp, solver, workers)
+    t_design = time.perf_counter() - t_design
+    res = run_population(study_path, thetas, inputs, seed, trials, prelim_trials, workers,
+                         progress, solver)
+    sub = pd.DataFrame([r["subject"] for r in res])
+    per = pd.DataFrame([row for r in res for row in r["rows"]])
+    fits = pd.DataFrame([row for r in res for row in r["trials"]])
+    times = np.arange(study.N) * study.T
+    inp = pd.DataFrame({"t": times, **{d: inputs[d] for d in DESIGNS if d in inputs}})
+    inp_hat = pd.DataFrame({"t": times, **{f"subject_{r['subject']['subject']}":
+                                           r["u_theta_hat"] for r in res}})
+    summ = summarize(per, names, study.design.criterion)
+    wall = time.perf_counter() - t0
+    command = (f"oed population {study_path} --subjects {subjects} --trials {trials} "
+               f"--prelim-trials {prelim_trials} --workers {workers}")
+    summary = {
+        "study": str(study_path),
+        "settings": {"study": str(study_path), "subjects": subjects, "trials": trials,
+                     "prelim_trials": prelim_trials, "seed": seed,
+                     "cv": sorted(set(map(float, study.prior.cv))),
+                     "prior_seed": study.prior.seed, "prior_samples": study.prior.samples,
+                     "criterion": study.design.criterion, "estimator": study.estimator,
+                     "motor_noise": study.trials.motor_noise, "workers": workers,
+                     "fit_start": "the subject's theta_hat (its prelim joint fit)",
+                     "wall_seconds": wall, "shared_design_seconds": t_design,
+                     "command": command},
+        "designs_info": info,
+        **summ,
+        "theta_hat_unusable": int((~sub["theta_hat_used"]).sum()),
+        "note": "criterion and trace F: the linear maps' Fisher information at each subject's "
+                "true theta (noise-free); relmse: mean over the subject's trials of "
+                "(estimate / truth - 1)^2; past stops: the noise-free nonlinear simulation "
+                "of the subject (clean) and the noisy trials (hit_stops)",
+    }
+    with OutputSet(out, POPULATION_FILES, "oed population") as s:
+        write_csv(s.path("subjects.csv"), sub)
+        write_csv(s.path("inputs.csv"), inp)
+        write_csv(s.path("inputs_theta_hat.csv"), inp_hat)
+        write_csv(s.path("per_subject.csv"), per)
+        write_csv(s.path("trials.csv"), fits)
+        write_json(s.path("summary.json"), summary)
+        _figures(per, names, summ, s.path("criterion.png"), s.path("errors.png"))
+        s.path("README.md").write_text(_readme(summary, names, command), encoding="utf-8")
+    log.info("population: %d subjects x %d designs x %d trials in %.0f s -> %s", subjects,
+             len(DESIGNS), trials, wall, out)
+    return summary
