@@ -12,7 +12,7 @@ MODEL_FIELD := $(shell sed -nE "s/^model:[[:space:]]*[\"']?([^\"'[:space:]\#]+).
 MODEL  := $(if $(filter /%,$(MODEL_FIELD)),$(MODEL_FIELD),$(dir $(STUDY))$(MODEL_FIELD))
 SRC    := $(shell find oed -name '*.py')
 
-.PHONY: all test bench bench-robust sequential clean model fim prelim design trials table
+.PHONY: all test bench bench-robust sequential population clean model fim prelim design trials table
 
 # the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
 all: model fim table
@@ -38,6 +38,14 @@ bench-robust: $(STAMP)
 sequential: $(OUT)/sequential/summary.json
 $(OUT)/sequential/summary.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
 	MPLBACKEND=Agg $(OED) sequential $(STUDY) --rounds 3
+
+# the population comparison: 50 virtual subjects drawn from the study's prior, the PRBS,
+# the local designs (nominal, each subject's theta_hat) and the robust designs, 3 noisy trials per subject and design
+SUBJECTS ?= 50
+POP_TRIALS ?= 3
+population: $(OUT)/population/summary.json
+$(OUT)/population/summary.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
+	MPLBACKEND=Agg $(OED) population $(STUDY) --subjects $(SUBJECTS) --trials $(POP_TRIALS)
 
 model: $(OUT)/model.json
 $(OUT)/model.json: $(STAMP) $(MODEL) $(SRC)

@@ -239,10 +239,11 @@ def evaluate_subject(study_path, index: int, theta_true, inputs: dict, seed: int
     # the prelim session: PRBS trials, one joint fit from the nominal
     ys = [subject.simulate(u_prbs, seed=np.random.SeedSequence([seed, index, 0, k])).y
           for k in range(prelim_trials)]
-    pre = est.fit(np.array([u_prbs] * prelim_trials), np.array(ys), theta0=study.model.nominal,
-                  multistarts=study.trials.multistarts, seed=0)
-    theta_hat, hat_ok = pre.theta, bool(np.all(np.isfinite(pre.theta))
-                                        and exp.model.is_stable(pre.theta))
+    ys = [y for y in ys if np.all(np.isfinite(y))]      # a subject who fell gives no data
+    pre = est.fit(np.array([u_prbs] * len(ys)), np.array(ys), theta0=study.model.nominal,
+                  multistarts=study.trials.multistarts, seed=0) if ys else None
+    theta_hat = pre.theta if pre is not None else np.full(len(names), np.nan)
+    hat_ok = bool(np.all(np.isfinite(theta_hat)) and exp.model.is_stable(theta_hat))
     if not hat_ok:
         theta_hat = study.model.nominal.copy()
     try:
@@ -260,34 +261,43 @@ def evaluate_subject(study_path, index: int, theta_true, inputs: dict, seed: int
         F = at_true.fim(u)
         clean, peak = subject.simulate_clean(u)
         past = bool(not np.all(np.isfinite(clean)) or np.any(peak > subject.stops))
-        errs, hits, conv = [], 0, 0
+        errs, hits, conv, fell = [], 0, 0, 0
         for j, ss in enumerate(noisy):
             tr = subject.simulate(u, seed=ss)
-            f = est.fit(u, tr.y, theta0=theta_hat, multistarts=study.trials.multistarts, seed=j)
-            rel = f.theta / theta_true - 1.0
-            errs.append(rel)
+            if tr.finite:
+                f = est.fit(u, tr.y, theta0=theta_hat, multistarts=study.trials.multistarts,
+                            seed=j)
+                est_theta, converged, cost = f.theta, bool(f.converged), float(f.cost)
+                rel = est_theta / theta_true - 1.0
+                errs.append(rel)
+            else:            # the loop diverged (the subject fell): no data to fit
+                est_theta, converged, cost = np.full(len(names), np.nan), False, np.nan
+                rel = est_theta
+                fell += 1
             hits += bool(tr.hit_stops)
-            conv += bool(f.converged)
+            conv += converged
             fits.append({"subject": index, "design": d, "trial": j,
-                         **dict(zip(names, map(float, f.theta))),
+                         **dict(zip(names, map(float, est_theta))),
                          **{f"relerr_{n}": float(v) for n, v in zip(names, rel)},
-                         "converged": bool(f.converged), "cost": float(f.cost),
+                         "converged": converged, "cost": cost, "diverged": not tr.finite,
                          "hit_stops": bool(tr.hit_stops),
                          **{f"peak_{n}": float(v) for n, v in zip(subject.stop_outputs,
                                                                    tr.peak)}})
-        errs = np.array(errs)
+        errs = np.array(errs).reshape(-1, len(names))      # the fitted trials only
+        relmse = np.mean(errs ** 2, axis=0) if len(errs) else np.full(len(names), np.nan)
         rows.append({"subject": index, "design": d,
                      "criterion_at_truth": float(crit.value(F)),
                      "trace_F_at_truth": float(np.trace(F)),
                      **{f"clean_peak_{n}": float(v) for n, v in zip(stops, peak)},
                      "clean_past_stops": past, "trials": trials,
                      "trials_hit_stops": int(hits), "trials_converged": int(conv),
-                     **{f"relmse_{n}": float(v) for n, v in zip(names,
-                                                                  np.mean(errs ** 2, axis=0))},
-                     "rms_relmse": float(np.sqrt(np.mean(errs ** 2)))})
+                     "trials_diverged": int(fell),
+                     **{f"relmse_{n}": float(v) for n, v in zip(names, relmse)},
+                     "rms_relmse": float(np.sqrt(np.mean(relmse)))})
     sub = {"subject": index, **{n: float(v) for n, v in zip(names, theta_true)},
            **{f"theta_hat_{n}": float(v) for n, v in zip(names, theta_hat)},
-           "prelim_trials": prelim_trials, "prelim_converged": bool(pre.converged),
+           "prelim_trials": prelim_trials, "prelim_fitted": len(ys),
+           "prelim_converged": bool(pre is not None and pre.converged),
            "theta_hat_used": bool(hat_ok),
            "local_design_status": dinfo["status"], "local_design_ratio": dinfo["ratio"]}
     log.info("subject %d evaluated in %.1f s", index, time.perf_counter() - t0)
@@ -377,12 +387,14 @@ def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
                           "best": float(np.min(J))},
             "relmse_mean": {n: float(g[f"relmse_{n}"].mean()) for n in names},
             "relmse_median": {n: float(g[f"relmse_{n}"].median()) for n in names},
-            "rms_relmse_median": float(g["rms_relmse"].median()),
+            "rms_relmse_median": float(g["rms_relmse"].median()),   # NaN skipped
             "subjects_past_stops_clean": int(g["clean_past_stops"].sum()),
             "subjects_with_trial_past_stops": int((g["trials_hit_stops"] > 0).sum()),
             "trials_past_stops": int(g["trials_hit_stops"].sum()),
             "trials": int(g["trials"].sum()),
             "fits_converged": int(g["trials_converged"].sum()),
+            "trials_diverged": int(g["trials_diverged"].sum()),
+            "subjects_without_fitted_trial": int(g["rms_relmse"].isna().sum()),
         }
     worst = {d: out[d]["criterion"]["worst"] for d in DESIGNS}
     local_worst = min(worst["local_nominal"], worst["local_theta_hat"])
@@ -454,8 +466,8 @@ def _figures(per_subject: pd.DataFrame, names, summary: dict, crit_path, err_pat
     fig = Figure(figsize=(12, 2.6 * rows + 0.6))
     axes = np.atleast_1d(fig.subplots(rows, cols, sharey=True)).ravel()
     for ax, n in zip(axes, names):
-        vals = [np.sqrt(per_subject.loc[per_subject["design"] == d, f"relmse_{n}"].to_numpy())
-                for d in DESIGNS]
+        vals = [np.sqrt(per_subject.loc[per_subject["design"] == d, f"relmse_{n}"].dropna()
+                        .to_numpy()) for d in DESIGNS]
         bp = ax.boxplot(vals, whis=(5, 95), patch_artist=True, widths=0.6, showfliers=False)
         for patch, col in zip(bp["boxes"], colors):
             patch.set_facecolor(col)

@@ -1,0 +1,182 @@
+"""The population comparison (oed.population_study, `oed population`): reproducible across
+worker counts, stop counts against an independent simulation, CSV contents against a
+recomputation, and the bad-argument errors."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from oed.cli import main
+from oed.config import load_study
+from oed.experiment import Experiment
+from oed.population import draw_subjects
+from oed.population_study import DESIGNS, POPULATION_FILES
+from oed.prior import prior_samples
+from oed.simulate import VirtualSubject
+
+SMALL = Path(__file__).parent / "data" / "small.yaml"
+FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv", "per_subject.csv", "trials.csv")
+
+
+def _study(tmp_path, **prior):
+    d = yaml.safe_load(SMALL.read_text())
+    d["model"] = str((SMALL.parent / d["model"]).resolve())
+    d.pop("estimation", None)
+    d["design"]["max_iterations"] = 15           # a short design: this tests the plumbing
+    d["trials"]["motor_noise"] = 0.5
+    d["trials"]["multistarts"] = 1
+    d["prior"] = prior or {"cv": 0.15, "seed": 3, "samples": 2}
+    p = tmp_path / "pop.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The same tiny population (2 subjects, 1 trial, 1 prelim trial) with 1 and 2 workers."""
+    tmp = tmp_path_factory.mktemp("pop")
+    study = _study(tmp)
+    out = {}
+    for w in (1, 2):
+        d = tmp / f"w{w}"
+        assert main(["population", str(study), "--subjects", "2", "--trials", "1",
+                     "--prelim-trials", "1", "--workers", str(w), "--no-progress",
+                     "--out", str(d)]) == 0
+        out[w] = d
+    return study, out
+
+
+def test_files_and_reproducible_for_any_number_of_workers(runs):
+    _, out = runs
+    for w in (1, 2):
+        assert sorted(p.name for p in out[w].iterdir()) == sorted(POPULATION_FILES +
+                                                                  ("manifest.json",))
+    for f in FILES:
+        assert (out[1] / f).read_bytes() == (out[2] / f).read_bytes(), f
+    s1, s2 = (json.loads((out[w] / "summary.json").read_text()) for w in (1, 2))
+    assert s1["designs"] == s2["designs"] and s1["checks"] == s2["checks"]
+
+
+def test_subjects_are_the_seeded_draws_of_the_prior_population(runs):
+    study_path, out = runs
+    study = load_study(study_path)
+    sub = pd.read_csv(out[1] / "subjects.csv")
+    names = study.model.names
+    expect = draw_subjects(study.model, 0.15, 2, study.trials.seed)
+    np.testing.assert_array_equal(sub[names].to_numpy(), expect)
+    prior, _ = prior_samples(study)
+    assert not np.isin(sub[names].to_numpy(), prior).any()      # apart from the design's
+
+
+def test_csv_contents_match_a_recomputation(runs):
+    study_path, out = runs
+    study = load_study(study_path)
+    names = study.model.names
+    exp = Experiment.from_study(study)
+    sub = pd.read_csv(out[1] / "subjects.csv")
+    per = pd.read_csv(out[1] / "per_subject.csv")
+    fits = pd.read_csv(out[1] / "trials.csv")
+    inp = pd.read_csv(out[1] / "inputs.csv")
+    inp_hat = pd.read_csv(out[1] / "inputs_theta_hat.csv")
+    np.testing.assert_array_equal(inp["prbs"].to_numpy(), exp.baseline())
+    assert len(per) == 2 * len(DESIGNS) and len(fits) == 2 * len(DESIGNS)
+    for _, row in per.iterrows():
+        i, d = int(row["subject"]), row["design"]
+        theta = sub.loc[sub["subject"] == i, names].to_numpy()[0]
+        u = (inp_hat[f"subject_{i}"] if d == "local_theta_hat" else inp[d]).to_numpy()
+        F = exp.maps.at(theta).fim(u)
+        assert row["trace_F_at_truth"] == pytest.approx(np.trace(F), rel=1e-9)
+        assert row["criterion_at_truth"] == pytest.approx(-np.trace(F), rel=1e-9)   # T
+        f = fits[(fits["subject"] == i) & (fits["design"] == d)]
+        for n in names:
+            rel = f[n].to_numpy() / theta[names.index(n)] - 1
+            np.testing.assert_allclose(f[f"relerr_{n}"], rel, rtol=1e-9, atol=1e-12)
+            assert row[f"relmse_{n}"] == pytest.approx(np.mean(rel ** 2), rel=1e-9)
+        assert row["trials_hit_stops"] == int(f["hit_stops"].sum())
+        assert row["trials_converged"] == int(f["converged"].sum())
+    s = json.loads((out[1] / "summary.json").read_text())
+    for d in DESIGNS:
+        g = per[per["design"] == d]
+        v = s["designs"][d]
+        assert v["trace_F"]["median"] == pytest.approx(np.median(g["trace_F_at_truth"]))
+        assert v["trace_F"]["min"] == pytest.approx(g["trace_F_at_truth"].min())
+        assert v["subjects_past_stops_clean"] == int(g["clean_past_stops"].sum())
+        assert v["subjects_with_trial_past_stops"] == int((g["trials_hit_stops"] > 0).sum())
+        for n in names:
+            assert v["relmse_mean"][n] == pytest.approx(g[f"relmse_{n}"].mean())
+    c = s["checks"]["robust_designs_keep_population_inside_stops"]
+    assert c["holds"] == (sum(s["designs"][d]["subjects_past_stops_clean"] +
+                              s["designs"][d]["subjects_with_trial_past_stops"]
+                              for d in ("robust_expected", "robust_worst_case")) == 0)
+
+
+def test_stop_counts_against_an_independent_simulation(runs):
+    """The noise-free peaks and verdicts against the estimator's exponential-RK4 predictor
+    (a different integrator and delay treatment from the virtual subject's)."""
+    study_path, out = runs
+    study = load_study(study_path)
+    names = study.model.names
+    exp = Experiment.from_study(study)
+    pred = exp.predictor()
+    sub = pd.read_csv(out[1] / "subjects.csv")
+    per = pd.read_csv(out[1] / "per_subject.csv")
+    inp = pd.read_csv(out[1] / "inputs.csv")
+    inp_hat = pd.read_csv(out[1] / "inputs_theta_hat.csv")
+    vs = VirtualSubject.from_study(study)
+    stops = dict(zip(vs.stop_outputs, map(float, vs.stops)))     # the model file's stops
+    assert stops == {"a1": 0.26}
+    outs = list(exp.model.outputs)
+    decided = 0
+    for _, row in per.iterrows():
+        i, d = int(row["subject"]), row["design"]
+        theta = sub.loc[sub["subject"] == i, names].to_numpy()[0]
+        u = (inp_hat[f"subject_{i}"] if d == "local_theta_hat" else inp[d]).to_numpy()
+        y = pred.outputs(theta, u)
+        past = False
+        for n, lim in stops.items():
+            sampled = float(np.max(np.abs(y[:, outs.index(n)])))
+            peak = row[f"clean_peak_{n}"]
+            # the grid peak is at least the sampled peak, and not far above it
+            assert sampled <= peak + 1e-4 and peak <= sampled + 0.02, (i, d, n)
+            past |= sampled > lim
+            if abs(sampled - lim) > 0.02:        # clear of the stop: the verdicts agree
+                decided += 1
+                assert (peak > lim) == (sampled > lim), (i, d, n)
+        if past:
+            assert row["clean_past_stops"]
+    assert decided >= len(per) // 2
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--subjects", "0"], "--subjects: expected an integer in [1, 1000]"),
+    (["--trials", "101"], "--trials: expected an integer in [1, 100]"),
+    (["--prelim-trials", "x"], "--prelim-trials: expected an integer in [1, 20]"),
+    (["--workers", "0"], "--workers"),
+    (["--seed", "3"], "--seed: value 3 equals the prior's seed"),
+])
+def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, args, needle):
+    study = _study(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        rc = main(["population", str(study), "--out", str(tmp_path / "o"), *args])
+        raise SystemExit(rc)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_study_without_a_drawn_prior_is_refused(tmp_path, capsys):
+    assert main(["population", str(SMALL), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "field 'prior'" in err and err.count("\n") == 1
+    prior_file = tmp_path / "prior.json"
+    prior_file.write_text(json.dumps([dict(zip(load_study(SMALL).model.names,
+                                               load_study(SMALL).model.nominal.tolist()))]))
+    study = _study(tmp_path, file=str(prior_file), samples=1)
+    assert main(["population", str(study), "--out", str(tmp_path / "o")]) == 2
+    assert "drawn prior" in capsys.readouterr().err
