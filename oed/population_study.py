@@ -54,7 +54,7 @@ from .population import draw_subjects
 from .workers import bind_to_parent, default_workers, parse_workers
 
 __all__ = ["DESIGNS", "POPULATION_FILES", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
-           "check_population_args", "population_subjects", "local_design", "shared_designs",
+           "check_population_args", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
            "evaluate_subject", "run_population", "run_population_stage", "summarize"]
 
 log = logging.getLogger(__name__)
@@ -114,6 +114,46 @@ def check_population_args(study, subjects: int, trials: int, prelim_trials: int,
 def population_subjects(study, n: int, seed: int) -> np.ndarray:
     """The ``n`` virtual subjects (n, p): draws of the prior's population with ``seed``."""
     return draw_subjects(study.model, np.asarray(study.prior.cv), n, seed)
+
+
+def slowest_pole(model, theta) -> float:
+    """The largest real part of the linearized closed loop's poles at theta (1/s; < 0)."""
+    return float(np.max(np.real(model.poles(theta))))
+
+
+def coverage(exp, subjects: np.ndarray, past: dict | None = None) -> dict:
+    """How well the prior's samples cover the population, by the slowest closed-loop pole.
+
+    A subject whose slowest pole is slower (closer to 0) than every sample's is more
+    compliant than any subject the robust designs were made safe for.
+
+    Parameters
+    ----------
+    exp : oed.experiment.Experiment (its study has a prior)
+    subjects : (n, p) the population
+    past : {design: (n,) bool} subjects past the stops (noise-free), optional
+
+    Returns
+    -------
+    dict: the samples' and the subjects' slowest poles, the number of subjects outside
+    the samples' range and, per design in ``past``, how many of its subjects past the
+    stops are outside it
+    """
+    from .prior import prior_samples
+
+    thetas, desc = prior_samples(exp.study, exp.study.model.nominal)
+    ps = np.array([slowest_pole(exp.model, th) for th in thetas])
+    pp = np.array([slowest_pole(exp.model, th) for th in subjects])
+    outside = pp > ps.max()
+    out = {"prior": desc, "prior_slowest_poles": ps.tolist(),
+           "prior_slowest_pole_max": float(ps.max()),
+           "subjects_slowest_pole_max": float(pp.max()),
+           "subjects_slower_than_every_sample": int(outside.sum())}
+    for d, flags in (past or {}).items():
+        flags = np.asarray(flags, bool)
+        out[f"{d}_past_stops_outside_prior_range"] = int((flags & outside).sum())
+        out[f"{d}_past_stops_inside_prior_range"] = int((flags & ~outside).sum())
+    return out
 
 
 # ------------------------------------------------------------------ designs
@@ -526,7 +566,15 @@ def _readme(summary: dict, names, command: str) -> str:
               f"{b['robust_expected']['clean']} noise-free, {b['robust_expected']['noisy_trials']}"
               f" with a noisy trial; worst case: {b['robust_worst_case']['clean']} / "
               f"{b['robust_worst_case']['noisy_trials']})", "",
-              "![criterion](criterion.png)", "", "![errors](errors.png)", ""]
+              ""]
+    cov = summary.get("coverage")
+    if cov:
+        lines += [f"Coverage of the population by the prior ({cov['prior']}): the slowest "
+                  f"closed-loop pole of the samples is at most {cov['prior_slowest_pole_max']:.3g}"
+                  f" 1/s, the subjects' at most {cov['subjects_slowest_pole_max']:.3g} 1/s; "
+                  f"{cov['subjects_slower_than_every_sample']} of {st['subjects']} subjects are "
+                  "slower (more compliant) than every sample.", ""]
+    lines += ["![criterion](criterion.png)", "", "![errors](errors.png)", ""]
     return "\n".join(lines)
 
 
@@ -576,6 +624,10 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     inp_hat = pd.DataFrame({"t": times, **{f"subject_{r['subject']['subject']}":
                                            r["u_theta_hat"] for r in res}})
     summ = summarize(per, names, study.design.criterion)
+    sub["slowest_pole"] = [slowest_pole(exp.model, th) for th in thetas]
+    summ["coverage"] = coverage(exp, thetas, {
+        d: per.loc[per["design"] == d].sort_values("subject")["clean_past_stops"].to_numpy()
+        for d in ("robust_expected", "robust_worst_case")})
     wall = time.perf_counter() - t0
     command = (f"oed population {study_path} --subjects {subjects} --trials {trials} "
                f"--prelim-trials {prelim_trials} --workers {workers}")
