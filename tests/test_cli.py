@@ -218,13 +218,13 @@ def small():
 
 @pytest.fixture(scope="module")
 def fim_json():
-    """`oed fim tests/data/small.yaml --json` (in-process, once)."""
+    """`oed fim tests/data/small.yaml --estimator linear --json` (the maps' F) (in-process, once)."""
     import contextlib
     import io
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["fim", str(SMALL), "--json"])
+        rc = main(["fim", str(SMALL), "--estimator", "linear", "--json"])
     assert rc == 0
     return json.loads(buf.getvalue())
 
@@ -321,10 +321,10 @@ def test_fim_input_csv_doubled_prbs_gives_four_times_F(capsys, tmp_path, fim_jso
     study, _, _, u = small
     t = (np.arange(study.N) * study.T).tolist()
     same = write_input(tmp_path / "prbs.csv", t, u.tolist())
-    r1 = run_json(capsys, "fim", SMALL, "--input", same, "--json")
+    r1 = run_json(capsys, "fim", SMALL, "--input", same, "--estimator", "linear", "--json")
     np.testing.assert_allclose(np.array(r1["fim"]), np.array(fim_json["fim"]), rtol=1e-12)
     doubled = write_input(tmp_path / "prbs2.csv", t, (2 * u).tolist())
-    r2 = run_json(capsys, "fim", SMALL, "--input", doubled, "--json")
+    r2 = run_json(capsys, "fim", SMALL, "--input", doubled, "--estimator", "linear", "--json")
     F1, F2 = np.array(fim_json["fim"]), np.array(r2["fim"])
     np.testing.assert_allclose(F2, 4 * F1, rtol=1e-10, atol=1e-12 * np.abs(F1).max())
     assert r2["trace"] == pytest.approx(4 * fim_json["trace"], rel=1e-10)
@@ -338,7 +338,7 @@ def test_fim_theta_option(capsys, tmp_path, small):
     theta = dict(zip(NAMES, study.model.nominal.tolist()))
     theta.update(K2=-450.0, l12=0.28)   # a stable closed loop
     f = write_theta(tmp_path / "theta.json", theta)
-    r = run_json(capsys, "fim", SMALL, "--theta", f, "--json")
+    r = run_json(capsys, "fim", SMALL, "--theta", f, "--estimator", "linear", "--json")
     th = np.array([theta[n] for n in NAMES])
     F_ref = fim_from_explicit_H(maps, th, u, study.Sigma)
     np.testing.assert_allclose(np.array(r["fim"]), F_ref, rtol=1e-8,
