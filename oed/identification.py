@@ -218,6 +218,29 @@ def _one_blas_thread():
 
 
 # ------------------------------------------------------------------ parent side
+def run_pool(fn, arglists, workers: int, initializer, initargs: tuple, bar) -> list:
+    """``[fn(*args) for args in arglists]`` on a spawn process pool, in order.
+
+    One BLAS thread per worker (the parallelism is across tasks); each finished
+    task updates ``bar``; on any exception (a failed task, SIGINT/SIGTERM) the
+    queued tasks are cancelled and the workers terminated, without waiting.
+    """
+    results: list = [None] * len(arglists)
+    with _one_blas_thread():
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer,
+                                 initargs=initargs) as pool:
+            try:
+                futures = {pool.submit(fn, *a): i for i, a in enumerate(arglists)}
+                for fut in as_completed(futures):
+                    results[futures[fut]] = fut.result()
+                    bar.update()
+            except BaseException:
+                _stop_pool(pool)
+                raise
+    return results
+
+
 def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts: int,
                workers: int | None = None, keep_data: bool = False, progress: bool = True,
                desc: str = "trials", scheduler: str | None = None,
@@ -275,20 +298,8 @@ def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts:
                 results[i] = _run_task(t)
                 bar.update()
         else:
-            # one thread of BLAS per worker: the parallelism is across trials
-            with _one_blas_thread():
-                ctx = mp.get_context("spawn")
-                with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_bound_worker,
-                                         initargs=(os.getpid(), *init_args)) as pool:
-                    try:
-                        futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
-                        for fut in as_completed(futures):
-                            results[futures[fut]] = fut.result()
-                            bar.update()
-                    except BaseException:
-                        # SIGINT/SIGTERM or a failed task: do not wait for the queued fits
-                        _stop_pool(pool)
-                        raise
+            results = run_pool(_run_task, [(t,) for t in tasks], workers, _init_bound_worker,
+                               (os.getpid(), *init_args), bar)
     finally:
         bar.close()
     for name in sorted({t.input_name for t in tasks}):

@@ -34,10 +34,8 @@ Library code: it logs; :func:`run_population_stage` writes the files, the CLI pr
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -344,12 +342,6 @@ def evaluate_subject(study_path, index: int, theta_true, inputs: dict, seed: int
     return {"subject": sub, "rows": rows, "trials": fits, "u_theta_hat": np.asarray(u_hat)}
 
 
-def _stop_pool(pool) -> None:
-    from .identification import _stop_pool as stop
-
-    stop(pool)
-
-
 def run_population(study_path, subjects: np.ndarray, inputs: dict, seed: int, trials: int,
                    prelim_trials: int, workers: int | None = None, progress: bool = True,
                    solver=None) -> list:
@@ -361,7 +353,7 @@ def run_population(study_path, subjects: np.ndarray, inputs: dict, seed: int, tr
     """
     from tqdm import tqdm
 
-    from .identification import _one_blas_thread
+    from .identification import run_pool
 
     study_path = str(study_path)
     workers = default_workers() if workers is None else parse_workers(workers)
@@ -384,19 +376,8 @@ def run_population(study_path, subjects: np.ndarray, inputs: dict, seed: int, tr
             finally:
                 quiet.setLevel(level)
         else:
-            with _one_blas_thread():
-                ctx = mp.get_context("spawn")
-                with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                         initargs=(os.getpid(), study_path)) as pool:
-                    try:
-                        futures = {pool.submit(evaluate_subject, *a): i
-                                   for i, a in enumerate(args)}
-                        for fut in as_completed(futures):
-                            results[futures[fut]] = fut.result()
-                            bar.update()
-                    except BaseException:
-                        _stop_pool(pool)
-                        raise
+            results = run_pool(evaluate_subject, args, workers, _init_worker,
+                               (os.getpid(), study_path), bar)
     finally:
         bar.close()
     return results
