@@ -19,8 +19,8 @@ once per design and reused) and gives
 
       y_nl(u_bar + d) ~ G (u_bar + d) + [y_nl(u_bar) - G u_bar],
 
-  and, for outputs with stops, tightened by the gap between the grid peak
-  and the largest sample value at u_bar (what the samples do not see);
+  for outputs with stops, the row of sample k takes the trajectory's extreme
+  over the interval that ends at k (what the samples do not see);
   the correction is exact at d = 0, so the current iterate stays feasible in
   the QP, and first order in d.
 
@@ -63,13 +63,11 @@ class NonlinearState:
     y : dict name -> (N,) nonlinear output at the samples t = kT, k = 1..N (output unit)
     peak : dict name -> float, max |y| on the samples and, for outputs with
         stops, on the simulator's internal grid (output unit)
-    gap : dict name -> float >= 0, peak minus the largest |sample| (0 without stops)
     finite : bool, the trajectory stayed finite
     """
 
     y: dict
     peak: dict
-    gap: dict
     finite: bool
 
 
@@ -122,7 +120,7 @@ class NonlinearOutputs:
         self.evaluations += 1
         self.seconds += time.perf_counter() - t0
         finite = bool(np.all(np.isfinite(clean)) and np.all(np.isfinite(pk)))
-        y, peak, gap = {}, {}, {}
+        y, peak = {}, {}
         for name, j in self.index.items():
             yk = clean[:, j]
             if name in self.peak_index and finite:
@@ -132,8 +130,7 @@ class NonlinearOutputs:
             top = float(np.max(np.abs(yk))) if finite else np.inf
             y[name] = yk
             peak[name] = top
-            gap[name] = 0.0
-        return NonlinearState(y, peak, gap, finite)
+        return NonlinearState(y, peak, finite)
 
     def violations(self, state: NonlinearState) -> dict:
         """Per limited output: max(0, peak - effective limit) (inf if the loop diverged)."""

@@ -229,14 +229,14 @@ class SampleOutputs:
 
     def evaluate(self, u) -> NonlinearState:
         """Simulate u (N,) on every sample; one :class:`NonlinearState` over all their outputs."""
-        y, peak, gap, finite = {}, {}, {}, True
+        y, peak, finite = {}, {}, True
         for k, nl in enumerate(self.per_sample):
             st = nl.evaluate(u)
             finite = finite and st.finite
             for n in nl.limits:
                 key = sample_name(n, k)
-                y[key], peak[key], gap[key] = st.y[n], st.peak[n], st.gap[n]
-        return NonlinearState(y, peak, gap, finite)
+                y[key], peak[key] = st.y[n], st.peak[n]
+        return NonlinearState(y, peak, finite)
 
     def violations(self, state: NonlinearState) -> dict:
         return {k: (max(0.0, state.peak[k] - L) if state.finite else np.inf)

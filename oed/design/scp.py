@@ -212,11 +212,10 @@ def _successive_qp(problem, opt, progress):
     backoff = {c.name: 0.0 for c in live}        # output rows tightened after a failed check
 
     def correction(at_u, st):
-        """Row shifts y_nl - G u and inter-sample gaps of the nonlinear state st at at_u."""
-        return ({c.name: st.y[c.name] - c.values(at_u) for c in live},
-                {c.name: st.gap[c.name] for c in live})
+        """Row shifts y_nl - G u of the nonlinear state st at at_u."""
+        return {c.name: st.y[c.name] - c.values(at_u) for c in live}
 
-    shift, gap = correction(u, state) if state is not None else ({}, {})
+    shift = correction(u, state) if state is not None else {}
     nl_rejections = 0
     A_fixed = np.vstack([c.G for c in live]) if live else np.zeros((0, problem.N))
     m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
@@ -248,7 +247,7 @@ def _successive_qp(problem, opt, progress):
             rows = [c.all_rows(u, radius, margin) for c in live]
         else:
             rows = [c.all_rows(u, radius, margin, shift=shift[c.name],
-                               tighten=gap[c.name] + backoff[c.name] + ROW_GAMMA * c.limit)
+                               tighten=backoff[c.name] + ROW_GAMMA * c.limit)
                     for c in live]
         fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows])) \
             if rows else None
@@ -306,7 +305,7 @@ def _successive_qp(problem, opt, progress):
                             # linear difference at the candidate (it holds along d), plus
                             # a back-off of half the violation seen
                             nl_rejections += 1
-                            shift, gap = correction(v, sv)
+                            shift = correction(v, sv)
                             for name, amount in nv.items():
                                 if amount > 0.0 and name in backoff:
                                     backoff[name] = max(backoff[name], 0.5 * amount)
@@ -335,7 +334,7 @@ def _successive_qp(problem, opt, progress):
         u, J, g, F = v, Jv, gv, Fv
         if sv is not None:
             state = sv
-            shift, gap = correction(u, state)
+            shift = correction(u, state)
             backoff = {k: 0.5 * b for k, b in backoff.items()}
         step = float(np.max(np.abs(d)))
         row = _row(it, J, F, step, cons, u, t0, radius, chi)
