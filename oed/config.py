@@ -134,6 +134,24 @@ class PriorConfig:
     cv: tuple = ()
     seed: int = 0
     file: str | None = None
+    #: ``prior.safety``: the scenario cover of the robust designs (oed.design.safety)
+    safety: "SafetyConfig | None" = None
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """``prior.safety``: further prior samples the robust designs keep inside the limits.
+
+    ``samples``: M safety samples -- draws of the prior's population with their own
+    ``seed`` (default: the prior's seed + 1), or, for a file prior, the file's rows
+    after the criterion's ``samples`` (0: all of them); ``level``: the fraction of
+    them the design must keep inside the limits (the rest, the most compliant at
+    the start, are left out; 1 keeps all).
+    """
+
+    samples: int = 200
+    seed: int | None = None
+    level: float = 1.0
 
 
 #: QP backends of the successive QP (oed.design.subproblem.QP_BACKENDS)
@@ -541,11 +559,11 @@ def _prior(p: Reader, model: ModelConfig, path: Path) -> PriorConfig:
     from .population import MAX_CV
 
     if p.has("file"):
-        p.only(("file", "samples"))
+        p.only(("file", "samples", "safety"))
         rel = p.string("file")
         f = Path(rel) if Path(rel).is_absolute() else path.parent / rel
         out = PriorConfig("file", p.integer("samples", default=0, lo=0, hi=MAX_PRIOR_SAMPLES),
-                          file=str(f))
+                          file=str(f), safety=_safety(p, "file"))
         p.done()
         return out
     if p.has("cv") and isinstance(p.data["cv"], dict):
@@ -559,9 +577,31 @@ def _prior(p: Reader, model: ModelConfig, path: Path) -> PriorConfig:
         c = p.number("cv", lo=0.0, hi=MAX_CV)
         cv = tuple(c for _ in model.names)
     out = PriorConfig("draw", p.integer("samples", default=10, lo=1, hi=MAX_PRIOR_SAMPLES),
-                      cv, p.integer("seed", lo=0, hi=2**63 - 1))
+                      cv, p.integer("seed", lo=0, hi=2**63 - 1), safety=_safety(p, "draw"))
     p.done()
     return out
+
+
+#: Most safety samples of a prior's cover (each costs a nonlinear simulation per check)
+MAX_SAFETY_SAMPLES = 5000
+
+
+def _safety(p: Reader, kind: str) -> "SafetyConfig | None":
+    """``prior.safety``: ``{samples: M, seed: S, level: L}`` (see :class:`SafetyConfig`)."""
+    if not p.has("safety"):
+        return None
+    s = p.sub("safety")
+    if kind == "file":
+        s.only(("samples", "level"))
+        samples = s.integer("samples", default=0, lo=0, hi=MAX_SAFETY_SAMPLES)
+        seed = None
+    else:
+        samples = s.integer("samples", default=200, lo=1, hi=MAX_SAFETY_SAMPLES)
+        seed = s.integer("seed", lo=0, hi=2**63 - 1) if s.has("seed") else \
+            p.integer("seed", lo=0, hi=2**63 - 1) + 1
+    level = s.number("level", default=1.0, lo=0.5, hi=1.0)
+    s.done()
+    return SafetyConfig(samples, seed, level)
 
 
 def _output_margin(d: Reader, limits: dict) -> dict:

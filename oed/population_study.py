@@ -106,6 +106,10 @@ def check_population_args(study, subjects: int, trials: int, prelim_trials: int,
     if int(seed) == int(prior.seed):
         raise ConfigError(f"--seed: value {seed} equals the prior's seed (field 'prior.seed'); "
                           "the population must be drawn apart from the design's samples")
+    if prior.safety is not None and int(seed) == int(prior.safety.seed):
+        raise ConfigError(f"--seed: value {seed} equals the safety cover's seed (field "
+                          "'prior.safety.seed'); the population must be drawn apart from the "
+                          "samples the robust designs are kept safe for")
     return int(seed)
 
 
@@ -195,7 +199,8 @@ def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, 
     (inputs {name: (N,)}, info {name: dict}); the robust designs' info holds the prior's
     description, K and each mode's criterion over its samples.
     """
-    from .prior import prior_samples
+    from .design.safety import robust_design
+    from .prior import prior_samples, safety_cover
 
     study = exp.study
     nominal = study.model.nominal
@@ -204,18 +209,23 @@ def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, 
     inputs["local_nominal"], info["local_nominal"] = local_design(exp, nominal, solver, workers)
     thetas, desc = prior_samples(study, nominal)
     local = build_problem(exp.maps.at(nominal), study.design, u_prbs, source=str(study.source))
+    cover, cover_desc = safety_cover(study, local)
     for mode in ("expected", "worst_case"):
-        prob = build_robust_problem(local, exp.maps, thetas, mode)
-        starts = prbs_starts(prob, study.prbs, study.design.multistart)
-        res = run_multistart(prob, successive_qp, SCPOptions.from_config(study.design, solver),
-                             starts, workers=workers)
+        cres = robust_design(local, exp.maps, thetas, mode,
+                             SCPOptions.from_config(study.design, solver),
+                             lambda p: prbs_starts(p, study.prbs, study.design.multistart),
+                             cover, workers=workers)
+        res, prob = cres.result, cres.problem
         rs = prob.summary(res.u)
-        alpha = float(np.max(np.abs(prob.u0)) / max(np.max(np.abs(u_prbs)), 1e-300))
+        alpha = float(np.max(np.abs(cres.first_start)) / max(np.max(np.abs(u_prbs)), 1e-300))
         info[f"robust_{mode}"] = {**_design_info(res), "prior": desc, "K": int(len(thetas)),
                                   "start_scale_of_prbs": alpha,
                                   "J_mean": rs["J_mean"], "J_worst": rs["J_worst"],
                                   "J_prbs_mean": rs["J_prbs_mean"],
-                                  "J_prbs_worst": rs["J_prbs_worst"]}
+                                  "J_prbs_worst": rs["J_prbs_worst"],
+                                  "design_seconds": float(cres.seconds),
+                                  "safety_cover": None if cover is None else
+                                  {**cres.summary(), "cover": cover_desc}}
         inputs[f"robust_{mode}"] = res.u
         log.info("robust %s design over %d samples: %s, %d iterations", mode, len(thetas),
                  res.status, res.iterations)
@@ -419,6 +429,17 @@ def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
         }
     worst = {d: out[d]["criterion"]["worst"] for d in DESIGNS}
     local_worst = min(worst["local_nominal"], worst["local_theta_hat"])
+    # the lab's accounting: a trial that takes the seat past its stops is aborted and
+    # carries no usable information (worst_usable None: some subject gets none)
+    usable = {}
+    for d in DESIGNS:
+        g = per_subject[per_subject["design"] == d]
+        inside = ~g["clean_past_stops"].astype(bool).to_numpy()
+        out[d]["subjects_without_usable_trial"] = int((~inside).sum())
+        usable[d] = float(np.max(g["criterion_at_truth"].to_numpy()[inside])) \
+            if inside.all() else None
+        out[d]["criterion"]["worst_usable"] = usable[d]
+    locals_usable = [usable[d] for d in ("local_nominal", "local_theta_hat")]
     checks = {
         "worst_case_worst_criterion_at_least_local": {
             "holds": bool(worst["robust_worst_case"] <= local_worst),
@@ -427,6 +448,14 @@ def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
             "note": f"criterion {criterion} to be minimized (T: -trace F); 'at least' = the "
                     "robust worst-case design's worst subject is no worse than the better of "
                     "the two local designs' worst subjects"},
+        "worst_case_worst_usable_criterion_at_least_local": {
+            "holds": bool(usable["robust_worst_case"] is not None and all(
+                u is None or usable["robust_worst_case"] <= u for u in locals_usable)),
+            "robust_worst_case": usable["robust_worst_case"],
+            "local_nominal": usable["local_nominal"],
+            "local_theta_hat": usable["local_theta_hat"],
+            "note": "the same comparison when a subject taken past the stops (noise-free) "
+                    "gets no usable trial: null = some subject of the design gets none"},
         "robust_designs_keep_population_inside_stops": {
             "holds": bool(all(out[d]["subjects_past_stops_clean"] == 0
                               and out[d]["subjects_with_trial_past_stops"] == 0
@@ -536,6 +565,7 @@ def _readme(summary: dict, names, command: str) -> str:
     c = summary["checks"]
     a, b = c["worst_case_worst_criterion_at_least_local"], \
         c["robust_designs_keep_population_inside_stops"]
+    u = c["worst_case_worst_usable_criterion_at_least_local"]
     lines += ["", "Checks of the issue's done-means:", "",
               f"* robust worst case's worst criterion no worse than the local designs': "
               f"**{'holds' if a['holds'] else 'does not hold'}** (worst J: robust worst case "
@@ -546,7 +576,13 @@ def _readme(summary: dict, names, command: str) -> str:
               f"**{'holds' if b['holds'] else 'does not hold'}** (expected: "
               f"{b['robust_expected']['clean']} noise-free, {b['robust_expected']['noisy_trials']}"
               f" with a noisy trial; worst case: {b['robust_worst_case']['clean']} / "
-              f"{b['robust_worst_case']['noisy_trials']})", "",
+              f"{b['robust_worst_case']['noisy_trials']})",
+              f"* the same comparison when a subject taken past the stops (noise-free) gets "
+              f"no usable trial: **{'holds' if u['holds'] else 'does not hold'}** (worst J: "
+              + ", ".join(f"{k.replace('_', ' ')} " + ("none usable" if u[k] is None else
+                                                        f"{u[k]:.4g}")
+                          for k in ("robust_worst_case", "local_nominal", "local_theta_hat"))
+              + ")", "",
               ""]
     cov = summary.get("coverage")
     if cov:

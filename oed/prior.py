@@ -122,3 +122,59 @@ def prior_samples(study, theta_design=None) -> tuple[np.ndarray, str]:
         desc += " and the design theta"
     log.info("prior: %s", desc)
     return thetas, desc
+
+
+def safety_samples(study) -> tuple[np.ndarray, str] | None:
+    """The safety samples of ``study.prior.safety`` (M, p) and a description, or None.
+
+    A drawn prior draws them from its population with the safety seed; a file
+    prior takes the file's rows after the criterion's ``samples`` (all of the
+    rest when ``safety.samples`` is 0).
+
+    Raises
+    ------
+    ConfigError
+        A file prior with no rows left for the safety samples.
+    """
+    prior: PriorConfig | None = study.prior
+    if prior is None or prior.safety is None:
+        return None
+    sc = prior.safety
+    if prior.kind == "draw":
+        thetas = draw_subjects(study.model, np.asarray(prior.cv), sc.samples, sc.seed)
+        desc = f"{sc.samples} safety draws (seed {sc.seed}), level {sc.level:g}"
+    else:
+        rows = read_prior_file(prior.file, study.model)
+        rest = rows[prior.samples:] if prior.samples else rows[:0]
+        if sc.samples:
+            rest = rest[: sc.samples]
+        if not len(rest):
+            raise ConfigError(f"{study.source}: field 'prior.safety': the prior file "
+                              f"{prior.file!r} has no rows after the first {prior.samples} "
+                              "(the criterion's samples) to serve as safety samples")
+        thetas = rest
+        desc = f"{len(rest)} safety rows of {prior.file}, level {sc.level:g}"
+    log.info("prior safety cover: %s", desc)
+    return thetas, desc
+
+
+def safety_cover(study, local):
+    """The :class:`oed.design.safety.SafetyCover` of the study's prior, or None.
+
+    Parameters
+    ----------
+    study : StudyConfig (``prior.safety`` decides)
+    local : DesignProblem, whose output constraints give the effective limits
+
+    Returns
+    -------
+    (SafetyCover, description) or (None, None) without ``prior.safety`` or output limits
+    """
+    from .design.safety import SafetyCover
+
+    got = safety_samples(study)
+    limits = {c.name: c.limit for c in local.constraints.outputs}
+    if got is None or not limits:
+        return None, None
+    thetas, desc = got
+    return SafetyCover(study.model, thetas, study.T, limits, study.prior.safety.level), desc

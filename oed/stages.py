@@ -205,13 +205,20 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     d = study.design
     prior_desc = None
     if d.robust is not None:          # robust over the study's prior (oed.design.robust)
-        from .design.robust import build_robust_problem
-        from .prior import prior_samples
+        from .design.safety import robust_design
+        from .prior import prior_samples, safety_cover
 
         thetas, prior_desc = prior_samples(study, theta)
-        problem = build_robust_problem(problem, exp.maps, thetas, d.robust.mode)
-    starts = prbs_starts(problem, study.prbs, d.multistart)
-    res = run_multistart(problem, successive_qp, SCPOptions.from_config(d, solver), starts)
+        cover, cover_desc = safety_cover(study, problem)
+        cres = robust_design(problem, exp.maps, thetas, d.robust.mode,
+                             SCPOptions.from_config(d, solver),
+                             lambda p: prbs_starts(p, study.prbs, d.multistart), cover)
+        res, problem = cres.result, cres.problem
+        cover_summary = None if cover is None else {**cres.summary(), "cover": cover_desc}
+        starts = None
+    else:
+        starts = prbs_starts(problem, study.prbs, d.multistart)
+        res = run_multistart(problem, successive_qp, SCPOptions.from_config(d, solver), starts)
     scaled = scaled_baseline(problem)
     lab_u, lab_summary = score_lab_baselines(problem, lab_signals(study), res.u, u_prbs)
     summary = {
@@ -228,7 +235,8 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         "nonlinear_check": res.nonlinear,
         "trace_F": res.trace_F,
         "lab_baselines": lab_summary,
-        "robust": None if d.robust is None else {**problem.summary(res.u), "prior": prior_desc},
+        "robust": None if d.robust is None else {**problem.summary(res.u), "prior": prior_desc,
+                                                 "safety_cover": cover_summary},
     }
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
     if run_qcqp and problem.criterion.name == "T" and d.robust is None:

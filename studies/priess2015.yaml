@@ -77,7 +77,15 @@ trials:
 # log-normal population as the truth (CV 20 %, median = nominal), seed 7 (the truth is seed
 # 4, `oed population` draws its subjects with trials.seed 2015).  The study's own design
 # stays local (no design.robust).
-prior: {cv: 0.2, seed: 7, samples: 10}
+# safety: the robust designs also keep 200 further draws of the prior (seed 8) inside the
+# limits, by constraint generation (oed/design/safety.py), up to 4 of them (level 0.98):
+# 73 % of the draws at CV 20 % are unstable and rejected, and 2-3 % of the stable ones
+# run away under any input of useful size (slowest poles up to -0.002 1/s).
+prior:
+  cv: 0.2
+  seed: 7
+  samples: 10
+  safety: {samples: 200, seed: 8, level: 0.98}
 lab_baselines:           # the labs' own perturbations, scored beside the PRBS and u*
   prts:                  # Peterka-style pseudo-random ternary sequence, levels {-a, 0, +a}
     clock_period: 4      # samples per state (0.4 s)

@@ -239,8 +239,9 @@ class SampleOutputs:
         return NonlinearState(y, peak, finite)
 
     def violations(self, state: NonlinearState) -> dict:
-        return {k: (max(0.0, state.peak[k] - L) if state.finite else np.inf)
-                for k, L in self.limits.items()}
+        """Per output of every sample: max(0, peak - limit); inf only for the outputs of
+        a sample whose loop diverged (``state.finite`` is False if any sample did)."""
+        return {k: max(0.0, state.peak[k] - L) for k, L in self.limits.items()}
 
 
 # ------------------------------------------------------------------ the problem
@@ -258,6 +259,15 @@ class RobustProblem(DesignProblem):
     samples_at: list = field(default_factory=list)
     thetas: np.ndarray | None = None
     mode: RobustMode = field(default_factory=ExpectedMode)
+    #: samples that bring only output limits (a safety cover), (M_c, p)
+    constraint_thetas: np.ndarray | None = None
+
+    @property
+    def limit_thetas(self) -> np.ndarray:
+        """Every sample with output limits: the K criterion samples, then the others."""
+        if self.constraint_thetas is None or not len(self.constraint_thetas):
+            return np.asarray(self.thetas)
+        return np.vstack([self.thetas, self.constraint_thetas])
 
     @property
     def K(self) -> int:
@@ -303,7 +313,7 @@ class RobustProblem(DesignProblem):
             for c in self.constraints.outputs:
                 base.setdefault(_base_name(c.name), c.limit)
             nl = SampleOutputs([NonlinearOutputs(self.maps.model, th, self.maps.T, base)
-                                for th in self.thetas])
+                                for th in self.limit_thetas])
             self.__dict__["_report_nl"] = nl
         state = nl.evaluate(u)
         out = {}
@@ -341,7 +351,8 @@ class RobustProblem(DesignProblem):
 
 
 def build_robust_problem(local: DesignProblem, maps, thetas, mode: str = "expected",
-                         nonlinear: bool | None = None) -> RobustProblem:
+                         nonlinear: bool | None = None, constraint_samples=()
+                         ) -> RobustProblem:
     """The robust problem over ``thetas`` with the constraints of ``local`` for every sample.
 
     Parameters
@@ -356,6 +367,11 @@ def build_robust_problem(local: DesignProblem, maps, thetas, mode: str = "expect
     mode : 'expected' | 'worst_case'
     nonlinear : check every sample's output limits on its nonlinear closed loop
         (default: as ``local`` does)
+    constraint_samples : sequence of (theta (p,), NonlinearOutputs or None)
+        Further samples that bring only their output limits (a safety cover,
+        :mod:`.safety`), not their criterion; their outputs are named after the
+        K criterion samples' (``a1[K]``, ...).  The NonlinearOutputs, if given, is
+        reused (it must hold the local problem's effective limits).
 
     Returns
     -------
@@ -364,20 +380,32 @@ def build_robust_problem(local: DesignProblem, maps, thetas, mode: str = "expect
     t0 = time.perf_counter()
     thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
     samples_at = [maps.at(th) for th in thetas]
+    extra = [(np.asarray(th, float), nlo) for th, nlo in constraint_samples]
+    # the constraint-only samples need no derivatives (their Toeplitz maps only)
+    limit_at = samples_at + [maps.at(th, derivatives=False) for th, _ in extra]
     cons = local.constraints
     outputs = [OutputLimit(sample_name(c.name, k), at.toeplitz(c.name), c.limit)
-               for k, at in enumerate(samples_at) for c in cons.outputs]
+               for k, at in enumerate(limit_at) for c in cons.outputs]
     robust_cons = ConstraintSet(InputBox(cons.box.limit), outputs, cons.autocorr, cons.step)
     nonlinear = (local.nonlinear is not None) if nonlinear is None else nonlinear
     nl = None
     if nonlinear and cons.outputs:
         limits = {c.name: c.limit for c in cons.outputs}
-        nl = SampleOutputs([NonlinearOutputs(maps.model, th, maps.T, limits) for th in thetas])
+        per = [NonlinearOutputs(maps.model, th, maps.T, limits) for th in thetas]
+        for th, nlo in extra:
+            if nlo is not None and nlo.limits != limits:
+                raise ValueError(f"a constraint sample's limits {nlo.limits} are not the "
+                                 f"problem's {limits}")
+            per.append(nlo if nlo is not None else
+                       NonlinearOutputs(maps.model, th, maps.T, limits))
+        nl = SampleOutputs(per)
     prob = RobustProblem(local.maps_at, local.criterion, robust_cons, local.u0, local.source,
                          local.reference, nl, local.limits, local.margins,
-                         samples_at=samples_at, thetas=thetas, mode=robust_mode(mode))
-    log.info("robust (%s) problem over %d samples built in %.2f s", mode, len(thetas),
-             time.perf_counter() - t0)
+                         samples_at=samples_at, thetas=thetas, mode=robust_mode(mode),
+                         constraint_thetas=(np.array([th for th, _ in extra]) if extra
+                                            else None))
+    log.info("robust (%s) problem over %d samples (and %d constraint-only) built in %.2f s",
+             mode, len(thetas), len(extra), time.perf_counter() - t0)
     return feasible_start(prob)
 
 

@@ -173,6 +173,12 @@ class DesignResult:
         return d
 
 
+#: A rejected candidate's nonlinear outputs correct the rows (shift and back-off) only
+#: where its peak stays within SOC_TRUST times the limit; beyond, the loop has left the
+#: regime its linearization describes (a near-unstable prior sample running away).
+SOC_TRUST = 2.0
+
+
 def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
                   progress=None) -> DesignResult:
     """Run the successive convex QP from ``problem.u0``.
@@ -211,9 +217,11 @@ def _successive_qp(problem, opt, progress):
     state = problem.nonlinear_state(u)           # the nonlinear outputs at the iterate
     backoff = {c.name: 0.0 for c in live}        # output rows tightened after a failed check
 
-    def correction(at_u, st):
-        """Row shifts y_nl - G u of the nonlinear state st at at_u."""
-        return {c.name: st.y[c.name] - c.values(at_u) for c in live}
+    def correction(at_u, st, finite_only=False):
+        """Row shifts y_nl - G u of the nonlinear state st at at_u (``finite_only``:
+        only of the outputs whose nonlinear trajectory is finite)."""
+        return {c.name: st.y[c.name] - c.values(at_u) for c in live
+                if not finite_only or np.all(np.isfinite(st.y[c.name]))}
 
     shift = correction(u, state) if state is not None else {}
     nl_rejections = 0
@@ -304,10 +312,18 @@ def _successive_qp(problem, opt, progress):
                             # second-order correction: the rows take the nonlinear-minus-
                             # linear difference at the candidate (it holds along d), plus
                             # a back-off of half the violation seen
+                            # -- of the outputs the linearization still describes at
+                            # the candidate (peak within SOC_TRUST limits: a sample of a
+                            # robust design whose loop runs away there only halves the
+                            # radius; its shift would make even d = 0 infeasible)
                             nl_rejections += 1
-                            shift = correction(v, sv)
+                            sane = {n for n, L in nl.limits.items()
+                                    if sv.peak[n] <= SOC_TRUST * L}
+                            shift.update({n: sh for n, sh in
+                                          correction(v, sv, finite_only=True).items()
+                                          if n in sane})
                             for name, amount in nv.items():
-                                if amount > 0.0 and name in backoff:
+                                if amount > 0.0 and name in backoff and name in sane:
                                     backoff[name] = max(backoff[name], 0.5 * amount)
                             log.debug("iteration %d: nonlinear outputs beyond their limits: %s",
                                       it, {k: f"{a:.3g}" for k, a in nv.items() if a > 0})
