@@ -485,9 +485,17 @@ def _figures(per_subject: pd.DataFrame, names, summary: dict, crit_path, err_pat
     for patch, col in zip(bp["boxes"], colors):
         patch.set_facecolor(col)
         patch.set_alpha(0.6)
-    for k, v in enumerate(data):
-        ax1.plot(np.full(v.size, k + 1) + np.linspace(-0.15, 0.15, v.size), v, ".", ms=3,
-                 color="k", alpha=0.5)
+    labelled = False
+    for k, (d, v) in enumerate(zip(DESIGNS, data)):
+        past = per_subject.loc[per_subject["design"] == d, "clean_past_stops"].to_numpy(bool)
+        xs = np.full(v.size, k + 1) + np.linspace(-0.15, 0.15, v.size)
+        ax1.plot(xs[~past], v[~past], ".", ms=3, color="k", alpha=0.5)
+        if past.any():
+            ax1.plot(xs[past], v[past], "x", ms=4, color="firebrick", alpha=0.8,
+                     label=None if labelled else "subject past the stops (noise-free)")
+            labelled = True
+    if labelled:
+        ax1.legend(fontsize=7, loc="upper right")
     ax1.set_yscale("log")
     ax1.set_xticks(range(1, len(DESIGNS) + 1),
                    [f"{labels[d]}\n{s[d]['subjects_past_stops_clean']}/{n_sub} past stops"

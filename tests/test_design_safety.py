@@ -222,3 +222,28 @@ def test_population_seed_must_differ_from_the_safety_seed(tmp_path):
     st = load_study(_study(tmp_path, {"cv": 0.2, "seed": 4, "safety": {"samples": 10}}))
     with pytest.raises(ConfigError, match=r"--seed.*prior\.safety\.seed"):
         check_population_args(st, 3, 1, 1, seed=5)
+
+
+def test_design_stage_writes_the_safety_cover(tmp_path):
+    from oed.cli import main
+
+    d = yaml.safe_load(SMALL.read_text())
+    d["model"] = str((SMALL.parent / d["model"]).resolve())
+    d["prior"] = {"cv": 0.2, "seed": 3, "samples": 1, "safety": {"samples": 6, "seed": 21}}
+    d["design"]["robust"] = {"mode": "worst_case"}
+    p = tmp_path / "s.yaml"
+    p.write_text(yaml.safe_dump(d))
+    assert main(["design", str(p), "--theta", "nominal", "--no-qcqp",
+                 "--results", str(tmp_path / "r")]) == 0
+    import json
+    s = json.loads((tmp_path / "r" / "s" / "design" / "summary.json").read_text())
+    sc = s["robust"]["safety_cover"]
+    assert sc["samples"] == 6 and sc["violated_kept"] == 0 and "seed 21" in sc["cover"]
+    # every safety draw inside the limits on its own simulator
+    study = load_study(p)
+    u = np.loadtxt(tmp_path / "r" / "s" / "design" / "input.csv", delimiter=",",
+                   skiprows=1)[:, -1]
+    limits = {k: v - study.design.output_margin.get(k, 0.0)
+              for k, v in study.design.output_limits.items()}
+    for th in draw_subjects(study.model, 0.2, 6, 21):
+        assert _peak_ratio(study, th, u, limits) <= 1.0 + 1e-12
