@@ -178,6 +178,7 @@ class NonlinearPredictor:
         self.measured = list(self.groups["measured"])
         self.whitener = _noise_whitener(sigma, len(self.measured))
         self.p, self.n, self.ny = model.n_params, model.n_states, model.n_outputs
+        self._mats_cache = None            # (theta bytes, mats, dmats or None)
         sim, jac = self._build()
         self._sim = compiled(sim, compile)
         self._jac = compiled(jac, compile)
@@ -239,6 +240,8 @@ class NonlinearPredictor:
         nm = mats.numel()
         self._mats = ca.Function("nl_mats", [th], [mats, ca.jacobian(mats, th)],
                                  ["theta"], ["m", "dm"])
+        # the matrices alone (a fifth of the cost: the trajectory needs no Jacobian of them)
+        self._mats0 = ca.Function("nl_mats0", [th], [mats], ["theta"], ["m"])
         z = ca.MX.sym("z", p + nm)
         U = ca.MX.sym("u", 1, N)
         tz, mz = z[:p], z[p:]
@@ -267,10 +270,26 @@ class NonlinearPredictor:
             raise ValueError(f"input must have N = {self.N} samples, got {u.size}")
         return theta, u
 
+    def _matrices(self, theta, derivatives: bool):
+        """vec(Eh, Gh, Eh2, Gh2) at theta and, if asked, its theta-Jacobian; the last
+        theta's are kept (a fit evaluates the trajectory and then its Jacobian there)."""
+        key = theta.tobytes()
+        cached = self._mats_cache
+        if cached is not None and cached[0] == key and (cached[2] is not None
+                                                         or not derivatives):
+            return cached[1], cached[2]
+        if derivatives:
+            mats, dmats = (np.array(a) for a in self._mats(theta))
+        else:
+            mats, dmats = np.array(self._mats0(theta)), None
+        mats = mats.ravel()
+        self._mats_cache = (key, mats, dmats)
+        return mats, dmats
+
     def outputs(self, theta, u) -> np.ndarray:
         """Noise-free outputs y_1..y_N of every model output: (N, ny)."""
         theta, u = self._args(theta, u)
-        mats = np.array(self._mats(theta)[0]).ravel()
+        mats = self._matrices(theta, derivatives=False)[0]
         return np.array(self._sim(u.reshape(1, -1), np.concatenate([theta, mats]))).T
 
     def outputs_and_sensitivity(self, theta, u, whiten: bool = False):
@@ -280,9 +299,9 @@ class NonlinearPredictor:
         ``whiten=True`` premultiplies by Sigma^-1/2 so that F = S^T S.
         """
         theta, u = self._args(theta, u)
-        mats, dmats = (np.array(a) for a in self._mats(theta))
+        mats, dmats = self._matrices(theta, derivatives=True)
         seeds = np.vstack([np.eye(self.p), dmats])
-        Y, dY = self._jac(u.reshape(1, -1), np.concatenate([theta, mats.ravel()]), seeds)
+        Y, dY = self._jac(u.reshape(1, -1), np.concatenate([theta, mats]), seeds)
         Y = np.array(Y).T
         c = len(self.measured)
         S = np.array(dY).reshape(self.N, c, self.p)        # vec of (c, N): index j + c k

@@ -224,3 +224,30 @@ def test_fim_cli_computes_either_estimator(capsys, tmp_path):
     # the default is the study's estimator (small.yaml: nonlinear)
     assert main(["fim", str(study_path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["estimator"] == "nonlinear"
+
+
+def test_matrix_cache_gives_the_uncached_results(seated, u_big):
+    """The predictor keeps the last theta's ZOH matrices (the trajectory needs them without
+    their Jacobian, the sensitivities with it): any order of calls at any thetas gives the
+    numbers of a fresh predictor, bit for bit."""
+    model, P = seated
+    th0 = model.config.nominal
+    th1 = th0 * np.exp(0.05 * np.random.default_rng(5).standard_normal(th0.size))
+    fresh = NonlinearPredictor(model, N, T, SIGMA, compile=False)
+    calls = [("y", th0), ("s", th0), ("y", th0), ("y", th1), ("s", th1), ("s", th0), ("y", th1)]
+    for kind, th in calls:
+        if kind == "y":
+            got = P.outputs(th, u_big)
+            fresh._mats_cache = None
+            want = fresh.outputs(th, u_big)
+            np.testing.assert_array_equal(got, want)
+        else:
+            got = P.outputs_and_sensitivity(th, u_big)
+            fresh._mats_cache = None
+            want = fresh.outputs_and_sensitivity(th, u_big)
+            for a, b in zip(got, want):
+                np.testing.assert_array_equal(a, b)
+    # the matrices without their Jacobian are the same numbers as with it
+    m0 = np.array(P._mats0(th1)).ravel()
+    m, _ = (np.array(a) for a in P._mats(th1))
+    np.testing.assert_array_equal(m0, m.ravel())
