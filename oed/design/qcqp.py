@@ -11,6 +11,14 @@ band and no linearization or step bound:
 
 with ``R_j(u) = sum_k u_k u_(k+j)``.  Posed with CasADi's Opti, exact
 Hessians by algorithmic differentiation, started from the same PRBS.
+
+Ipopt runs with its adaptive barrier update (``mu_strategy: adaptive``, Nocedal,
+Waechter & Waltz 2009) instead of the monotone Fiacco-McCormick default: on the
+reference study (N = 300) the two starts took 154 and 327 iterations (237 s and
+349 s under load; ratios 10.67 and 10.70) with the monotone rule, 80 and 91
+with the adaptive one (ratios 10.68 and 10.80), at the same tolerances.  Each
+iteration factorizes a dense KKT matrix (the output rows are Toeplitz), so the
+iteration count is the cost.
 """
 from __future__ import annotations
 
@@ -37,6 +45,7 @@ class QCQPOptions:
     max_iterations: int = 3000
     tolerance: float = 1e-8
     max_seconds: float = 600.0
+    mu_strategy: str = "adaptive"     # Ipopt's barrier update: 'adaptive' or 'monotone'
 
 
 def solve_qcqp(problem: DesignProblem, options: QCQPOptions | None = None) -> DesignResult:
@@ -82,7 +91,7 @@ def solve_qcqp(problem: DesignProblem, options: QCQPOptions | None = None) -> De
     opti.solver("ipopt", {"print_time": False, "error_on_fail": False},
                 {"print_level": 0, "max_iter": opt.max_iterations, "tol": opt.tolerance,
                  "constr_viol_tol": opt.tolerance * 1e-2, "bound_relax_factor": 0.0,
-                 "max_cpu_time": opt.max_seconds, "sb": "yes"})
+                 "max_cpu_time": opt.max_seconds, "mu_strategy": opt.mu_strategy, "sb": "yes"})
     with _quiet_stdout():
         sol = opti.solve_limited()
     stats = opti.stats()
