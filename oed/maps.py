@@ -26,6 +26,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .discretize import zoh_function
+from .fastcall import FastCall
 from .model import ClosedLoopModel
 
 __all__ = ["ExperimentMaps", "MapsAt", "output_groups", "SCALINGS"]
@@ -164,6 +165,9 @@ class ExperimentMaps:
         # without the initial-state rows' derivatives (most of the cost; unused when x0 = 0)
         self.markov_jac_u = ca.Function("markov_jac_u", [th], [hv, Ov, ca.jacobian(hv, th)],
                                         ["theta"], ["h", "O", "dh"])
+        # called on numpy buffers (no DM conversions, see oed.fastcall): same numbers
+        self._fast = {k: FastCall(getattr(self, k)) for k in ("markov", "markov_jac",
+                                                               "markov_jac_u")}
 
     def _zero_feedthrough(self) -> bool:
         return bool(ca.SX(self.model.D).is_zero())
@@ -180,11 +184,11 @@ class ExperimentMaps:
         N, ny, n, p = self.N, self.ny, self.n, self.p
         if derivatives:
             if initial_state:
-                hv, Ov, dh, dO = (np.array(x) for x in self.markov_jac(theta))
+                hv, Ov, dh, dO = self._fast["markov_jac"](theta)
                 # vec is column-major: O[r, s] -> index r + ny N s
                 dO = dO.reshape(n, N, ny, p).transpose(1, 2, 0, 3)        # (N, ny, n, p)
             else:
-                hv, Ov, dh = (np.array(x) for x in self.markov_jac_u(theta))
+                hv, Ov, dh = self._fast["markov_jac_u"](theta)
                 dO = None
             # vec is column-major: h[j, m] -> index j + ny m
             dh = dh.reshape(N, ny, p)                                    # (N, ny, p)
@@ -192,7 +196,7 @@ class ExperimentMaps:
                 dh = dh * theta
                 dO = None if dO is None else dO * theta
         else:
-            hv, Ov = (np.array(x) for x in self.markov(theta)[:2])
+            hv, Ov = self._fast["markov"](theta)[:2]
             dh = dO = None
         h = hv.reshape(N, ny)
         O = Ov.reshape(n, N, ny).transpose(1, 2, 0)

@@ -68,6 +68,7 @@ import casadi as ca
 import numpy as np
 
 from .discretize import balancing, zoh
+from .fastcall import FastCall
 from .maps import _noise_whitener, output_groups
 from .model import ClosedLoopModel
 
@@ -182,6 +183,10 @@ class NonlinearPredictor:
         sim, jac = self._build()
         self._sim = compiled(sim, compile)
         self._jac = compiled(jac, compile)
+        # the same functions, called on numpy buffers (no DM conversions, see oed.fastcall)
+        self._fast = {k: FastCall(f) for k, f in (("sim", self._sim), ("jac", self._jac),
+                                                   ("mats", self._mats),
+                                                   ("mats0", self._mats0))}
         self.build_seconds = time.perf_counter() - t0
         log.info("nonlinear predictor: N=%d, %d substeps of %g s, built in %.2f s", self.N,
                  self.substeps, self.T / self.substeps, self.build_seconds)
@@ -279,9 +284,9 @@ class NonlinearPredictor:
                                                          or not derivatives):
             return cached[1], cached[2]
         if derivatives:
-            mats, dmats = (np.array(a) for a in self._mats(theta))
+            mats, dmats = self._fast["mats"](theta)
         else:
-            mats, dmats = np.array(self._mats0(theta)), None
+            mats, dmats = self._fast["mats0"](theta)[0], None
         mats = mats.ravel()
         self._mats_cache = (key, mats, dmats)
         return mats, dmats
@@ -290,7 +295,7 @@ class NonlinearPredictor:
         """Noise-free outputs y_1..y_N of every model output: (N, ny)."""
         theta, u = self._args(theta, u)
         mats = self._matrices(theta, derivatives=False)[0]
-        return np.array(self._sim(u.reshape(1, -1), np.concatenate([theta, mats]))).T
+        return self._fast["sim"](u, np.concatenate([theta, mats]))[0].T
 
     def outputs_and_sensitivity(self, theta, u, whiten: bool = False):
         """Outputs (N, ny) and measured-output sensitivities dy_k/dtheta (scaled): (N, m, p).
@@ -301,10 +306,10 @@ class NonlinearPredictor:
         theta, u = self._args(theta, u)
         mats, dmats = self._matrices(theta, derivatives=True)
         seeds = np.vstack([np.eye(self.p), dmats])
-        Y, dY = self._jac(u.reshape(1, -1), np.concatenate([theta, mats]), seeds)
-        Y = np.array(Y).T
+        Y, dY = self._fast["jac"](u, np.concatenate([theta, mats]), seeds)
+        Y = Y.T
         c = len(self.measured)
-        S = np.array(dY).reshape(self.N, c, self.p)        # vec of (c, N): index j + c k
+        S = dY.reshape(self.N, c, self.p)        # vec of (c, N): index j + c k
         if self.scaling == "relative":
             S = S * theta
         if whiten:
