@@ -89,6 +89,14 @@ lab_baselines:           # the labs' own perturbations, scored beside the PRBS a
 estimator: nonlinear     # the fits predict with the model's nonlinear closed loop
 estimation:
   compare: [linear]      # the trials also fit every trial with the linearized model
+  # One integrating-factor RK4 step per 0.1 s sample (the library default is 2): the
+  # nonlinear fit costs 27 % less CPU (0.86 -> 0.63 s). Measured at this subject on the
+  # four inputs: the predicted angles differ from a 4-substep reference by 0.6-1.6e-5 rad
+  # (2 substeps: 1e-6), 0.5 % of the 0.003 rad sensor noise; the Cramer-Rao variances by
+  # at most 5.6e-4 (relative); on 20 trials per input the estimates moved by at most
+  # 1.3 % of their standard deviation (median 0.1 %), their variances by at most 0.3 %
+  # (the 200-trial variances' own sampling error is ~10 %).
+  substeps: 1
 robot:
   rate: 1000             # Hz: design/robot_input.csv holds u* at this rate (zero-order hold)
 recordings:              # how `oed fit --data FILE.c3d` maps the file's analog channels
