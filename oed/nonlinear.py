@@ -68,6 +68,7 @@ import casadi as ca
 import numpy as np
 
 from .discretize import balancing, zoh
+from .fastcall import FastCall
 from .maps import _noise_whitener, output_groups
 from .model import ClosedLoopModel
 
@@ -178,9 +179,14 @@ class NonlinearPredictor:
         self.measured = list(self.groups["measured"])
         self.whitener = _noise_whitener(sigma, len(self.measured))
         self.p, self.n, self.ny = model.n_params, model.n_states, model.n_outputs
+        self._mats_cache = None            # (theta bytes, mats, dmats or None)
         sim, jac = self._build()
         self._sim = compiled(sim, compile)
         self._jac = compiled(jac, compile)
+        # the same functions, called on numpy buffers (no DM conversions, see oed.fastcall)
+        self._fast = {k: FastCall(f) for k, f in (("sim", self._sim), ("jac", self._jac),
+                                                   ("mats", self._mats),
+                                                   ("mats0", self._mats0))}
         self.build_seconds = time.perf_counter() - t0
         log.info("nonlinear predictor: N=%d, %d substeps of %g s, built in %.2f s", self.N,
                  self.substeps, self.T / self.substeps, self.build_seconds)
@@ -239,6 +245,8 @@ class NonlinearPredictor:
         nm = mats.numel()
         self._mats = ca.Function("nl_mats", [th], [mats, ca.jacobian(mats, th)],
                                  ["theta"], ["m", "dm"])
+        # the matrices alone (a fifth of the cost: the trajectory needs no Jacobian of them)
+        self._mats0 = ca.Function("nl_mats0", [th], [mats], ["theta"], ["m"])
         z = ca.MX.sym("z", p + nm)
         U = ca.MX.sym("u", 1, N)
         tz, mz = z[:p], z[p:]
@@ -267,11 +275,27 @@ class NonlinearPredictor:
             raise ValueError(f"input must have N = {self.N} samples, got {u.size}")
         return theta, u
 
+    def _matrices(self, theta, derivatives: bool):
+        """vec(Eh, Gh, Eh2, Gh2) at theta and, if asked, its theta-Jacobian; the last
+        theta's are kept (a fit evaluates the trajectory and then its Jacobian there)."""
+        key = theta.tobytes()
+        cached = self._mats_cache
+        if cached is not None and cached[0] == key and (cached[2] is not None
+                                                         or not derivatives):
+            return cached[1], cached[2]
+        if derivatives:
+            mats, dmats = self._fast["mats"](theta)
+        else:
+            mats, dmats = self._fast["mats0"](theta)[0], None
+        mats = mats.ravel()
+        self._mats_cache = (key, mats, dmats)
+        return mats, dmats
+
     def outputs(self, theta, u) -> np.ndarray:
         """Noise-free outputs y_1..y_N of every model output: (N, ny)."""
         theta, u = self._args(theta, u)
-        mats = np.array(self._mats(theta)[0]).ravel()
-        return np.array(self._sim(u.reshape(1, -1), np.concatenate([theta, mats]))).T
+        mats = self._matrices(theta, derivatives=False)[0]
+        return self._fast["sim"](u, np.concatenate([theta, mats]))[0].T
 
     def outputs_and_sensitivity(self, theta, u, whiten: bool = False):
         """Outputs (N, ny) and measured-output sensitivities dy_k/dtheta (scaled): (N, m, p).
@@ -280,12 +304,12 @@ class NonlinearPredictor:
         ``whiten=True`` premultiplies by Sigma^-1/2 so that F = S^T S.
         """
         theta, u = self._args(theta, u)
-        mats, dmats = (np.array(a) for a in self._mats(theta))
+        mats, dmats = self._matrices(theta, derivatives=True)
         seeds = np.vstack([np.eye(self.p), dmats])
-        Y, dY = self._jac(u.reshape(1, -1), np.concatenate([theta, mats.ravel()]), seeds)
-        Y = np.array(Y).T
+        Y, dY = self._fast["jac"](u, np.concatenate([theta, mats]), seeds)
+        Y = Y.T
         c = len(self.measured)
-        S = np.array(dY).reshape(self.N, c, self.p)        # vec of (c, N): index j + c k
+        S = dY.reshape(self.N, c, self.p)        # vec of (c, N): index j + c k
         if self.scaling == "relative":
             S = S * theta
         if whiten:
