@@ -12,7 +12,7 @@ MODEL_FIELD := $(shell sed -nE "s/^model:[[:space:]]*[\"']?([^\"'[:space:]\#]+).
 MODEL  := $(if $(filter /%,$(MODEL_FIELD)),$(MODEL_FIELD),$(dir $(STUDY))$(MODEL_FIELD))
 SRC    := $(shell find oed -name '*.py')
 
-.PHONY: all test bench bench-robust sequential population clean model fim prelim design trials table
+.PHONY: all test bench bench-robust sequential population population-bound clean model fim prelim design trials table
 
 # the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
 all: model fim table
@@ -46,6 +46,12 @@ POP_TRIALS ?= 3
 population: $(OUT)/population/summary.json
 $(OUT)/population/summary.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
 	MPLBACKEND=Agg $(OED) population $(STUDY) --subjects $(SUBJECTS) --trials $(POP_TRIALS)
+
+# the oracle bound beside it: the worst-case design over the population's own parameters
+# (what one input that keeps every subject inside the stops can give the worst subject)
+population-bound: $(OUT)/population_bound.json
+$(OUT)/population_bound.json: $(OUT)/population/summary.json
+	$(PY) benchmarks/population_bound.py --study $(STUDY)
 
 model: $(OUT)/model.json
 $(OUT)/model.json: $(STAMP) $(MODEL) $(SRC)

@@ -13,7 +13,8 @@ its own nonlinear closed loop, from the PRBS scaled into them.  Its worst subjec
 criterion bounds (locally: the successive QP finds a local optimum) what any single
 input that keeps the whole population inside the stops can give the worst subject.
 
-Writes results/STUDY/population/bound.json beside the comparison's summary.json.
+Writes results/STUDY/population_bound.json (beside the population/ output set, which
+its stage replaces as a whole).
 """
 from __future__ import annotations
 
@@ -42,7 +43,6 @@ def run(study_path, out_path=None) -> dict:
     pop_dir = results_dir(study_path, ROOT / "results") / "population"
     subjects = pd.read_csv(pop_dir / "subjects.csv")
     thetas = subjects[study.model.names].to_numpy(float)
-    summary = json.loads((pop_dir / "summary.json").read_text())
     exp = Experiment.from_study(study)
     local = build_problem(exp.maps.at(study.model.nominal), study.design, exp.baseline(),
                           source=str(study.source))
@@ -53,7 +53,6 @@ def run(study_path, out_path=None) -> dict:
     res = successive_qp(prob, opt)
     tr = np.array([float(np.trace(at.fim(res.u))) for at in prob.samples_at])
     peaks = prob.output_summary(res.u)
-    worst = {d: summary["designs"][d]["criterion"]["worst"] for d in summary["designs"]}
     out = {
         "study": str(study_path), "subjects": int(len(thetas)),
         "what": "worst-case design over the population's own true parameters (an oracle), "
@@ -67,16 +66,16 @@ def run(study_path, out_path=None) -> dict:
         "median_trace_F": float(np.median(tr)),
         "worst_criterion": float(-tr.min()) if study.design.criterion == "T" else None,
         "largest_nonlinear_peaks": {k: v["nonlinear_peak"] for k, v in peaks.items()},
-        "population_worst_criterion": worst,
+        "subjects_file": str(pop_dir / "subjects.csv"),
     }
-    write_json(Path(out_path) if out_path else pop_dir / "bound.json", out)
+    write_json(Path(out_path) if out_path else pop_dir.parent / "population_bound.json", out)
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--study", default=str(ROOT / "studies" / "priess2015.yaml"))
-    ap.add_argument("--out", default=None, help="default: results/STUDY/population/bound.json")
+    ap.add_argument("--out", default=None, help="default: results/STUDY/population_bound.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     for n in ("oed.simulate", "oed.nonlinear"):
