@@ -149,10 +149,48 @@ def cmd_fit(a) -> None:
                                a.theta, root=a.results))
 
 
+def _sequential_text(s: dict) -> str:
+    """The Monte-Carlo of `oed sequential --replicates R` per round, as a lab reads it."""
+    mc = s["monte_carlo"]
+    n, conf = mc["replicates"], round(100 * mc["confidence"])
+    lines = [f"sequential redesign, criterion {s['criterion']}: {n} replicates (paired noise "
+             f"seeds), mean [{conf} % interval]; differences sequential - other, < 0: "
+             "sequential better, wins of n"]
+    for m, label, k in (("criterion_at_truth", f"criterion {s['criterion']} at the truth", 1),
+                        ("rms_rel_error", "RMS relative error (%)", 100)):
+        lines.append(f"{label}:")
+        for j, t in enumerate(mc["trials"]):
+            cells = []
+            for st, v in mc["per_strategy"].items():
+                d = v[m]
+                ci = (f" [{k * d['low'][j]:.4g}, {k * d['high'][j]:.4g}]"
+                      if d["low"][j] is not None else "")
+                cells.append(f"{st} {k * d['mean'][j]:.4g}{ci}")
+            if j > 0:
+                for p, v in mc["paired"].items():
+                    d = v[m]
+                    ci = (f" [{k * d['low'][j - 1]:+.3g}, {k * d['high'][j - 1]:+.3g}]"
+                          if d["low"][j - 1] is not None else "")
+                    cells.append(f"{p} {k * d['mean'][j - 1]:+.3g}{ci} wins "
+                                 f"{d['wins'][j - 1]}/{n}")
+            lines.append(f"  {t} trials: " + "; ".join(cells))
+    lines.append("trials past the stops (rounds >= 1): " + ", ".join(
+        f"{st} {v['trials']} of {v['of']}" for st, v in mc["trials_past_stops"].items())
+        + f"; round-0 PRBS {mc['round0_past_stops']['trials']} of "
+          f"{mc['round0_past_stops']['of']}")
+    return "\n".join(lines)
+
+
 def cmd_sequential(a) -> None:
     from .stages_sequential import run_sequential_stage
 
-    _print_json(run_sequential_stage(a.study, a.rounds, a.criterion, a.out, root=a.results))
+    s = run_sequential_stage(a.study, a.rounds, a.criterion, a.out, root=a.results,
+                             replicates=a.replicates, workers=a.workers,
+                             progress=not a.no_progress)
+    if a.replicates == 1:
+        _print_json(s)
+    else:
+        print(_sequential_text(s))
 
 
 def cmd_population(a) -> None:
@@ -245,6 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="designed rounds after the PRBS trial, 1..20 (default 3)")
     s.add_argument("--criterion", choices=["T", "D", "A", "E"], default=None,
                    help="criterion of the redesign (default: the study's)")
+    s.add_argument("--replicates", type=_int_range("--replicates", 1, 1000), default=1,
+                   help="noise realizations of the whole loop (paired across the strategies), "
+                        "1..1000 (default 1: one realization, the study's seed)")
+    s.add_argument("--workers", type=_workers, default=None,
+                   help="processes for the replicates, an integer >= 1 (default: "
+                        "$OED_WORKERS, else all cores); the results do not depend on it")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", default=None, help="default results/STUDY/sequential")
 
     s = stage("next", "fit the recorded trials and write the next input (designed with "
