@@ -169,6 +169,9 @@ class OutputSet:
     final : the output directory (e.g. results/STUDY/design)
     names : the files the stage writes (all must be written)
     stage : the command, for messages and the manifest (e.g. ``oed design``)
+    replaces : further files the directory may hold and the set replaces (those the
+        same stage writes in another mode, e.g. ``oed sequential`` with and without
+        ``--replicates``); they are not written
 
     Use ``with OutputSet(out, names, stage) as s:`` and write each file to
     ``s.path(name)``; on a clean exit the manifest is written and the set
@@ -176,14 +179,15 @@ class OutputSet:
     is removed and the previous set stays as it was.
     """
 
-    def __init__(self, final, names, stage: str):
+    def __init__(self, final, names, stage: str, replaces=()):
         self.final = Path(final)
         self.names = tuple(names)
+        self.replaces = tuple(replaces)
         self.stage = stage
         self.tmp: Path | None = None
 
     def __enter__(self) -> "OutputSet":
-        check_output_dir(self.final, self.names, self.stage)
+        check_output_dir(self.final, self.names + self.replaces, self.stage)
         self.final.parent.mkdir(parents=True, exist_ok=True)
         recover(self.final)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.tmp-{os.getpid()}-",

@@ -40,6 +40,8 @@ SEQUENTIAL_FILES = ("rounds.csv", "inputs.csv", "summary.json", "sequential.png"
 #: The files of the Monte-Carlo (``replicates > 1``); none of them holds a wall time, so
 #: they are the same bit for bit for any number of workers
 MONTE_CARLO_FILES = ("replicates.csv", "inputs.csv", "summary.json", "sequential.png")
+#: either set replaces the other in the same directory
+_BOTH = tuple(dict.fromkeys(SEQUENTIAL_FILES + MONTE_CARLO_FILES))
 NEXT_FILES = ("input.csv", "robot_input.csv", "robot_input.json", "theta.json", "summary.json")
 
 
@@ -114,16 +116,18 @@ def _mc_figure(mc: dict, criterion: str, path) -> None:
             ax.errorbar(tt + 0.06, mean, yerr=err, fmt="o", color="C3", capsize=4, lw=2,
                         label=f"mean, {100 * conf:.0f} % interval")
             ax.axhline(0, color="k", lw=0.8)
-            for t, w, mv in zip(tt, d["wins"], mean):
-                ax.annotate(f"{a} wins {w}/{n}", (t + 0.06, mv), textcoords="offset points",
-                            xytext=(7, 3), fontsize=8, color="C3")
+            for t, w in zip(tt, d["wins"]):      # the win counts along the top
+                ax.text(t, 0.97, f"wins {w}/{n}", transform=ax.get_xaxis_transform(),
+                        ha="center", va="top", fontsize=8, color="C3")
             unit = " (% points)" if m == "rms_rel_error" else ""
             ax.set(xlabel="trials so far", ylabel=f"{a} - {b}{unit}; < 0: {a} better",
                    title=f"paired: {a} - {b}")
             ax.set_xticks(tt)
             ax.set_xlim(tt[0] - 0.45, tt[-1] + 0.6)
+            lo_, hi_ = ax.get_ylim()
+            ax.set_ylim(lo_, hi_ + 0.12 * (hi_ - lo_))          # room for the win counts
             if m == METRICS[0] and b == PAIRS[0][1]:
-                ax.legend(loc="best", fontsize=8)
+                ax.legend(loc="lower left", fontsize=8)
     fig.suptitle(f"sequential redesign vs repeating u* vs the PRBS: {n} noise replicates, "
                  f"paired (the same seeds per round); criterion {criterion} at the truth (top), "
                  "RMS relative error (bottom)", fontsize=10)
@@ -180,7 +184,7 @@ def _monte_carlo_stage(study_path, study, out, rounds, crit, seed, replicates, w
                 "is the study's (or --criterion) of the summed Fisher information of the "
                 "trials so far, at the truth",
     }
-    with OutputSet(out, MONTE_CARLO_FILES, "oed sequential") as s:
+    with OutputSet(out, MONTE_CARLO_FILES, "oed sequential", replaces=_BOTH) as s:
         write_csv(s.path("replicates.csv"), df)
         write_csv(s.path("inputs.csv"), _inputs_frame(study, results[0]))
         write_json(s.path("summary.json"), summary)
@@ -218,10 +222,10 @@ def run_sequential_stage(study_path, rounds: int = 3, criterion=None, out_dir=No
     crit = criterion or study.design.criterion
     seed = study.trials.seed if seed is None else int(seed)
     if replicates > 1:
-        check_output_dir(out, MONTE_CARLO_FILES, "oed sequential")
+        check_output_dir(out, _BOTH, "oed sequential")
         return _monte_carlo_stage(study_path, study, out, rounds, crit, seed, replicates,
                                   workers, progress)
-    check_output_dir(out, SEQUENTIAL_FILES, "oed sequential")
+    check_output_dir(out, _BOTH, "oed sequential")
     exp = Experiment.from_study(study)
     theta_true = study.theta_true
     res = run_sequential(exp, theta_true, rounds, seed, crit)
@@ -244,7 +248,7 @@ def run_sequential_stage(study_path, rounds: int = 3, criterion=None, out_dir=No
                 "the criterion is the study's (or --criterion) of the summed Fisher "
                 "information of the trials so far, at the truth",
     }
-    with OutputSet(out, SEQUENTIAL_FILES, "oed sequential") as s:
+    with OutputSet(out, SEQUENTIAL_FILES, "oed sequential", replaces=_BOTH) as s:
         write_csv(s.path("rounds.csv"), df)
         write_csv(s.path("inputs.csv"), inputs)
         write_json(s.path("summary.json"), summary)
