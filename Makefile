@@ -34,10 +34,15 @@ bench: $(STAMP)
 bench-robust: $(STAMP)
 	$(PY) benchmarks/robust.py --study $(STUDY)
 
-# sequential redesign on the study's virtual subject (3 rounds after a PRBS trial)
+# sequential redesign on the study's virtual subject (3 rounds after a PRBS trial), against
+# repeating u* and the PRBS: a Monte-Carlo of SEQ_REPLICATES noise realizations of the whole
+# loop (paired across the strategies), D criterion (with T the prior does not change the design)
+SEQ_REPLICATES ?= 30
+SEQ_CRITERION ?= D
 sequential: $(OUT)/sequential/summary.json
 $(OUT)/sequential/summary.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
-	MPLBACKEND=Agg $(OED) sequential $(STUDY) --rounds 3
+	MPLBACKEND=Agg $(OED) sequential $(STUDY) --rounds 3 --criterion $(SEQ_CRITERION) \
+		--replicates $(SEQ_REPLICATES) --no-progress
 
 # the population comparison: 50 virtual subjects drawn from the study's prior, the PRBS,
 # the local designs (nominal, each subject's theta_hat) and the robust designs, 3 noisy trials per subject and design
