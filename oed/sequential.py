@@ -16,6 +16,8 @@ designs again.  For comparison the same number of trials is run with
 with the same noise seeds per round, so that the strategies differ only by
 their inputs.  Per round: the joint estimate, its relative error against the
 truth and the study's criterion of the information collected, at the truth.
+:mod:`oed.sequential_mc` repeats the whole loop over noise seeds (a paired
+Monte-Carlo) and aggregates it.
 
 Library code: the stages (:mod:`oed.stages`) write the files.
 """
