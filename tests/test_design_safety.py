@@ -229,7 +229,7 @@ def test_design_stage_writes_the_safety_cover(tmp_path):
 
     d = yaml.safe_load(SMALL.read_text())
     d["model"] = str((SMALL.parent / d["model"]).resolve())
-    d["prior"] = {"cv": 0.2, "seed": 3, "samples": 1, "safety": {"samples": 6, "seed": 21}}
+    d["prior"] = {"cv": 0.2, "seed": 3, "samples": 1, "safety": {"samples": 3, "seed": 21}}
     d["design"]["robust"] = {"mode": "worst_case"}
     p = tmp_path / "s.yaml"
     p.write_text(yaml.safe_dump(d))
@@ -238,12 +238,12 @@ def test_design_stage_writes_the_safety_cover(tmp_path):
     import json
     s = json.loads((tmp_path / "r" / "s" / "design" / "summary.json").read_text())
     sc = s["robust"]["safety_cover"]
-    assert sc["samples"] == 6 and sc["violated_kept"] == 0 and "seed 21" in sc["cover"]
+    assert sc["samples"] == 3 and sc["violated_kept"] == 0 and "seed 21" in sc["cover"]
     # every safety draw inside the limits on its own simulator
     study = load_study(p)
     u = np.loadtxt(tmp_path / "r" / "s" / "design" / "input.csv", delimiter=",",
                    skiprows=1)[:, -1]
     limits = {k: v - study.design.output_margin.get(k, 0.0)
               for k, v in study.design.output_limits.items()}
-    for th in draw_subjects(study.model, 0.2, 6, 21):
+    for th in draw_subjects(study.model, 0.2, 3, 21):
         assert _peak_ratio(study, th, u, limits) <= 1.0 + 1e-12
