@@ -241,6 +241,37 @@ def run_pool(fn, arglists, workers: int, initializer, initargs: tuple, bar) -> l
     return results
 
 
+def run_tasks(fn, arglists, workers: int, initializer, initargs: tuple, *, desc: str,
+              unit: str, progress: bool = True) -> list:
+    """``[fn(*args) for args in arglists]`` with a progress bar, in order.
+
+    ``workers`` = 1 runs here, with the simulator's per-trial warnings
+    (``oed.simulate``) silenced, as the pool's workers silence theirs (the caller
+    summarizes them); otherwise :func:`run_pool` with ``initializer(*initargs)``
+    in every worker.  The results are the same for any ``workers``.
+    """
+    from tqdm import tqdm
+
+    results: list = [None] * len(arglists)
+    bar = tqdm(total=len(arglists), desc=desc, unit=unit, disable=not progress, leave=False)
+    try:
+        if workers == 1:
+            quiet = logging.getLogger("oed.simulate")
+            level = quiet.level
+            quiet.setLevel(logging.ERROR)
+            try:
+                for i, a in enumerate(arglists):
+                    results[i] = fn(*a)
+                    bar.update()
+            finally:
+                quiet.setLevel(level)
+        else:
+            results = run_pool(fn, arglists, workers, initializer, initargs, bar)
+    finally:
+        bar.close()
+    return results
+
+
 def run_trials(study_path, tasks, inputs: dict, theta_true, theta0, multistarts: int,
                workers: int | None = None, keep_data: bool = False, progress: bool = True,
                desc: str = "trials", scheduler: str | None = None,

@@ -44,7 +44,7 @@ import pandas as pd
 from .config import ConfigError, load_study
 from .design import SCPOptions, build_problem, prbs_starts, run_multistart, successive_qp
 from .design.problem import InfeasibleStartError
-from .design.robust import build_robust_problem, feasible_start
+from .design.robust import feasible_start
 from .information import criterion as make_criterion
 from .io import write_csv, write_json
 from .outputs import OutputSet, check_output_dir
@@ -361,9 +361,8 @@ def run_population(study_path, subjects: np.ndarray, inputs: dict, seed: int, tr
     Each subject is one task with its own seeds, so the results do not depend on
     ``workers``.
     """
-    from tqdm import tqdm
 
-    from .identification import run_pool
+    from .identification import run_tasks
 
     study_path = str(study_path)
     workers = default_workers() if workers is None else parse_workers(workers)
@@ -371,26 +370,8 @@ def run_population(study_path, subjects: np.ndarray, inputs: dict, seed: int, tr
     shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
     args = [(study_path, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver)
             for i, th in enumerate(subjects)]
-    results: list = [None] * len(args)
-    bar = tqdm(total=len(args), desc="population", unit="subject", disable=not progress,
-               leave=False)
-    try:
-        if workers == 1:
-            quiet = logging.getLogger("oed.simulate")
-            level = quiet.level
-            quiet.setLevel(logging.ERROR)
-            try:
-                for i, a in enumerate(args):
-                    results[i] = evaluate_subject(*a)
-                    bar.update()
-            finally:
-                quiet.setLevel(level)
-        else:
-            results = run_pool(evaluate_subject, args, workers, _init_worker,
-                               (os.getpid(), study_path), bar)
-    finally:
-        bar.close()
-    return results
+    return run_tasks(evaluate_subject, args, workers, _init_worker, (os.getpid(), study_path),
+                     desc="population", unit="subject", progress=progress)
 
 
 # ------------------------------------------------------------------ summary

@@ -126,42 +126,24 @@ def run_replicates(study_path, seeds, rounds: int, criterion=None, workers: int 
     """:func:`run_replicate` for every seed, in replicate order.
 
     ``workers`` = 1 runs here; otherwise :func:`oed.identification.run_pool` (spawn
-    processes, one BLAS thread each).  Each replicate is one task with its own seed, so
+    processes, one BLAS thread each), both by :func:`oed.identification.run_tasks`.  Each replicate is one task with its own seed, so
     the results do not depend on ``workers``.
 
     Returns
     -------
     list (one per replicate) of lists of :class:`oed.sequential.RoundResult`
     """
-    from tqdm import tqdm
 
-    from .identification import run_pool
+    from .identification import run_tasks
 
     study_path = str(study_path)
     seeds = [int(s) for s in seeds]
     workers = default_workers() if workers is None else parse_workers(workers)
     workers = max(1, min(workers, len(seeds)))
     args = [(study_path, i, s, int(rounds), criterion, solver) for i, s in enumerate(seeds)]
-    results: list = [None] * len(args)
-    bar = tqdm(total=len(args), desc="sequential", unit="replicate", disable=not progress,
-               leave=False)
-    try:
-        if workers == 1:
-            quiet = logging.getLogger("oed.simulate")    # per-trial stop warnings: counted
-            level = quiet.level
-            quiet.setLevel(logging.ERROR)
-            try:
-                for i, a in enumerate(args):
-                    results[i] = run_replicate(*a)
-                    bar.update()
-            finally:
-                quiet.setLevel(level)
-        else:
-            results = run_pool(run_replicate, args, workers, _init_worker,
-                               (os.getpid(), study_path), bar)
-    finally:
-        bar.close()
-    return results
+    # per-trial stop warnings are counted in the summary, not logged
+    return run_tasks(run_replicate, args, workers, _init_worker, (os.getpid(), study_path),
+                     desc="sequential", unit="replicate", progress=progress)
 
 
 def replicates_frame(results, seeds, names) -> pd.DataFrame:
