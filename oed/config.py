@@ -563,7 +563,7 @@ def _prior(p: Reader, model: ModelConfig, path: Path) -> PriorConfig:
         rel = p.string("file")
         f = Path(rel) if Path(rel).is_absolute() else path.parent / rel
         out = PriorConfig("file", p.integer("samples", default=0, lo=0, hi=MAX_PRIOR_SAMPLES),
-                          file=str(f), safety=_safety(p, "file"))
+                          file=str(f), safety=_safety(p, None))
         p.done()
         return out
     if p.has("cv") and isinstance(p.data["cv"], dict):
@@ -576,8 +576,9 @@ def _prior(p: Reader, model: ModelConfig, path: Path) -> PriorConfig:
     else:
         c = p.number("cv", lo=0.0, hi=MAX_CV)
         cv = tuple(c for _ in model.names)
+    seed = p.integer("seed", lo=0, hi=2**63 - 1)
     out = PriorConfig("draw", p.integer("samples", default=10, lo=1, hi=MAX_PRIOR_SAMPLES),
-                      cv, p.integer("seed", lo=0, hi=2**63 - 1), safety=_safety(p, "draw"))
+                      cv, seed, safety=_safety(p, seed))
     p.done()
     return out
 
@@ -586,19 +587,19 @@ def _prior(p: Reader, model: ModelConfig, path: Path) -> PriorConfig:
 MAX_SAFETY_SAMPLES = 5000
 
 
-def _safety(p: Reader, kind: str) -> "SafetyConfig | None":
-    """``prior.safety``: ``{samples: M, seed: S, level: L}`` (see :class:`SafetyConfig`)."""
+def _safety(p: Reader, prior_seed: int | None) -> "SafetyConfig | None":
+    """``prior.safety``: ``{samples: M, seed: S, level: L}`` (see :class:`SafetyConfig`);
+    ``prior_seed`` None: a file prior (no draws, no seed)."""
     if not p.has("safety"):
         return None
     s = p.sub("safety")
-    if kind == "file":
+    if prior_seed is None:
         s.only(("samples", "level"))
         samples = s.integer("samples", default=0, lo=0, hi=MAX_SAFETY_SAMPLES)
         seed = None
     else:
         samples = s.integer("samples", default=200, lo=1, hi=MAX_SAFETY_SAMPLES)
-        seed = s.integer("seed", lo=0, hi=2**63 - 1) if s.has("seed") else \
-            p.integer("seed", lo=0, hi=2**63 - 1) + 1
+        seed = s.integer("seed", lo=0, hi=2**63 - 1) if s.has("seed") else prior_seed + 1
     level = s.number("level", default=1.0, lo=0.5, hi=1.0)
     s.done()
     return SafetyConfig(samples, seed, level)

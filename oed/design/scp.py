@@ -217,11 +217,11 @@ def _successive_qp(problem, opt, progress):
     state = problem.nonlinear_state(u)           # the nonlinear outputs at the iterate
     backoff = {c.name: 0.0 for c in live}        # output rows tightened after a failed check
 
-    def correction(at_u, st, finite_only=False):
-        """Row shifts y_nl - G u of the nonlinear state st at at_u (``finite_only``:
-        only of the outputs whose nonlinear trajectory is finite)."""
+    def correction(at_u, st, names=None):
+        """Row shifts y_nl - G u of the nonlinear state st at at_u (of the outputs
+        ``names`` only, if given)."""
         return {c.name: st.y[c.name] - c.values(at_u) for c in live
-                if not finite_only or np.all(np.isfinite(st.y[c.name]))}
+                if names is None or c.name in names}
 
     shift = correction(u, state) if state is not None else {}
     nl_rejections = 0
@@ -319,9 +319,8 @@ def _successive_qp(problem, opt, progress):
                             nl_rejections += 1
                             sane = {n for n, L in nl.limits.items()
                                     if sv.peak[n] <= SOC_TRUST * L}
-                            shift.update({n: sh for n, sh in
-                                          correction(v, sv, finite_only=True).items()
-                                          if n in sane})
+                            # (a finite peak: sane outputs have finite trajectories)
+                            shift.update(correction(v, sv, sane))
                             for name, amount in nv.items():
                                 if amount > 0.0 and name in backoff and name in sane:
                                     backoff[name] = max(backoff[name], 0.5 * amount)
