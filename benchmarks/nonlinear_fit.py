@@ -37,10 +37,11 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=10)
     args = ap.parse_args()
     logging.getLogger("oed").setLevel(logging.ERROR)
-    from oed.config import load_study
-    from oed.experiment import Experiment
-    from oed.nonlinear import NonlinearPredictor
-    from oed.simulate import VirtualSubject
+    from oed.app.config import load_study
+    from oed.identification.estimator import estimator_for
+    from oed.experiment.setup import Experiment
+    from oed.experiment.predictor import NonlinearPredictor
+    from oed.experiment.subject import VirtualSubject
 
     study = load_study(args.study)
     exp = Experiment.from_study(study)
@@ -78,7 +79,7 @@ def main() -> None:
             y = subject.simulate(u, seed=i).y
             for kind in times:
                 c0 = time.process_time()
-                r = exp.estimator(kind).fit(u, y, theta0=start, multistarts=1)
+                r = estimator_for(exp, kind).fit(u, y, theta0=start, multistarts=1)
                 cpu[kind].append(time.process_time() - c0)
                 times[kind].append(r.seconds)
                 its[kind].append(r.n_iterations)

@@ -32,12 +32,12 @@ ROOT = Path(__file__).resolve().parents[1]
 def run(study_path, out_path=None) -> dict:
     import pandas as pd
 
-    from oed.config import load_study
+    from oed.app.config import load_study
     from oed.design import SCPOptions, build_problem, successive_qp
     from oed.design.robust import build_robust_problem
-    from oed.experiment import Experiment
-    from oed.io import write_json
-    from oed.stages import results_dir
+    from oed.experiment.setup import Experiment
+    from oed.files.formats import write_json
+    from oed.app.stages import results_dir
 
     study = load_study(study_path)
     pop_dir = results_dir(study_path, ROOT / "results") / "population"
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="default: results/STUDY/population_bound.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    for n in ("oed.simulate", "oed.nonlinear"):
+    for n in ("oed.experiment.subject", "oed.experiment.predictor"):
         logging.getLogger(n).setLevel(logging.WARNING)
     out = run(args.study, args.out)
     print(json.dumps({k: v for k, v in out.items() if k != "what"}, indent=1))

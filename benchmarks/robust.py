@@ -22,11 +22,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(study_path, Ks, modes, solver="dual") -> list:
-    from oed.config import load_study
+    from oed.app.config import load_study
     from oed.design import SCPOptions, build_problem, successive_qp
     from oed.design.robust import build_robust_problem
-    from oed.experiment import Experiment
-    from oed.population import draw_subjects
+    from oed.experiment.setup import Experiment
+    from oed.population.draws import draw_subjects
 
     study = load_study(study_path)
     exp = Experiment.from_study(study)

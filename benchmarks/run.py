@@ -50,8 +50,8 @@ def worker_maps(study_path: str) -> dict:
     t0 = time.perf_counter()
     import numpy as np
 
-    from oed.config import load_study
-    from oed.experiment import Experiment
+    from oed.app.config import load_study
+    from oed.experiment.setup import Experiment
 
     t_import = time.perf_counter() - t0
     study = load_study(study_path)
@@ -79,7 +79,7 @@ def worker_memory(study_path: str) -> dict:
     import resource
 
     t0 = time.perf_counter()
-    from oed.stages import fim_report
+    from oed.app.stages import fim_report
 
     r = fim_report(study_path)
     return {"N": r["N"], "seconds": time.perf_counter() - t0, "trace": r["trace"],
@@ -89,10 +89,10 @@ def worker_memory(study_path: str) -> dict:
 def worker_design(study_path: str, method: str, setting: str = "paper",
                   starts: str = "1") -> dict:
     t0 = time.perf_counter()
-    from oed.config import load_study
+    from oed.app.config import load_study
     from oed.design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
                             solve_qcqp, successive_qp)
-    from oed.experiment import Experiment
+    from oed.experiment.setup import Experiment
 
     study = load_study(study_path)
     exp = Experiment.from_study(study)

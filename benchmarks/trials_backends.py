@@ -32,9 +32,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
-    from oed.config import load_study
-    from oed.experiment import Experiment
-    from oed.identification import TrialTask, run_trials, trial_seed
+    from oed.app.config import load_study
+    from oed.experiment.setup import Experiment
+    from oed.identification.trials import TrialTask, run_trials, trial_seed
 
     study = load_study(args.study)
     u = Experiment.from_study(study).baseline()
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
         for w in args.workers:
             c0 = _cpu()
             t0 = time.perf_counter()
-            res = run_trials(args.study, tasks, {"prbs": u}, study.model.nominal,
+            res = run_trials(study, tasks, {"prbs": u}, study.model.nominal,
                              study.model.nominal, tr.multistarts, workers=w, progress=False,
                              scheduler=scheduler)
             dt = time.perf_counter() - t0

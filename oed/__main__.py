@@ -1,6 +1,6 @@
 """``python -m oed``: the same as the ``oed`` command."""
 import sys
 
-from .cli import main
+from oed.app.cli import main
 
 sys.exit(main())

@@ -14,12 +14,10 @@ from typing import Any
 
 import yaml
 
+from oed.errors import ConfigError
+
 __all__ = ["ConfigError", "Reader", "read_yaml", "read_text", "read_json",
            "UniqueKeyLoader"]
-
-
-class ConfigError(ValueError):
-    """A configuration or data file is invalid; the message names file and field."""
 
 
 def _short(value, width: int = 24) -> str:
@@ -206,7 +204,7 @@ def read_text(path, error=ConfigError, what: str = "file") -> str:
     Parameters
     ----------
     path : path of the file
-    error : exception class raised (ConfigError or oed.io.DataError)
+    error : exception class raised (ConfigError or oed.files.formats.DataError)
     what : what the file is, for the message
     """
     path = Path(path)

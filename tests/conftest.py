@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oed.config import load_model
-from oed.model import build_model
+from oed.app.config import load_model
+from oed.model.closed_loop import build_model
 
 # The nonlinear predictor runs in CasADi's virtual machine in the tests (each new N would
 # otherwise compile C for ~10 s on a fresh machine); tests/test_nonlinear.py compiles on

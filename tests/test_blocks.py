@@ -1,4 +1,4 @@
-"""Tests of oed.blocks: the Pade delay against python-control, connect() against
+"""Tests of oed.model.blocks: the Pade delay against python-control, connect() against
 python-control's series/feedback/interconnect, and connect()'s error handling."""
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from oed import blocks
-from oed.blocks import Block, connect, first_order_lag, pade, pade_coefficients, static_gain
+from oed.model import blocks
+from oed.model.blocks import Block, connect, first_order_lag, pade, pade_coefficients, static_gain
 
 ORDERS = [1, 2, 3, 4, 5, 6]
 TAUS = [0.02, 0.08, 0.2, 1.0]

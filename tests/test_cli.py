@@ -1,4 +1,4 @@
-"""The ``oed model`` and ``oed fim`` subcommands, called in-process through ``oed.cli.main``.
+"""The ``oed model`` and ``oed fim`` subcommands, called in-process through ``oed.app.cli.main``.
 
 Every number the commands print is recomputed here from first principles
 (eigenvalues of the printed A, the DC gain from A, B, C, D, the Fisher
@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from scipy.signal import cont2discrete
 
-from oed.cli import main
-from oed.config import load_model, load_study
-from oed.maps import ExperimentMaps
-from oed.model import build_model
-from oed.signals import prbs
+from oed.app.cli import main
+from oed.app.config import load_model, load_study
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
+from oed.experiment.signals import prbs
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "seated_balance.yaml"

@@ -1,4 +1,4 @@
-"""Tests of oed.config: the shipped files load with the spec's values, and every kind of
+"""Tests of oed.app.config: the shipped files load with the spec's values, and every kind of
 bad file is a ConfigError that names the file and the field."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from oed.config import ConfigError, load_model, load_study, load_theta
+from oed.app.config import ConfigError, load_model, load_study, load_theta
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL_FILE = REPO / "models" / "seated_balance.yaml"
@@ -204,7 +204,7 @@ def test_defaults(tmp_path):
     _block(d, "delay").pop("pade_order")
     cfg = load_model(write(tmp_path, d, "plain.yaml"))
     assert cfg.name == "plain" and "pade_order" not in cfg.blocks[2].fields
-    from oed.model import build_model
+    from oed.model.closed_loop import build_model
     assert build_model(cfg).n_states == 10          # the default Pade order is 5
 
 
@@ -441,7 +441,7 @@ def test_truth_explicit_values(tmp_path):
 
 
 def test_truth_draw(tmp_path):
-    from oed.population import draw_subjects
+    from oed.population.draws import draw_subjects
 
     d = base_study()
     d["trials"]["truth"] = {"draw": {"cv": 0.2, "seed": 5}}
@@ -497,7 +497,7 @@ def test_bad_truth(tmp_path, label, mutate, fragments):
 
 
 def test_truth_draw_without_a_stable_subject(tmp_path, monkeypatch):
-    import oed.population as population
+    import oed.population.draws as population
 
     d = base_study()
     d["trials"]["truth"] = {"draw": {"cv": 2.0, "seed": 0}}

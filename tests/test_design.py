@@ -4,11 +4,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oed.config import ConfigError, load_study
+from oed.app.config import ConfigError, load_study
 from oed.design import (InfeasibleStartError, SCPOptions, build_problem, scaled_baseline,
                         solve_qcqp, successive_qp)
-from oed.experiment import Experiment
-from oed.signals import autocorr
+from oed.experiment.setup import Experiment
+from oed.experiment.signals import autocorr
 
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 

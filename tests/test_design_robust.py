@@ -1,4 +1,4 @@
-"""Robust designs over a prior (oed.design.robust, oed.prior): gradients against finite
+"""Robust designs over a prior (oed.design.robust, oed.population.prior): gradients against finite
 differences, the epigraph QP against an independent solver, robust safety for every
 sample, the study's prior and design.robust sections."""
 from __future__ import annotations
@@ -11,13 +11,13 @@ import pytest
 import yaml
 from scipy.optimize import minimize
 
-from oed.config import ConfigError, load_study
+from oed.app.config import ConfigError, load_study
 from oed.design import SCPOptions, build_problem, successive_qp
 from oed.design.robust import EpigraphQP, Pieces, build_robust_problem
-from oed.experiment import Experiment
-from oed.io import DataError
-from oed.population import draw_subjects
-from oed.prior import prior_samples, read_prior_file
+from oed.experiment.setup import Experiment
+from oed.files.formats import DataError
+from oed.population.draws import draw_subjects
+from oed.population.prior import prior_samples, read_prior_file
 
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 
@@ -120,7 +120,7 @@ def test_robust_design_is_safe_for_every_sample_and_improves_its_criterion(setup
     assert res.status == "converged"
     # every sample's limits on its own, independently built nonlinear simulation (the
     # linear rows only steer the QP when the nonlinear check is on)
-    from oed.simulate import VirtualSubject
+    from oed.experiment.subject import VirtualSubject
     for th in thetas:
         clean, peaks = VirtualSubject(study.model, th, study.T).simulate_clean(res.u)
         for j, name in enumerate(exp.model.outputs):
@@ -214,7 +214,7 @@ def test_prior_file_csv_and_json(tmp_path):
 
 
 def test_design_stage_writes_the_robust_block(tmp_path):
-    from oed.cli import main
+    from oed.app.cli import main
 
     study = _study(tmp_path, prior={"cv": 0.1, "seed": 1, "samples": 2},
                    robust={"mode": "worst_case"})

@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 import yaml
 
-from oed.config import ConfigError, load_study
+from oed.app.config import ConfigError, load_study
 from oed.design import SCPOptions, build_problem, successive_qp
-from oed.design.nonlinear import NonlinearState
+from oed.design.nonlinear_limits import NonlinearState
 from oed.design.robust import SampleOutputs, build_robust_problem
 from oed.design.safety import SafetyCover, covered_design, robust_design
-from oed.experiment import Experiment
-from oed.population import draw_subjects
-from oed.prior import prior_samples, safety_cover, safety_samples
-from oed.simulate import VirtualSubject
+from oed.experiment.setup import Experiment
+from oed.population.draws import draw_subjects
+from oed.design.safety import prior_safety_cover as safety_cover
+from oed.population.prior import prior_samples, safety_samples
+from oed.experiment.subject import VirtualSubject
 
 HERE = Path(__file__).parent
 SMALL = HERE / "data" / "small.yaml"
@@ -208,7 +209,7 @@ def test_bad_safety_section_is_a_one_line_error(tmp_path, safety, fragments):
 
 
 def test_bad_safety_section_exits_2(tmp_path, capsys):
-    from oed.cli import main
+    from oed.app.cli import main
 
     p = _study(tmp_path, {"cv": 0.2, "seed": 4, "safety": {"samples": 10, "level": 2}})
     assert main(["fim", str(p)]) == 2
@@ -217,7 +218,7 @@ def test_bad_safety_section_exits_2(tmp_path, capsys):
 
 
 def test_population_seed_must_differ_from_the_safety_seed(tmp_path):
-    from oed.population_study import check_population_args
+    from oed.studies.population import check_population_args
 
     st = load_study(_study(tmp_path, {"cv": 0.2, "seed": 4, "safety": {"samples": 10}}))
     with pytest.raises(ConfigError, match=r"--seed.*prior\.safety\.seed"):
@@ -225,7 +226,7 @@ def test_population_seed_must_differ_from_the_safety_seed(tmp_path):
 
 
 def test_design_stage_writes_the_safety_cover(tmp_path):
-    from oed.cli import main
+    from oed.app.cli import main
 
     d = yaml.safe_load(SMALL.read_text())
     d["model"] = str((SMALL.parent / d["model"]).resolve())

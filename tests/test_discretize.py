@@ -1,4 +1,4 @@
-"""Tests of oed.discretize: the CasADi matrix exponential and the ZOH against scipy,
+"""Tests of oed.experiment.discretize: the CasADi matrix exponential and the ZOH against scipy,
 and the derivatives of (Ad, Bd) against finite differences and the Van Loan block
 exponential expm([[M, dM], [0, M]]) (its upper-right block is the Frechet derivative
 of expm at M in the direction dM)."""
@@ -12,7 +12,7 @@ import pytest
 import scipy.linalg as sla
 from scipy.signal import cont2discrete
 
-from oed.discretize import balancing, expm, zoh, zoh_function
+from oed.experiment.discretize import balancing, expm, zoh, zoh_function
 
 T_SAMPLE = 0.1
 N_RANDOM = 50

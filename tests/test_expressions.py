@@ -1,4 +1,4 @@
-"""Tests of oed.expressions: the safe parser from model-file formulas to CasADi SX.
+"""Tests of oed.model.expressions: the safe parser from model-file formulas to CasADi SX.
 
 References: the same formulas evaluated by Python's math module (written here by hand),
 and the parser's error messages for everything outside the whitelist.
@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from oed.expressions import ExpressionError, parse
+from oed.model.expressions import ExpressionError, parse
 
 X, Y = ca.SX.sym("x"), ca.SX.sym("y")
 SYMS = {"x": X, "y": Y, "k": ca.SX(2.5)}

@@ -3,7 +3,7 @@ trial CSV, and the intermediate files later stages read (trials/estimates.csv, m
 
 Arbitrary bytes, or arbitrary mutations of a valid file, give either a valid
 result or the library's error (:class:`~oed.reader.ConfigError` /
-:class:`~oed.io.DataError`) whose message starts with the file it names --
+:class:`~oed.files.formats.DataError`) whose message starts with the file it names --
 never any other exception.  Example counts are kept small (the whole module
 takes well under a minute); ``HYPOTHESIS_PROFILE=long`` runs ten times more.
 """
@@ -22,11 +22,11 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from oed.config import load_model, load_study, load_theta  # noqa: E402
-from oed.io import DataError, read_input_csv, write_input_csv  # noqa: E402
+from oed.app.config import load_model, load_study, load_theta  # noqa: E402
+from oed.files.formats import DataError, read_input_csv, write_input_csv  # noqa: E402
 from oed.reader import ConfigError  # noqa: E402
-from oed.signals import prbs  # noqa: E402
-from oed.stages import read_trials_csv, trial_columns, trials_frame  # noqa: E402
+from oed.experiment.signals import prbs  # noqa: E402
+from oed.app.stages import read_trials_csv, trial_columns, trials_frame  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "seated_balance.yaml"
@@ -174,7 +174,7 @@ def test_fuzz_trial_csv_reader(data):
 @given(files_of("estimates"))
 def test_fuzz_estimates_csv_reader(data):
     """trials/estimates.csv as the table stage reads it."""
-    from oed.stages import read_estimates_csv
+    from oed.app.stages import read_estimates_csv
 
     check(write("estimates.csv", data), lambda p: read_estimates_csv(p, STUDY.model.names))
 
@@ -182,7 +182,7 @@ def test_fuzz_estimates_csv_reader(data):
 @given(files_of("manifest"))
 def test_fuzz_manifest_reader(data):
     """An output set's manifest.json: a mismatch or a bad manifest is a DataError."""
-    from oed.outputs import MANIFEST, verify_set
+    from oed.files.outputs import MANIFEST, verify_set
 
     d = TMP / "set"
     d.mkdir(exist_ok=True)
@@ -201,7 +201,7 @@ def test_valid_files_are_read():
                                 STUDY.model)
     assert len(ids) == 2 and U.shape == (2, STUDY.N) and Y.shape == (2, STUDY.N, 2)
     assert trial_columns(STUDY.model) == ("trial", "t", "u", "a1", "a2")
-    from oed.stages import read_estimates_csv
+    from oed.app.stages import read_estimates_csv
 
     est = read_estimates_csv(write("estimates.csv", VALID["estimates"]), STUDY.model.names)
     assert est["converged"].tolist() == [False, True, False, True]

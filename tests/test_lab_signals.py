@@ -1,6 +1,6 @@
 """The labs' baseline signals: PRTS and multisine, checked against their defining properties.
 
-Every reference here is computed independently of oed.signals: periods and
+Every reference here is computed independently of oed.experiment.signals: periods and
 autocorrelations by explicit sums over np.roll, spectra by an explicit DFT
 matrix, the crest factor from its definition.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oed.signals import PRTS_TAPS, crest_factor, multisine, multisine_lines, prts
+from oed.experiment.signals import PRTS_TAPS, crest_factor, multisine, multisine_lines, prts
 
 
 def periodic_autocorr(x):
@@ -156,7 +156,7 @@ def test_single_sine_crest_factor_is_sqrt2():
 def test_lab_baselines_fields_are_validated(tmp_path, section, needle):
     import yaml
 
-    from oed.config import ConfigError, load_study
+    from oed.app.config import ConfigError, load_study
     from tests.conftest import MODEL_FILE, REPO
 
     data = yaml.safe_load((REPO / "tests" / "data" / "small.yaml").read_text())
@@ -171,8 +171,8 @@ def test_lab_baselines_fields_are_validated(tmp_path, section, needle):
 
 # ------------------------------------------------------------------ figures
 def test_baselines_figure_and_figure5_with_the_lab_baselines(tmp_path):
-    from oed.report import baselines_figure, figure5
-    from oed.signals import autocorr
+    from oed.report.figures import baselines_figure, figure5
+    from oed.experiment.signals import autocorr
 
     N, T = 60, 0.1
     t = np.arange(N) * T

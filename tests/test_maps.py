@@ -1,4 +1,4 @@
-"""Tests of oed.maps: the experiment maps G, H_i, Q and the Fisher information, against
+"""Tests of oed.experiment.maps: the experiment maps G, H_i, Q and the Fisher information, against
 explicit references built here (scipy ZOH, time stepping, finite differences, explicit
 sums over the H_i)."""
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from oed.maps import ExperimentMaps
+from oed.experiment.maps import ExperimentMaps
 
 N = 40
 T_SAMPLE = 0.1

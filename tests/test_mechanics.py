@@ -1,4 +1,4 @@
-"""Tests of oed.mechanics: the Lagrangian derivation against hand-typed references.
+"""Tests of oed.model.mechanics: the Lagrangian derivation against hand-typed references.
 
 References written here, independently of the code under test:
 * the spec's closed-form M, C, K (typed in from seated-balance-model.md);
@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from oed.mechanics import derive_mechanics, parameter_symbols
+from oed.model.mechanics import derive_mechanics, parameter_symbols
 
 #: The estimated parameters in the spec's (the paper's Table 1) order.
 PARAMETER_ORDER = ("K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w")

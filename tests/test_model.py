@@ -1,4 +1,4 @@
-"""Tests of oed.model: the closed loop against an independent python-control build.
+"""Tests of oed.model.closed_loop: the closed loop against an independent python-control build.
 
 The reference closed loop is assembled here from the spec alone:
 * the plant from the spec's closed-form M, C, K (robot spring-damper closed),
@@ -26,8 +26,8 @@ from scipy.signal import cont2discrete
 
 from dataclasses import replace
 
-from oed.maps import ExperimentMaps
-from oed.model import build_model
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
 
 #: The estimated parameters in the spec's (the paper's Table 1) order.
 PARAMETER_ORDER = ("K1", "K2", "K3", "K4", "J1", "J2", "l1", "l12", "l2", "tau", "T_w")

@@ -20,14 +20,14 @@ import control
 import numpy as np
 import pytest
 
-from oed.cli import main
-from oed.config import ConfigError, load_model, load_study
-from oed.estimate import Estimator, covariance
-from oed.experiment import Experiment
-from oed.maps import ExperimentMaps
-from oed.model import build_model
-from oed.simulate import VirtualSubject
-from oed.stages import run_design, trials_frame
+from oed.app.cli import main
+from oed.app.config import ConfigError, load_model, load_study
+from oed.identification.estimator import Estimator, covariance
+from oed.experiment.setup import Experiment
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
+from oed.experiment.subject import VirtualSubject
+from oed.app.stages import run_design, trials_frame
 
 REPO = Path(__file__).resolve().parents[1]
 OMEGA = np.logspace(-2, 2.5, 80)

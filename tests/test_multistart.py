@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import yaml
 
-from oed.config import ConfigError, load_study
+from oed.app.config import ConfigError, load_study
 from oed.design import (SCPOptions, build_problem, prbs_starts, run_multistart, solve_qcqp,
                         successive_qp)
-from oed.experiment import Experiment
+from oed.experiment.setup import Experiment
 
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 MODEL = Path(__file__).resolve().parents[1] / "models" / "seated_balance.yaml"

@@ -1,4 +1,4 @@
-"""Tests of oed.noise: the motor noise's output covariance against scipy's ZOH and the virtual
+"""Tests of oed.experiment.noise: the motor noise's output covariance against scipy's ZOH and the virtual
 subject, the bounds against explicit dense numpy formulas, and the sandwich against a
 Monte-Carlo of linear-model fits on linear-model data with motor noise."""
 from __future__ import annotations
@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 from scipy import signal, stats
 
-from oed.config import load_study
-from oed.estimate import Estimator
-from oed.maps import ExperimentMaps
-from oed.model import build_model
-from oed.noise import (fisher_total, motor_impulse_response, motor_output_covariance,
+from oed.app.config import load_study
+from oed.identification.estimator import Estimator
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
+from oed.experiment.noise import (fisher_total, motor_impulse_response, motor_output_covariance,
                        noise_bounds, raw_covariance, sandwich, sensor_covariance,
                        total_output_covariance)
-from oed.population import draw_subjects
-from oed.signals import prbs
-from oed.simulate import VirtualSubject
+from oed.population.draws import draw_subjects
+from oed.experiment.signals import prbs
+from oed.experiment.subject import VirtualSubject
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.yaml"
 T = 0.1

@@ -1,4 +1,4 @@
-"""The nonlinear predictor and estimator (oed.nonlinear, oed.estimate with a predictor).
+"""The nonlinear predictor and estimator (oed.experiment.predictor, oed.identification.estimator with a predictor).
 
 References, all independent of the predictor's scheme: central finite differences of
 its own outputs (the exact AD sensitivities), the experiment maps (exact ZOH of the
@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oed import nonlinear
-from oed.cli import main
-from oed.config import load_model, load_study
-from oed.estimate import Estimator, fisher
-from oed.maps import ExperimentMaps
-from oed.model import build_model
-from oed.nonlinear import NonlinearPredictor
-from oed.signals import prbs
-from oed.simulate import VirtualSubject
+from oed.experiment import predictor as nonlinear
+from oed.app.cli import main
+from oed.app.config import load_model, load_study
+from oed.identification.estimator import Estimator, fisher
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
+from oed.experiment.predictor import NonlinearPredictor
+from oed.experiment.signals import prbs
+from oed.experiment.subject import VirtualSubject
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,11 +1,11 @@
-"""Tests of oed.population: log-normal virtual subjects around the nominal, in the box, stable,
+"""Tests of oed.population.draws: log-normal virtual subjects around the nominal, in the box, stable,
 deterministic for a seed."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from oed.population import PopulationError, cv_vector, draw_subjects, log_std
+from oed.population.draws import PopulationError, cv_vector, draw_subjects, log_std
 
 
 def test_log_std_closed_form():
@@ -117,9 +117,9 @@ def test_reference_study_subject_as_documented():
     its seat inside the 0.26 rad stops; priess2015-nominal.yaml is nominal without motor noise."""
     from pathlib import Path
 
-    from oed.config import load_study
-    from oed.experiment import Experiment
-    from oed.simulate import VirtualSubject
+    from oed.app.config import load_study
+    from oed.experiment.setup import Experiment
+    from oed.experiment.subject import VirtualSubject
 
     studies = Path(__file__).resolve().parents[1] / "studies"
     s = load_study(studies / "priess2015.yaml")

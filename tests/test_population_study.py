@@ -1,4 +1,4 @@
-"""The population comparison (oed.population_study, `oed population`): reproducible across
+"""The population comparison (oed.studies.population, `oed population`): reproducible across
 worker counts, stop counts against an independent simulation, CSV contents against a
 recomputation, and the bad-argument errors."""
 from __future__ import annotations
@@ -11,13 +11,14 @@ import pandas as pd
 import pytest
 import yaml
 
-from oed.cli import main
-from oed.config import load_study
-from oed.experiment import Experiment
-from oed.population import draw_subjects
-from oed.population_study import DESIGNS, POPULATION_FILES
-from oed.prior import prior_samples
-from oed.simulate import VirtualSubject
+from oed.app.cli import main
+from oed.app.config import load_study
+from oed.experiment.setup import Experiment
+from oed.population.draws import draw_subjects
+from oed.app.stages.population import POPULATION_FILES
+from oed.studies.population import DESIGNS
+from oed.population.prior import prior_samples
+from oed.experiment.subject import VirtualSubject
 
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv", "per_subject.csv", "trials.csv")

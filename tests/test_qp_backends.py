@@ -11,12 +11,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from oed.config import load_study
+from oed.app.config import load_study
 from oed.design import SCPOptions, build_problem, successive_qp
-from oed.design import dualqp
-from oed.design.dualqp import DualQPFailure, dual_active_set
-from oed.design.subproblem import QP_BACKENDS, QPSolver, SubproblemSolver
-from oed.experiment import Experiment
+from oed.design.qp import dual as dualqp
+from oed.design.qp.dual import DualQPFailure, dual_active_set
+from oed.design.qp.subproblem import QP_BACKENDS, QPSolver, SubproblemSolver
+from oed.experiment.setup import Experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "tests" / "data" / "small.yaml"
@@ -109,7 +109,7 @@ def test_fallback_when_the_primary_fails(subproblems, reference_steps, monkeypat
     """A failing primary ('dual') is retried with its fallback (DAQP); the step is unchanged."""
     def broken(*a, **k):
         raise DualQPFailure("forced")
-    monkeypatch.setattr("oed.design.subproblem.dual_active_set", broken)
+    monkeypatch.setattr("oed.design.qp.subproblem.dual_active_set", broken)
     sp, ref = subproblems[1], reference_steps[1]
     qp = SubproblemSolver(sp["N"], sp["A_fixed"], sp["m_var"], "dual")
     d = qp.solve(*sp["args"])

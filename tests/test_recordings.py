@@ -17,11 +17,11 @@ import pandas as pd
 import pytest
 import yaml
 
-from oed.cli import main
-from oed.config import load_study
-from oed.maps import ExperimentMaps
-from oed.model import build_model
-from oed.signals import prbs
+from oed.app.cli import main
+from oed.app.config import load_study
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
+from oed.experiment.signals import prbs
 
 ezc3d = pytest.importorskip("ezc3d")
 

@@ -1,4 +1,4 @@
-"""Report figures (oed.report): valid PNGs, atomic writes, input validation."""
+"""Report figures (oed.report.figures): valid PNGs, atomic writes, input validation."""
 from __future__ import annotations
 
 import os
@@ -11,8 +11,8 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 
-from oed import report
-from oed.report import figure4, figure5, variance_figure
+from oed.report import figures as report
+from oed.report.figures import figure4, figure5, variance_figure
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 N = 60
@@ -151,7 +151,7 @@ def test_file_mode_follows_umask(tmp_path, fig4_args):
 
 
 def test_no_pyplot_import():
-    code = "import sys, oed.report; assert 'matplotlib.pyplot' not in sys.modules"
+    code = "import sys, oed.report.figures; assert 'matplotlib.pyplot' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -293,7 +293,7 @@ def test_colors_are_shared():
 def test_draw_in_forked_processes_gives_the_same_pngs(tmp_path, fig4_args, fig5_args):
     """report.draw with 2 workers writes byte-identical PNGs to drawing them here, and an
     exception in a job reaches the caller."""
-    from oed.report import draw
+    from oed.report.figures import draw
 
     for sub, workers in (("seq", 1), ("par", 2)):
         d = tmp_path / sub

@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oed import maps as maps_mod
-from oed.cli import main
-from oed.config import load_model, load_study
-from oed.io import DataError, json_text, write_input_csv, write_json
-from oed.model import UnstableModelError, build_model
-from oed.outputs import MANIFEST, OutputSet, recover, verify_set
-from oed.signals import prbs
+from oed.experiment import maps as maps_mod
+from oed.app.cli import main
+from oed.app.config import load_model, load_study
+from oed.files.formats import DataError, json_text, write_input_csv, write_json
+from oed.model.closed_loop import UnstableModelError, build_model
+from oed.files.outputs import MANIFEST, OutputSet, recover, verify_set
+from oed.experiment.signals import prbs
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "seated_balance.yaml"
@@ -119,7 +119,7 @@ def test_unstable_nominal_is_named_nominal(capsys, tmp_path):
 def test_unstable_start_stops_fit_and_trials(capsys, tmp_path):
     f = theta_file(tmp_path, **UNSTABLE)
     lab = tmp_path / "lab.csv"
-    from oed.stages import trials_frame
+    from oed.app.stages import trials_frame
 
     study = load_study(SMALL)
     u = prbs(60, 6.0, 3, 5, 7)
@@ -152,8 +152,8 @@ def test_unstable_nominal_stops_prelim(capsys, tmp_path):
 
 
 def test_estimator_never_reports_an_unstable_estimate_as_converged(model_cfg):
-    from oed.estimate import Estimator
-    from oed.maps import ExperimentMaps
+    from oed.identification.estimator import Estimator
+    from oed.experiment.maps import ExperimentMaps
 
     model = build_model(model_cfg)
     maps = ExperimentMaps(model, 60, 0.1, sigma=0.003)
@@ -189,7 +189,7 @@ def test_output_set_commits_as_a_unit_and_keeps_the_old_set_on_failure(tmp_path)
 
 
 def test_signal_between_the_two_renames_keeps_the_previous_set(tmp_path, monkeypatch):
-    import oed.outputs as outputs
+    import oed.files.outputs as outputs
 
     out = tmp_path / "design"
     with OutputSet(out, ("a.txt",), "oed test") as s:
@@ -373,7 +373,7 @@ def test_fft_products_equal_the_dense_toeplitz(monkeypatch):
 
 
 def test_fim_and_outputs_through_fft_match_dense(monkeypatch, model_cfg, model):
-    from oed.maps import ExperimentMaps
+    from oed.experiment.maps import ExperimentMaps
 
     maps = ExperimentMaps(model, 200, 0.1, sigma=0.003)
     at = maps.at(model_cfg.nominal, initial_state=False)
@@ -456,7 +456,7 @@ def test_json_never_gets_nan_or_infinity(tmp_path):
     assert not (tmp_path / "x.json").exists()
     bad = tmp_path / "t.json"
     bad.write_text('{"K1": NaN}')
-    from oed.config import ConfigError, load_theta
+    from oed.app.config import ConfigError, load_theta
 
     with pytest.raises(ConfigError, match="NaN is not a JSON number"):
         load_theta(str(bad), load_model(MODEL))

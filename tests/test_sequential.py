@@ -1,4 +1,4 @@
-"""Sequential redesign (oed.sequential, oed sequential / oed next): the prior information
+"""Sequential redesign (oed.design.sequential, oed sequential / oed next): the prior information
 enters the criterion and its gradient; the loop runs >= 3 rounds; `oed next` writes the
 next input of a recorded trial file."""
 from __future__ import annotations
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import yaml
 
-from oed.cli import main
-from oed.config import load_study
+from oed.app.cli import main
+from oed.app.config import load_study
 from oed.design import build_problem
-from oed.experiment import Experiment
-from oed.sequential import informed_problem
+from oed.experiment.setup import Experiment
+from oed.design.sequential import informed_problem
 
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 
@@ -75,8 +75,8 @@ def test_sequential_stage_and_next(tmp_path):
     # lab mode: the recorded trials in the format of `oed fit`
     st = load_study(study)
     exp = Experiment.from_study(st)
-    from oed.simulate import VirtualSubject
-    from oed.stages import trials_frame
+    from oed.experiment.subject import VirtualSubject
+    from oed.app.stages import trials_frame
     subj = VirtualSubject.from_study(st, st.theta_true)
     u = 0.8 * exp.baseline()         # the full PRBS takes this subject past its stops
     y = [subj.simulate(u, seed=k).y for k in range(2)]
@@ -102,7 +102,7 @@ def test_next_rejects_a_bad_trial_file(tmp_path, capsys):
 
 # ------------------------------------------------------------------ the Monte-Carlo
 def test_replicate_seeds_are_fixed_distinct_and_spawned():
-    from oed.sequential_mc import replicate_seed, replicate_seeds
+    from oed.studies.sequential_mc import replicate_seed, replicate_seeds
 
     s = replicate_seeds(11, 6)
     assert s == replicate_seeds(11, 6)                  # a rerun gives the same seeds
@@ -137,7 +137,7 @@ def _fake_replicates(n=5, rounds=2, seed=0):
 def test_aggregation_matches_a_hand_computation():
     from scipy import stats
 
-    from oed.sequential_mc import mean_interval, paired_difference, summarize_replicates
+    from oed.studies.sequential_mc import mean_interval, paired_difference, summarize_replicates
 
     # by hand: d = (-1, -2, 0.5, -0.5, 0): mean -0.6, sd sqrt(0.925), t_{0.975,4} = 2.776445
     d = paired_difference([-1, -2, 0.5, -0.5, 1.0], [0, 0, 0, 0, 1.0])

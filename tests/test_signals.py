@@ -1,11 +1,11 @@
-"""Tests of oed.signals: PRBS properties and the autocorrelation with its derivatives."""
+"""Tests of oed.experiment.signals: PRBS properties and the autocorrelation with its derivatives."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from oed import signals
-from oed.signals import (autocorr, autocorr_band, autocorr_hessian, autocorr_jacobian, prbs,
+from oed.experiment import signals
+from oed.experiment.signals import (autocorr, autocorr_band, autocorr_hessian, autocorr_jacobian, prbs,
                          toeplitz_shift)
 
 BITS = [2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16]

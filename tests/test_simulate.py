@@ -1,4 +1,4 @@
-"""Tests of oed.simulate: the nonlinear exact-delay virtual subject.
+"""Tests of oed.experiment.subject: the nonlinear exact-delay virtual subject.
 
 Measured values (nominal subject, T = 0.1 s, dt = 1 ms, recorded when the
 tests were written) next to each bound:
@@ -23,11 +23,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from oed.config import ConfigError, load_model, load_study
-from oed.maps import ExperimentMaps
-from oed.model import build_model
-from oed.signals import prbs
-from oed.simulate import VirtualSubject, choose_substeps
+from oed.app.config import ConfigError, load_model, load_study
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
+from oed.experiment.signals import prbs
+from oed.experiment.subject import VirtualSubject, choose_substeps
 
 MODEL = "models/seated_balance.yaml"
 STUDY = "studies/priess2015.yaml"
@@ -206,7 +206,7 @@ def test_motor_noise(cfg, subject, ref_input):
 
 def test_stops_flagged_not_clipped(subject, caplog):
     u = prbs(300, 8.0, 5, 6, 1)
-    with caplog.at_level(logging.WARNING, logger="oed.simulate"):
+    with caplog.at_level(logging.WARNING, logger="oed.experiment.subject"):
         tr = subject.simulate(u, 0)
     assert tr.hit_stops and tr.finite
     assert tr.peak[0] > 0.26
@@ -215,7 +215,7 @@ def test_stops_flagged_not_clipped(subject, caplog):
 
 
 def test_reference_does_not_hit_stops(subject, ref_input, caplog):
-    with caplog.at_level(logging.WARNING, logger="oed.simulate"):
+    with caplog.at_level(logging.WARNING, logger="oed.experiment.subject"):
         tr = subject.simulate(ref_input, 0)
     assert not tr.hit_stops
     assert not caplog.records

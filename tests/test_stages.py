@@ -20,15 +20,15 @@ import pytest
 import yaml
 from scipy import stats
 
-from oed.cli import main
-from oed.config import load_study
+from oed.app.cli import main
+from oed.app.config import load_study
 from oed.design import InfeasibleStartError
-from oed.io import to_jsonable
-from oed.maps import ExperimentMaps
-from oed.model import build_model
-from oed.nonlinear import NonlinearPredictor
-from oed.signals import prbs
-from oed.stages import run_design, run_prelim, run_table, run_trials_stage
+from oed.files.formats import to_jsonable
+from oed.experiment.maps import ExperimentMaps
+from oed.model.closed_loop import build_model
+from oed.experiment.predictor import NonlinearPredictor
+from oed.experiment.signals import prbs
+from oed.app.stages import run_design, run_prelim, run_table, run_trials_stage
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "tests" / "data" / "small.yaml"
@@ -347,7 +347,7 @@ def test_design_input_satisfies_every_constraint(design_check, study, u_prbs):
     y = design_check.at.outputs(u)                           # (N, 4): a1, a2, delta, u_h
     np.testing.assert_allclose(y[:, 2], y[:, 1] - y[:, 0], rtol=1e-9, atol=1e-12)
     # the limits hold on the nonlinear subject (an independent simulation), grid peak of a1 too
-    from oed.simulate import VirtualSubject
+    from oed.experiment.subject import VirtualSubject
     vs = VirtualSubject(study.model, design_check.at.theta, study.T, sigma=0.0)
     y_nl, peak = vs.simulate_clean(u)
     nl_peak = np.max(np.abs(y_nl), axis=0)
@@ -667,7 +667,7 @@ def test_design_scores_lab_baselines_at_their_largest_feasible_amplitude(design_
                                                                          u_prbs):
     """prts.csv / multisine.csv: the study's signals, scaled until the first of the input box
     and the output limits binds (recomputed here from the model outputs), and their trace F."""
-    from oed.signals import multisine, prts
+    from oed.experiment.signals import multisine, prts
 
     s, at, d = design_check.s, design_check.at, study.design
     p, m = study.lab_baselines.prts, study.lab_baselines.multisine

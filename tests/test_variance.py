@@ -5,7 +5,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from oed.variance import findings, summary_line, to_markdown, variance_table
+from oed.studies.variance import findings, summary_line, to_markdown, variance_table
 
 NAMES, UNITS = ["a", "b", "c"], ["m", "s", ""]
 TRUE = np.array([1.0, -2.0, 5.0])

@@ -8,11 +8,11 @@
 * :mod:`.dualqp`     -- purpose-built exact QP solver (identity Hessian + box + few rows)
 * :mod:`.multistart` -- the design from several feasible starts, in parallel, best kept
 """
-from .problem import DesignProblem, InfeasibleStartError, build_problem
-from .scp import SCPOptions, DesignResult, successive_qp
-from .qcqp import QCQPOptions, solve_qcqp
-from .scaled import scaled_baseline
-from .multistart import prbs_starts, run_multistart
+from oed.design.problem import DesignProblem, InfeasibleStartError, build_problem
+from oed.design.scp import SCPOptions, DesignResult, successive_qp
+from oed.design.qcqp import QCQPOptions, solve_qcqp
+from oed.design.scaled import scaled_baseline
+from oed.design.multistart import prbs_starts, run_multistart
 
 __all__ = ["DesignProblem", "InfeasibleStartError", "build_problem", "SCPOptions", "DesignResult",
            "successive_qp", "QCQPOptions", "solve_qcqp", "scaled_baseline", "prbs_starts",

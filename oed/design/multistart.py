@@ -16,15 +16,13 @@ worker processes; with more than one worker the runs are forked processes.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from ..signals import prbs
-from ..workers import default_workers
-from .problem import DesignProblem
+from oed.experiment.signals import prbs
+from oed.parallel import default_workers, fork_map
+from oed.design.problem import DesignProblem
 
 __all__ = ["prbs_starts", "run_multistart"]
 
@@ -37,7 +35,7 @@ def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
     Parameters
     ----------
     problem : DesignProblem  (its constraints decide feasibility)
-    prbs_config : oed.config.PRBSConfig  amplitude (Nm), clock period, register bits, seed
+    prbs_config : oed.app.config.PRBSConfig  amplitude (Nm), clock period, register bits, seed
     count : int >= 1
 
     Returns
@@ -62,15 +60,6 @@ def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
     return starts
 
 
-_JOB: dict = {}
-
-
-def _run_one(index: int):
-    job = _JOB
-    label, u = job["starts"][index]
-    return index, job["solve"](job["problem"].with_start(u), job["options"])
-
-
 def run_multistart(problem: DesignProblem, solve, options, starts: list,
                    workers: int | None = None):
     """Run ``solve(problem_from_start, options)`` from every start; the best result, annotated.
@@ -80,7 +69,7 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
     problem : DesignProblem  (its ``u_ref`` stays the reference)
     solve : callable(DesignProblem, options) -> DesignResult (successive_qp or solve_qcqp)
     starts : list of (label, u (N,)) from :func:`prbs_starts`
-    workers : processes (default :func:`oed.workers.default_workers`); 1 runs here
+    workers : processes (default :func:`oed.parallel.default_workers`); 1 runs here
 
     Returns
     -------
@@ -91,16 +80,8 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
     t0 = time.perf_counter()
     workers = default_workers() if workers is None else int(workers)
     workers = max(1, min(workers, len(starts)))
-    _JOB.update(problem=problem, solve=solve, options=options, starts=starts)
-    try:
-        if workers == 1 or "fork" not in mp.get_all_start_methods():
-            results = [_run_one(i)[1] for i in range(len(starts))]
-        else:
-            ctx = mp.get_context("fork")
-            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-                results = [r for _, r in sorted(pool.map(_run_one, range(len(starts))))]
-    finally:
-        _JOB.clear()
+    results = fork_map(lambda i: solve(problem.with_start(starts[i][1]), options),
+                       len(starts), workers)
     ratios = [r.ratio for r in results]
     best = max(range(len(results)), key=lambda i: (ratios[i], -i))
     res = results[best]

@@ -6,11 +6,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..constraints import AutocorrelationBand, ConstraintSet, InputBox, OutputLimit, StepBound
-from ..information import Criterion, criterion as make_criterion
-from ..maps import MapsAt
-from ..signals import autocorr
-from .nonlinear import SCREEN_FACTOR, NonlinearOutputs, NonlinearState
+from oed.design.constraints import AutocorrelationBand, ConstraintSet, InputBox, OutputLimit, StepBound
+from oed.experiment.information import Criterion, criterion as make_criterion
+from oed.experiment.maps import MapsAt
+from oed.experiment.signals import autocorr
+from oed.design.nonlinear_limits import SCREEN_FACTOR, NonlinearOutputs, NonlinearState
 
 __all__ = ["DesignProblem", "InfeasibleStartError", "build_problem", "live_outputs"]
 
@@ -114,7 +114,7 @@ class DesignProblem:
 
     def report(self, u) -> dict:
         """Per constraint: bound, largest |value|, violation, active rows (see
-        :meth:`oed.constraints.ConstraintSet.report`); with the nonlinear check
+        :meth:`oed.design.constraints.ConstraintSet.report`); with the nonlinear check
         the output entries are the nonlinear ones, with ``linear_max_abs`` beside."""
         rep = self.constraints.report(u)
         if self.nonlinear is not None:
@@ -179,7 +179,7 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     Parameters
     ----------
     maps_at : MapsAt  maps at the design theta (derivatives needed for F)
-    design : oed.config.DesignConfig
+    design : oed.app.config.DesignConfig
     u0 : (N,) start input, also the autocorrelation reference (the paper's PRBS)
     source : the study file (named by the infeasible-start message)
     nonlinear : check the output limits on the nonlinear closed loop at

@@ -29,9 +29,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .problem import DesignProblem
-from .scp import DesignResult
-from .subproblem import _quiet_stdout
+from oed.design.problem import DesignProblem
+from oed.design.scp import DesignResult
+from oed.design.qp.subproblem import _quiet_stdout
 
 __all__ = ["QCQPOptions", "solve_qcqp"]
 

@@ -2,8 +2,8 @@
 
 A local design is optimal at one theta (theta_hat), unknown before the
 experiment.  A robust design takes K parameter samples theta_1..theta_K of
-a prior (:mod:`oed.prior`) and, with the study's criterion J_k(u) =
-criterion(F_k(u)) at sample k (to be minimized, as in :mod:`oed.information`),
+a prior (:mod:`oed.population.prior`) and, with the study's criterion J_k(u) =
+criterion(F_k(u)) at sample k (to be minimized, as in :mod:`oed.experiment.information`),
 
 * ``expected``:   J(u) = (1/K) sum_k J_k(u)  -- the mean of -trace F, of
   -log det F or of trace F^-1 over the samples; its gradient is the mean
@@ -23,7 +23,7 @@ criterion(F_k(u)) at sample k (to be minimized, as in :mod:`oed.information`),
 Robust safety: the output limits hold for every sample.  Every sample
 brings its own linear output rows (its Toeplitz G_k) and, with the
 nonlinear check, its own noise-free nonlinear closed loop
-(:class:`oed.design.nonlinear.NonlinearOutputs`, one per sample, built once):
+(:class:`oed.design.nonlinear_limits.NonlinearOutputs`, one per sample, built once):
 :class:`SampleOutputs` presents them to the successive QP as one set of
 outputs named ``a1[k]``, so the existing row shift and back-off act per sample.
 
@@ -37,10 +37,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..constraints import ConstraintSet, InputBox, OutputLimit
-from .nonlinear import NonlinearOutputs, NonlinearState
-from .problem import DesignProblem
-from .subproblem import SubproblemSolver
+from oed.design.constraints import ConstraintSet, InputBox, OutputLimit
+from oed.design.nonlinear_limits import NonlinearOutputs, NonlinearState
+from oed.design.problem import DesignProblem
+from oed.design.qp.subproblem import SubproblemSolver
 
 __all__ = ["Pieces", "RobustMode", "ExpectedMode", "WorstCaseMode", "ROBUST_MODES",
            "robust_mode", "SampleOutputs", "RobustProblem", "build_robust_problem",
@@ -360,7 +360,7 @@ def build_robust_problem(local: DesignProblem, maps, thetas, mode: str = "expect
     local : DesignProblem
         The local problem (:func:`.problem.build_problem`): its criterion, input box,
         autocorrelation band, step bound, effective output limits and start.
-    maps : oed.maps.ExperimentMaps
+    maps : oed.experiment.maps.ExperimentMaps
         The study's maps; ``maps.at(theta_k)`` is built once per sample.
     thetas : (K, p) array
         The samples, each stable (the maps of an unstable sample grow without bound).

@@ -27,7 +27,7 @@ stops it (:class:`oed.design.problem.InfeasibleStartError` from the scaled
 restart), and violations left after ``max_rounds`` raise :class:`CoverError`.
 
 What the cover buys is measured, not promised: the population comparison
-(:mod:`oed.population_study`) counts its subjects -- independent draws of the
+(:mod:`oed.studies.population`) counts its subjects -- independent draws of the
 same prior -- taken past the stops.
 """
 from __future__ import annotations
@@ -39,10 +39,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .nonlinear import NonlinearOutputs
-from .problem import InfeasibleStartError
+from oed.design.nonlinear_limits import NonlinearOutputs
+from oed.design.problem import InfeasibleStartError
+from oed.population.prior import safety_samples
 
-__all__ = ["SafetyCover", "CoverResult", "CoverError", "covered_design", "MAX_ROUNDS",
+__all__ = ["prior_safety_cover", "SafetyCover", "CoverResult", "CoverError", "covered_design", "MAX_ROUNDS",
            "ADD_PER_ROUND"]
 
 log = logging.getLogger(__name__)
@@ -222,7 +223,7 @@ def robust_design(local, maps, thetas, mode: str, options, starts, cover=None,
     Parameters
     ----------
     local : DesignProblem, the local problem (criterion, constraints, effective limits)
-    maps : oed.maps.ExperimentMaps
+    maps : oed.experiment.maps.ExperimentMaps
     thetas : (K, p) the criterion samples
     mode : 'expected' | 'worst_case'
     options : SCPOptions
@@ -236,9 +237,9 @@ def robust_design(local, maps, thetas, mode: str, options, starts, cover=None,
     -------
     CoverResult (``ratios`` None and no rounds without a cover)
     """
-    from .multistart import run_multistart
-    from .robust import build_robust_problem
-    from .scp import successive_qp
+    from oed.design.multistart import run_multistart
+    from oed.design.robust import build_robust_problem
+    from oed.design.scp import successive_qp
 
     def build(indices, start):
         base = local if start is None else local.with_start(start)
@@ -256,3 +257,23 @@ def robust_design(local, maps, thetas, mode: str, options, starts, cover=None,
         return CoverResult(res, problem, seconds=time.perf_counter() - t0,
                            first_start=problem.u0.copy())
     return covered_design(build, run, cover)
+
+
+def prior_safety_cover(study, local):
+    """The :class:`oed.design.safety.SafetyCover` of the study's prior, or None.
+
+    Parameters
+    ----------
+    study : StudyConfig (``prior.safety`` decides)
+    local : DesignProblem, whose output constraints give the effective limits
+
+    Returns
+    -------
+    (SafetyCover, description) or (None, None) without ``prior.safety`` or output limits
+    """
+    got = safety_samples(study)
+    limits = {c.name: c.limit for c in local.constraints.outputs}
+    if got is None or not limits:
+        return None, None
+    thetas, desc = got
+    return SafetyCover(study.model, thetas, study.T, limits, study.prior.safety.level), desc

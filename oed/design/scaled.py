@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..constraints import OutputLimit
+from oed.design.constraints import OutputLimit
 
 __all__ = ["scaled_baseline"]
 
@@ -14,7 +14,7 @@ def scaled_baseline(problem, u=None) -> dict:
     The autocorrelation is scale invariant; the input box and the (linear,
     zero-offset) output limits each bound alpha.  ``u`` (N,) scales another
     signal than the start input ``problem.u0`` under the same box and output
-    limits (its autocorrelation is not checked: see :mod:`oed.baselines`).
+    limits (its autocorrelation is not checked: see :mod:`oed.design.baselines`).
     """
     u0 = problem.u0 if u is None else np.asarray(u, dtype=float)
     cons = problem.constraints

@@ -52,11 +52,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ._blas import single_threaded_blas
-from .nonlinear import ROW_GAMMA
-from .problem import DesignProblem, live_outputs
-from .robust import EpigraphQP, Pieces
-from .subproblem import QPFailure, SubproblemSolver
+from oed.parallel import single_threaded_blas
+from oed.design.nonlinear_limits import ROW_GAMMA
+from oed.design.problem import DesignProblem, live_outputs
+from oed.design.robust import EpigraphQP, Pieces
+from oed.design.qp.subproblem import QPFailure, SubproblemSolver
 
 __all__ = ["SCPOptions", "DesignResult", "successive_qp"]
 
@@ -110,7 +110,7 @@ class SCPOptions:
 
     @classmethod
     def from_config(cls, design, solver: str | None = None) -> "SCPOptions":
-        """The options of a study's ``design`` block (:class:`oed.config.DesignConfig`)."""
+        """The options of a study's ``design`` block (:class:`oed.app.config.DesignConfig`)."""
         return cls(solver=solver or design.solver, step_bound=design.step_bound,
                    stop_rule=design.stop_rule, stop_tolerance=design.stop_tolerance,
                    optimality_tolerance=design.optimality_tolerance,

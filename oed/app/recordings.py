@@ -1,0 +1,183 @@
+"""Recorded trials from C3D files (motion capture / force plate data), read with ezc3d.
+
+A C3D file holds one trial.  The study's ``recordings.c3d`` section maps each
+signal the fit needs -- the model's input and its measured outputs, given to
+:func:`read_c3d_trial` by the caller -- to an analog channel of the file::
+
+    recordings:
+      c3d:
+        channels:
+          a1: {label: SeatAngle, unit: deg}
+          a2: {label: TrunkAngle, unit: deg}
+          u: {label: SeatTorque, unit: N.m}
+        resample: true
+
+The unit is read from the file (``ANALOG:UNITS``); the study's ``unit``, when
+given, is the unit the file must state (and stands in for a file that states
+none).  Values are converted to the model's SI units (rad, Nm).
+
+Timing.  Frame ``i`` of the analog data is sampled at ``t = i / rate``, with
+``t = 0`` the start of the trial's input.  With ``r = rate * T`` analog
+frames per study sample, sample ``k`` of the fit pairs the input averaged
+over ``[k T, (k + 1) T)`` (frames ``k r .. (k + 1) r - 1``) with the angles
+of frame ``(k + 1) r``, sampled at its end -- the pairing ``(u_k, y_(k+1))``
+of the CSV format and of the maps.  A file needs at least ``N r + 1``
+frames; later frames are ignored.  ``r`` must be 1 unless the study sets
+``resample: true``, and then a whole number.
+
+Every problem (unreadable file, missing channel, another rate, an unknown
+unit, too few frames, a NaN, an angle beyond the stops) is a
+:class:`oed.files.formats.DataError` naming the file and the channel.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from oed.files.formats import DataError
+
+__all__ = ["read_c3d_trial", "UNITS", "unit_factor"]
+
+log = logging.getLogger(__name__)
+
+#: Units accepted per SI target unit: the factor to the target (after
+#: :func:`_normalize`: spaces dropped, '·', '*' and '-' read as '.').
+UNITS = {
+    "rad": {"rad": 1.0, "mrad": 1e-3, "deg": math.pi / 180.0, "degree": math.pi / 180.0,
+            "degrees": math.pi / 180.0, "°": math.pi / 180.0},
+    "Nm": {"N.m": 1.0, "Nm": 1.0, "N.mm": 1e-3, "Nmm": 1e-3, "kN.m": 1e3, "kNm": 1e3},
+}
+
+
+def _normalize(unit: str) -> str:
+    u = unit.strip().replace(" ", "")
+    for c in ("·", "*", "-", "⋅"):
+        u = u.replace(c, ".")
+    return u
+
+
+def unit_factor(unit: str, target: str) -> float | None:
+    """Factor from ``unit`` to the SI ``target`` ('rad' or 'Nm'); None if unknown."""
+    return UNITS[target].get(_normalize(unit))
+
+
+def _analogs(path: Path):
+    """(labels, units, rate in Hz, data (channels, frames)) of a C3D file's analog block."""
+    try:
+        import ezc3d
+    except ImportError as exc:  # pragma: no cover - a declared dependency
+        raise DataError(f"{path}: reading C3D needs the ezc3d package ({exc})") from exc
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    try:
+        c = ezc3d.c3d(str(path))
+    except Exception as exc:                        # ezc3d raises RuntimeError / IOError
+        raise DataError(f"{path}: cannot read C3D: {exc}") from exc
+    p = c["parameters"]["ANALOG"]
+    labels = [str(s).strip() for s in p["LABELS"]["value"]]
+    units = [str(s).strip() for s in p["UNITS"]["value"]] if "UNITS" in p else []
+    units += [""] * (len(labels) - len(units))
+    rate = float(np.asarray(p["RATE"]["value"]).reshape(-1)[0]) if "RATE" in p else 0.0
+    data = np.asarray(c["data"]["analogs"], dtype=float)
+    data = data.reshape(data.shape[-2], data.shape[-1]) if data.size else np.zeros((0, 0))
+    return labels, units, rate, data
+
+
+def read_c3d_trial(path, recordings, study_file: str, signals: dict, N: int, T: float,
+                   stops: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Read one trial from a C3D file through the study's channel map.
+
+    Parameters
+    ----------
+    path : path of the .c3d file
+    recordings : oed.app.config.RecordingsConfig
+        The study's channel map and resampling switch.
+    study_file : str
+        The study file (named in the error when its channel map is incomplete).
+    signals : dict
+        ``{signal name: SI unit}`` in the order the fit needs them: the input
+        first (unit 'Nm'), then the measured outputs (unit 'rad').
+    N, T : int, float
+        Samples and sample time (s) of the study.
+    stops : dict, optional
+        ``{output name: limit (rad)}``: an angle beyond it is an error.
+
+    Returns
+    -------
+    u : numpy.ndarray, shape (N,)
+        The input of sample k (Nm), averaged over ``[k T, (k + 1) T)``.
+    y : numpy.ndarray, shape (N, m)
+        The measured outputs at ``(k + 1) T`` (rad), columns in ``signals`` order.
+    """
+    path = Path(path)
+    names = list(signals)
+    missing = [s for s in names if s not in recordings.channels]
+    if missing:
+        raise DataError(f"{study_file}: field 'recordings.c3d.channels.{missing[0]}': is missing "
+                        f"(required to read {path}; the map needs {names})")
+    unknown = sorted(set(recordings.channels) - set(names))
+    if unknown:
+        raise DataError(f"{study_file}: field 'recordings.c3d.channels.{unknown[0]}': unknown "
+                        f"signal; allowed: {names}")
+    labels, units, rate, data = _analogs(path)
+    columns = []
+    for s in names:
+        spec = recordings.channels[s]
+        where = f"{path}: channel '{spec.label}' ({s})"
+        if spec.label not in labels:
+            raise DataError(f"{where}: not in the file; its analog channels are {labels}")
+        i = labels.index(spec.label)
+        unit = units[i] or (spec.unit or "")
+        if not unit:
+            raise DataError(f"{where}: the file states no unit and the study gives none "
+                            f"(recordings.c3d.channels.{s}.unit); allowed: "
+                            f"{sorted(UNITS[signals[s]])}")
+        factor = unit_factor(unit, signals[s])
+        if factor is None:
+            raise DataError(f"{where}: unknown unit {unit!r}; allowed for {signals[s]}: "
+                            f"{sorted(UNITS[signals[s]])}")
+        if spec.unit is not None and _normalize(spec.unit) != _normalize(unit):
+            raise DataError(f"{where}: the file's unit is {unit!r}, the study expects "
+                            f"{spec.unit!r} (recordings.c3d.channels.{s}.unit)")
+        columns.append((s, spec.label, i, factor))
+
+    first = columns[0][1]
+    ratio = rate * T
+    r = int(round(ratio))
+    whole = r >= 1 and abs(ratio - r) <= 1e-9 * max(ratio, 1.0)
+    if not whole or (r != 1 and not recordings.resample):
+        hint = (" (set recordings.c3d.resample: true in the study to decimate it)"
+                if whole else ", nor a whole multiple of it")
+        raise DataError(f"{path}: channel '{first}': analog rate {rate:g} Hz is not the study's "
+                        f"1/T = {1 / T:g} Hz{hint}")
+    need = N * r + 1
+    frames = data.shape[1]
+    if frames < need:
+        raise DataError(f"{path}: channel '{first}': {frames} frames at {rate:g} Hz, the study "
+                        f"needs N r + 1 = {need} (N = {N} samples of {r} frames, and the "
+                        "angles at the end of the last)")
+    if frames > need:
+        log.info("%s: %d frames after the %d of the trial ignored", path, frames - need, need)
+    out = []
+    for s, label, i, factor in columns:
+        x = data[i, :need] * factor
+        bad = ~np.isfinite(x)
+        if bad.any():
+            raise DataError(f"{path}: channel '{label}' ({s}), frame {int(np.argmax(bad))}: "
+                            "not a finite number")
+        out.append(x)
+    u = out[0][:N * r].reshape(N, r).mean(axis=1)
+    y = np.column_stack([x[r::r][:N] for x in out[1:]])
+    for (s, label, _, _), c in zip(columns[1:], range(y.shape[1])):
+        lim = (stops or {}).get(s)
+        if lim is not None and np.any(np.abs(y[:, c]) > lim):
+            k = int(np.argmax(np.abs(y[:, c]) > lim))
+            raise DataError(f"{path}: channel '{label}' ({s}), frame {(k + 1) * r}: "
+                            f"{y[k, c]:g} rad is beyond the seat's stops +-{lim:g} rad "
+                            "(a trial that hits the stops cannot be fitted by this model)")
+    log.info("%s: one trial of N = %d samples from %d frames at %g Hz (%d per sample)", path, N,
+             need, rate, r)
+    return u, y

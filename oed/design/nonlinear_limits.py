@@ -1,0 +1,138 @@
+"""Output limits on the nonlinear subject: the check and the first-order row correction.
+
+The design's output-limit rows are linear in u through the Toeplitz part of
+the linearized Pade closed loop (:class:`oed.design.constraints.OutputLimit`).  The
+virtual subject is the model's *nonlinear* closed loop with the exact delay
+(:class:`oed.experiment.subject.VirtualSubject`), and at the amplitudes of an optimal
+input the two differ by a few mrad -- enough for a design that meets its
+limits on the linear model to pass the seat's mechanical stops.
+
+:class:`NonlinearOutputs` evaluates, for an input u (N,), the noise-free
+nonlinear closed loop at the design theta (one compiled ``mapaccum``, built
+once per design and reused) and gives
+
+* the exact check: for every limited output the largest |y| at the samples
+  and, for outputs with mechanical stops, on the simulator's internal grid
+  (``peak``), against the effective limit ``limit - margin``;
+* the correction of the QP rows about the current iterate u_bar: each linear
+  row is shifted by the nonlinear-minus-linear difference at u_bar,
+
+      y_nl(u_bar + d) ~ G (u_bar + d) + [y_nl(u_bar) - G u_bar],
+
+  for outputs with stops, the row of sample k takes the trajectory's extreme
+  over the interval that ends at k (what the samples do not see);
+  the correction is exact at d = 0, so the current iterate stays feasible in
+  the QP, and first order in d.
+
+The successive QP (:mod:`.scp`) accepts a step only if this check passes;
+otherwise it halves the radius and tightens the offending output's rows by
+the violation it saw (a back-off that absorbs the first-order error of the
+shift, as gamma does for the autocorrelation band).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["NonlinearOutputs", "NonlinearState", "SCREEN_FACTOR", "ROW_GAMMA"]
+
+log = logging.getLogger(__name__)
+
+#: The QP's nonlinear output rows aim at ``limit (1 - ROW_GAMMA)``, the check
+#: accepts up to ``limit``: the room absorbs the first-order error of the
+#: shifted rows (the nonlinear loop's Jacobian is not the linear G), so that an
+#: iterate never sits exactly on a limit it cannot move along (the role gamma
+#: plays for the autocorrelation band).
+ROW_GAMMA = 1e-3
+
+#: With the nonlinear check, an output limit is screened out for good only if
+#: SCREEN_FACTOR times its worst linear |y| over the input box stays inside the
+#: limit (the nonlinear loop may exceed the linear worst case).
+SCREEN_FACTOR = 2.0
+
+
+@dataclass
+class NonlinearState:
+    """The nonlinear outputs at one input.
+
+    Attributes
+    ----------
+    y : dict name -> (N,) nonlinear output at the samples t = kT, k = 1..N (output unit)
+    peak : dict name -> float, max |y| on the samples and, for outputs with
+        stops, on the simulator's internal grid (output unit)
+    finite : bool, the trajectory stayed finite
+    """
+
+    y: dict
+    peak: dict
+    finite: bool
+
+
+class NonlinearOutputs:
+    """The design's limited outputs on the noise-free nonlinear closed loop.
+
+    Parameters
+    ----------
+    model : ModelConfig or ClosedLoopModel
+        The study's model.
+    theta : (p,) array
+        The design theta (the model's order).
+    T : float
+        Sample time (s).
+    limits : dict name -> float
+        Effective output limits (``limit - margin``, in the output's unit).
+
+    Attributes
+    ----------
+    subject : VirtualSubject (sigma = 0), built once
+    evaluations : int, nonlinear simulations run
+    seconds : float, wall time spent in them (s)
+    """
+
+    def __init__(self, model, theta, T: float, limits: dict):
+        from oed.experiment.subject import VirtualSubject
+
+        t0 = time.perf_counter()
+        self.subject = VirtualSubject(model, theta, T, sigma=0.0)
+        outputs = list(self.subject.model.outputs)
+        self.limits = {k: float(v) for k, v in limits.items()}
+        self.index = {k: outputs.index(k) for k in self.limits}
+        stops = list(self.subject.stop_outputs)
+        self.peak_index = {k: stops.index(k) for k in self.limits if k in stops}
+        self.evaluations = 0
+        self.seconds = 0.0
+        self.build_seconds = time.perf_counter() - t0
+
+    def evaluate(self, u) -> NonlinearState:
+        """Simulate u (N,) (Nm) and collect every limited output; see :class:`NonlinearState`.
+
+        For an output with stops, ``y`` is its *interval* value: at sample k the
+        signed extreme of the trajectory over the interval that ends there (the
+        internal-grid peak, with the sign of the larger end sample), so that each
+        QP row is shifted by what happens between the samples next to it, not by
+        one trial-wide gap.
+        """
+        t0 = time.perf_counter()
+        clean, pk = self.subject.simulate_clean(u, per_interval=True)
+        self.evaluations += 1
+        self.seconds += time.perf_counter() - t0
+        finite = bool(np.all(np.isfinite(clean)) and np.all(np.isfinite(pk)))
+        y, peak = {}, {}
+        for name, j in self.index.items():
+            yk = clean[:, j]
+            if name in self.peak_index and finite:
+                prev = np.concatenate([[0.0], yk[:-1]])
+                sign = np.where(np.abs(yk) >= np.abs(prev), np.sign(yk), np.sign(prev))
+                yk = sign * np.maximum(np.abs(yk), pk[self.peak_index[name]])
+            top = float(np.max(np.abs(yk))) if finite else np.inf
+            y[name] = yk
+            peak[name] = top
+        return NonlinearState(y, peak, finite)
+
+    def violations(self, state: NonlinearState) -> dict:
+        """Per limited output: max(0, peak - effective limit) (inf if the loop diverged)."""
+        return {k: (max(0.0, state.peak[k] - L) if state.finite else np.inf)
+                for k, L in self.limits.items()}

@@ -1,0 +1,1 @@
+"""The convex QP of one successive-QP iteration and its backends."""

@@ -1,0 +1,438 @@
+"""The convex QP of one successive-QP iteration, posed with CasADi's Opti.
+
+In the step ``d = v - u_bar`` (N,):
+
+    minimize    g^T d + (rho / 2) ||d||^2
+    subject to  lbd <= d <= ubd                 (input box and step bound, Eq. 9)
+                lba <= A d <= uba               (screened output limits; Eq. 8 rows)
+
+``g = dJ/du`` at ``u_bar``.  For the T criterion J is a concave quadratic, so
+``J(u_bar) + g^T d`` majorizes J and adding the proximal term keeps it a
+majorizer: every QP solution decreases J (the paper's monotonicity, by
+construction).  The proximal weight ``rho`` makes the QP strictly convex.
+
+The Opti problem is built once per design run, turned into a CasADi Function
+with ``Opti.to_function`` and reused across iterations (see
+:class:`SubproblemSolver`).
+"""
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import sys
+from contextlib import contextmanager
+from dataclasses import dataclass
+from enum import Enum
+
+import casadi as ca
+import numpy as np
+
+from oed.design.qp.dual import DualQPFailure, dual_active_set
+
+__all__ = ["QPSolver", "QPBackend", "QP_BACKENDS", "SubproblemSolver", "QPFailure"]
+
+log = logging.getLogger(__name__)
+
+
+class QPSolver(str, Enum):
+    DUAL = "dual"
+    HIGHS = "highs"
+    DAQP = "daqp"
+    QPOASES = "qpoases"
+    OSQP = "osqp"
+
+
+class QPFailure(RuntimeError):
+    """The QP solver did not return a solution."""
+
+
+@dataclass(frozen=True)
+class QPBackend:
+    """A CasADi conic plugin, its options and the feasibility margin it needs.
+
+    ``hot_start``: the plugin restarts from its previous working set when
+    called again with the same structure (qpOASES does, OSQP here does not).
+    ``margin`` tightens the QP's linear bounds (relatively) so that the
+    solver's own tolerance never crosses a true limit; acceptance of a step
+    is always checked exactly.
+    """
+
+    plugin: str
+    options: dict
+    margin: float
+    hot_start: bool
+    method: str = "full"
+    fallback: str | None = None
+
+
+#: Solver plugins (a new backend is one entry here).  ``method``: 'full' poses
+#: every row in one Opti QP; 'cg' solves by constraint generation over the
+#: general rows (:class:`ConstraintGeneration`), the inner QP by ``plugin``,
+#: retried with ``fallback`` when the plugin reports a failure.
+QP_BACKENDS = {
+    QPSolver.QPOASES: QPBackend("qpoases", {"printLevel": "none", "error_on_fail": False,
+                                            "nWSR": 100000, "sparse": True,
+                                            "enableFarBounds": False}, 1e-9, True),
+    QPSolver.OSQP: QPBackend("osqp", {"error_on_fail": False,
+                                      "osqp": {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7,
+                                               "max_iter": 50000, "polish": True,
+                                               "adaptive_rho": True}}, 1e-5, False),
+    # HiGHS's feasibility tolerance acts on the normalized rows; its solution
+    # can sit ~1e-9 outside, hence the larger margin.  Its QP solver can cycle
+    # on these problems (seen at N = 300): an iteration limit turns that into a
+    # reported failure, and DAQP retries
+    QPSolver.HIGHS: QPBackend("highs", {"error_on_fail": False,
+                                        "highs": {"output_flag": False,
+                                                  "primal_feasibility_tolerance": 1e-9,
+                                                  "dual_feasibility_tolerance": 1e-9,
+                                                  "qp_iteration_limit": 20000}},
+                              1e-7, False, "cg", "daqp"),
+    # purpose-built: dual Newton over the working rows, box by clipping (.dualqp);
+    # its KKT tolerance 1e-10 acts on unit-norm rows
+    QPSolver.DUAL: QPBackend("dual", {"tol": 1e-10, "max_iter": 500}, 1e-9, False, "cg", "daqp"),
+    # DAQP's default iteration limit (1000) is too small at N >= 600
+    QPSolver.DAQP: QPBackend("daqp", {"error_on_fail": False, "daqp": {"iter_limit": 10**7}},
+                             1e-9, False, "cg", "highs"),
+}
+
+_BUCKET = 32
+
+
+@contextmanager
+def _quiet_stdout():
+    """Silence C-level stdout (qpOASES prints a copyright banner on first use)."""
+    try:
+        sys.stdout.flush()
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):   # no real stdout (e.g. captured)
+        yield
+        return
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), fd)
+            try:
+                yield
+            finally:
+                _libc_fflush()      # C stdio buffers must drain into /dev/null, not later
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+def _libc_fflush():
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # pragma: no cover - non-POSIX
+        pass
+
+
+class SubproblemSolver:
+    """Solves the iteration QP with compiled Opti functions, built once and reused.
+
+    The rows come in two kinds: ``A_fixed`` (m_f, N) is constant over the
+    iterations (the output limits: Toeplitz rows of G at the design theta);
+    ``m_var`` rows (the linearized autocorrelation band) change at every
+    iteration.  Rows that screening leaves out have infinite bounds.
+
+    * Hot-starting backends (qpOASES): ``A_fixed`` enters the QP as a
+      constant and the structure never changes, so the solver restarts from
+      the previous working set; one Opti function in all.
+    * Constraint-generation backends (dual, HiGHS, DAQP): see
+      :class:`ConstraintGeneration`; only the working rows reach the solver.
+    * Other backends (OSQP): screened-out rows are removed and the remaining
+      rows are a parameter matrix padded to a bucket of 32 rows (zero rows,
+      infinite bounds), so that a handful of Opti functions serve the run.
+
+    Parameters
+    ----------
+    N : int  number of input samples
+    A_fixed : (m_f, N) array
+    m_var : int  number of parameter rows
+    solver : 'dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp'
+    """
+
+    def __init__(self, N: int, A_fixed, m_var: int, solver: str = "qpoases"):
+        try:
+            self.solver = QPSolver(solver)
+        except ValueError:
+            raise ValueError(f"unknown QP solver {solver!r}; allowed: "
+                             f"{[s.value for s in QPSolver]}") from None
+        self.backend = QP_BACKENDS[self.solver]
+        self.N, self.m_var = int(N), int(m_var)
+        self.A_fixed = np.asarray(A_fixed, dtype=float).reshape(-1, self.N)
+        self._cache: dict[int, ca.Function] = {}
+        self.n_solves = 0
+        self._cg = None
+        if self.backend.method == "cg":
+            self._cg = ConstraintGeneration(self.N, self.A_fixed, self.backend)
+        elif self.backend.hot_start:
+            self._f = self._build(self.A_fixed, self.m_var)
+
+    @property
+    def n_builds(self) -> int:
+        if self._cg is not None:
+            return len(self._cg.cache)
+        return 1 if self.backend.hot_start else len(self._cache)
+
+    @property
+    def stats(self) -> dict:
+        """Counters of the constraint-generation backends (empty for the others)."""
+        return {} if self._cg is None else dict(self._cg.stats)
+
+    def _build(self, A_const, m_param: int) -> ca.Function:
+        N = self.N
+        opti = ca.Opti("conic")
+        d = opti.variable(N)
+        g, rho = opti.parameter(N), opti.parameter()
+        lbd, ubd = opti.parameter(N), opti.parameter(N)
+        opti.minimize(ca.dot(g, d) + 0.5 * rho * ca.sumsqr(d))
+        opti.subject_to(opti.bounded(lbd, d, ubd))
+        params = [g, rho, lbd, ubd]
+        if A_const is not None and A_const.shape[0]:
+            lbf, ubf = opti.parameter(A_const.shape[0]), opti.parameter(A_const.shape[0])
+            opti.subject_to(opti.bounded(lbf, ca.mtimes(ca.DM(A_const), d), ubf))
+            params += [lbf, ubf]
+        if m_param:
+            Av = opti.parameter(m_param, N)
+            lbv, ubv = opti.parameter(m_param), opti.parameter(m_param)
+            opti.subject_to(opti.bounded(lbv, ca.mtimes(Av, d), ubv))
+            params += [Av, lbv, ubv]
+        opti.solver(self.backend.plugin, dict(self.backend.options))
+        log.debug("built %s QP: N = %d, %d constant rows, %d parameter rows", self.backend.plugin,
+                  N, 0 if A_const is None else A_const.shape[0], m_param)
+        with _quiet_stdout():
+            return opti.to_function("scp_qp", params, [d])
+
+    def _args_screened(self, g, rho, lbd, ubd, fixed_bounds, var_rows):
+        mats, los, his = [], [], []
+        if self.A_fixed.shape[0]:
+            lo, hi = fixed_bounds
+            keep = np.isfinite(lo) | np.isfinite(hi)
+            mats.append(self.A_fixed[keep])
+            los.append(lo[keep])
+            his.append(hi[keep])
+        if self.m_var:
+            mats.append(var_rows[0])
+            los.append(var_rows[1])
+            his.append(var_rows[2])
+        m = sum(a.shape[0] for a in mats)
+        mp = max(_BUCKET, -(-m // _BUCKET) * _BUCKET)
+        mats.append(np.zeros((mp - m, self.N)))
+        los.append(np.full(mp - m, -np.inf))
+        his.append(np.full(mp - m, np.inf))
+        if mp not in self._cache:
+            self._cache[mp] = self._build(None, mp)
+        return self._cache[mp], [g, rho, lbd, ubd, np.vstack(mats), np.concatenate(los),
+                                 np.concatenate(his)]
+
+    def solve(self, g, rho, lbd, ubd, fixed_bounds=None, var_rows=None) -> np.ndarray:
+        """Solve the QP; returns d (N,). Raises QPFailure if no solution is returned.
+
+        Parameters
+        ----------
+        g : (N,) linear term;  rho : proximal weight
+        lbd, ubd : (N,) bounds on d
+        fixed_bounds : (lo, hi) for the fixed rows, each (m_f,); +-inf = screened out
+        var_rows : (A, lo, hi) with A (m_var, N)
+        """
+        if self._cg is not None:
+            d = self._cg.solve(np.asarray(g, float), float(rho), np.asarray(lbd, float),
+                               np.asarray(ubd, float), fixed_bounds, var_rows)
+            self.n_solves += 1
+            return d
+        if self.backend.hot_start:
+            f, args = self._f, [g, rho, lbd, ubd]
+            if self.A_fixed.shape[0]:
+                args += list(fixed_bounds)
+            if self.m_var:
+                args += list(var_rows)
+        else:
+            f, args = self._args_screened(g, rho, lbd, ubd, fixed_bounds, var_rows)
+        try:
+            with _quiet_stdout():
+                d = f(*args)
+        except RuntimeError as exc:
+            raise QPFailure(f"{self.solver.value} failed: {exc}") from exc
+        self.n_solves += 1
+        d = np.array(d, dtype=float).ravel()
+        if not np.all(np.isfinite(d)):
+            raise QPFailure(f"{self.solver.value} returned a non-finite step")
+        return d
+
+
+class ConstraintGeneration:
+    """The iteration QP by constraint generation over its general rows.
+
+    The Hessian is ``rho I`` and the box is simple bounds, so without the
+    general rows the solution is the clip ``clip(-g / rho, lbd, ubd)``; only a
+    few dozen to a few hundred of the rows can be active.  Starting from the
+    rows active at the previous call and the rows that the clipped step
+    violates, the QP is solved with only the working rows; rows that its
+    solution violates are added, and so on until none is violated.  The
+    restricted QP has a larger feasible set than the full one, so a solution
+    of it that satisfies every row is the exact solution of the full QP.
+
+    The inner QP is a ``casadi.conic`` (Hessian sparsity diagonal, rows
+    dense, padded with free zero rows to a power-of-two bucket so that a
+    handful of solver instances serve the run).  It is posed with
+    ``casadi.conic`` directly rather than through ``Opti.to_function``:
+    Opti's symbolic set-up of a dense (m, N) parameter matrix costs 2.3 s at
+    N = 1200, m = 256 and 28 s at N = 2400, m = 512; ``conic`` costs 5 ms.
+    Working rows are scaled to unit 2-norm, so the solver's absolute
+    tolerances act on numbers of order one.
+
+    Parameters
+    ----------
+    N : int
+        Number of input samples (step dimension).
+    A_fixed : (m_f, N) array
+        Rows that are constant over the run (output limits, rad/Nm or Nm/Nm).
+    backend : QPBackend
+        ``plugin`` solves the inner QP; ``fallback`` (a key of
+        :data:`QP_BACKENDS`) retries it when the plugin reports a failure.
+    """
+
+    #: rounds of constraint generation before giving up (each adds >= 1 row)
+    max_rounds = 200
+
+    def __init__(self, N: int, A_fixed, backend: QPBackend):
+        self.N = int(N)
+        self.A_fixed = np.asarray(A_fixed, dtype=float).reshape(-1, self.N)
+        self.backend = backend
+        fb = QP_BACKENDS.get(QPSolver(backend.fallback)) if backend.fallback else None
+        self.plugins = [(backend.plugin, backend.options)] + \
+            ([(fb.plugin, fb.options)] if fb is not None else [])
+        self.cache: dict = {}
+        self._lam = None             # row multipliers of the previous solution (m_f + m_v,)
+        self.stats = {"rounds": 0, "inner_solves": 0, "fallbacks": 0, "max_rows": 0}
+
+    def _solve_dual(self, options, g, rho, lbd, ubd, Aw, lw, uw, lam0):
+        """The purpose-built inner solver on unit-norm rows; returns (d, lam) or raises."""
+        hi_ok, lo_ok = np.isfinite(uw), np.isfinite(lw)
+        A2 = np.vstack([Aw[hi_ok], -Aw[lo_ok]])
+        b2 = np.concatenate([uw[hi_ok], -lw[lo_ok]])
+        mu0 = np.concatenate([np.maximum(lam0, 0.0)[hi_ok], np.maximum(-lam0, 0.0)[lo_ok]])
+        d, mu, its = dual_active_set(g, rho, lbd, ubd, A2, b2, mu0=mu0, **options)
+        self.stats["dual_iterations"] = self.stats.get("dual_iterations", 0) + its
+        lam = np.zeros(Aw.shape[0])
+        lam[hi_ok] += mu[: int(hi_ok.sum())]
+        lam[lo_ok] -= mu[int(hi_ok.sum()):]
+        return d, lam
+
+    def _solver(self, plugin: str, options: dict, m: int) -> ca.Function:
+        key = (plugin, m)
+        if key not in self.cache:
+            sp = {"h": ca.Sparsity.diag(self.N), "a": ca.Sparsity.dense(m, self.N)}
+            with _quiet_stdout():
+                self.cache[key] = ca.conic(f"cg_{plugin}_{m}", plugin, sp, dict(options))
+            log.debug("built %s inner QP: N = %d, %d row slots", plugin, self.N, m)
+        return self.cache[key]
+
+    def _inner(self, g, rho, lbd, ubd, A, lo, hi, lam0=None):
+        """Solve the QP with rows A (m, N); returns (d (N,), lam_a (m,)).
+
+        ``lam0`` (m,): multipliers of a previous solution (warm start of 'dual').
+        """
+        m = A.shape[0]
+        lam0 = np.zeros(m) if lam0 is None else lam0
+        mb = max(_BUCKET, 1 << (m - 1).bit_length())
+        scale = np.linalg.norm(A, axis=1)
+        scale[scale == 0.0] = 1.0
+        Aw = np.zeros((mb, self.N))
+        Aw[:m] = A / scale[:, None]
+        lw = np.full(mb, -np.inf)
+        uw = np.full(mb, np.inf)
+        lw[:m], uw[:m] = lo / scale, hi / scale
+        H = ca.DM(ca.Sparsity.diag(self.N), rho)
+        errors = []
+        for k, (plugin, options) in enumerate(self.plugins):
+            if plugin == "dual":
+                try:
+                    d, lam = self._solve_dual(options, g, rho, lbd, ubd, Aw[:m], lw[:m], uw[:m],
+                                              lam0 * scale)
+                except DualQPFailure as exc:
+                    self.stats["inner_solves"] += 1
+                    errors.append(f"dual: {exc}")
+                    continue
+                self.stats["inner_solves"] += 1
+                return d, lam / scale
+            f = self._solver(plugin, options, mb)
+            try:
+                with _quiet_stdout():
+                    r = f(h=H, g=g, a=Aw, lba=lw, uba=uw, lbx=lbd, ubx=ubd)
+                st = f.stats()
+                ok = bool(st.get("success", False))
+                status = st.get("return_status", "?")
+            except RuntimeError as exc:
+                ok, status = False, str(exc).splitlines()[-1] if str(exc) else "error"
+            self.stats["inner_solves"] += 1
+            if ok:
+                d = np.array(r["x"], dtype=float).ravel()
+                lam = np.array(r["lam_a"], dtype=float).ravel()[:m] / scale
+                if np.all(np.isfinite(d)):
+                    if k:
+                        self.stats["fallbacks"] += 1
+                        log.debug("%s failed (%s); %s solved the QP", self.plugins[0][0],
+                                  errors[0], plugin)
+                    return d, lam
+                status = "non-finite solution"
+            errors.append(f"{plugin}: {status}")
+        raise QPFailure("constraint generation: " + "; ".join(errors))
+
+    def solve(self, g, rho, lbd, ubd, fixed_bounds=None, var_rows=None) -> np.ndarray:
+        """The exact QP step d (N,); see :meth:`SubproblemSolver.solve` for the arguments."""
+        mats, los, his = [], [], []
+        if self.A_fixed.shape[0]:
+            mats.append(self.A_fixed)
+            los.append(np.asarray(fixed_bounds[0], float))
+            his.append(np.asarray(fixed_bounds[1], float))
+        if var_rows is not None and np.asarray(var_rows[0]).size:
+            mats.append(np.asarray(var_rows[0], float))
+            los.append(np.asarray(var_rows[1], float))
+            his.append(np.asarray(var_rows[2], float))
+        m_f = self.A_fixed.shape[0]
+        lo = np.concatenate(los) if los else np.zeros(0)
+        hi = np.concatenate(his) if his else np.zeros(0)
+        m = lo.size
+
+        def rows_times(d):
+            return np.concatenate([A @ d for A in mats]) if mats else np.zeros(0)
+
+        def rows(idx):
+            fi, vi = idx[idx < m_f], idx[idx >= m_f] - m_f
+            parts = []
+            if fi.size:
+                parts.append(self.A_fixed[fi])
+            if vi.size:
+                parts.append(mats[-1][vi])
+            return np.vstack(parts)
+
+        d = np.clip(-g / rho, lbd, ubd)
+        finite = np.isfinite(lo) | np.isfinite(hi)
+        work = np.zeros(m, dtype=bool)
+        lam_all = np.zeros(m)
+        if self._lam is not None and self._lam.size == m:
+            lam_all = np.where(finite, self._lam, 0.0)
+            work |= lam_all != 0.0
+        lam = np.zeros(0)
+        for _ in range(self.max_rounds):
+            if work.any():
+                idx = np.flatnonzero(work)
+                d, lam = self._inner(g, rho, lbd, ubd, rows(idx), lo[idx], hi[idx], lam_all[idx])
+                lam_all[idx] = lam
+                # the solvers meet simple bounds to their tolerance (~1e-12); the
+                # step bound is checked exactly, so project onto them
+                d = np.clip(d, lbd, ubd)
+            r = rows_times(d)
+            new = ((r > hi) | (r < lo)) & ~work
+            if not new.any():
+                break
+            work |= new
+            self.stats["rounds"] += 1
+        else:
+            raise QPFailure(f"constraint generation did not settle in {self.max_rounds} rounds")
+        self.stats["max_rows"] = max(self.stats["max_rows"], int(work.sum()))
+        self._lam = lam_all
+        return d

@@ -1,0 +1,1 @@
+"""Identification: the output-error estimator and the simulated trials."""

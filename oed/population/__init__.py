@@ -1,0 +1,1 @@
+"""Virtual subjects: drawing a population and the samples of a study's prior."""

@@ -1,0 +1,149 @@
+"""The population comparison's figures and its README.
+
+* :func:`population_figures` -- trace F at each subject's truth per design (box plot), and
+  the subjects each design takes past the stops; the RMS relative error per design.
+* :func:`population_readme` -- the Markdown table of the comparison's summary.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from oed.studies.population import DESIGNS
+
+__all__ = ["population_figures", "population_readme"]
+
+
+def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_path, err_path) -> None:
+    from matplotlib.figure import Figure
+
+    labels = {"prbs": "PRBS", "local_nominal": "local @ nominal",
+              "local_theta_hat": "local @ own θ̂", "robust_expected": "robust expected",
+              "robust_worst_case": "robust worst case"}
+    colors = ["0.6", "tab:blue", "tab:cyan", "tab:green", "tab:red"]
+    s = summary["designs"]
+    n_sub = s[DESIGNS[0]]["subjects"]
+    fig = Figure(figsize=(11, 4.2))
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.6, 1]})
+    data = [per_subject.loc[per_subject["design"] == d, "trace_F_at_truth"].to_numpy()
+            for d in DESIGNS]
+    bp = ax1.boxplot(data, whis=(0, 100), patch_artist=True, widths=0.6)
+    for patch, col in zip(bp["boxes"], colors):
+        patch.set_facecolor(col)
+        patch.set_alpha(0.6)
+    labelled = False
+    for k, (d, v) in enumerate(zip(DESIGNS, data)):
+        past = per_subject.loc[per_subject["design"] == d, "clean_past_stops"].to_numpy(bool)
+        xs = np.full(v.size, k + 1) + np.linspace(-0.15, 0.15, v.size)
+        ax1.plot(xs[~past], v[~past], ".", ms=3, color="k", alpha=0.5)
+        if past.any():
+            ax1.plot(xs[past], v[past], "x", ms=4, color="firebrick", alpha=0.8,
+                     label=None if labelled else "subject past the stops (noise-free)")
+            labelled = True
+    if labelled:
+        ax1.legend(fontsize=7, loc="upper right")
+    ax1.set_yscale("log")
+    ax1.set_xticks(range(1, len(DESIGNS) + 1),
+                   [f"{labels[d]}\n{s[d]['subjects_past_stops_clean']}/{n_sub} past stops"
+                    for d in DESIGNS], fontsize=8)
+    ax1.set(ylabel="trace F at the subject's true θ (log)",
+            title=f"information over {n_sub} subjects (whiskers: min-max)")
+    x = np.arange(len(DESIGNS))
+    clean = [s[d]["subjects_past_stops_clean"] for d in DESIGNS]
+    noisy = [s[d]["subjects_with_trial_past_stops"] for d in DESIGNS]
+    ax2.bar(x - 0.2, clean, 0.4, color=colors, label="noise-free simulation")
+    ax2.bar(x + 0.2, noisy, 0.4, color=colors, alpha=0.45, hatch="//",
+            label="≥ 1 noisy trial")
+    for xi, (a, b) in enumerate(zip(clean, noisy)):
+        ax2.text(xi - 0.2, a, str(a), ha="center", va="bottom", fontsize=8)
+        ax2.text(xi + 0.2, b, str(b), ha="center", va="bottom", fontsize=8)
+    ax2.set_xticks(x, [labels[d] for d in DESIGNS], rotation=30, ha="right", fontsize=8)
+    ax2.set(ylabel="subjects taken past the stops", ylim=(0, n_sub * 1.08),
+            title="safety")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(crit_path, dpi=110)
+
+    p = len(names)
+    cols = 4
+    rows = -(-p // cols)
+    fig = Figure(figsize=(12, 2.6 * rows + 0.6))
+    axes = np.atleast_1d(fig.subplots(rows, cols, sharey=True)).ravel()
+    for ax, n in zip(axes, names):
+        vals = [np.sqrt(per_subject.loc[per_subject["design"] == d, f"relmse_{n}"].dropna()
+                        .to_numpy()) for d in DESIGNS]
+        bp = ax.boxplot(vals, whis=(5, 95), patch_artist=True, widths=0.6, showfliers=False)
+        for patch, col in zip(bp["boxes"], colors):
+            patch.set_facecolor(col)
+            patch.set_alpha(0.6)
+        ax.set_yscale("log")
+        ax.set_title(n, fontsize=9)
+        ax.set_xticks(range(1, len(DESIGNS) + 1), [""] * len(DESIGNS))
+        ax.grid(axis="y", alpha=0.3)
+    for ax in axes[p:]:
+        ax.axis("off")
+    handles = [__import__("matplotlib.patches", fromlist=["Patch"]).Patch(
+        facecolor=c, alpha=0.6, label=labels[d]) for d, c in zip(DESIGNS, colors)]
+    axes[p if p < axes.size else -1].legend(handles=handles, loc="center", fontsize=8)
+    for ax in axes[::cols]:
+        ax.set_ylabel("relative RMS error", fontsize=8)
+    fig.suptitle("per subject: sqrt(mean over its trials of (estimate / truth - 1)^2); "
+                 "boxes: quartiles, whiskers 5-95 % of the subjects", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(err_path, dpi=110)
+
+
+def population_readme(summary: dict, names, command: str) -> str:
+    s = summary["designs"]
+    st = summary["settings"]
+    lines = [f"# Population comparison of {st['study']}", "",
+             f"`{command}`: {st['subjects']} virtual subjects (CV {st['cv']}, seed "
+             f"{st['seed']}), {st['prelim_trials']} prelim PRBS trials each (joint fit from "
+             f"the nominal), {st['trials']} noisy trials per subject and input (fits started "
+             f"at the subject's theta_hat); wall time {st['wall_seconds']:.0f} s with "
+             f"{st['workers']} worker(s).", "",
+             "| design | trace F at truth: median | min | subjects past stops (noise-free) "
+             "| subjects with a noisy trial past stops | median over subjects of RMS relative "
+             "error |", "|---|---|---|---|---|---|"]
+    for d in DESIGNS:
+        v = s[d]
+        lines.append(f"| {d} | {v['trace_F']['median']:.4g} | {v['trace_F']['min']:.4g} | "
+                     f"{v['subjects_past_stops_clean']} | "
+                     f"{v['subjects_with_trial_past_stops']} | {v['rms_relmse_median']:.3g} |")
+    lines += ["", "Relative MSE per parameter, mean over subjects of mean over trials of "
+              "(estimate / truth - 1)^2:", "",
+              "| design | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for d in DESIGNS:
+        lines.append(f"| {d} | " + " | ".join(f"{s[d]['relmse_mean'][n]:.3g}" for n in names)
+                     + " |")
+    c = summary["checks"]
+    a, b = c["worst_case_worst_criterion_at_least_local"], \
+        c["robust_designs_keep_population_inside_stops"]
+    u = c["worst_case_worst_usable_criterion_at_least_local"]
+    lines += ["", "Checks of the issue's done-means:", "",
+              f"* robust worst case's worst criterion no worse than the local designs': "
+              f"**{'holds' if a['holds'] else 'does not hold'}** (worst J: robust worst case "
+              f"{a['robust_worst_case']:.4g}, local nominal {a['local_nominal']:.4g}, local "
+              f"theta_hat {a['local_theta_hat']:.4g}; J = {st['criterion']} criterion, lower "
+              "is better)",
+              f"* no subject past the stops under either robust design: "
+              f"**{'holds' if b['holds'] else 'does not hold'}** (expected: "
+              f"{b['robust_expected']['clean']} noise-free, {b['robust_expected']['noisy_trials']}"
+              f" with a noisy trial; worst case: {b['robust_worst_case']['clean']} / "
+              f"{b['robust_worst_case']['noisy_trials']})",
+              f"* the same comparison when a subject taken past the stops (noise-free) gets "
+              f"no usable trial: **{'holds' if u['holds'] else 'does not hold'}** (worst J: "
+              + ", ".join(f"{k.replace('_', ' ')} " + ("none usable" if u[k] is None else
+                                                        f"{u[k]:.4g}")
+                          for k in ("robust_worst_case", "local_nominal", "local_theta_hat"))
+              + ")", "",
+              ""]
+    cov = summary.get("coverage")
+    if cov:
+        lines += [f"Coverage of the population by the prior ({cov['prior']}): the slowest "
+                  f"closed-loop pole of the samples is at most {cov['prior_slowest_pole_max']:.3g}"
+                  f" 1/s, the subjects' at most {cov['subjects_slowest_pole_max']:.3g} 1/s; "
+                  f"{cov['subjects_slower_than_every_sample']} of {st['subjects']} subjects are "
+                  "slower (more compliant) than every sample.", ""]
+    lines += ["![criterion](criterion.png)", "", "![errors](errors.png)", ""]
+    return "\n".join(lines)

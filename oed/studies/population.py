@@ -1,0 +1,437 @@
+"""The population comparison: which input serves a subject the lab has not met yet?
+
+On ``n`` virtual subjects drawn from the study's prior population
+(:func:`oed.population.draws.draw_subjects` with the prior's CV and a seed of their
+own, distinct from the prior samples' seed), five inputs are compared:
+
+* ``prbs``              -- the study's baseline PRBS;
+* ``local_nominal``     -- the local design at the model's nominal (one u* for everyone);
+* ``local_theta_hat``   -- the local design at each subject's own theta_hat, from a short
+  per-subject preliminary session: ``prelim_trials`` PRBS trials fitted jointly with the
+  study's estimator, started at the nominal;
+* ``robust_expected``, ``robust_worst_case`` -- the robust designs over the prior's K
+  samples (and the nominal, ``design.robust.include_design_theta``), :mod:`oed.design.robust`.
+
+Per subject and input:
+
+* the study's criterion and trace F of the linear maps at the subject's TRUE theta
+  (:meth:`oed.experiment.maps.MapsAt.fim`; cheap, noise-free);
+* the noise-free nonlinear simulation of the subject (:meth:`oed.experiment.subject.VirtualSubject.
+  simulate_clean`): its peaks on the outputs with stops and whether it passes them;
+* ``trials`` noisy trials (sensor and the study's motor noise), each fitted alone with the
+  study's estimator, started at the subject's theta_hat (what the lab holds after the
+  prelim session); the relative error ``est / truth - 1`` per parameter and the trials'
+  ``hit_stops``.  The trial ``j`` of subject ``i`` has the same noise under every input
+  (common random numbers), so the inputs differ only by the input.
+
+Seeds: subject ``i``'s prelim trial ``k`` uses ``SeedSequence([seed, i, 0, k])`` and its
+trial ``j`` ``SeedSequence([seed, i, 1, j])``; every fit has a fixed start set.  Each
+subject is one task, so the results are the same bit for bit for any number of worker
+processes.
+
+A computation that returns data; the ``oed population`` stage writes the files.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import numpy as np
+import pandas as pd
+
+from oed.identification.estimator import estimator_for
+from oed.design import SCPOptions, build_problem, prbs_starts, run_multistart, successive_qp
+from oed.design.problem import InfeasibleStartError
+from oed.design.robust import feasible_start
+from oed.errors import ConfigError
+from oed.experiment.information import criterion as make_criterion
+from oed.population.draws import draw_subjects
+from oed.experiment.setup import Experiment
+from oed.experiment.subject import VirtualSubject
+from oed.parallel import bind_to_parent, default_workers, digest, parse_workers, run_tasks
+
+__all__ = ["DESIGNS", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
+           "check_population_args", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
+           "evaluate_subject", "run_population", "summarize"]
+
+log = logging.getLogger(__name__)
+
+#: The compared inputs, in the order of the tables and figures
+DESIGNS = ("prbs", "local_nominal", "local_theta_hat", "robust_expected", "robust_worst_case")
+MAX_SUBJECTS, MAX_TRIALS, MAX_PRELIM = 1000, 100, 20
+
+
+# ------------------------------------------------------------------ arguments
+def _int_in(name: str, value, lo: int, hi: int) -> int:
+    ok = not isinstance(value, bool) and isinstance(value, (int, np.integer))
+    if not ok or not lo <= int(value) <= hi:
+        raise ConfigError(f"{name}: value {value!r} is outside the allowed range [{lo}, {hi}] "
+                          "(an integer)")
+    return int(value)
+
+
+def check_population_args(study, subjects: int, trials: int, prelim_trials: int,
+                          seed) -> int:
+    """Validate the population's size and seed against the study; the seed to use.
+
+    Parameters
+    ----------
+    study : StudyConfig
+    subjects : 1..MAX_SUBJECTS; trials : 1..MAX_TRIALS; prelim_trials : 1..MAX_PRELIM
+    seed : int >= 0 or None (default: ``trials.seed``)
+
+    Raises
+    ------
+    ConfigError
+        A value out of range; no drawn prior (the population's CV); the population seed
+        equal to the prior's (the subjects would be the prior's samples).
+    """
+    _int_in("--subjects", subjects, 1, MAX_SUBJECTS)
+    _int_in("--trials", trials, 1, MAX_TRIALS)
+    _int_in("--prelim-trials", prelim_trials, 1, MAX_PRELIM)
+    prior = study.prior
+    if prior is None:
+        raise ConfigError(f"{study.source}: field 'prior': is missing (the population is drawn "
+                          "from it and the robust designs use its samples)")
+    if prior.kind != "draw":
+        raise ConfigError(f"{study.source}: field 'prior': the population comparison needs a "
+                          "drawn prior {cv, seed, samples} (its cv draws the population); a "
+                          "file prior has no cv")
+    seed = study.trials.seed if seed is None else seed
+    _int_in("--seed", seed, 0, 2 ** 32 - 1)
+    if int(seed) == int(prior.seed):
+        raise ConfigError(f"--seed: value {seed} equals the prior's seed (field 'prior.seed'); "
+                          "the population must be drawn apart from the design's samples")
+    if prior.safety is not None and int(seed) == int(prior.safety.seed):
+        raise ConfigError(f"--seed: value {seed} equals the safety cover's seed (field "
+                          "'prior.safety.seed'); the population must be drawn apart from the "
+                          "samples the robust designs are kept safe for")
+    return int(seed)
+
+
+def population_subjects(study, n: int, seed: int) -> np.ndarray:
+    """The ``n`` virtual subjects (n, p): draws of the prior's population with ``seed``."""
+    return draw_subjects(study.model, np.asarray(study.prior.cv), n, seed)
+
+
+def slowest_pole(model, theta) -> float:
+    """The largest real part of the linearized closed loop's poles at theta (1/s; < 0)."""
+    return float(np.max(np.real(model.poles(theta))))
+
+
+def coverage(exp, subjects: np.ndarray, past: dict | None = None) -> dict:
+    """How well the prior's samples cover the population, by the slowest closed-loop pole.
+
+    A subject whose slowest pole is slower (closer to 0) than every sample's is more
+    compliant than any subject the robust designs were made safe for.
+
+    Parameters
+    ----------
+    exp : oed.experiment.setup.Experiment (its study has a prior)
+    subjects : (n, p) the population
+    past : {design: (n,) bool} subjects past the stops (noise-free), optional
+
+    Returns
+    -------
+    dict: the samples' and the subjects' slowest poles, the number of subjects outside
+    the samples' range and, per design in ``past``, how many of its subjects past the
+    stops are outside it
+    """
+    from oed.population.prior import prior_samples
+
+    thetas, desc = prior_samples(exp.study, exp.study.model.nominal)
+    ps = np.array([slowest_pole(exp.model, th) for th in thetas])
+    pp = np.array([slowest_pole(exp.model, th) for th in subjects])
+    outside = pp > ps.max()
+    out = {"prior": desc, "prior_slowest_poles": ps.tolist(),
+           "prior_slowest_pole_max": float(ps.max()),
+           "subjects_slowest_pole_max": float(pp.max()),
+           "subjects_slower_than_every_sample": int(outside.sum())}
+    for d, flags in (past or {}).items():
+        flags = np.asarray(flags, bool)
+        out[f"{d}_past_stops_outside_prior_range"] = int((flags & outside).sum())
+        out[f"{d}_past_stops_inside_prior_range"] = int((flags & ~outside).sum())
+    return out
+
+
+# ------------------------------------------------------------------ designs
+def _design_info(res) -> dict:
+    return {"status": res.status, "iterations": int(res.iterations),
+            "seconds": float(res.seconds), "ratio": float(res.ratio)}
+
+
+def local_design(exp, theta, solver=None, workers: int = 1):
+    """The local design of the study at ``theta`` (the study's design settings and starts).
+
+    Parameters
+    ----------
+    exp : oed.experiment.setup.Experiment
+    theta : (p,) the design theta (stable)
+    solver : override of design.solver
+    workers : processes of the multistart (1: in this process)
+
+    Returns
+    -------
+    (u (N,) in the model's input unit, info dict: status, iterations, seconds, ratio)
+
+    When the PRBS itself passes an output limit at ``theta``, the design starts from
+    its largest feasible scaling (:func:`oed.design.robust.feasible_start`).
+    """
+    study = exp.study
+    prob = build_problem(exp.maps.at(theta), study.design, exp.baseline(),
+                         source=str(study.source))
+    prob = feasible_start(prob)
+    starts = prbs_starts(prob, study.prbs, study.design.multistart)
+    res = run_multistart(prob, successive_qp, SCPOptions.from_config(study.design, solver),
+                         starts, workers=workers)
+    return res.u, _design_info(res)
+
+
+def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, dict]:
+    """The inputs every subject gets: PRBS, local at the nominal, robust expected and worst case.
+
+    Returns
+    -------
+    (inputs {name: (N,)}, info {name: dict}); the robust designs' info holds the prior's
+    description, K and each mode's criterion over its samples.
+    """
+    from oed.design.safety import prior_safety_cover, robust_design
+    from oed.population.prior import prior_samples
+
+    study = exp.study
+    nominal = study.model.nominal
+    u_prbs = exp.baseline()
+    inputs, info = {"prbs": u_prbs}, {"prbs": {"status": "baseline"}}
+    inputs["local_nominal"], info["local_nominal"] = local_design(exp, nominal, solver, workers)
+    thetas, desc = prior_samples(study, nominal)
+    local = build_problem(exp.maps.at(nominal), study.design, u_prbs, source=str(study.source))
+    cover, cover_desc = prior_safety_cover(study, local)
+    for mode in ("expected", "worst_case"):
+        cres = robust_design(local, exp.maps, thetas, mode,
+                             SCPOptions.from_config(study.design, solver),
+                             lambda p: prbs_starts(p, study.prbs, study.design.multistart),
+                             cover, workers=workers)
+        res, prob = cres.result, cres.problem
+        rs = prob.summary(res.u)
+        alpha = float(np.max(np.abs(cres.first_start)) / max(np.max(np.abs(u_prbs)), 1e-300))
+        info[f"robust_{mode}"] = {**_design_info(res), "prior": desc, "K": int(len(thetas)),
+                                  "start_scale_of_prbs": alpha,
+                                  "J_mean": rs["J_mean"], "J_worst": rs["J_worst"],
+                                  "J_prbs_mean": rs["J_prbs_mean"],
+                                  "J_prbs_worst": rs["J_prbs_worst"],
+                                  "design_seconds": float(cres.seconds),
+                                  "safety_cover": None if cover is None else
+                                  {**cres.summary(), "cover": cover_desc}}
+        inputs[f"robust_{mode}"] = res.u
+        log.info("robust %s design over %d samples: %s, %d iterations", mode, len(thetas),
+                 res.status, res.iterations)
+    return inputs, info
+
+
+# ------------------------------------------------------------------ one subject
+_CTX: dict = {}
+
+
+def _context(study) -> dict:
+    """The per-process model, maps, estimator and criterion (built once per process)."""
+    key = digest(study)
+    if _CTX.get("key") != key:
+        exp = Experiment.from_study(study)
+        _CTX.clear()
+        _CTX.update(key=key, study=study, exp=exp, est=estimator_for(exp),
+                    crit=make_criterion(study.design.criterion))
+    return _CTX
+
+
+def _init_worker(parent: int, study) -> None:
+    bind_to_parent(parent)
+    logging.getLogger("oed").setLevel(logging.ERROR)     # the parent summarizes
+    _context(study)
+
+
+def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
+                     trials: int, prelim_trials: int, solver=None) -> dict:
+    """Everything the comparison measures on one virtual subject.
+
+    Parameters
+    ----------
+    study : the loaded study (:class:`oed.app.config.StudyConfig`)
+    index : the subject's index i (its seeds are ``(seed, i, ...)``)
+    theta_true : (p,) the subject
+    inputs : {design name: (N,)} the shared inputs (every name of :data:`DESIGNS` but
+        ``local_theta_hat``, which is designed here)
+    seed : the population seed
+    trials : noisy trials per input; prelim_trials : PRBS trials of the prelim session
+
+    Returns
+    -------
+    dict with ``subject`` (one subjects.csv row), ``rows`` (one per_subject.csv row per
+    design, without the summary columns), ``trials`` (one trials.csv row per fit) and
+    ``u_theta_hat`` (N,)
+    """
+    c = _context(study)
+    study, exp, est, crit = c["study"], c["exp"], c["est"], c["crit"]
+    names = study.model.names
+    theta_true = np.asarray(theta_true, dtype=float)
+    t0 = time.perf_counter()
+    subject = VirtualSubject.from_study(study, theta_true, motor_noise=study.trials.motor_noise)
+    u_prbs = inputs["prbs"]
+    # the prelim session: PRBS trials, one joint fit from the nominal
+    ys = [subject.simulate(u_prbs, seed=np.random.SeedSequence([seed, index, 0, k])).y
+          for k in range(prelim_trials)]
+    ys = [y for y in ys if np.all(np.isfinite(y))]      # a subject who fell gives no data
+    pre = est.fit(np.array([u_prbs] * len(ys)), np.array(ys), theta0=study.model.nominal,
+                  multistarts=study.trials.multistarts, seed=0) if ys else None
+    theta_hat = pre.theta if pre is not None else np.full(len(names), np.nan)
+    hat_ok = bool(np.all(np.isfinite(theta_hat)) and exp.model.is_stable(theta_hat))
+    if not hat_ok:
+        theta_hat = study.model.nominal.copy()
+    try:
+        u_hat, dinfo = local_design(exp, theta_hat, solver, workers=1)
+    except InfeasibleStartError as exc:      # no feasible scaling of the PRBS at theta_hat
+        u_hat, dinfo = u_prbs, {"status": f"infeasible start ({exc}); the PRBS is used",
+                                "iterations": 0, "seconds": 0.0, "ratio": 1.0}
+    all_inputs = {**inputs, "local_theta_hat": u_hat}
+    at_true = exp.maps.at(theta_true)
+    stops = dict(zip(subject.stop_outputs, subject.stops))
+    noisy = [np.random.SeedSequence([seed, index, 1, j]) for j in range(trials)]
+    rows, fits = [], []
+    for d in DESIGNS:
+        u = all_inputs[d]
+        F = at_true.fim(u)
+        clean, peak = subject.simulate_clean(u)
+        past = bool(not np.all(np.isfinite(clean)) or np.any(peak > subject.stops))
+        errs, hits, conv, fell = [], 0, 0, 0
+        for j, ss in enumerate(noisy):
+            tr = subject.simulate(u, seed=ss)
+            if tr.finite:
+                f = est.fit(u, tr.y, theta0=theta_hat, multistarts=study.trials.multistarts,
+                            seed=j)
+                est_theta, converged, cost = f.theta, bool(f.converged), float(f.cost)
+                rel = est_theta / theta_true - 1.0
+                errs.append(rel)
+            else:            # the loop diverged (the subject fell): no data to fit
+                est_theta, converged, cost = np.full(len(names), np.nan), False, np.nan
+                rel = est_theta
+                fell += 1
+            hits += bool(tr.hit_stops)
+            conv += converged
+            fits.append({"subject": index, "design": d, "trial": j,
+                         **dict(zip(names, map(float, est_theta))),
+                         **{f"relerr_{n}": float(v) for n, v in zip(names, rel)},
+                         "converged": converged, "cost": cost, "diverged": not tr.finite,
+                         "hit_stops": bool(tr.hit_stops),
+                         **{f"peak_{n}": float(v) for n, v in zip(subject.stop_outputs,
+                                                                   tr.peak)}})
+        errs = np.array(errs).reshape(-1, len(names))      # the fitted trials only
+        relmse = np.mean(errs ** 2, axis=0) if len(errs) else np.full(len(names), np.nan)
+        rows.append({"subject": index, "design": d,
+                     "criterion_at_truth": float(crit.value(F)),
+                     "trace_F_at_truth": float(np.trace(F)),
+                     **{f"clean_peak_{n}": float(v) for n, v in zip(stops, peak)},
+                     "clean_past_stops": past, "trials": trials,
+                     "trials_hit_stops": int(hits), "trials_converged": int(conv),
+                     "trials_diverged": int(fell),
+                     **{f"relmse_{n}": float(v) for n, v in zip(names, relmse)},
+                     "rms_relmse": float(np.sqrt(np.mean(relmse)))})
+    sub = {"subject": index, **{n: float(v) for n, v in zip(names, theta_true)},
+           **{f"theta_hat_{n}": float(v) for n, v in zip(names, theta_hat)},
+           "prelim_trials": prelim_trials, "prelim_fitted": len(ys),
+           "prelim_converged": bool(pre is not None and pre.converged),
+           "theta_hat_used": bool(hat_ok),
+           "local_design_status": dinfo["status"], "local_design_ratio": dinfo["ratio"]}
+    log.info("subject %d evaluated in %.1f s", index, time.perf_counter() - t0)
+    return {"subject": sub, "rows": rows, "trials": fits, "u_theta_hat": np.asarray(u_hat)}
+
+
+def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials: int,
+                   prelim_trials: int, workers: int | None = None, progress: bool = True,
+                   solver=None) -> list:
+    """:func:`evaluate_subject` of every subject, in subject order, on a process pool.
+
+    ``workers`` = 1 runs here; otherwise a spawn pool with one BLAS thread per process.
+    Each subject is one task with its own seeds, so the results do not depend on
+    ``workers``.
+    """
+    workers = default_workers() if workers is None else parse_workers(workers)
+    workers = max(1, min(workers, len(subjects)))
+    shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
+    args = [(study, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver)
+            for i, th in enumerate(subjects)]
+    return run_tasks(evaluate_subject, args, workers, _init_worker, (os.getpid(), study),
+                     desc="population", unit="subject", progress=progress)
+
+
+# ------------------------------------------------------------------ summary
+def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
+    """Per design: the criterion's distribution over the subjects, the relative MSE per
+    parameter (mean and median over the subjects) and the stop counts; and the two
+    checks of the issue's done-means.
+
+    Parameters
+    ----------
+    per_subject : the per_subject.csv frame (one row per subject and design)
+    names : the estimated parameters
+    criterion : the study's criterion name (T: J = -trace F)
+    """
+    out = {}
+    for d in DESIGNS:
+        g = per_subject[per_subject["design"] == d]
+        tr, J = g["trace_F_at_truth"].to_numpy(), g["criterion_at_truth"].to_numpy()
+        out[d] = {
+            "subjects": int(len(g)),
+            "trace_F": {"median": float(np.median(tr)), "min": float(np.min(tr)),
+                        "q25": float(np.quantile(tr, 0.25)), "q75": float(np.quantile(tr, 0.75)),
+                        "max": float(np.max(tr))},
+            "criterion": {"median": float(np.median(J)), "worst": float(np.max(J)),
+                          "best": float(np.min(J))},
+            "relmse_mean": {n: float(g[f"relmse_{n}"].mean()) for n in names},
+            "relmse_median": {n: float(g[f"relmse_{n}"].median()) for n in names},
+            "rms_relmse_median": float(g["rms_relmse"].median()),   # NaN skipped
+            "subjects_past_stops_clean": int(g["clean_past_stops"].sum()),
+            "subjects_with_trial_past_stops": int((g["trials_hit_stops"] > 0).sum()),
+            "trials_past_stops": int(g["trials_hit_stops"].sum()),
+            "trials": int(g["trials"].sum()),
+            "fits_converged": int(g["trials_converged"].sum()),
+            "trials_diverged": int(g["trials_diverged"].sum()),
+            "subjects_without_fitted_trial": int(g["rms_relmse"].isna().sum()),
+        }
+    worst = {d: out[d]["criterion"]["worst"] for d in DESIGNS}
+    local_worst = min(worst["local_nominal"], worst["local_theta_hat"])
+    # the lab's accounting: a trial that takes the seat past its stops is aborted and
+    # carries no usable information (worst_usable None: some subject gets none)
+    usable = {}
+    for d in DESIGNS:
+        g = per_subject[per_subject["design"] == d]
+        inside = ~g["clean_past_stops"].astype(bool).to_numpy()
+        out[d]["subjects_without_usable_trial"] = int((~inside).sum())
+        usable[d] = float(np.max(g["criterion_at_truth"].to_numpy()[inside])) \
+            if inside.all() else None
+        out[d]["criterion"]["worst_usable"] = usable[d]
+    locals_usable = [usable[d] for d in ("local_nominal", "local_theta_hat")]
+    checks = {
+        "worst_case_worst_criterion_at_least_local": {
+            "holds": bool(worst["robust_worst_case"] <= local_worst),
+            "robust_worst_case": worst["robust_worst_case"],
+            "local_nominal": worst["local_nominal"], "local_theta_hat": worst["local_theta_hat"],
+            "note": f"criterion {criterion} to be minimized (T: -trace F); 'at least' = the "
+                    "robust worst-case design's worst subject is no worse than the better of "
+                    "the two local designs' worst subjects"},
+        "worst_case_worst_usable_criterion_at_least_local": {
+            "holds": bool(usable["robust_worst_case"] is not None and all(
+                u is None or usable["robust_worst_case"] <= u for u in locals_usable)),
+            "robust_worst_case": usable["robust_worst_case"],
+            "local_nominal": usable["local_nominal"],
+            "local_theta_hat": usable["local_theta_hat"],
+            "note": "the same comparison when a subject taken past the stops (noise-free) "
+                    "gets no usable trial: null = some subject of the design gets none"},
+        "robust_designs_keep_population_inside_stops": {
+            "holds": bool(all(out[d]["subjects_past_stops_clean"] == 0
+                              and out[d]["subjects_with_trial_past_stops"] == 0
+                              for d in ("robust_expected", "robust_worst_case"))),
+            **{d: {"clean": out[d]["subjects_past_stops_clean"],
+                   "noisy_trials": out[d]["subjects_with_trial_past_stops"]}
+               for d in ("robust_expected", "robust_worst_case")}},
+    }
+    return {"designs": out, "checks": checks}

@@ -1,0 +1,289 @@
+"""The variance table: estimates under the PRBS vs the optimal input (the paper's Table 1).
+
+Plain pandas/numpy over an estimates frame; no files.  Confidence intervals
+on a sample variance use the chi-square law of ``(n - 1) s^2 / sigma^2`` and
+on a ratio of two independent sample variances the F law (both assume
+normally distributed estimates, which the Cramer-Rao regime implies); on a
+bias (mean - truth) Student's t; on the ratio of two mean squared errors a
+percentile bootstrap (:data:`BOOTSTRAP` resamples of each input's trials,
+fixed seed, so the table is reproducible to the bit).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+__all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line"]
+
+#: Bootstrap resamples of the MSE-ratio interval, and their seed.
+BOOTSTRAP = 2000
+_BOOTSTRAP_SEED = 0
+
+
+def _var_ci(s2, n, level):
+    a = 1.0 - level
+    lo = (n - 1) * s2 / stats.chi2.ppf(1 - a / 2, n - 1)
+    hi = (n - 1) * s2 / stats.chi2.ppf(a / 2, n - 1)
+    return lo, hi
+
+
+def _mse_ratio_ci(x_num, x_den, truth, level):
+    """Percentile-bootstrap interval of mse(x_num) / mse(x_den) about ``truth``."""
+    if x_num.size < 2 or x_den.size < 2:
+        return np.nan, np.nan
+    rng = np.random.default_rng(_BOOTSTRAP_SEED)
+    a = (x_num - truth) ** 2
+    b = (x_den - truth) ** 2
+    ia = rng.integers(0, a.size, (BOOTSTRAP, a.size))
+    ib = rng.integers(0, b.size, (BOOTSTRAP, b.size))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = a[ia].mean(axis=1) / b[ib].mean(axis=1)
+    q = 0.5 * (1.0 - level)
+    lo, hi = np.quantile(r, [q, 1.0 - q])
+    return float(lo), float(hi)
+
+
+def _ratio_ci(r, n_num, n_den, level):
+    a = 1.0 - level
+    lo = r / stats.f.ppf(1 - a / 2, n_num - 1, n_den - 1)
+    hi = r / stats.f.ppf(a / 2, n_num - 1, n_den - 1)
+    return lo, hi
+
+
+def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: dict,
+                   level: float = 0.95, published: dict | None = None,
+                   bounds: dict | None = None) -> pd.DataFrame:
+    """Per parameter: true value, mean and variance under each input, ratios and intervals.
+
+    Parameters
+    ----------
+    estimates : DataFrame with columns ``input`` (prbs|optimal), ``converged`` and one
+        column per parameter; only converged fits enter the statistics
+    names, units : parameter names and units
+    theta_true : (p,) the virtual subject
+    crb_var : {'prbs': (p,), 'optimal': (p,), ...} Cramer-Rao variances of one trial;
+        further keys (the labs' baselines, e.g. 'prts') add their columns and
+        ``ratio_optimal_vs_KEY = var_optimal / var_KEY`` with its interval,
+        ``ratio_KEY_vs_prbs`` and ``crb_ratio_optimal_vs_KEY``
+    level : confidence level of the intervals
+    published : {name: (variance under the PRBS, variance under u*)}, optional
+        Variances a publication reports (the reference study: the paper's Table 1,
+        given in the study file); their ratio is the ``paper_ratio`` column
+
+    Returns
+    -------
+    DataFrame, one row per parameter; ``ratio = var_optimal / var_prbs``.
+    """
+    est = estimates[estimates["converged"].astype(bool)]
+    groups = {k: est[est["input"] == k] for k in ("prbs", "optimal")}
+    # further inputs (the labs' baselines): those with a CRB, in its order
+    extra = {k: est[est["input"] == k] for k in crb_var if k not in groups}
+    rows = []
+    for i, (name, unit) in enumerate(zip(names, units)):
+        row = {"parameter": name, "unit": unit, "true": float(theta_true[i])}
+        for k, g in groups.items():
+            _input_columns(row, g, k, name, i, crb_var, level, bounds)
+        r = row["var_optimal"] / row["var_prbs"]
+        row["ratio"] = r
+        row["ratio_ci_low"], row["ratio_ci_high"] = (
+            _ratio_ci(r, row["n_optimal"], row["n_prbs"], level)
+            if row["n_optimal"] > 1 and row["n_prbs"] > 1 else (np.nan, np.nan))
+        row["crb_ratio"] = row["crb_var_optimal"] / row["crb_var_prbs"]
+        row["mse_ratio"] = row["mse_optimal"] / row["mse_prbs"]
+        row["mse_ratio_ci_low"], row["mse_ratio_ci_high"] = _mse_ratio_ci(
+            groups["optimal"][name].to_numpy(dtype=float),
+            groups["prbs"][name].to_numpy(dtype=float), row["true"], level)
+        pv = (published or {}).get(name)
+        row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
+        for k in extra:
+            _input_columns(row, extra[k], k, name, i, crb_var, level, bounds)
+            r = row["var_optimal"] / row[f"var_{k}"]
+            row[f"ratio_optimal_vs_{k}"] = r
+            row[f"ratio_optimal_vs_{k}_ci_low"], row[f"ratio_optimal_vs_{k}_ci_high"] = (
+                _ratio_ci(r, row["n_optimal"], row[f"n_{k}"], level)
+                if row["n_optimal"] > 1 and row[f"n_{k}"] > 1 else (np.nan, np.nan))
+            row[f"ratio_{k}_vs_prbs"] = row[f"var_{k}"] / row["var_prbs"]
+            row[f"crb_ratio_optimal_vs_{k}"] = row["crb_var_optimal"] / row[f"crb_var_{k}"]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_var: dict,
+                   level: float, bounds: dict | None = None) -> None:
+    """Mean, bias, MSE, variance with its interval and the CRB of one input, into ``row``."""
+    x = g[name].to_numpy(dtype=float)
+    n = x.size
+    row[f"n_{k}"] = n
+    row[f"mean_{k}"] = float(np.mean(x)) if n else np.nan
+    row[f"bias_{k}"] = row[f"mean_{k}"] - row["true"]
+    half = stats.t.ppf(0.5 + level / 2, n - 1) * np.std(x, ddof=1) / np.sqrt(n) \
+        if n > 1 else np.nan
+    row[f"bias_{k}_ci_low"], row[f"bias_{k}_ci_high"] = row[f"bias_{k}"] - half, \
+        row[f"bias_{k}"] + half
+    row[f"mse_{k}"] = float(np.mean((x - row["true"]) ** 2)) if n else np.nan
+    s2 = float(np.var(x, ddof=1)) if n > 1 else np.nan
+    row[f"var_{k}"] = s2
+    lo, hi = _var_ci(s2, n, level) if n > 1 else (np.nan, np.nan)
+    row[f"var_{k}_ci_low"], row[f"var_{k}_ci_high"] = lo, hi
+    row[f"crb_var_{k}"] = float(crb_var[k][i])
+    # robust statistics: the median and 1.4826 x the median absolute deviation (the std of
+    # a normal law), which a tail of far-off fits does not inflate
+    row[f"median_{k}"] = float(np.median(x)) if n else np.nan
+    row[f"robust_sd_{k}"] = float(1.4826 * np.median(np.abs(x - np.median(x)))) if n else np.nan
+    for b, per_input in (bounds or {}).items():
+        row[f"{b}_var_{k}"] = float(per_input[k][i]) if k in per_input else np.nan
+
+
+def baseline_names(table: pd.DataFrame) -> list:
+    """The further inputs (the labs' baselines) a variance table compares u* with."""
+    return [c[len("ratio_optimal_vs_"):] for c in table.columns
+            if c.startswith("ratio_optimal_vs_") and not c.endswith(("_ci_low", "_ci_high"))]
+
+
+def findings(table: pd.DataFrame) -> dict:
+    """Counts a reader needs to judge the claim: where u* lowers the variance, and by how much."""
+    lower = table["ratio"] < 1
+    sig = table["ratio_ci_high"] < 1
+    crb_lower = table["crb_ratio"] < 1
+    within = (table["var_prbs_ci_low"] <= table["crb_var_prbs"]) & \
+             (table["crb_var_prbs"] <= table["var_prbs_ci_high"])
+    within_opt = (table["var_optimal_ci_low"] <= table["crb_var_optimal"]) & \
+                 (table["crb_var_optimal"] <= table["var_optimal_ci_high"])
+    extra_bounds = sorted({c[:-len("_var_prbs")] for c in table.columns
+                           if c.endswith("_var_prbs") and c not in ("crb_var_prbs",)
+                           and not c.startswith(("var_", "mean_"))})
+    inside = {f"{b}_inside_ci_{k}": int(((table[f"var_{k}_ci_low"] <= table[f"{b}_var_{k}"])
+                                        & (table[f"{b}_var_{k}"] <= table[f"var_{k}_ci_high"]))
+                                       .sum())
+              for b in extra_bounds for k in ("prbs", "optimal")}
+    # the median's standard error is sqrt(pi / 2) sigma / sqrt(n) for a normal law
+    median_ok = {k: int((np.abs(table[f"median_{k}"] - table["true"])
+                         <= 1.96 * np.sqrt(np.pi / 2) * table[f"robust_sd_{k}"]
+                         / np.sqrt(table[f"n_{k}"])).sum()) for k in ("prbs", "optimal")}
+    unbiased = {k: int(((table[f"bias_{k}_ci_low"] <= 0) & (table[f"bias_{k}_ci_high"] >= 0))
+                       .sum()) for k in ("prbs", "optimal")}
+    return {
+        "n_parameters": int(len(table)),
+        "lower_mse": int((table["mse_ratio"] < 1).sum()),
+        "significantly_lower_mse": int((table["mse_ratio_ci_high"] < 1).sum()),
+        "significantly_higher_mse": int((table["mse_ratio_ci_low"] > 1).sum()),
+        "bias_not_significant_prbs": unbiased["prbs"],
+        "bias_not_significant_optimal": unbiased["optimal"],
+        "median_bias_not_significant_prbs": median_ok["prbs"],
+        "median_bias_not_significant_optimal": median_ok["optimal"],
+        "larger_bias": int((table["bias_optimal"].abs() > table["bias_prbs"].abs()).sum()),
+        "lower_variance": int(lower.sum()),
+        "significantly_lower": int(sig.sum()),
+        "crb_predicts_lower": int(crb_lower.sum()),
+        "median_ratio": float(np.median(table["ratio"])),
+        "geometric_mean_ratio": float(np.exp(np.mean(np.log(table["ratio"])))),
+        "crb_inside_ci_prbs": int(within.sum()),
+        "crb_inside_ci_optimal": int(within_opt.sum()),
+        **inside,
+        "paper_lower_variance": int((table["paper_ratio"] < 1).sum()),
+        **({"lab_baselines": {k: {
+            "optimal_lower_variance": int((table[f"ratio_optimal_vs_{k}"] < 1).sum()),
+            "optimal_significantly_lower": int((table[f"ratio_optimal_vs_{k}_ci_high"] < 1).sum()),
+            "median_ratio_optimal_vs": float(np.median(table[f"ratio_optimal_vs_{k}"])),
+            "crb_predicts_optimal_lower": int((table[f"crb_ratio_optimal_vs_{k}"] < 1).sum()),
+            "lower_variance_than_prbs": int((table[f"ratio_{k}_vs_prbs"] < 1).sum()),
+            "median_ratio_vs_prbs": float(np.median(table[f"ratio_{k}_vs_prbs"])),
+        } for k in baseline_names(table)}} if baseline_names(table) else {}),
+    }
+
+
+def summary_line(f: dict) -> str:
+    """The one line a lab reads first (from :func:`findings`)."""
+    n = f["n_parameters"]
+    return (f"u* gives a lower MSE for **{f['lower_mse']} of {n}** parameters "
+            f"({f['significantly_lower_mse']} significantly, {f['significantly_higher_mse']} "
+            f"significantly higher); the bias is not significant for "
+            f"{f['bias_not_significant_prbs']} (PRBS) and {f['bias_not_significant_optimal']} "
+            f"(u*) of {n} (of the median: {f['median_bias_not_significant_prbs']} and "
+            f"{f['median_bias_not_significant_optimal']}); the Cramer-Rao variance lies "
+            f"inside the 95 % interval of the "
+            f"Monte-Carlo variance for {f['crb_inside_ci_prbs']} (PRBS) and "
+            f"{f['crb_inside_ci_optimal']} (u*)"
+            + "".join(f"; the {_BOUND_WORDS.get(b, b)} for {f[f'{b}_inside_ci_prbs']} (PRBS) "
+                      f"and {f[f'{b}_inside_ci_optimal']} (u*)"
+                      for b in _BOUND_WORDS if f"{b}_inside_ci_prbs" in f) + ".")
+
+
+#: How the summary line names the further bounds of :func:`variance_table`.
+_BOUND_WORDS = {"crb_total": "Cramer-Rao variance with the motor noise's output covariance",
+                "sandwich": "estimator's predicted (sandwich) variance"}
+
+
+def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> str:
+    """A readable Markdown table (no extra dependency)."""
+    cols = [("parameter", "param"), ("true", "true"), ("bias_prbs", "bias PRBS (95% CI)"),
+            ("var_prbs", "var PRBS"), ("bias_optimal", "bias u* (95% CI)"),
+            ("var_optimal", "var u*"),
+            ("ratio", "ratio u*/PRBS"), ("ratio_ci", "95% CI"), ("crb_ratio", "CRB ratio"),
+            ("mse_ratio", "MSE ratio (95% CI)"),
+            ("crb_var_prbs", "CRB var PRBS"), ("crb_var_optimal", "CRB var u*"),
+            ("paper_ratio", "paper ratio")]
+    has_paper = bool(table["paper_ratio"].notna().any())
+    if not has_paper:
+        cols = cols[:-1]
+    for b, head in (("crb_total", "CRB+motor"), ("sandwich", "sandwich")):
+        if f"{b}_var_prbs" in table.columns:
+            at = len(cols) - (1 if has_paper else 0)
+            cols[at:at] = [(f"{b}_var_prbs", f"{head} var PRBS"),
+                           (f"{b}_var_optimal", f"{head} var u*")]
+    lines = [f"### {title}", "", "| " + " | ".join(h for _, h in cols) + " |",
+             "|" + "|".join("---" for _ in cols) + "|"]
+    for _, r in table.iterrows():
+        cells = []
+        for key, _ in cols:
+            if key == "parameter":
+                cells.append(f"{r['parameter']} ({r['unit']})" if r["unit"] else r["parameter"])
+            elif key == "ratio_ci":
+                cells.append(f"[{r['ratio_ci_low']:.3g}, {r['ratio_ci_high']:.3g}]")
+            elif key in ("bias_prbs", "bias_optimal"):
+                sig = not (r[f"{key}_ci_low"] <= 0 <= r[f"{key}_ci_high"])
+                cell = (f"{r[key]:.3g} [{r[f'{key}_ci_low']:.3g}, {r[f'{key}_ci_high']:.3g}]")
+                cells.append(f"**{cell}**" if sig else cell)
+            elif key == "mse_ratio":
+                cells.append(f"{r['mse_ratio']:.3g} [{r['mse_ratio_ci_low']:.3g}, "
+                             f"{r['mse_ratio_ci_high']:.3g}]")
+            else:
+                cells.append(f"{r[key]:.4g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    n = int(table["n_prbs"].iloc[0]), int(table["n_optimal"].iloc[0])
+    lines += ["", f"{n[0]} PRBS and {n[1]} optimal-input fits (converged only). ratio = variance "
+              "under u* / variance under the PRBS (< 1: u* is better); CRB = Cramer-Rao variance "
+              "of one trial predicted by F at the virtual subject (sensor noise only); CRB+motor = the same with "
+              "the output covariance the motor noise adds (through the linearized loop); "
+              "sandwich = the output-error estimator's predicted variance under that noise; bias = mean - true value, bold where its "
+              "95 % interval excludes 0; MSE ratio = mean squared error about the "
+              "true value (variance + bias^2), u* / PRBS, with a bootstrap 95 % interval"
+              + (f"; paper ratio = {published_source or 'the published variances'}."
+                 if has_paper else ".")]
+    extra = baseline_names(table)
+    if extra:
+        lines += ["", _baselines_markdown(table, extra)]
+    return "\n".join(lines) + "\n"
+
+
+def _baselines_markdown(table: pd.DataFrame, extra: list) -> str:
+    """The variances under every input side by side, with u* against each lab baseline."""
+    from oed.design.baselines import LABELS as label
+    heads = ["param", "var PRBS", *[f"var {label.get(k, k)}" for k in extra], "var u*",
+             *[f"u*/{label.get(k, k)} (95% CI)" for k in extra],
+             *[f"CRB u*/{label.get(k, k)}" for k in extra]]
+    lines = ["The labs' baselines (each at its largest feasible amplitude) beside the PRBS "
+             "and u*:", "", "| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads)
+             + "|"]
+    for _, r in table.iterrows():
+        cells = [r["parameter"], f"{r['var_prbs']:.4g}",
+                 *[f"{r[f'var_{k}']:.4g}" for k in extra], f"{r['var_optimal']:.4g}",
+                 *[f"{r[f'ratio_optimal_vs_{k}']:.3g} [{r[f'ratio_optimal_vs_{k}_ci_low']:.3g}, "
+                   f"{r[f'ratio_optimal_vs_{k}_ci_high']:.3g}]" for k in extra],
+                 *[f"{r[f'crb_ratio_optimal_vs_{k}']:.3g}" for k in extra]]
+        lines.append("| " + " | ".join(cells) + " |")
+    counts = ", ".join(f"{int(table[f'n_{k}'].iloc[0])} {label.get(k, k)}" for k in extra)
+    lines += ["", f"{counts} fits (converged only); u*/X = variance under u* / variance under "
+              "X (< 1: u* is better); CRB u*/X = the Cramer-Rao prediction of that ratio."]
+    return "\n".join(lines)
