@@ -14,6 +14,7 @@ import numpy as np
 
 from oed.experiment.information import cramer_rao, criterion
 from oed.experiment.maps import ExperimentMaps
+from oed.experiment.predictor import NonlinearPredictor, compile_default
 from oed.model.closed_loop import ClosedLoopModel, build_model
 from oed.experiment.signals import prbs
 
@@ -48,8 +49,6 @@ class Experiment:
         environment sets ``OED_COMPILE=0``.
         """
         if self._predictor is None:
-            from oed.experiment.predictor import NonlinearPredictor, compile_default
-
             self._predictor = NonlinearPredictor(
                 self.model, self.study.N, self.study.T, sigma=self.study.Sigma,
                 scaling=self.study.scaling, substeps=self.study.substeps,

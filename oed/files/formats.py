@@ -17,6 +17,7 @@ import pandas as pd
 
 from oed.errors import DataError
 from oed.files.atomic import atomic_path
+from oed.reader import read_text
 
 __all__ = ["atomic_path", "write_json", "write_csv", "write_text", "read_numeric_csv",
            "read_input_csv", "write_input_csv", "DataError", "to_jsonable", "json_text"]
@@ -117,8 +118,6 @@ def read_numeric_csv(path, columns) -> pd.DataFrame:
         Unreadable file, a missing column, or a value that is not a finite
         number (named by file line and column).
     """
-    from oed.reader import read_text
-
     path = Path(path)
     text = read_text(path, DataError, "CSV file")
     try:

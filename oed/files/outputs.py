@@ -29,8 +29,9 @@ import tempfile
 from pathlib import Path
 
 from oed import __version__
-from oed.errors import DataError
+from oed.errors import ConfigError, DataError
 from oed.files.atomic import recover, sha256, umask
+from oed.reader import read_json
 
 __all__ = ["MANIFEST", "OutputSet", "check_output_dir", "check_output_file", "recover",
            "verify_set", "sha256", "source_entry", "study_sources", "check_sources"]
@@ -214,8 +215,6 @@ def check_sources(directory, root=".") -> list[str]:
     in the manifest), empty when the set matches the files under ``root`` it was
     computed from.
     """
-    from oed.reader import read_json
-
     mpath = Path(directory) / MANIFEST
     manifest = read_json(mpath, "manifest")
     sources = manifest.get("sources") if isinstance(manifest, dict) else None
@@ -261,8 +260,6 @@ def verify_set(directory, needed, stage: str, study_path=None) -> Path:
         log.warning("%s: no %s (a set written before manifests); its files are only "
                     "validated by content", directory, MANIFEST)
         return directory
-    from oed.reader import ConfigError, read_json
-
     try:
         manifest = read_json(mpath, "manifest")
     except ConfigError as exc:
