@@ -1,4 +1,4 @@
-"""Benchmark of the nonlinear predictor and estimator (`make bench`; issue 8's 1 s per fit).
+"""Benchmark of the nonlinear predictor and estimator (`make bench`).
 
 For the reference study (N = 300): the predictor's build with an empty compile
 cache (C generation + gcc) and with a warm one; one trajectory and one
