@@ -12,7 +12,7 @@ MODEL_FIELD := $(shell sed -nE "s/^model:[[:space:]]*[\"']?([^\"'[:space:]\#]+).
 MODEL  := $(if $(filter /%,$(MODEL_FIELD)),$(MODEL_FIELD),$(dir $(STUDY))$(MODEL_FIELD))
 SRC    := $(shell find oed -name '*.py')
 
-.PHONY: all test bench bench-robust sequential population population-bound clean model fim prelim design trials table
+.PHONY: all test docs bench bench-robust sequential population population-bound clean model fim prelim design trials table
 
 # the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
 all: model fim table
@@ -25,6 +25,15 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	MPLBACKEND=Agg $(PY) -m pytest -q
+
+# the documentation site (docs/, mkdocs.yml) into site/; the docs extra is installed once
+DOCS_STAMP := $(VENV)/.docs-installed
+$(DOCS_STAMP): pyproject.toml $(STAMP)
+	$(PY) -m pip install --quiet -e '.[docs]'
+	touch $(DOCS_STAMP)
+
+docs: $(STAMP) $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
 
 bench: $(STAMP)
 	MPLBACKEND=Agg $(PY) benchmarks/run.py
