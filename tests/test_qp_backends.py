@@ -15,7 +15,7 @@ from oed.app.config import load_study
 from oed.design import SCPOptions, build_problem, successive_qp
 from oed.design.qp import dual as dualqp
 from oed.design.qp.dual import DualQPFailure, dual_active_set
-from oed.design.qp.subproblem import QP_BACKENDS, QPSolver, SubproblemSolver
+from oed.design.qp.subproblem import QP_BACKENDS, SubproblemSolver
 from oed.experiment.setup import Experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,13 +118,14 @@ def test_fallback_when_the_primary_fails(subproblems, reference_steps, monkeypat
 
 
 def test_every_backend_is_registered():
-    assert {s.value for s in QPSolver} == {"dual", "highs", "daqp", "qpoases", "osqp"}
-    for s in QPSolver:
-        b = QP_BACKENDS[s]
+    assert list(QP_BACKENDS) == ["dual", "highs", "daqp", "qpoases", "osqp"]
+    for name in QP_BACKENDS:
+        b = QP_BACKENDS[name]
         assert b.plugin == "dual" or ca.has_conic(b.plugin)
         assert 0 < b.margin < 1e-4
+        assert QP_BACKENDS.summary(name)
         if b.fallback:
-            assert QPSolver(b.fallback) in QP_BACKENDS
+            assert b.fallback in QP_BACKENDS and b.fallback != name
 
 
 # ---------------------------------------------------------------- the dual solver alone

@@ -41,6 +41,7 @@ from oed.design.constraints import ConstraintSet, InputBox, OutputLimit
 from oed.design.nonlinear_limits import NonlinearOutputs, NonlinearState
 from oed.design.problem import DesignProblem
 from oed.design.qp.subproblem import SubproblemSolver
+from oed.registry import Registry
 
 __all__ = ["Pieces", "RobustMode", "ExpectedMode", "WorstCaseMode", "ROBUST_MODES",
            "robust_mode", "SampleOutputs", "RobustProblem", "build_robust_problem",
@@ -89,6 +90,18 @@ class Pieces:
         return self.J - float(np.max(self.values + self.grads @ d))
 
 
+#: The robust modes, by name: their :class:`RobustMode` classes (a new mode is one
+#: registered class)
+ROBUST_MODES = Registry("robust mode")
+
+
+def _mode(summary: str):
+    """Register the decorated :class:`RobustMode` class under its ``name``."""
+    def add(cls):
+        return ROBUST_MODES.register(cls.name, summary, cls)
+    return add
+
+
 class RobustMode:
     """Combines the samples' values, gradients and F into the design's (J, dJ/du, F)."""
 
@@ -103,6 +116,7 @@ class RobustMode:
         raise NotImplementedError
 
 
+@_mode("the mean of the samples' criteria (the expected information)")
 class ExpectedMode(RobustMode):
     """J = mean_k J_k; g = mean_k g_k; F = mean_k F_k (the expected information)."""
 
@@ -112,6 +126,7 @@ class ExpectedMode(RobustMode):
         return float(np.mean(values)), np.mean(grads, axis=0), np.mean(Fs, axis=0)
 
 
+@_mode("the worst sample's criterion, by an epigraph QP at every iteration")
 class WorstCaseMode(RobustMode):
     """J = max_k J_k (the epigraph QP of :class:`EpigraphQP`); F = the worst sample's F."""
 
@@ -123,16 +138,17 @@ class WorstCaseMode(RobustMode):
             Fs[k]
 
 
-#: The robust modes (a new mode is one entry here)
-ROBUST_MODES: dict[str, type[RobustMode]] = {m.name: m for m in (ExpectedMode, WorstCaseMode)}
-
-
 def robust_mode(name: str) -> RobustMode:
-    try:
-        return ROBUST_MODES[str(name)]()
-    except KeyError:
-        raise ValueError(f"unknown robust mode {name!r}; allowed: {sorted(ROBUST_MODES)}") \
-            from None
+    """A new instance of the mode registered as ``name`` in :data:`ROBUST_MODES`.
+
+    Raises
+    ------
+    ValueError
+        ``name`` is not registered.
+    """
+    if str(name) not in ROBUST_MODES:
+        raise ValueError(f"unknown robust mode {name!r}; allowed: {sorted(ROBUST_MODES)}")
+    return ROBUST_MODES[str(name)]()
 
 
 # ------------------------------------------------------------------ the epigraph QP

@@ -23,24 +23,16 @@ import os
 import sys
 from contextlib import contextmanager
 from dataclasses import dataclass
-from enum import Enum
 
 import casadi as ca
 import numpy as np
 
 from oed.design.qp.dual import DualQPFailure, dual_active_set
+from oed.registry import Registry
 
-__all__ = ["QPSolver", "QPBackend", "QP_BACKENDS", "SubproblemSolver", "QPFailure"]
+__all__ = ["QPBackend", "QP_BACKENDS", "SubproblemSolver", "QPFailure"]
 
 log = logging.getLogger(__name__)
-
-
-class QPSolver(str, Enum):
-    DUAL = "dual"
-    HIGHS = "highs"
-    DAQP = "daqp"
-    QPOASES = "qpoases"
-    OSQP = "osqp"
 
 
 class QPFailure(RuntimeError):
@@ -66,35 +58,45 @@ class QPBackend:
     fallback: str | None = None
 
 
-#: Solver plugins (a new backend is one entry here).  ``method``: 'full' poses
-#: every row in one Opti QP; 'cg' solves by constraint generation over the
-#: general rows (:class:`ConstraintGeneration`), the inner QP by ``plugin``,
-#: retried with ``fallback`` when the plugin reports a failure.
-QP_BACKENDS = {
-    QPSolver.QPOASES: QPBackend("qpoases", {"printLevel": "none", "error_on_fail": False,
-                                            "nWSR": 100000, "sparse": True,
-                                            "enableFarBounds": False}, 1e-9, True),
-    QPSolver.OSQP: QPBackend("osqp", {"error_on_fail": False,
-                                      "osqp": {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7,
-                                               "max_iter": 50000, "polish": True,
-                                               "adaptive_rho": True}}, 1e-5, False),
-    # HiGHS's feasibility tolerance acts on the normalized rows; its solution
-    # can sit ~1e-9 outside, hence the larger margin.  Its QP solver can cycle
-    # on these problems (seen at N = 300): an iteration limit turns that into a
-    # reported failure, and DAQP retries
-    QPSolver.HIGHS: QPBackend("highs", {"error_on_fail": False,
-                                        "highs": {"output_flag": False,
-                                                  "primal_feasibility_tolerance": 1e-9,
-                                                  "dual_feasibility_tolerance": 1e-9,
-                                                  "qp_iteration_limit": 20000}},
-                              1e-7, False, "cg", "daqp"),
-    # purpose-built: dual Newton over the working rows, box by clipping (.dualqp);
-    # its KKT tolerance 1e-10 acts on unit-norm rows
-    QPSolver.DUAL: QPBackend("dual", {"tol": 1e-10, "max_iter": 500}, 1e-9, False, "cg", "daqp"),
-    # DAQP's default iteration limit (1000) is too small at N >= 600
-    QPSolver.DAQP: QPBackend("daqp", {"error_on_fail": False, "daqp": {"iter_limit": 10**7}},
-                             1e-9, False, "cg", "highs"),
-}
+#: The QP backends, in the order the messages list them (a new backend is one
+#: registered :class:`QPBackend`).  ``method``: 'full' poses every row in one Opti
+#: QP; 'cg' solves by constraint generation over the general rows
+#: (:class:`ConstraintGeneration`), the inner QP by ``plugin``, retried with
+#: ``fallback`` (another registered name) when the plugin reports a failure.
+QP_BACKENDS = Registry("QP backend")
+
+# purpose-built: dual Newton over the working rows, box by clipping (.dual);
+# its KKT tolerance 1e-10 acts on unit-norm rows
+QP_BACKENDS.register(
+    "dual", "purpose-built dual active-set QP by constraint generation (DAQP retries)",
+    QPBackend("dual", {"tol": 1e-10, "max_iter": 500}, 1e-9, False, "cg", "daqp"))
+# HiGHS's feasibility tolerance acts on the normalized rows; its solution
+# can sit ~1e-9 outside, hence the larger margin.  Its QP solver can cycle
+# on these problems (seen at N = 300): an iteration limit turns that into a
+# reported failure, and DAQP retries
+QP_BACKENDS.register(
+    "highs", "HiGHS by constraint generation (DAQP retries)",
+    QPBackend("highs", {"error_on_fail": False,
+                        "highs": {"output_flag": False,
+                                  "primal_feasibility_tolerance": 1e-9,
+                                  "dual_feasibility_tolerance": 1e-9,
+                                  "qp_iteration_limit": 20000}},
+              1e-7, False, "cg", "daqp"))
+# DAQP's default iteration limit (1000) is too small at N >= 600
+QP_BACKENDS.register(
+    "daqp", "DAQP by constraint generation (HiGHS retries)",
+    QPBackend("daqp", {"error_on_fail": False, "daqp": {"iter_limit": 10**7}},
+              1e-9, False, "cg", "highs"))
+QP_BACKENDS.register(
+    "qpoases", "qpOASES on every row, hot-started from the previous working set",
+    QPBackend("qpoases", {"printLevel": "none", "error_on_fail": False, "nWSR": 100000,
+                          "sparse": True, "enableFarBounds": False}, 1e-9, True))
+QP_BACKENDS.register(
+    "osqp", "OSQP (ADMM) on the screened rows",
+    QPBackend("osqp", {"error_on_fail": False,
+                       "osqp": {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7,
+                                "max_iter": 50000, "polish": True, "adaptive_rho": True}},
+              1e-5, False))
 
 _BUCKET = 32
 
@@ -150,15 +152,13 @@ class SubproblemSolver:
     N : int  number of input samples
     A_fixed : (m_f, N) array
     m_var : int  number of parameter rows
-    solver : 'dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp'
+    solver : str  a name in :data:`QP_BACKENDS`
     """
 
     def __init__(self, N: int, A_fixed, m_var: int, solver: str = "qpoases"):
-        try:
-            self.solver = QPSolver(solver)
-        except ValueError:
-            raise ValueError(f"unknown QP solver {solver!r}; allowed: "
-                             f"{[s.value for s in QPSolver]}") from None
+        if solver not in QP_BACKENDS:
+            raise ValueError(f"unknown QP solver {solver!r}; allowed: {list(QP_BACKENDS)}")
+        self.solver = str(solver)
         self.backend = QP_BACKENDS[self.solver]
         self.N, self.m_var = int(N), int(m_var)
         self.A_fixed = np.asarray(A_fixed, dtype=float).reshape(-1, self.N)
@@ -254,11 +254,11 @@ class SubproblemSolver:
             with _quiet_stdout():
                 d = f(*args)
         except RuntimeError as exc:
-            raise QPFailure(f"{self.solver.value} failed: {exc}") from exc
+            raise QPFailure(f"{self.solver} failed: {exc}") from exc
         self.n_solves += 1
         d = np.array(d, dtype=float).ravel()
         if not np.all(np.isfinite(d)):
-            raise QPFailure(f"{self.solver.value} returned a non-finite step")
+            raise QPFailure(f"{self.solver} returned a non-finite step")
         return d
 
 
@@ -301,7 +301,7 @@ class ConstraintGeneration:
         self.N = int(N)
         self.A_fixed = np.asarray(A_fixed, dtype=float).reshape(-1, self.N)
         self.backend = backend
-        fb = QP_BACKENDS.get(QPSolver(backend.fallback)) if backend.fallback else None
+        fb = QP_BACKENDS[backend.fallback] if backend.fallback else None
         self.plugins = [(backend.plugin, backend.options)] + \
             ([(fb.plugin, fb.options)] if fb is not None else [])
         self.cache: dict = {}
