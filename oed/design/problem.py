@@ -11,6 +11,7 @@ from oed.experiment.information import Criterion, criterion as make_criterion
 from oed.experiment.maps import MapsAt
 from oed.experiment.signals import autocorr
 from oed.design.nonlinear_limits import SCREEN_FACTOR, NonlinearOutputs, NonlinearState
+from oed.design.qp.subproblem import StepQP, SubproblemSolver
 
 __all__ = ["DesignProblem", "InfeasibleStartError", "build_problem", "live_outputs"]
 
@@ -90,6 +91,18 @@ class DesignProblem:
         F = self.fim(u)
         g = self.maps_at.fim_gradient(u, self.criterion.gradient(F))
         return self.criterion.value(F), g, F
+
+    def step_qp(self, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The QP of one successive-QP iteration for the linear model of J that
+        :meth:`objective_and_gradient` returns (here its gradient (N,)).
+
+        Parameters
+        ----------
+        A_fixed : (m_f, N) array  the rows constant over the run (the live output limits)
+        m_var : int  rows that change at every iteration (the autocorrelation band)
+        solver : str  a name in :data:`oed.design.qp.subproblem.QP_BACKENDS`
+        """
+        return SubproblemSolver(self.N, A_fixed, m_var, solver)
 
     # ------------------------------------------------------------------ feasibility
     def nonlinear_state(self, u) -> NonlinearState | None:

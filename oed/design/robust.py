@@ -40,7 +40,7 @@ import numpy as np
 from oed.design.constraints import ConstraintSet, InputBox, OutputLimit
 from oed.design.nonlinear_limits import NonlinearOutputs, NonlinearState
 from oed.design.problem import DesignProblem
-from oed.design.qp.subproblem import SubproblemSolver
+from oed.design.qp.subproblem import StepQP, SubproblemSolver
 from oed.registry import Registry
 
 __all__ = ["Pieces", "RobustMode", "ExpectedMode", "WorstCaseMode", "ROBUST_MODES",
@@ -115,6 +115,11 @@ class RobustMode:
         """
         raise NotImplementedError
 
+    def step_qp(self, problem, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The iteration QP of the linear model :meth:`combine` gives (a gradient (N,));
+        see :meth:`.problem.DesignProblem.step_qp` for the arguments."""
+        return SubproblemSolver(problem.N, A_fixed, m_var, solver)
+
 
 @_mode("the mean of the samples' criteria (the expected information)")
 class ExpectedMode(RobustMode):
@@ -136,6 +141,10 @@ class WorstCaseMode(RobustMode):
         k = int(np.argmax(values))
         return float(values[k]), Pieces(np.asarray(values, float), np.asarray(grads, float)), \
             Fs[k]
+
+    def step_qp(self, problem, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The epigraph QP of the K pieces (:class:`EpigraphQP`)."""
+        return EpigraphQP(problem.N, A_fixed, m_var, problem.K, solver)
 
 
 def robust_mode(name: str) -> RobustMode:
@@ -197,6 +206,16 @@ class EpigraphQP:
     @property
     def stats(self) -> dict:
         return self.qp.stats
+
+    @staticmethod
+    def normalized(pieces: Pieces) -> Pieces:
+        """The pieces divided by their largest gradient entry (:meth:`Pieces.normalized`)."""
+        return pieces.normalized()
+
+    @staticmethod
+    def decrease(pieces: Pieces, d) -> float:
+        """The decrease of the worst case that the pieces predict for d (N,)."""
+        return pieces.decrease(d)
 
     def solve(self, pieces: Pieces, rho, lbd, ubd, fixed_bounds=None, var_rows=None):
         """The step d (N,) for the (normalized) :class:`Pieces`; see SubproblemSolver.solve."""
@@ -319,6 +338,10 @@ class RobustProblem(DesignProblem):
 
     def reference_values(self):
         return self.objective(self.u_ref), float(np.trace(self.fim(self.u_ref)))
+
+    def step_qp(self, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The mode's iteration QP (:meth:`RobustMode.step_qp`)."""
+        return self.mode.step_qp(self, A_fixed, m_var, solver)
 
     def output_summary(self, u) -> dict:
         """Per limited output: limit, margin, and the worst linear and nonlinear peak over

@@ -55,8 +55,7 @@ import numpy as np
 from oed.parallel import single_threaded_blas
 from oed.design.nonlinear_limits import ROW_GAMMA
 from oed.design.problem import DesignProblem, live_outputs
-from oed.design.robust import EpigraphQP, Pieces
-from oed.design.qp.subproblem import QPFailure, SubproblemSolver
+from oed.design.qp.subproblem import QPFailure
 
 __all__ = ["SCPOptions", "DesignResult", "successive_qp"]
 
@@ -227,10 +226,9 @@ def _successive_qp(problem, opt, progress):
     nl_rejections = 0
     A_fixed = np.vstack([c.G for c in live]) if live else np.zeros((0, problem.N))
     m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
-    # the worst case of a robust design gives pieces, solved in epigraph form (.robust)
-    pieces = isinstance(g, Pieces)
-    qp = EpigraphQP(problem.N, A_fixed, m_var, g.values.size, opt.solver) if pieces else \
-        SubproblemSolver(problem.N, A_fixed, m_var, opt.solver)
+    # the problem poses the QP of its linear model g (a gradient, or e.g. a robust
+    # design's pieces)
+    qp = problem.step_qp(A_fixed, m_var, opt.solver)
     margin = qp.backend.margin if opt.margin is None else opt.margin
     r_ref = opt.step_bound                       # the "full" step bound of the stop rule
     r_max = max(opt.max_step_bound, r_ref) if opt.adaptive_step else r_ref
@@ -270,7 +268,7 @@ def _successive_qp(problem, opt, progress):
         var = cons.autocorr.linearization(u) if cons.autocorr is not None else None
         # the QP is scale invariant in g: normalize it, so that the solvers'
         # tolerances act on numbers of order one
-        gn = g.normalized() if pieces else g / max(float(np.max(np.abs(g))), 1e-300)
+        gn = qp.normalized(g)
         first = True
         for _ in range(opt.max_shrinks + 1):
             tq = time.perf_counter()
@@ -283,11 +281,11 @@ def _successive_qp(problem, opt, progress):
             if d is not None and first and opt.stop_rule == "optimality":
                 # predicted decrease of the linear model at the full step bound (of the
                 # uncorrected linearization: the stationarity measure of the problem)
-                chi = _decrease(g, d) / max(abs(J), 1e-300) if soc is None else 0.0
+                chi = qp.decrease(g, d) / max(abs(J), 1e-300) if soc is None else 0.0
                 if chi < opt.optimality_tolerance and (radius < r_ref or soc is not None):
                     tq = time.perf_counter()
                     try:
-                        chi = _decrease(g, qp_step(r_ref, box_lo, box_hi, var, gn, False)) / \
+                        chi = qp.decrease(g, qp_step(r_ref, box_lo, box_hi, var, gn, False)) / \
                             max(abs(J), 1e-300)
                     except QPFailure:
                         pass
@@ -392,11 +390,6 @@ def _successive_qp(problem, opt, progress):
                         qp_solves=qp.n_solves, qp_seconds=qp_time, shrinks=shrinks,
                         optimality=chi, qp_stats=qp.stats, settings=asdict(opt),
                         outputs=problem.output_summary(u), nonlinear=nl_info)
-
-
-def _decrease(g, d) -> float:
-    """The decrease of J that the QP's linear model predicts for the step d."""
-    return g.decrease(d) if isinstance(g, Pieces) else -float(g @ d)
 
 
 def _row(it, J, F, step, cons, u, t0, radius=float("nan"), chi=float("nan")) -> dict:

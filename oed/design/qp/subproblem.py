@@ -23,6 +23,7 @@ import os
 import sys
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Protocol
 
 import casadi as ca
 import numpy as np
@@ -30,7 +31,7 @@ import numpy as np
 from oed.design.qp.dual import DualQPFailure, dual_active_set
 from oed.registry import Registry
 
-__all__ = ["QPBackend", "QP_BACKENDS", "SubproblemSolver", "QPFailure"]
+__all__ = ["QPBackend", "QP_BACKENDS", "StepQP", "SubproblemSolver", "QPFailure"]
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +102,38 @@ QP_BACKENDS.register(
 _BUCKET = 32
 
 
+class StepQP(Protocol):
+    """The QP of one successive-QP iteration, as :mod:`oed.design.scp` uses it.
+
+    A design problem provides it (:meth:`oed.design.problem.DesignProblem.step_qp`)
+    for the linear model ``lin`` of its criterion that ``objective_and_gradient``
+    returns: the gradient (N,) of a smooth criterion (:class:`SubproblemSolver`),
+    or another model the problem defines (the worst case's pieces,
+    :class:`oed.design.robust.EpigraphQP`).
+
+    Attributes
+    ----------
+    backend : QPBackend  (its ``margin`` is the default tightening of the rows)
+    n_solves : int  QPs solved
+    stats : dict  the backend's counters
+    """
+
+    backend: QPBackend
+    n_solves: int
+    stats: dict
+
+    def normalized(self, lin):
+        """``lin`` scaled so that its largest gradient entry is one (the QP is scale
+        invariant in it, and the solvers' tolerances act on numbers of order one)."""
+
+    def decrease(self, lin, d) -> float:
+        """The decrease of J that the linear model ``lin`` predicts for the step d (N,)."""
+
+    def solve(self, lin, rho, lbd, ubd, fixed_bounds=None, var_rows=None) -> np.ndarray:
+        """The step d (N,) of the QP with linear model ``lin`` (normalized); see
+        :meth:`SubproblemSolver.solve`.  Raises :class:`QPFailure`."""
+
+
 @contextmanager
 def _quiet_stdout():
     """Silence C-level stdout (qpOASES prints a copyright banner on first use)."""
@@ -169,6 +202,16 @@ class SubproblemSolver:
             self._cg = ConstraintGeneration(self.N, self.A_fixed, self.backend)
         elif self.backend.hot_start:
             self._f = self._build(self.A_fixed, self.m_var)
+
+    @staticmethod
+    def normalized(g) -> np.ndarray:
+        """The gradient g (N,) divided by max |g|: the linear term :meth:`solve` takes."""
+        return g / max(float(np.max(np.abs(g))), 1e-300)
+
+    @staticmethod
+    def decrease(g, d) -> float:
+        """The decrease ``-g^T d`` of J that the linear model g (N,) predicts for d (N,)."""
+        return -float(g @ d)
 
     @property
     def n_builds(self) -> int:
