@@ -195,201 +195,342 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     """
     opt = options or SCPOptions()
     with single_threaded_blas():
-        return _successive_qp(problem, opt, progress)
+        return _Run(problem, opt, progress).run()
 
 
-def _successive_qp(problem, opt, progress):
-    problem.check_start()
-    cons = problem.constraints
-    t0 = time.perf_counter()
-    u = problem.u0.copy()
-    J, g, F = problem.objective_and_gradient(u)
-    J0, trF0 = problem.reference_values()
-    history = [_row(0, J, F, 0.0, cons, u, t0, opt.step_bound, float("nan"))]
-    status = "max_iterations"
-    qp_time, shrinks = 0.0, 0
-    log.info("iteration 0: J = %.6g, trace F = %.6g", J, np.trace(F))
-    # output limits that no input in the box can reach are dropped for good
-    live = live_outputs(problem)
-    nl = problem.nonlinear
-    nl_count0, nl_seconds0 = (nl.evaluations, nl.seconds) if nl is not None else (0, 0.0)
-    state = problem.nonlinear_state(u)           # the nonlinear outputs at the iterate
-    backoff = {c.name: 0.0 for c in live}        # output rows tightened after a failed check
+@dataclass
+class _Iterate:
+    """What a run of the successive QP carries from one iteration to the next.
 
-    def correction(at_u, st, names=None):
-        """Row shifts y_nl - G u of the nonlinear state st at at_u (of the outputs
+    Attributes
+    ----------
+    u : (N,) the iterate (Nm)
+    J : float, J(u)
+    g : the linear model of J at u that the problem returns (a gradient (N,),
+        or another model its :class:`.qp.subproblem.StepQP` takes)
+    F : (p, p) the information reported at u
+    nonlinear : NonlinearState or None, the nonlinear outputs at u (None without the check)
+    shift : dict name -> (N,) row shifts ``y_nl - G u`` of the nonlinear check
+    backoff : dict name -> float, output rows tightened after a failed check (output units)
+    radius0 : float, the step bound (Nm) the next iteration starts from (adaptive step)
+    history : list of dict, a row per accepted iterate (iteration 0: the start)
+    soc : (e (m_var,), radius (Nm)) or None, the band's last observed second-order error
+    chi : float, the last predicted relative decrease at the full step bound
+    rejections : int, candidates the nonlinear check rejected
+    qp_time : float, seconds spent in the QPs
+    shrinks : int, halvings of the step radius
+    """
+
+    u: np.ndarray
+    J: float
+    g: object
+    F: np.ndarray
+    nonlinear: object
+    shift: dict
+    backoff: dict
+    radius0: float
+    history: list
+    soc: tuple | None = None
+    chi: float = float("nan")
+    rejections: int = 0
+    qp_time: float = 0.0
+    shrinks: int = 0
+
+
+@dataclass
+class _Linearization:
+    """What the QPs of one iterate share, whatever their step radius.
+
+    Attributes
+    ----------
+    box_lo, box_hi : (N,) the input box as bounds on the step (Nm)
+    var : (A (m_var, N), lo (m_var,), hi (m_var,)) or None, the linearized band
+    gn : the normalized linear model (:meth:`.qp.subproblem.StepQP.normalized`)
+    """
+
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    var: tuple | None
+    gn: object
+
+
+@dataclass
+class _Candidate:
+    """A step d (N,) and the candidate v = u + d (N,): J(v), its linear model, F(v),
+    its nonlinear outputs (None if not simulated) and its largest violation."""
+
+    v: np.ndarray
+    J: float
+    g: object
+    F: np.ndarray
+    d: np.ndarray
+    nonlinear: object
+    violation: float
+
+
+class _Run:
+    """One run of the successive QP: the problem's fixed parts and the :class:`_Iterate`.
+
+    Parameters
+    ----------
+    problem : DesignProblem
+    opt : SCPOptions
+    progress : callable(row, u) or None
+    """
+
+    def __init__(self, problem: DesignProblem, opt: SCPOptions, progress):
+        problem.check_start()
+        self.problem, self.opt, self.progress = problem, opt, progress
+        self.cons = cons = problem.constraints
+        self.t0 = time.perf_counter()
+        u = problem.u0.copy()
+        J, g, F = problem.objective_and_gradient(u)
+        self.J0, self.trF0 = problem.reference_values()
+        history = [_row(0, J, F, 0.0, cons, u, self.t0, opt.step_bound, float("nan"))]
+        log.info("iteration 0: J = %.6g, trace F = %.6g", J, np.trace(F))
+        # output limits that no input in the box can reach are dropped for good
+        self.live = live_outputs(problem)
+        self.nl = nl = problem.nonlinear
+        self.nl_start = (nl.evaluations, nl.seconds) if nl is not None else (0, 0.0)
+        state = problem.nonlinear_state(u)           # the nonlinear outputs at the iterate
+        backoff = {c.name: 0.0 for c in self.live}
+        shift = self.correction(u, state) if state is not None else {}
+        A_fixed = np.vstack([c.G for c in self.live]) if self.live else np.zeros((0, problem.N))
+        m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
+        # the problem poses the QP of its linear model g (a gradient, or e.g. a robust
+        # design's pieces)
+        self.qp = problem.step_qp(A_fixed, m_var, opt.solver)
+        self.margin = self.qp.backend.margin if opt.margin is None else opt.margin
+        self.r_ref = opt.step_bound                  # the "full" step bound of the stop rule
+        self.r_max = max(opt.max_step_bound, self.r_ref) if opt.adaptive_step else self.r_ref
+        self.x = _Iterate(u, J, g, F, state, shift, backoff, self.r_ref, history)
+
+    def run(self) -> DesignResult:
+        """Iterate until a stop rule holds; the result at the last accepted iterate."""
+        status, it = "max_iterations", 0
+        for it in range(1, self.opt.max_iterations + 1):
+            cand, radius, converged = self.iteration(it)
+            if cand is None:
+                # no step lowers J feasibly; if the QP's prediction was already below the
+                # tolerance, that is the optimality stop, else the step became too small
+                status = "converged" if converged else "step_too_small"
+                it -= 1
+                break
+            rel = self.accept(it, cand, radius)
+            stop = self.stop(rel, converged)
+            if stop is not None:
+                status = stop
+                break
+        return self.result(it, status)
+
+    # ------------------------------------------------------------------ the QP step
+    def correction(self, at_u, st, names=None) -> dict:
+        """Row shifts y_nl - G u of the nonlinear state st at at_u (N,) (of the outputs
         ``names`` only, if given)."""
-        return {c.name: st.y[c.name] - c.values(at_u) for c in live
+        return {c.name: st.y[c.name] - c.values(at_u) for c in self.live
                 if names is None or c.name in names}
 
-    shift = correction(u, state) if state is not None else {}
-    nl_rejections = 0
-    A_fixed = np.vstack([c.G for c in live]) if live else np.zeros((0, problem.N))
-    m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
-    # the problem poses the QP of its linear model g (a gradient, or e.g. a robust
-    # design's pieces)
-    qp = problem.step_qp(A_fixed, m_var, opt.solver)
-    margin = qp.backend.margin if opt.margin is None else opt.margin
-    r_ref = opt.step_bound                       # the "full" step bound of the stop rule
-    r_max = max(opt.max_step_bound, r_ref) if opt.adaptive_step else r_ref
-    radius0 = r_ref
-    chi = float("nan")
-    it = 0
+    def linearize(self) -> _Linearization:
+        """What does not depend on the step radius, computed once per iterate."""
+        u, cons = self.x.u, self.cons
+        box_lo, box_hi = cons.box.step_bounds(u, self.margin)
+        var = cons.autocorr.linearization(u) if cons.autocorr is not None else None
+        # the QP is scale invariant in g: normalize it, so that the solvers'
+        # tolerances act on numbers of order one
+        return _Linearization(box_lo, box_hi, var, self.qp.normalized(self.x.g))
 
-    soc = None            # second-order correction of the band rows: (error e, its radius)
-
-    def band_rows(var, radius):
+    def band_rows(self, var, radius: float):
         """The linearized band, corrected by the last observed second-order error
         ``e = rho(v) - rho(u) - J d``, scaled as the square of the step radius."""
+        soc = self.x.soc
         if var is None or soc is None:
             return var
         e = soc[0] * (radius / soc[1]) ** 2
         return var[0], var[1] - e, var[2] - e
 
-    def qp_step(radius, box_lo, box_hi, var, gn, corrected=True):
-        var = band_rows(var, radius) if corrected else var
-        lbd, ubd = np.maximum(box_lo, -radius), np.minimum(box_hi, radius)
-        if state is None:
-            rows = [c.all_rows(u, radius, margin) for c in live]
-        else:
-            rows = [c.all_rows(u, radius, margin, shift=shift[c.name],
-                               tighten=backoff[c.name] + ROW_GAMMA * c.limit)
-                    for c in live]
-        fixed = (np.concatenate([r[1] for r in rows]), np.concatenate([r[2] for r in rows])) \
-            if rows else None
-        return qp.solve(gn, opt.prox / radius, lbd, ubd, fixed, var)
+    def step(self, lin: _Linearization, radius: float, corrected: bool = True) -> np.ndarray:
+        """The QP's step d (N,) with ``|d|_inf <= radius`` (Nm); raises QPFailure."""
+        x = self.x
+        tq = time.perf_counter()
+        try:
+            var = self.band_rows(lin.var, radius) if corrected else lin.var
+            lbd, ubd = np.maximum(lin.box_lo, -radius), np.minimum(lin.box_hi, radius)
+            if x.nonlinear is None:
+                rows = [c.all_rows(x.u, radius, self.margin) for c in self.live]
+            else:
+                rows = [c.all_rows(x.u, radius, self.margin, shift=x.shift[c.name],
+                                   tighten=x.backoff[c.name] + ROW_GAMMA * c.limit)
+                        for c in self.live]
+            fixed = (np.concatenate([r[1] for r in rows]),
+                     np.concatenate([r[2] for r in rows])) if rows else None
+            return self.qp.solve(lin.gn, self.opt.prox / radius, lbd, ubd, fixed, var)
+        finally:
+            x.qp_time += time.perf_counter() - tq
 
-    for it in range(1, opt.max_iterations + 1):
-        radius = radius0 if opt.adaptive_step else r_ref
-        accepted = None
-        converged = False
-        # what does not depend on the step radius is computed once per iterate
-        box_lo, box_hi = cons.box.step_bounds(u, margin)
-        var = cons.autocorr.linearization(u) if cons.autocorr is not None else None
-        # the QP is scale invariant in g: normalize it, so that the solvers'
-        # tolerances act on numbers of order one
-        gn = qp.normalized(g)
-        first = True
-        for _ in range(opt.max_shrinks + 1):
-            tq = time.perf_counter()
+    def optimality(self, lin: _Linearization, d, radius: float) -> bool:
+        """Update ``chi`` from the first step d (N,) of an iterate; True below the tolerance.
+
+        The predicted decrease of the linear model at the full step bound, of the
+        uncorrected linearization: the stationarity measure of the problem.
+        """
+        x, tol = self.x, self.opt.optimality_tolerance
+        x.chi = self.qp.decrease(x.g, d) / max(abs(x.J), 1e-300) if x.soc is None else 0.0
+        if x.chi < tol and (radius < self.r_ref or x.soc is not None):
             try:
-                d = qp_step(radius, box_lo, box_hi, var, gn)
+                x.chi = self.qp.decrease(x.g, self.step(lin, self.r_ref, False)) / \
+                    max(abs(x.J), 1e-300)
+            except QPFailure:
+                pass
+        return x.chi < tol
+
+    # ------------------------------------------------------------------ the candidate
+    def iteration(self, it: int):
+        """Solve and halve the radius until a candidate is acceptable.
+
+        Returns
+        -------
+        (_Candidate or None, the radius (Nm) it was found at, converged: bool)
+        """
+        x, opt = self.x, self.opt
+        radius = x.radius0 if opt.adaptive_step else self.r_ref
+        converged = False
+        lin = self.linearize()
+        for k in range(opt.max_shrinks + 1):
+            try:
+                d = self.step(lin, radius)
             except QPFailure as exc:
                 log.warning("iteration %d: %s; shrinking the step", it, exc)
                 d = None
-            qp_time += time.perf_counter() - tq
-            if d is not None and first and opt.stop_rule == "optimality":
-                # predicted decrease of the linear model at the full step bound (of the
-                # uncorrected linearization: the stationarity measure of the problem)
-                chi = qp.decrease(g, d) / max(abs(J), 1e-300) if soc is None else 0.0
-                if chi < opt.optimality_tolerance and (radius < r_ref or soc is not None):
-                    tq = time.perf_counter()
-                    try:
-                        chi = qp.decrease(g, qp_step(r_ref, box_lo, box_hi, var, gn, False)) / \
-                            max(abs(J), 1e-300)
-                    except QPFailure:
-                        pass
-                    qp_time += time.perf_counter() - tq
-                converged = chi < opt.optimality_tolerance
-            first = False
+            if d is not None and k == 0 and opt.stop_rule == "optimality":
+                converged = self.optimality(lin, d, radius)
             if d is not None:
-                v = u + d
-                Jv, gv, Fv = problem.objective_and_gradient(v)
-                sv = None
-                if nl is None:
-                    viol = cons.max_violation(v)
-                else:
-                    # the linear output rows are not constraints here, only the nonlinear loop
-                    vv = cons.violations(v)
-                    viol = max(vv[c.name] for c in cons.all() if c.name not in nl.limits)
-                    if viol <= 0.0 and Jv <= J:          # simulate only a candidate that can pass
-                        sv = nl.evaluate(v)
-                        nv = nl.violations(sv)
-                        viol = max(nv.values())
-                        if viol > 0.0:
-                            # second-order correction: the rows take the nonlinear-minus-
-                            # linear difference at the candidate (it holds along d), plus
-                            # a back-off of half the violation seen
-                            # -- of the outputs the linearization still describes at
-                            # the candidate (peak within SOC_TRUST limits: a sample of a
-                            # robust design whose loop runs away there only halves the
-                            # radius; its shift would make even d = 0 infeasible)
-                            nl_rejections += 1
-                            sane = {n for n, L in nl.limits.items()
-                                    if sv.peak[n] <= SOC_TRUST * L}
-                            # (a finite peak: sane outputs have finite trajectories)
-                            shift.update(correction(v, sv, sane))
-                            for name, amount in nv.items():
-                                if amount > 0.0 and name in backoff and name in sane:
-                                    backoff[name] = max(backoff[name], 0.5 * amount)
-                            log.debug("iteration %d: nonlinear outputs beyond their limits: %s",
-                                      it, {k: f"{a:.3g}" for k, a in nv.items() if a > 0})
-                if var is not None and cons.autocorr.violation(v) > 0.0:
-                    # second-order correction (Fletcher): the next QPs see the band's
-                    # curvature along this step; it shrinks with the radius squared
-                    e = cons.autocorr.deviation(v) - cons.autocorr.deviation(u) - var[0] @ d
-                    soc = (e, max(float(np.max(np.abs(d))), 1e-300))
-                if viol <= 0.0 and Jv <= J and np.max(np.abs(d)) <= radius * (1 + 1e-12):
-                    accepted = (v, Jv, gv, Fv, d, sv)
-                    break
+                cand = self.candidate(it, lin, d)
+                if self.acceptable(cand, radius):
+                    return cand, radius, converged
                 log.debug("iteration %d: candidate rejected (violation %.3g, dJ %.3g); "
-                          "radius %.3g -> %.3g", it, viol, Jv - J, radius, radius / 2)
+                          "radius %.3g -> %.3g", it, cand.violation, cand.J - x.J, radius,
+                          radius / 2)
             radius /= 2
-            shrinks += 1
-        if accepted is None:
-            # no step lowers J feasibly; if the QP's prediction was already below the
-            # tolerance, that is the optimality stop, else the step became too small
-            status = "converged" if converged else "step_too_small"
-            it -= 1
-            break
-        v, Jv, gv, Fv, d, sv = accepted
-        rel = abs(Jv - J) / max(abs(J), 1e-300)
-        u, J, g, F = v, Jv, gv, Fv
-        if sv is not None:
-            state = sv
-            shift = correction(u, state)
-            backoff = {k: 0.5 * b for k, b in backoff.items()}
-        step = float(np.max(np.abs(d)))
-        row = _row(it, J, F, step, cons, u, t0, radius, chi)
-        history.append(row)
+            x.shrinks += 1
+        return None, radius, converged
+
+    def candidate(self, it: int, lin: _Linearization, d) -> _Candidate:
+        """Evaluate u + d: J, every constraint exactly (the nonlinear outputs only for a
+        candidate that can pass), and the corrections a violation teaches the next QPs."""
+        x, cons, nl = self.x, self.cons, self.nl
+        v = x.u + d
+        Jv, gv, Fv = self.problem.objective_and_gradient(v)
+        sv = None
+        if nl is None:
+            viol = cons.max_violation(v)
+        else:
+            # the linear output rows are not constraints here, only the nonlinear loop
+            vv = cons.violations(v)
+            viol = max(vv[c.name] for c in cons.all() if c.name not in nl.limits)
+            if viol <= 0.0 and Jv <= x.J:          # simulate only a candidate that can pass
+                sv = nl.evaluate(v)
+                viol = self.nonlinear_check(it, v, sv)
+        if lin.var is not None and cons.autocorr.violation(v) > 0.0:
+            # second-order correction (Fletcher): the next QPs see the band's
+            # curvature along this step; it shrinks with the radius squared
+            e = cons.autocorr.deviation(v) - cons.autocorr.deviation(x.u) - lin.var[0] @ d
+            x.soc = (e, max(float(np.max(np.abs(d))), 1e-300))
+        return _Candidate(v, Jv, gv, Fv, d, sv, viol)
+
+    def nonlinear_check(self, it: int, v, sv) -> float:
+        """The largest violation of the nonlinear outputs sv at v (N,); after a violation,
+        the second-order correction of the output rows."""
+        x, nl = self.x, self.nl
+        nv = nl.violations(sv)
+        viol = max(nv.values())
+        if viol > 0.0:
+            # second-order correction: the rows take the nonlinear-minus-linear
+            # difference at the candidate (it holds along d), plus a back-off of half
+            # the violation seen -- of the outputs the linearization still describes
+            # at the candidate (peak within SOC_TRUST limits: a sample of a robust
+            # design whose loop runs away there only halves the radius; its shift
+            # would make even d = 0 infeasible)
+            x.rejections += 1
+            sane = {n for n, L in nl.limits.items() if sv.peak[n] <= SOC_TRUST * L}
+            # (a finite peak: sane outputs have finite trajectories)
+            x.shift.update(self.correction(v, sv, sane))
+            for name, amount in nv.items():
+                if amount > 0.0 and name in x.backoff and name in sane:
+                    x.backoff[name] = max(x.backoff[name], 0.5 * amount)
+            log.debug("iteration %d: nonlinear outputs beyond their limits: %s",
+                      it, {k: f"{a:.3g}" for k, a in nv.items() if a > 0})
+        return viol
+
+    def acceptable(self, cand: _Candidate, radius: float) -> bool:
+        """Feasible (exactly), J not increased, and within the step bound."""
+        return cand.violation <= 0.0 and cand.J <= self.x.J and \
+            np.max(np.abs(cand.d)) <= radius * (1 + 1e-12)
+
+    # ------------------------------------------------------------------ the accepted step
+    def accept(self, it: int, cand: _Candidate, radius: float) -> float:
+        """Move to the candidate, record its history row; the relative change of J."""
+        x = self.x
+        rel = abs(cand.J - x.J) / max(abs(x.J), 1e-300)
+        x.u, x.J, x.g, x.F = cand.v, cand.J, cand.g, cand.F
+        if cand.nonlinear is not None:
+            x.nonlinear = cand.nonlinear
+            x.shift = self.correction(x.u, x.nonlinear)
+            x.backoff = {k: 0.5 * b for k, b in x.backoff.items()}
+        step = float(np.max(np.abs(cand.d)))
+        row = _row(it, x.J, x.F, step, self.cons, x.u, self.t0, radius, x.chi)
+        x.history.append(row)
         log.info("iteration %d: J = %.6g, trace F = %.6g, step %.3g (bound %.3g), rel. change "
-                 "%.2e, predicted %.2e", it, J, row["trace_F"], step, radius, rel, chi)
-        if progress is not None:
-            progress(row, u)
-        if opt.adaptive_step:
-            # grow after a full step taken at the first try; keep a shrunk bound
-            full = step >= 0.99 * radius and radius == radius0
-            radius0 = min(2.0 * radius, r_max) if full else radius
-        if nl is not None and nl_rejections and len(history) > STALL_WINDOW:
-            J_then = history[-1 - STALL_WINDOW]["J"]
-            if abs(J - J_then) <= opt.optimality_tolerance * max(abs(J), 1e-300):
+                 "%.2e, predicted %.2e", it, x.J, row["trace_F"], step, radius, rel, x.chi)
+        if self.progress is not None:
+            self.progress(row, x.u)
+        if self.opt.adaptive_step:
+            self.update_radius(step, radius)
+        return rel
+
+    def update_radius(self, step: float, radius: float) -> None:
+        """The adaptive step bound: grow after a full step taken at the first try; keep a
+        shrunk bound."""
+        x = self.x
+        full = step >= 0.99 * radius and radius == x.radius0
+        x.radius0 = min(2.0 * radius, self.r_max) if full else radius
+
+    def stop(self, rel: float, converged: bool) -> str | None:
+        """The status to stop with after an accepted step, or None to go on."""
+        x, opt = self.x, self.opt
+        if self.nl is not None and x.rejections and len(x.history) > STALL_WINDOW:
+            J_then = x.history[-1 - STALL_WINDOW]["J"]
+            if abs(x.J - J_then) <= opt.optimality_tolerance * max(abs(x.J), 1e-300):
                 # pinned on a nonlinear limit: the shifted rows no longer predict the
                 # loop well enough for any step of useful size (see the module docstring)
-                status = "stalled_at_nonlinear_limit"
-                break
+                return "stalled_at_nonlinear_limit"
         if opt.stop_rule == "relative_change" and rel < opt.stop_tolerance:
-            status = "converged"
-            break
+            return "converged"
         if converged:
-            status = "converged"
-            break
-    seconds = time.perf_counter() - t0
-    trF = float(np.trace(F))
-    nl_info = None
-    if nl is not None:
-        nl_info = {"evaluations": nl.evaluations - nl_count0,
-                   "seconds": nl.seconds - nl_seconds0, "rejections": nl_rejections,
-                   "backoff": backoff, "live_outputs": [c.name for c in live]}
-        log.info("nonlinear check: %d simulations (%.2f s), %d candidates rejected by it",
-                 nl_info["evaluations"], nl_info["seconds"], nl_rejections)
-    log.info("successive QP (%s) stopped: %s after %d iterations, %.2f s (QP %.2f s); "
-             "trace F ratio %.4g", opt.solver, status, it, seconds, qp_time, trF / trF0)
-    return DesignResult(u=u, J=J, J0=J0, trace_F=trF, trace_F0=trF0, iterations=it,
-                        seconds=seconds, status=status, solver=opt.solver, history=history,
-                        max_violation=problem.violations(u, state), active=cons.active_counts(u),
-                        qp_solves=qp.n_solves, qp_seconds=qp_time, shrinks=shrinks,
-                        optimality=chi, qp_stats=qp.stats, settings=asdict(opt),
-                        outputs=problem.output_summary(u), nonlinear=nl_info)
+            return "converged"
+        return None
+
+    def result(self, it: int, status: str) -> DesignResult:
+        """The DesignResult after ``it`` accepted iterations."""
+        x, opt, nl, problem = self.x, self.opt, self.nl, self.problem
+        seconds = time.perf_counter() - self.t0
+        trF = float(np.trace(x.F))
+        nl_info = None
+        if nl is not None:
+            nl_info = {"evaluations": nl.evaluations - self.nl_start[0],
+                       "seconds": nl.seconds - self.nl_start[1], "rejections": x.rejections,
+                       "backoff": x.backoff, "live_outputs": [c.name for c in self.live]}
+            log.info("nonlinear check: %d simulations (%.2f s), %d candidates rejected by it",
+                     nl_info["evaluations"], nl_info["seconds"], x.rejections)
+        log.info("successive QP (%s) stopped: %s after %d iterations, %.2f s (QP %.2f s); "
+                 "trace F ratio %.4g", opt.solver, status, it, seconds, x.qp_time,
+                 trF / self.trF0)
+        return DesignResult(u=x.u, J=x.J, J0=self.J0, trace_F=trF, trace_F0=self.trF0,
+                            iterations=it, seconds=seconds, status=status, solver=opt.solver,
+                            history=x.history, max_violation=problem.violations(x.u, x.nonlinear),
+                            active=self.cons.active_counts(x.u), qp_solves=self.qp.n_solves,
+                            qp_seconds=x.qp_time, shrinks=x.shrinks, optimality=x.chi,
+                            qp_stats=self.qp.stats, settings=asdict(opt),
+                            outputs=problem.output_summary(x.u), nonlinear=nl_info)
 
 
 def _row(it, J, F, step, cons, u, t0, radius=float("nan"), chi=float("nan")) -> dict:
