@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oed.experiment.subject import VirtualSubject
+
 __all__ = ["NonlinearOutputs", "NonlinearState", "SCREEN_FACTOR", "ROW_GAMMA"]
 
 log = logging.getLogger(__name__)
@@ -93,8 +95,6 @@ class NonlinearOutputs:
     """
 
     def __init__(self, model, theta, T: float, limits: dict):
-        from oed.experiment.subject import VirtualSubject
-
         t0 = time.perf_counter()
         self.subject = VirtualSubject(model, theta, T, sigma=0.0)
         outputs = list(self.subject.model.outputs)

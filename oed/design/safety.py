@@ -39,8 +39,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from oed.design.multistart import run_multistart
 from oed.design.nonlinear_limits import NonlinearOutputs
 from oed.design.problem import InfeasibleStartError
+from oed.design.robust import build_robust_problem
+from oed.design.scp import successive_qp
 from oed.population.prior import safety_samples
 
 __all__ = ["prior_safety_cover", "SafetyCover", "CoverResult", "CoverError", "covered_design", "MAX_ROUNDS",
@@ -237,10 +240,6 @@ def robust_design(local, maps, thetas, mode: str, options, starts, cover=None,
     -------
     CoverResult (``ratios`` None and no rounds without a cover)
     """
-    from oed.design.multistart import run_multistart
-    from oed.design.robust import build_robust_problem
-    from oed.design.scp import successive_qp
-
     def build(indices, start):
         base = local if start is None else local.with_start(start)
         extra = [(cover.thetas[i], cover.outputs[i]) for i in indices] if cover else ()
