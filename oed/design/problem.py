@@ -46,7 +46,7 @@ class DesignProblem:
         starts elsewhere but keeps the PRBS as reference.
     nonlinear : NonlinearOutputs or None
         If given, the output limits are checked on the nonlinear closed loop
-        (:mod:`.nonlinear`) and the linear output rows only steer the QP;
+        (:mod:`.nonlinear_limits`) and the linear output rows only steer the QP;
         None: on the linear model (the rows are the constraints).
     limits, margins : dict name -> float
         The study's output limits and the margins taken off them (output
@@ -196,7 +196,7 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     u0 : (N,) start input, also the autocorrelation reference (the paper's PRBS)
     source : the study file (named by the infeasible-start message)
     nonlinear : check the output limits on the nonlinear closed loop at
-        ``maps_at.theta`` (:mod:`.nonlinear`); None: ``design.nonlinear_check``
+        ``maps_at.theta`` (:mod:`.nonlinear_limits`); None: ``design.nonlinear_check``
 
     Each output limit enters as ``limit - design.output_margin[name]``.
     """

@@ -27,7 +27,9 @@ nonlinear check, its own noise-free nonlinear closed loop
 :class:`SampleOutputs` presents them to the successive QP as one set of
 outputs named ``a1[k]``, so the existing row shift and back-off act per sample.
 
-A new mode is one class registered in :data:`ROBUST_MODES`.
+A new mode is one class registered in :data:`ROBUST_MODES`: its ``combine`` and,
+when its linear model is not a gradient, the QP that takes it (``step_qp``; the
+successive QP asks the problem for it and knows no mode).
 """
 from __future__ import annotations
 
@@ -174,7 +176,7 @@ class EpigraphQP:
     with c = max |g| (the normalization of the local QP) and L = sqrt(N), so
     that the epigraph variable s = L sigma is of the order of g^T d while the
     proximal term on sigma stays negligible (its weight rho is relative to a
-    unit linear term).  It is the QP of :class:`.subproblem.SubproblemSolver`
+    unit linear term).  It is the QP of :class:`.qp.subproblem.SubproblemSolver`
     in N + 1 variables (identity Hessian, box, rows), so every backend solves
     it: the dual QP, HiGHS and DAQP by constraint generation, qpOASES with its
     hot start, OSQP.  d = 0, sigma = 0 is feasible.
@@ -185,7 +187,7 @@ class EpigraphQP:
     A_fixed : (m_f, N) constant rows (the screened output limits)
     m_var : int, autocorrelation rows
     K : int, pieces
-    solver : a key of :data:`.subproblem.QP_BACKENDS`
+    solver : a name in :data:`.qp.subproblem.QP_BACKENDS`
     """
 
     def __init__(self, N: int, A_fixed, m_var: int, K: int, solver: str):

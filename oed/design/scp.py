@@ -11,11 +11,11 @@ At the iterate ``u_bar``:
    the observed second-order error ``rho(v) - rho(u) - J d`` (Fletcher's
    second-order correction), scaled with the square of the step radius, so
    that the radius does not collapse to nothing against the band.
-2. The convex QP of :mod:`.subproblem` gives a step ``d`` with
+2. The convex QP of :mod:`.qp.subproblem` gives a step ``d`` with
    ``|d|_inf <= radius`` (Eq. 9).
 3. The candidate ``u_bar + d`` is accepted only if it satisfies every
    constraint exactly -- the true quadratic autocorrelation band included,
-   and with the nonlinear check (:mod:`.nonlinear`, the default of a study)
+   and with the nonlinear check (:mod:`.nonlinear_limits`, the default of a study)
    the output limits on the noise-free nonlinear closed loop -- and lowers
    the true criterion; otherwise the radius is halved and the QP solved
    again.  With the nonlinear check the output rows of step 1 are the linear
@@ -74,7 +74,7 @@ class SCPOptions:
     step bound); :meth:`paper` is the paper's (fixed 0.5 Nm, E_stop = 1e-3)
     and :meth:`from_config` a study's ``design`` block.
 
-    solver : 'dual' | 'highs' | 'daqp' | 'qpoases' | 'osqp' (see :data:`.subproblem.QP_BACKENDS`)
+    solver : a name in :data:`.qp.subproblem.QP_BACKENDS`
     step_bound : Eq. 9 radius (Nm); the start value when ``adaptive_step``
     stop_rule : 'optimality' (predicted relative decrease at ``step_bound``
         below ``optimality_tolerance``) | 'relative_change' (the paper's E_stop)
@@ -86,7 +86,7 @@ class SCPOptions:
     prox : proximal weight relative to ||g||_inf / step_bound (keeps the QP strictly convex)
     margin : relative tightening of linear bounds in the QP, so that solver
         round-off never crosses a true limit (acceptance is checked exactly);
-        None: the backend's own (see :data:`.subproblem.QP_BACKENDS`)
+        None: the backend's own (see :data:`.qp.subproblem.QP_BACKENDS`)
     max_shrinks : halvings of the radius tried before giving up at an iterate
     """
 
