@@ -11,6 +11,7 @@ from oed.experiment.information import Criterion, criterion as make_criterion
 from oed.experiment.maps import MapsAt
 from oed.experiment.signals import autocorr
 from oed.design.nonlinear_limits import SCREEN_FACTOR, NonlinearOutputs, NonlinearState
+from oed.design.qp.subproblem import StepQP, SubproblemSolver
 
 __all__ = ["DesignProblem", "InfeasibleStartError", "build_problem", "live_outputs"]
 
@@ -45,7 +46,7 @@ class DesignProblem:
         starts elsewhere but keeps the PRBS as reference.
     nonlinear : NonlinearOutputs or None
         If given, the output limits are checked on the nonlinear closed loop
-        (:mod:`.nonlinear`) and the linear output rows only steer the QP;
+        (:mod:`.nonlinear_limits`) and the linear output rows only steer the QP;
         None: on the linear model (the rows are the constraints).
     limits, margins : dict name -> float
         The study's output limits and the margins taken off them (output
@@ -90,6 +91,18 @@ class DesignProblem:
         F = self.fim(u)
         g = self.maps_at.fim_gradient(u, self.criterion.gradient(F))
         return self.criterion.value(F), g, F
+
+    def step_qp(self, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The QP of one successive-QP iteration for the linear model of J that
+        :meth:`objective_and_gradient` returns (here its gradient (N,)).
+
+        Parameters
+        ----------
+        A_fixed : (m_f, N) array  the rows constant over the run (the live output limits)
+        m_var : int  rows that change at every iteration (the autocorrelation band)
+        solver : str  a name in :data:`oed.design.qp.subproblem.QP_BACKENDS`
+        """
+        return SubproblemSolver(self.N, A_fixed, m_var, solver)
 
     # ------------------------------------------------------------------ feasibility
     def nonlinear_state(self, u) -> NonlinearState | None:
@@ -183,7 +196,7 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     u0 : (N,) start input, also the autocorrelation reference (the paper's PRBS)
     source : the study file (named by the infeasible-start message)
     nonlinear : check the output limits on the nonlinear closed loop at
-        ``maps_at.theta`` (:mod:`.nonlinear`); None: ``design.nonlinear_check``
+        ``maps_at.theta`` (:mod:`.nonlinear_limits`); None: ``design.nonlinear_check``
 
     Each output limit enters as ``limit - design.output_margin[name]``.
     """

@@ -27,7 +27,9 @@ nonlinear check, its own noise-free nonlinear closed loop
 :class:`SampleOutputs` presents them to the successive QP as one set of
 outputs named ``a1[k]``, so the existing row shift and back-off act per sample.
 
-A new mode is one class registered in :data:`ROBUST_MODES`.
+A new mode is one class registered in :data:`ROBUST_MODES`: its ``combine`` and,
+when its linear model is not a gradient, the QP that takes it (``step_qp``; the
+successive QP asks the problem for it and knows no mode).
 """
 from __future__ import annotations
 
@@ -40,7 +42,8 @@ import numpy as np
 from oed.design.constraints import ConstraintSet, InputBox, OutputLimit
 from oed.design.nonlinear_limits import NonlinearOutputs, NonlinearState
 from oed.design.problem import DesignProblem
-from oed.design.qp.subproblem import SubproblemSolver
+from oed.design.qp.subproblem import StepQP, SubproblemSolver
+from oed.registry import Registry
 
 __all__ = ["Pieces", "RobustMode", "ExpectedMode", "WorstCaseMode", "ROBUST_MODES",
            "robust_mode", "SampleOutputs", "RobustProblem", "build_robust_problem",
@@ -89,6 +92,18 @@ class Pieces:
         return self.J - float(np.max(self.values + self.grads @ d))
 
 
+#: The robust modes, by name: their :class:`RobustMode` classes (a new mode is one
+#: registered class)
+ROBUST_MODES = Registry("robust mode")
+
+
+def _mode(summary: str):
+    """Register the decorated :class:`RobustMode` class under its ``name``."""
+    def add(cls):
+        return ROBUST_MODES.register(cls.name, summary, cls)
+    return add
+
+
 class RobustMode:
     """Combines the samples' values, gradients and F into the design's (J, dJ/du, F)."""
 
@@ -102,7 +117,13 @@ class RobustMode:
         """
         raise NotImplementedError
 
+    def step_qp(self, problem, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The iteration QP of the linear model :meth:`combine` gives (a gradient (N,));
+        see :meth:`.problem.DesignProblem.step_qp` for the arguments."""
+        return SubproblemSolver(problem.N, A_fixed, m_var, solver)
 
+
+@_mode("the mean of the samples' criteria (the expected information)")
 class ExpectedMode(RobustMode):
     """J = mean_k J_k; g = mean_k g_k; F = mean_k F_k (the expected information)."""
 
@@ -112,6 +133,7 @@ class ExpectedMode(RobustMode):
         return float(np.mean(values)), np.mean(grads, axis=0), np.mean(Fs, axis=0)
 
 
+@_mode("the worst sample's criterion, by an epigraph QP at every iteration")
 class WorstCaseMode(RobustMode):
     """J = max_k J_k (the epigraph QP of :class:`EpigraphQP`); F = the worst sample's F."""
 
@@ -122,17 +144,22 @@ class WorstCaseMode(RobustMode):
         return float(values[k]), Pieces(np.asarray(values, float), np.asarray(grads, float)), \
             Fs[k]
 
-
-#: The robust modes (a new mode is one entry here)
-ROBUST_MODES: dict[str, type[RobustMode]] = {m.name: m for m in (ExpectedMode, WorstCaseMode)}
+    def step_qp(self, problem, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The epigraph QP of the K pieces (:class:`EpigraphQP`)."""
+        return EpigraphQP(problem.N, A_fixed, m_var, problem.K, solver)
 
 
 def robust_mode(name: str) -> RobustMode:
-    try:
-        return ROBUST_MODES[str(name)]()
-    except KeyError:
-        raise ValueError(f"unknown robust mode {name!r}; allowed: {sorted(ROBUST_MODES)}") \
-            from None
+    """A new instance of the mode registered as ``name`` in :data:`ROBUST_MODES`.
+
+    Raises
+    ------
+    ValueError
+        ``name`` is not registered.
+    """
+    if str(name) not in ROBUST_MODES:
+        raise ValueError(f"unknown robust mode {name!r}; allowed: {sorted(ROBUST_MODES)}")
+    return ROBUST_MODES[str(name)]()
 
 
 # ------------------------------------------------------------------ the epigraph QP
@@ -149,7 +176,7 @@ class EpigraphQP:
     with c = max |g| (the normalization of the local QP) and L = sqrt(N), so
     that the epigraph variable s = L sigma is of the order of g^T d while the
     proximal term on sigma stays negligible (its weight rho is relative to a
-    unit linear term).  It is the QP of :class:`.subproblem.SubproblemSolver`
+    unit linear term).  It is the QP of :class:`.qp.subproblem.SubproblemSolver`
     in N + 1 variables (identity Hessian, box, rows), so every backend solves
     it: the dual QP, HiGHS and DAQP by constraint generation, qpOASES with its
     hot start, OSQP.  d = 0, sigma = 0 is feasible.
@@ -160,7 +187,7 @@ class EpigraphQP:
     A_fixed : (m_f, N) constant rows (the screened output limits)
     m_var : int, autocorrelation rows
     K : int, pieces
-    solver : a key of :data:`.subproblem.QP_BACKENDS`
+    solver : a name in :data:`.qp.subproblem.QP_BACKENDS`
     """
 
     def __init__(self, N: int, A_fixed, m_var: int, K: int, solver: str):
@@ -181,6 +208,16 @@ class EpigraphQP:
     @property
     def stats(self) -> dict:
         return self.qp.stats
+
+    @staticmethod
+    def normalized(pieces: Pieces) -> Pieces:
+        """The pieces divided by their largest gradient entry (:meth:`Pieces.normalized`)."""
+        return pieces.normalized()
+
+    @staticmethod
+    def decrease(pieces: Pieces, d) -> float:
+        """The decrease of the worst case that the pieces predict for d (N,)."""
+        return pieces.decrease(d)
 
     def solve(self, pieces: Pieces, rho, lbd, ubd, fixed_bounds=None, var_rows=None):
         """The step d (N,) for the (normalized) :class:`Pieces`; see SubproblemSolver.solve."""
@@ -303,6 +340,10 @@ class RobustProblem(DesignProblem):
 
     def reference_values(self):
         return self.objective(self.u_ref), float(np.trace(self.fim(self.u_ref)))
+
+    def step_qp(self, A_fixed, m_var: int, solver: str) -> StepQP:
+        """The mode's iteration QP (:meth:`RobustMode.step_qp`)."""
+        return self.mode.step_qp(self, A_fixed, m_var, solver)
 
     def output_summary(self, u) -> dict:
         """Per limited output: limit, margin, and the worst linear and nonlinear peak over
