@@ -58,6 +58,7 @@ def quick_study(study, N: int, max_iterations: int, multistart: int):
 
 
 def main(argv=None) -> int:
+    """Run the design, print the results, save the figure; the exit status 0."""
     args = parse_args(argv)
     t_start = time.perf_counter()
     from oed.app.config import load_study

@@ -128,6 +128,7 @@ def write_c3d(path: Path, study, frames_u, frames_y, rate: float) -> Path:
 
 
 def main(argv=None) -> int:
+    """Record, read back and fit one trial; print the results, save the figure; 0."""
     args = parse_args(argv)
     t_start = time.perf_counter()
     from oed.app.config import load_study

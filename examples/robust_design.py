@@ -79,6 +79,7 @@ def small_prior_study(study, samples: int, N: int | None = None,
 
 
 def main(argv=None) -> int:
+    """Run the local and the robust design, print the results, save the figure; 0."""
     args = parse_args(argv)
     t_start = time.perf_counter()
     from oed.app.config import load_study
@@ -134,7 +135,8 @@ def main(argv=None) -> int:
               f"{trace['robust'][k]:10.4g} {worst['PRBS'][k]:15.3f} {worst['local'][k]:6.3f} "
               f"{worst['robust'][k]:6.3f}")
     for k in ("local", "robust"):
-        print(f"{k}: mean trace F {np.mean(trace[k]):.5g} ({np.mean(trace[k]) / np.mean(trace['PRBS']):.3f} "
+        mean = float(np.mean(trace[k]))
+        print(f"{k}: mean trace F {mean:.5g} ({mean / np.mean(trace['PRBS']):.3f} "
               f"x the PRBS's), worst sample {np.min(trace[k]):.5g}; samples past a limit: "
               f"{int(np.sum(worst[k] > 1.0 + 1e-9))} of {rp.K}")
 
