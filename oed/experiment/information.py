@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oed.registry import Registry
+
 __all__ = ["Criterion", "TOptimal", "DOptimal", "AOptimal", "EOptimal", "CRITERIA", "criterion",
            "cramer_rao"]
 
@@ -91,7 +93,11 @@ class EOptimal(Criterion):
         return -(v @ v.T)
 
 
-CRITERIA: dict[str, type[Criterion]] = {c.name: c for c in (TOptimal, DOptimal, AOptimal, EOptimal)}
+#: The design criteria a study may name in ``information.criterion``: name -> Criterion class
+CRITERIA = Registry("criterion")
+for _c in (TOptimal, DOptimal, AOptimal, EOptimal):
+    CRITERIA.register(_c.name, f"{_c.__name__}: minimize {_c.description}", _c)
+del _c
 
 
 def criterion(name: str) -> Criterion:

@@ -31,6 +31,8 @@ import operator
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from oed.registry import Registry
+
 __all__ = [
     "PRBS_TAPS",
     "prbs",
@@ -44,6 +46,7 @@ __all__ = [
     "autocorr_hessian",
     "toeplitz_shift",
     "autocorr_band",
+    "SIGNALS",
 ]
 
 logger = logging.getLogger(__name__)
@@ -376,6 +379,16 @@ def multisine(n_samples: int, sample_time: float, f_min: float, f_max: float,
                  n_samples, K, lines[0] / (n_samples * sample_time),
                  lines[-1] / (n_samples * sample_time), best_cf, crest_iterations)
     return best / np.max(np.abs(best))
+
+
+
+#: The excitation signals a study may name: the baseline's ``type`` and the sections of
+#: ``lab_baselines``; name -> generator function.
+SIGNALS = Registry("signal")
+SIGNALS.register("prbs", "maximum-length pseudo-random binary sequence, levels +-amplitude", prbs)
+SIGNALS.register("prts", "maximum-length pseudo-random ternary sequence, levels {-a, 0, +a}", prts)
+SIGNALS.register("multisine", "low-crest-factor multisine of equal-amplitude lines over a band",
+                 multisine)
 
 
 # --------------------------------------------------------------------------- autocorrelation

@@ -16,8 +16,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 
+from oed.registry import Registry
+
 __all__ = ["Block", "connect", "static_gain", "first_order_lag", "pade_coefficients", "pade",
-           "SISO", "SISO_KINDS", "siso_block"]
+           "SISO", "BLOCK_TYPES", "siso_block"]
 
 
 @dataclass
@@ -254,10 +256,16 @@ def _siso_lag(spec, ex):
             ca.SX(1.0), ca.SX(0.0), [spec.output])
 
 
-#: Block types of model files (a new type is one function here and one entry in
-#: :data:`oed.model.file.BLOCK_FIELDS`).
-SISO_KINDS = {"static": _siso_static, "gain": _siso_gain, "spring_damper": _siso_spring_damper,
-              "delay": _siso_delay, "lag": _siso_lag}
+#: Block types of model files: name -> function ``(spec, ex) -> (input, A, B, C, D, states)``
+#: (a new type is one function here and one entry in :data:`oed.model.file.BLOCK_FIELDS`).
+BLOCK_TYPES = Registry("block type")
+BLOCK_TYPES.register("static", "y = expression of signals and parameters", _siso_static)
+BLOCK_TYPES.register("gain", "y = sum of gain * signal", _siso_gain)
+BLOCK_TYPES.register("spring_damper", "y = input - stiffness * angle - damping * rate",
+                     _siso_spring_damper)
+BLOCK_TYPES.register("delay", "y = input delayed by time (balanced Pade approximation)",
+                     _siso_delay)
+BLOCK_TYPES.register("lag", "first-order lag: time_constant y' = gain * input - y", _siso_lag)
 
 
 def siso_block(spec, symbols: dict) -> SISO:
@@ -268,6 +276,6 @@ def siso_block(spec, symbols: dict) -> SISO:
     def ex(text):
         return parse(text, symbols).value
 
-    inp, A, B, C, D, states = SISO_KINDS[spec.type](spec, ex)
+    inp, A, B, C, D, states = BLOCK_TYPES[spec.type](spec, ex)
     return SISO(spec.name, spec.output, inp, ca.SX(A), ca.SX(B), ca.SX(C), ca.SX(D),
                 list(states), spec.type)
