@@ -3,12 +3,22 @@
 :class:`Reader` wraps one YAML mapping and knows its file and field path, so
 that a missing, misspelt or out-of-range value is a :class:`ConfigError`
 ``file: field 'a.b': problem``.  :func:`read_yaml` loads a file safely.
+
+The fields a file may hold are declared once, as data: a :class:`Field` gives a
+field's type, range, choices, default, title and unit, a :class:`Section` the
+fields of one mapping.  A :class:`Reader` built over a section takes every range,
+choice and default it does not get from its caller from that table (a caller
+passes only the bounds that depend on other fields, e.g. ``hi=N``), and refuses to
+read a field the table does not declare; :meth:`Section.json_schema` turns the same
+table into a JSON Schema (:mod:`oed.app.schema`).
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,8 +26,8 @@ import yaml
 
 from oed.errors import ConfigError
 
-__all__ = ["ConfigError", "Reader", "read_yaml", "read_text", "read_json",
-           "UniqueKeyLoader"]
+__all__ = ["ConfigError", "Reader", "Field", "Section", "OPTIONAL", "read_yaml", "read_text",
+           "read_json", "UniqueKeyLoader"]
 
 
 def _short(value, width: int = 24) -> str:
@@ -28,15 +38,202 @@ def _short(value, width: int = 24) -> str:
     return f"{text[:8]}...{text[-4:]} ({len(text)} characters)"
 
 
-class Reader:
-    """Typed access to a YAML mapping that reports ``file: field: problem``."""
+class _Optional:
+    """The default of a field that may be absent and has no fixed default."""
 
-    def __init__(self, data: Any, file: str, path: str = ""):
+    def __repr__(self):
+        return "OPTIONAL"
+
+
+#: :attr:`Field.default` of a field that may be left out (the reader then uses a value
+#: that depends on other fields, or leaves the feature off)
+OPTIONAL = _Optional()
+
+#: Field kinds and the :class:`Reader` methods that read them
+_KINDS = ("number", "integer", "string", "boolean", "choice", "names", "expression",
+          "numbers", "section", "map", "list", "any_of")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a YAML mapping: its kind, range, choices, default and documentation.
+
+    Parameters
+    ----------
+    name : the key in the mapping (for a variant of ``any_of``: the variant's name)
+    kind : 'number', 'integer', 'string', 'boolean', 'choice' (one of ``choices``),
+        'names' (a list of distinct strings, from ``choices`` if given), 'expression'
+        (a string or number parsed by :mod:`oed.model.expressions`), 'numbers' (a list
+        of ``length`` numbers in the range), 'section' (a mapping of the fields
+        ``fields``), 'map' (names the file chooses, each value an ``of``), 'list' (of
+        ``of``) or 'any_of' (one of the fields ``variants``)
+    title : a few words (the editor's tooltip title)
+    unit : the unit of a number, shown in the description
+    doc : a sentence or two
+    default : the value when absent; ``...``: required; :data:`OPTIONAL`: may be absent
+    lo, hi, lo_open, hi_open : the range of a number or integer (open ends excluded)
+    choices : the allowed values of a 'choice' (or the items of 'names')
+    fields : the fields of a 'section'
+    of : the value of each entry of a 'map' or each item of a 'list'
+    variants : the alternatives of an 'any_of'
+    tag, tagged : a 'section' whose further fields depend on the value of its field
+        ``tag``: ``tagged[value]`` holds them
+    length : the number of items of 'numbers'
+    """
+
+    name: str
+    kind: str
+    title: str = ""
+    unit: str = ""
+    doc: str = ""
+    default: Any = ...
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    choices: tuple = ()
+    fields: tuple = ()
+    of: "Field | None" = None
+    variants: tuple = ()
+    tag: str | None = None
+    tagged: dict = field(default_factory=dict)
+    length: int | None = None
+
+    def __post_init__(self):
+        if self.kind not in _KINDS:
+            raise ValueError(f"field {self.name!r}: unknown kind {self.kind!r}")
+        object.__setattr__(self, "choices", tuple(self.choices))
+
+    @property
+    def required(self) -> bool:
+        return self.default is ...
+
+    def names(self) -> tuple[str, ...]:
+        """The keys a 'section' declares (without the tagged ones)."""
+        return tuple(f.name for f in self.fields)
+
+    def lookup(self, key, data=None) -> "Field | None":
+        """The field ``key`` of a 'section' holding ``data`` (its tag picks the tagged
+        fields), of a 'map' (every key: :attr:`of`); None if not declared."""
+        if self.kind == "map":
+            return self.of
+        for f in self.fields:
+            if f.name == key:
+                return f
+        if self.tag is not None and isinstance(data, dict):
+            for f in self.tagged.get(data.get(self.tag), ()):
+                if f.name == key:
+                    return f
+        return None
+
+    def variant(self, name=None, kind=None) -> "Field":
+        """The variant ``name`` of an 'any_of' (or its only variant of ``kind``)."""
+        if self.kind != "any_of":
+            return self
+        found = [v for v in self.variants
+                 if (name is None or v.name == name) and (kind is None or v.kind in kind)]
+        if len(found) != 1:
+            raise LookupError(f"field {self.name!r}: no single variant {name or kind!r} "
+                              f"among {[v.name for v in self.variants]}")
+        return found[0]
+
+    # ----------------------------------------------------------------- JSON Schema
+    def json_schema(self) -> dict:
+        """This field as a JSON Schema (draft 2020-12) fragment."""
+        out = {}
+        if self.title:
+            out["title"] = self.title
+        desc = self.doc
+        if self.unit:
+            desc = f"{desc} Unit: {self.unit}." if desc else f"Unit: {self.unit}."
+        if desc:
+            out["description"] = desc
+        if self.default is not ... and self.default is not OPTIONAL:
+            out["default"] = list(self.default) if isinstance(self.default, tuple) \
+                else self.default
+        out.update(self._shape())
+        return out
+
+    def _range(self) -> dict:
+        out = {}
+        if self.lo is not None and math.isfinite(self.lo):
+            out["exclusiveMinimum" if self.lo_open else "minimum"] = self.lo
+        if self.hi is not None and math.isfinite(self.hi):
+            out["exclusiveMaximum" if self.hi_open else "maximum"] = self.hi
+        return out
+
+    def _shape(self) -> dict:
+        k = self.kind
+        if k in ("number", "integer"):
+            return {"type": k, **self._range()}
+        if k == "string":
+            return {"type": "string"}
+        if k == "boolean":
+            return {"type": "boolean"}
+        if k == "choice":
+            return {"enum": list(self.choices)}
+        if k == "expression":
+            return {"type": ["string", "number"]}
+        if k == "names":
+            items = {"enum": list(self.choices)} if self.choices else {"type": "string"}
+            return {"type": "array", "items": items, "uniqueItems": True}
+        if k == "numbers":
+            return {"type": "array", "items": {"type": "number", **self._range()},
+                    "minItems": self.length, "maxItems": self.length}
+        if k == "list":
+            items = self.of.json_schema()
+            if items.get("type") == ["object", "null"]:
+                items["type"] = "object"          # a list item is a mapping, never empty
+            return {"type": "array", "items": items}
+        if k == "map":
+            return {"type": ["object", "null"], "additionalProperties": self.of.json_schema()}
+        if k == "any_of":
+            return {"anyOf": [v.json_schema() for v in self.variants]}
+        # a section
+        if self.tag is None:
+            return _object(self.fields)
+        return {"type": ["object", "null"], "anyOf": [
+            _object([f if f.name != self.tag else
+                     Field(f.name, "choice", f.title, doc=f.doc, choices=(value,))
+                     for f in self.fields] + list(extra))
+            for value, extra in self.tagged.items()]}
+
+
+def _object(fields) -> dict:
+    """The JSON Schema of a mapping of ``fields`` (no other key allowed)."""
+    out = {"type": ["object", "null"],
+           "properties": {f.name: f.json_schema() for f in fields},
+           "additionalProperties": False}
+    required = [f.name for f in fields if f.required]
+    if required:
+        out["required"] = required
+    return out
+
+
+def Section(name: str, title: str, fields, doc: str = "", default=..., **kw) -> Field:
+    """A 'section' :class:`Field`: a mapping of ``fields`` (a tuple of Field)."""
+    return Field(name, "section", title, doc=doc, default=default, fields=tuple(fields), **kw)
+
+
+class Reader:
+    """Typed access to a YAML mapping that reports ``file: field: problem``.
+
+    Parameters
+    ----------
+    data : the mapping (anything else is an error naming ``path``)
+    file : the file, for messages
+    path : the dotted field path of ``data``, for messages
+    spec : the :class:`Field` that declares ``data`` (a 'section', 'map' or 'any_of');
+        None: no declaration (every range and choice comes from the caller)
+    """
+
+    def __init__(self, data: Any, file: str, path: str = "", spec: Field | None = None):
         self.file = file
         self.path = path
         if not isinstance(data, dict):
             self.fail(f"expected a mapping, got {type(data).__name__}")
         self.data = data
+        self.spec = spec
         self._used: set[str] = set()
 
     def _name(self, key: str) -> str:
@@ -46,10 +243,48 @@ class Reader:
         where = self._name(key) if key is not None else (self.path or "<top level>")
         raise ConfigError(f"{self.file}: field '{where}': {msg}")
 
+    def variant(self, name: str) -> "Reader":
+        """This mapping read as the variant ``name`` of its 'any_of' declaration."""
+        return Reader(self.data, self.file, self.path, self.spec.variant(name))
+
+    def _field(self, key, kinds=None) -> Field | None:
+        """The declaration of ``key`` (its variant of ``kinds``); None if undeclared.
+
+        Reading a key that the declaration of this mapping does not hold is a bug
+        of the reader (the table and the code disagree), not of the file.
+        """
+        if self.spec is None:
+            return None
+        f = self.spec.lookup(key, self.data)
+        if f is None:
+            raise LookupError(f"{self._name(key)}: read but not declared in the field table")
+        if kinds is not None and f.kind == "any_of":
+            try:
+                f = f.variant(kind=kinds)
+            except LookupError:
+                raise LookupError(f"{self._name(key)}: read as {kinds}, declared as "
+                                  f"{f.kind}") from None
+        if kinds is not None and f.kind not in kinds:
+            raise LookupError(f"{self._name(key)}: declared as {f.kind}, read as {kinds}")
+        return f
+
+    def _bounds(self, f, lo, hi, lo_open, hi_open, lo0, hi0):
+        """The caller's bounds, else the declaration's, else ``lo0``/``hi0``."""
+        def pick(given, declared, fallback):
+            return given if given is not None else (
+                declared if declared is not None else fallback)
+        return (pick(lo, f and f.lo, lo0), pick(hi, f and f.hi, hi0),
+                pick(lo_open, f and f.lo_open, False), pick(hi_open, f and f.hi_open, False))
+
     def has(self, key: str) -> bool:
         return key in self.data
 
-    def raw(self, key: str, default: Any = ...):
+    def raw(self, key: str, default: Any = ..., _kinds=None):
+        if _kinds is not None:
+            self._field(key, _kinds)
+        f = self._field(key)
+        if default is ... and f is not None and f.default is not OPTIONAL:
+            default = copy.copy(f.default)          # a table's {} or [] is never shared
         self._used.add(key)
         if key not in self.data:
             if default is ...:
@@ -59,10 +294,24 @@ class Reader:
 
     def sub(self, key: str, default: Any = ...) -> "Reader":
         val = self.raw(key, default)
-        return Reader({} if val is None else val, self.file, self._name(key))
+        return Reader({} if val is None else val, self.file, self._name(key),
+                      self._child(key, ("section", "map")))
 
-    def number(self, key, default=..., lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
-        val = self.raw(key, default)
+    def _child(self, key, kinds):
+        """The declaration of the mapping ``key`` (the only variant of ``kinds`` if the
+        declaration is an 'any_of' with one, else the 'any_of' itself)."""
+        f = self._field(key)
+        if f is not None and f.kind == "any_of":
+            try:
+                return f.variant(kind=kinds)
+            except LookupError:
+                return f
+        return f
+
+    def number(self, key, default=..., lo=None, hi=None, lo_open=None, hi_open=None):
+        val = self.raw(key, default, ("number",))
+        lo, hi, lo_open, hi_open = self._bounds(self._field(key, ("number",)), lo, hi,
+                                                lo_open, hi_open, -math.inf, math.inf)
         if isinstance(val, bool) or not isinstance(val, (int, float)):
             self.fail(f"expected a number, got {val!r}", key)
         rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
@@ -70,42 +319,45 @@ class Reader:
             val = float(val)
         except OverflowError:
             self.fail(f"value {_short(val)} is outside the allowed range {rng}", key)
-        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
         bad = (not math.isfinite(val) or val < lo or val > hi
                or (lo_open and val == lo) or (hi_open and val == hi))
         if bad:
             self.fail(f"value {val:g} is outside the allowed range {rng}", key)
         return val
 
-    def integer(self, key, default=..., lo=-(2**63), hi=2**63):
-        val = self.raw(key, default)
+    def integer(self, key, default=..., lo=None, hi=None):
+        val = self.raw(key, default, ("integer",))
+        lo, hi, _, _ = self._bounds(self._field(key, ("integer",)), lo, hi, None, None,
+                                    -(2**63), 2**63)
         if isinstance(val, bool) or not isinstance(val, int):
             self.fail(f"expected an integer, got {val!r}", key)
         if val < lo or val > hi:
             self.fail(f"value {_short(val)} is outside the allowed range [{lo}, {hi}]", key)
         return int(val)
 
-    def choice(self, key, options, default=...):
-        val = self.raw(key, default)
+    def choice(self, key, options=None, default=...):
+        val = self.raw(key, default, ("choice",))
+        if options is None:
+            options = self._field(key, ("choice",)).choices
         if val not in options:
             self.fail(f"value {val!r} is not one of {sorted(options)}", key)
         return val
 
     def string(self, key, default=...):
-        val = self.raw(key, default)
+        val = self.raw(key, default, ("string",))
         if not isinstance(val, str):
             self.fail(f"expected a string, got {val!r}", key)
         return val
 
     def boolean(self, key, default=...):
-        val = self.raw(key, default)
+        val = self.raw(key, default, ("boolean",))
         if not isinstance(val, bool):
             self.fail(f"expected true or false, got {val!r}", key)
         return val
 
     def mapping(self, key, default=...) -> dict:
         """A sub-mapping as a plain dict (keys must be strings)."""
-        val = self.raw(key, default)
+        val = self.raw(key, default, ("map", "section"))
         val = {} if val is None else val
         if not isinstance(val, dict):
             self.fail(f"expected a mapping, got {type(val).__name__}", key)
@@ -117,19 +369,23 @@ class Reader:
     def items(self, key, default=...):
         """``(name, Reader)`` for each entry of a mapping of mappings (in file order)."""
         val = self.mapping(key, default)
-        return [(k, Reader({} if v is None else v, self.file, f"{self._name(key)}.{k}"))
+        f = self._field(key)
+        of = f.of if f is not None else None
+        return [(k, Reader({} if v is None else v, self.file, f"{self._name(key)}.{k}", of))
                 for k, v in val.items()]
 
     def sequence(self, key, default=...) -> list:
         """``Reader`` for each element (a mapping) of a list, paths ``key[i]``."""
-        val = self.raw(key, default)
+        val = self.raw(key, default, ("list",))
         if not isinstance(val, list):
             self.fail(f"expected a list, got {type(val).__name__}", key)
-        return [Reader(v, self.file, f"{self._name(key)}[{i}]") for i, v in enumerate(val)]
+        f = self._field(key)
+        of = f.of if f is not None else None
+        return [Reader(v, self.file, f"{self._name(key)}[{i}]", of) for i, v in enumerate(val)]
 
     def names(self, key, default=...) -> list:
         """A list of distinct names (strings)."""
-        val = self.raw(key, default)
+        val = self.raw(key, default, ("names",))
         if not isinstance(val, list) or not all(isinstance(v, str) for v in val):
             self.fail(f"expected a list of names, got {val!r}", key)
         dup = [v for i, v in enumerate(val) if v in val[:i]]
@@ -137,9 +393,12 @@ class Reader:
             self.fail(f"name {dup[0]!r} is listed twice", key)
         return list(val)
 
-    def only(self, allowed) -> None:
-        """Reject keys outside ``allowed`` up front (a misspelt section name is then
-        reported as unknown rather than as a missing required one)."""
+    def only(self, allowed=None) -> None:
+        """Reject keys outside ``allowed`` (default: the declared fields) up front (a
+        misspelt section name is then reported as unknown rather than as a missing
+        required one)."""
+        if allowed is None:
+            allowed = self.spec.names()
         extra = [k for k in self.data if k not in allowed]
         if extra:
             self.fail(f"unknown field (misspelt?); known fields here: {sorted(allowed)}",

@@ -15,8 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
+from oed.design.qp.subproblem import QP_BACKENDS
+from oed.design.robust import ROBUST_MODES
+from oed.experiment.information import CRITERIA
+from oed.experiment.signals import SIGNALS
+from oed.identification.estimator import ESTIMATORS
+from oed.model.closed_loop import build_model
 from oed.model.file import ModelConfig, OutputSpec, ParamSpec, load_model
-from oed.reader import ConfigError, Reader, read_json, read_yaml
+from oed.population.draws import MAX_CV, PopulationError, cv_vector, draw_subjects
+from oed.reader import OPTIONAL, ConfigError, Field, Reader, Section, read_json, read_yaml
 
 __all__ = [
     "ConfigError",
@@ -24,6 +31,7 @@ __all__ = [
     "OutputSpec",
     "ModelConfig",
     "StudyConfig",
+    "STUDY",
     "load_model",
     "load_study",
     "load_theta",
@@ -102,10 +110,6 @@ class DesignConfig:
     robust: "RobustConfig | None" = None
 
 
-#: Robust modes of a design over a prior (oed.design.robust.ROBUST_MODES)
-ROBUST_MODES = ("expected", "worst_case")
-
-
 @dataclass(frozen=True)
 class RobustConfig:
     """``design.robust``: the criterion over the prior's samples.
@@ -152,10 +156,6 @@ class SafetyConfig:
     samples: int = 200
     seed: int | None = None
     level: float = 1.0
-
-
-#: QP backends of the successive QP (oed.design.qp.subproblem.QP_BACKENDS)
-DESIGN_SOLVERS = ["dual", "highs", "daqp", "qpoases", "osqp"]
 
 
 @dataclass(frozen=True)
@@ -310,8 +310,386 @@ class StudyConfig:
         return np.array(t, dtype=float) if t else self.model.nominal.copy()
 
 
-#: The estimators a study can use (oed.identification.estimator): the nonlinear closed loop, the linearized one.
-ESTIMATORS = ("nonlinear", "linear")
+#: Most samples a prior may give a robust design (each costs a set of maps and, with the
+#: nonlinear check, a nonlinear simulation per candidate step).
+MAX_PRIOR_SAMPLES = 200
+
+#: Most safety samples of a prior's cover (each costs a nonlinear simulation per check)
+MAX_SAFETY_SAMPLES = 5000
+
+
+# --------------------------------------------------------------------------- the fields
+def _names(registry) -> tuple:
+    """The names of a registry as plain strings (a name may be a ``str`` enum member)."""
+    return tuple(str(getattr(n, "value", n)) for n in registry)
+
+
+def _num(name, title, unit="", doc="", default=..., **kw):
+    return Field(name, "number", title, unit, doc, default, **kw)
+
+
+def _int(name, title, doc="", default=..., **kw):
+    return Field(name, "integer", title, doc=doc, default=default, **kw)
+
+
+def _choice(name, title, choices, doc="", default=...):
+    return Field(name, "choice", title, doc=doc, default=default, choices=choices)
+
+
+def _bool(name, title, doc="", default=...):
+    return Field(name, "boolean", title, doc=doc, default=default)
+
+
+def _cv(title):
+    """A coefficient of variation for every estimated parameter, or one per parameter."""
+    one = _num("one", "one CV for every estimated parameter", lo=0.0, hi=MAX_CV)
+    return Field("cv", "any_of", title, doc="the coefficient of variation of the log-normal "
+                 "population: one number, or {parameter: cv} (0 for one not given)",
+                 variants=(one, Field("per_parameter", "map", "a CV per parameter",
+                                      of=_num("cv", "CV", lo=0.0, hi=MAX_CV))))
+
+
+_SEED63 = dict(lo=0, hi=2**63 - 1)
+_TRUTH = Field(
+    "truth", "any_of", "the virtual subject",
+    doc="'nominal' (the model's nominal values), {parameter: value} for every estimated "
+        "parameter, or {draw: {cv, seed}} (one subject of the log-normal population)",
+    default="nominal",
+    variants=(
+        _choice("nominal", "the model's nominal values", ("nominal",)),
+        Field("values", "map", "every estimated parameter's value (in its box)",
+              of=_num("value", "value", unit="the parameter's unit")),
+        Section("draw", "one subject drawn from the population", (
+            Section("draw", "the population", (
+                _cv("CV of the drawn subject"),
+                _int("seed", "seed of the draw", **_SEED63),
+            )),
+        )),
+    ))
+
+#: The signals of the study's ``baseline`` (its ``type``) and of ``lab_baselines`` (its
+#: sections), each a name of :data:`oed.experiment.signals.SIGNALS`
+BASELINE_SIGNALS = tuple(n for n in _names(SIGNALS) if n == "prbs")
+LAB_SIGNALS = tuple(n for n in _names(SIGNALS) if n not in BASELINE_SIGNALS)
+
+_LAB_FIELDS = {
+    "prts": Section("prts", "PRTS baseline", (
+        _int("clock_period", "samples each digit is held (at most N)", lo=1),
+        _int("register_digits", "base-3 stages of the shift register", default=4, lo=2, hi=10),
+        _int("seed", "initial register state (at most 3**register_digits - 1)", default=1, lo=1),
+    ), doc="a maximum-length pseudo-random ternary sequence", default=OPTIONAL),
+    "multisine": Section("multisine", "multisine baseline", (
+        Field("band", "numbers", "[f_min, f_max]", "Hz", "the band of the lines, "
+              "0 < f_min <= f_max < 1/(2T); it must hold a DFT line (spaced 1/(N T))",
+              lo=0.0, lo_open=True, length=2),
+        _int("crest_iterations", "crest-factor iterations", default=200, lo=0, hi=100000),
+        _bool("odd_only", "odd lines only", default=False),
+    ), doc="equal-amplitude lines over a band, low crest factor", default=OPTIONAL),
+}
+
+_PRIOR_FILE = Section("file", "samples from a file", (
+    Field("file", "string", "CSV or JSON of parameter samples (relative to the study file)"),
+    _int("samples", "the first that many samples (0: all)", default=0, lo=0,
+         hi=MAX_PRIOR_SAMPLES),
+    Section("safety", "the scenario cover of the robust design", (
+        _int("samples", "safety samples: the file's rows after the criterion's (0: all)",
+             default=0, lo=0, hi=MAX_SAFETY_SAMPLES),
+        _num("level", "fraction of the safety samples kept inside the limits", default=1.0,
+             lo=0.5, hi=1.0),
+    ), default=OPTIONAL),
+))
+_PRIOR_DRAW = Section("draw", "samples drawn from a log-normal population", (
+    _cv("CV of the prior"),
+    _int("seed", "seed of the draws", **_SEED63),
+    _int("samples", "samples drawn", default=10, lo=1, hi=MAX_PRIOR_SAMPLES),
+    Section("safety", "the scenario cover of the robust design", (
+        _int("samples", "safety samples drawn", default=200, lo=1, hi=MAX_SAFETY_SAMPLES),
+        _int("seed", "seed of the safety draws (default: the prior's seed + 1)",
+             default=OPTIONAL, **_SEED63),
+        _num("level", "fraction of the safety samples kept inside the limits", default=1.0,
+             lo=0.5, hi=1.0),
+    ), default=OPTIONAL),
+))
+
+#: Every field of a study file: what :func:`load_study` reads and the JSON Schema shows
+STUDY = Section("study", "oed study file", (
+    Field("name", "string", "name of the study", doc="default: the file's name",
+          default=OPTIONAL),
+    Field("model", "string", "model file", doc="path of the model file (models/*.yaml), "
+          "relative to the study file"),
+    Field("estimate", "names", "estimated parameters", doc="estimable parameters of the "
+          "model the study estimates, in theta's order (default: all)", default=OPTIONAL),
+    Field("held", "map", "held parameters", doc="{parameter: value} for estimable parameters "
+          "not estimated (default: their nominal values)", default={},
+          of=_num("value", "held value", unit="the parameter's unit")),
+    Section("experiment", "the experiment", (
+        _int("N", "samples of a trial", lo=8, hi=20000),
+        _num("T", "sample time", "s", lo=0.0, hi=10.0, lo_open=True),
+        Field("sigma", "any_of", "sensor noise std",
+              doc="one std for every measured output, or {output: std} (default: the "
+                  "model's noise of each measured output)", default=OPTIONAL,
+              variants=(_num("all", "one std for every measured output", "the output's unit",
+                             lo=0.0, lo_open=True),
+                        Field("per_output", "map", "a std per measured output",
+                              of=_num("std", "std", "the output's unit", lo=0.0,
+                                      lo_open=True)))),
+        _choice("x0", "initial state", ("zero",), "the subject at rest, upright",
+                default="zero"),
+    )),
+    Section("information", "the information criterion", (
+        _choice("scaling", "scaling of the sensitivities", ("relative", "none"),
+                "relative: dy/dln(theta); none: dy/dtheta", default="relative"),
+        _choice("criterion", "design criterion", _names(CRITERIA),
+                "; ".join(f"{n}: {CRITERIA.summary(n)}" for n in CRITERIA), default="T"),
+    ), default={}),
+    Section("baseline", "the baseline signal (a maximum-length PRBS)", (
+        _choice("type", "signal", BASELINE_SIGNALS, default="prbs"),
+        _num("amplitude", "amplitude (at most design.input_limit)", "the input's unit",
+             lo=0.0, lo_open=True),
+        _int("clock_period", "samples each bit is held (at most N)", lo=1),
+        _int("register_bits", "stages of the shift register", lo=2, hi=32),
+        _int("seed", "initial register state (at most 2**register_bits - 1)", lo=1),
+    )),
+    Section("design", "the optimal design", (
+        _choice("solver", "QP backend of the successive QP", _names(QP_BACKENDS),
+                default="dual"),
+        _num("input_limit", "input limit |u_k|", "the input's unit", lo=0.0, lo_open=True),
+        Field("output_limits", "map", "output limits", doc="{output: limit on |y|}, in the "
+              "output's unit", of=_num("limit", "limit on |y|", "the output's unit", lo=0.0,
+                                       lo_open=True)),
+        Section("autocorrelation", "autocorrelation band of the input", (
+            _num("beta", "band half-width, relative to the energy", lo=0.0, hi=2.0,
+                 lo_open=True),
+            _num("gamma", "lag-0 band half-width (less than beta)", lo=0.0, hi=2.0,
+                 lo_open=True, hi_open=True),
+            _int("max_lag", "largest constrained lag (at most N - 1; default N / 2)", lo=1,
+                 default=OPTIONAL),
+        )),
+        _num("step_bound", "trust region |u - u_bar|_inf", "the input's unit", lo=0.0,
+             lo_open=True),
+        _num("stop_tolerance", "E_stop of the relative_change rule", lo=0.0, hi=1.0,
+             lo_open=True),
+        _int("max_iterations", "most iterations", default=200, lo=1, hi=100000),
+        _bool("qcqp_baseline", "also solve the Ipopt QCQP baseline", default=True),
+        _choice("stop_rule", "stop rule", ("optimality", "relative_change"),
+                default="relative_change"),
+        _num("optimality_tolerance", "stop when the QP predicts less than this times |J|",
+             default=1e-6, lo=0.0, hi=1.0, lo_open=True),
+        _bool("adaptive_step", "double the bound after full steps", default=False),
+        _num("max_step_bound", "largest adaptive step bound (at most 2 input_limit)",
+             "the input's unit", default=OPTIONAL, lo=0.0, lo_open=True),
+        _int("multistart", "starts of the design", default=1, lo=1, hi=64),
+        Field("output_margin", "any_of", "room kept inside the output limits",
+              doc="one margin for every limited output, or {output: margin}; each less "
+                  "than its limit", default=OPTIONAL,
+              variants=(_num("all", "one margin", "the output's unit", lo=0.0),
+                        Field("per_output", "map", "a margin per limited output",
+                              of=_num("margin", "margin", "the output's unit", lo=0.0)))),
+        _bool("nonlinear_check", "enforce the limits on the nonlinear closed loop",
+              default=True),
+        Section("robust", "robust design over the study's prior", (
+            _choice("mode", "robust mode", _names(ROBUST_MODES)),
+            _bool("include_design_theta", "the design theta is one more sample",
+                  default=True),
+        ), default=OPTIONAL),
+    ), default={}),
+    Section("trials", "the simulated trials", (
+        _int("prelim_trials", "preliminary trials", default=10, lo=1, hi=10000),
+        _int("paper_trials", "trials per input", default=10, lo=2, hi=10000),
+        _int("monte_carlo", "Monte-Carlo trials", default=200, lo=0, hi=100000),
+        _int("seed", "seed of the trials", default=2015, lo=0, hi=2**32 - 1),
+        _num("motor_noise", "motor noise std", "the motor noise signal's unit", default=0.0,
+             lo=0.0),
+        _int("multistarts", "starts of each fit", default=3, lo=1, hi=100),
+        Section("published", "variances a publication reports", (
+            Field("source", "string", "the publication"),
+            Field("variances", "map", "variances per parameter",
+                  of=Field("pair", "numbers", "[variance under the PRBS, variance under u*]",
+                           lo=0.0, lo_open=True, length=2)),
+        ), default={}),
+        _TRUTH,
+    ), default={}),
+    Section("lab_baselines", "further baselines scored at their largest feasible amplitude",
+            tuple(_LAB_FIELDS[n] for n in LAB_SIGNALS), default={}),
+    Section("robot", "the robot", (
+        _num("rate", "robot sample rate (an integer multiple of 1/T; default 1/T)", "Hz",
+             default=OPTIONAL, lo=0.0, hi=1e6, lo_open=True),
+    ), default={}),
+    Section("recordings", "recorded trials", (
+        Section("c3d", "C3D files", (
+            Field("channels", "map", "channels", doc="{signal: {label, unit}}",
+                  of=Section("channel", "one recorded channel", (
+                      Field("label", "string", "its label in the file"),
+                      Field("unit", "string", "its expected unit", default=OPTIONAL),
+                  ))),
+            _bool("resample", "decimate an analog rate that is a multiple of 1/T",
+                  default=False),
+        ), default=OPTIONAL),
+    ), default={}),
+    _choice("estimator", "estimator", _names(ESTIMATORS),
+            "; ".join(f"{n}: {ESTIMATORS.summary(n)}" for n in ESTIMATORS),
+            default="nonlinear"),
+    Section("estimation", "estimation options", (
+        Field("compare", "names", "further estimators of the trials",
+              choices=_names(ESTIMATORS), default=[]),
+        _int("substeps", "RK4 steps per sample of the nonlinear predictor", default=2, lo=1,
+             hi=64),
+    ), default={}),
+    Field("prior", "any_of", "the prior of a robust design",
+          doc="{cv, seed, samples} (a drawn population) or {file, samples}",
+          default=OPTIONAL, variants=(_PRIOR_DRAW, _PRIOR_FILE)),
+))
+
+
+def load_study(path) -> StudyConfig:
+    """Load and validate a study YAML file (see studies/priess2015.yaml and :data:`STUDY`).
+
+    The ``model`` field is a path relative to the study file (or absolute).
+    """
+    path = Path(path)
+    r = Reader(read_yaml(path), str(path), spec=STUDY)
+    r.only()
+    name = r.string("name", default=path.stem)
+    full, model = _study_model(r, path)
+    N, T, sigma = _experiment(r.sub("experiment"), model)
+    info = r.sub("information")
+    scaling = info.choice("scaling")
+    criterion = info.choice("criterion")
+    info.done()
+    b = r.sub("baseline")
+    prbs = _baseline(b, N)
+    d = r.sub("design")
+    design = _design(d, N, criterion, b, prbs.amplitude, model)
+    trials = _trials(r.sub("trials"), model, full)
+    lab = _lab_baselines(r.sub("lab_baselines"), N, T)
+    robot_rate = _robot(r.sub("robot"), T)
+    recordings = _recordings(r.sub("recordings"))
+    estimator, compare, substeps = _estimation(r)
+    prior = _prior(r, model, path) if r.has("prior") else None
+    if design.robust is not None and prior is None:
+        d.fail("a robust design needs the study's 'prior' section (cv and seed, or a file of "
+               "parameter samples)", "robust")
+    r.done()
+    return StudyConfig(name=name, model=model, N=N, T=T, sigma=sigma, scaling=scaling, prbs=prbs,
+                       design=design, trials=trials, source=str(path), full_model=full,
+                       lab_baselines=lab, robot_rate=robot_rate, recordings=recordings,
+                       estimator=estimator, compare_estimators=compare, substeps=substeps,
+                       prior=prior)
+
+
+def _study_model(r: Reader, path: Path) -> tuple:
+    """``model``, ``estimate`` and ``held``: the model file as written and the model
+    restricted to the estimated parameters."""
+    model_rel = r.string("model")
+    model_path = (path.parent / model_rel) if not Path(model_rel).is_absolute() else Path(model_rel)
+    try:
+        is_file = model_path.is_file()
+    except (OSError, ValueError) as exc:     # a name too long, a NUL byte
+        r.fail(f"cannot use {model_rel[:60]!r} as a model file: {exc}", "model")
+    if not is_file:
+        r.fail(f"model file {str(model_path)!r} does not exist or is not a file", "model")
+    full = load_model(model_path)
+    estimate = r.names("estimate", default=full.names)
+    if not estimate:
+        r.fail("must list at least one parameter", "estimate")
+    held_r = r.sub("held")
+    held = {k: held_r.number(k) for k in held_r.data}
+    return full, full.restrict(estimate, held, where=f"{path}: field 'estimate'")
+
+
+def _experiment(ex: Reader, model: ModelConfig) -> tuple:
+    """``experiment``: (N, T, sigma)."""
+    N = ex.integer("N")
+    T = ex.number("T")
+    sigma = _sigma(ex, model)
+    ex.choice("x0")
+    ex.done()
+    return N, T, sigma
+
+
+def _baseline(b: Reader, N: int) -> PRBSConfig:
+    """``baseline``: the maximum-length PRBS (its clock at most N samples)."""
+    b.choice("type")
+    amplitude = b.number("amplitude")
+    clock = b.integer("clock_period", hi=N)
+    bits = b.integer("register_bits")
+    seed = b.integer("seed", hi=2**bits - 1)
+    b.done()
+    return PRBSConfig(amplitude, clock, bits, seed)
+
+
+def _design(d: Reader, N: int, criterion: str, b: Reader, amplitude: float,
+            model: ModelConfig) -> DesignConfig:
+    """``design``: the successive QP's options, limits and robust mode (``b``: the baseline,
+    whose ``amplitude`` must lie inside the input limit)."""
+    solver = d.choice("solver")
+    input_limit = d.number("input_limit")
+    if input_limit < amplitude:
+        b.fail(f"value {amplitude:g} is outside the allowed range (0, {input_limit:g}] "
+               "(design.input_limit)", "amplitude")
+    ol = d.sub("output_limits")
+    for k in ol.data:
+        if k not in model.output_names:
+            ol.fail(f"unknown output (misspelt?); outputs of model {model.name!r}: "
+                    f"{model.output_names}", k)
+    limits = {k: ol.number(k) for k in model.output_names if ol.has(k)}
+    ol.done()
+    ac = d.sub("autocorrelation")
+    beta = ac.number("beta")
+    gamma = ac.number("gamma", hi=beta)
+    max_lag = ac.integer("max_lag", default=N // 2, hi=N - 1)
+    ac.done()
+    step = d.number("step_bound")
+    stop = d.number("stop_tolerance")
+    maxit = d.integer("max_iterations")
+    qcqp = d.boolean("qcqp_baseline")
+    stop_rule = d.choice("stop_rule")
+    opt_tol = d.number("optimality_tolerance")
+    adaptive = d.boolean("adaptive_step")
+    max_step = d.number("max_step_bound", default=min(max(4.0, step), 2.0 * input_limit),
+                        lo=min(step, 2.0 * input_limit), hi=2.0 * input_limit, lo_open=False)
+    starts = d.integer("multistart")
+    margins = _output_margin(d, limits)
+    nonlinear_check = d.boolean("nonlinear_check")
+    robust = _robust(d) if d.has("robust") else None
+    d.done()
+    return DesignConfig(criterion, solver, input_limit, limits, beta, gamma, max_lag, step, stop,
+                        maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts, margins,
+                        nonlinear_check, robust)
+
+
+def _trials(t: Reader, model: ModelConfig, full: ModelConfig) -> TrialsConfig:
+    """``trials``: counts, seed, motor noise, published variances and the virtual subject."""
+    trials = TrialsConfig(
+        prelim_trials=t.integer("prelim_trials"),
+        paper_trials=t.integer("paper_trials"),
+        monte_carlo=t.integer("monte_carlo"),
+        seed=t.integer("seed"),
+        motor_noise=t.number("motor_noise"),
+        multistarts=t.integer("multistarts"),
+        **_published(t.sub("published"), full),
+        truth=_truth(t, model),
+    )
+    if trials.motor_noise > 0 and model.motor_noise_signal is None:
+        t.fail(f"model {model.name!r} ({model.source}) names no motor_noise signal; "
+               "motor noise needs one", "motor_noise")
+    t.done()
+    return trials
+
+
+def _estimation(r: Reader) -> tuple:
+    """``estimator`` and ``estimation``: (estimator, compared estimators, substeps)."""
+    estimator = r.choice("estimator")
+    es = r.sub("estimation")
+    compare = tuple(es.names("compare"))
+    allowed = list(_names(ESTIMATORS))
+    for k in compare:
+        if k not in allowed or k == estimator:
+            es.fail(f"{k!r} is not allowed: list estimators other than the study's "
+                    f"estimator {estimator!r}, from {allowed}", "compare")
+    substeps = es.integer("substeps")
+    es.done()
+    return estimator, compare, substeps
 
 
 def _sigma(ex: Reader, model: ModelConfig) -> tuple:
@@ -320,12 +698,12 @@ def _sigma(ex: Reader, model: ModelConfig) -> tuple:
     measured = [model.output(m) for m in model.measured]
     if ex.has("sigma") and isinstance(ex.data["sigma"], dict):
         sr = ex.sub("sigma")
-        vals = tuple(sr.number(o.name, lo=0.0, lo_open=True) if sr.has(o.name) or o.noise is None
+        vals = tuple(sr.number(o.name) if sr.has(o.name) or o.noise is None
                      else o.noise for o in measured)
         sr.done()
         return vals
     if ex.has("sigma"):
-        s = ex.number("sigma", lo=0.0, lo_open=True)
+        s = ex.number("sigma")
         return tuple(s for _ in measured)
     missing = [o.name for o in measured if o.noise is None]
     if missing:
@@ -364,13 +742,28 @@ def _published(pr: Reader, model: ModelConfig) -> dict:
     return {"published": out, "published_source": source}
 
 
+def _cv_of(p: Reader, model: ModelConfig, missing=None):
+    """``cv``: one number, or {parameter: cv} (``missing``: the CV of a parameter not
+    given; None: only the given ones, as a dict)."""
+    if p.has("cv") and isinstance(p.data["cv"], dict):
+        cr = p.sub("cv")
+        for k in cr.data:
+            if k not in model.names:
+                cr.fail(f"unknown parameter; estimated parameters: {model.names}", str(k))
+        if missing is None:
+            cv = {k: cr.number(k) for k in model.names if cr.has(k)}
+        else:
+            cv = tuple(cr.number(n) if cr.has(n) else missing for n in model.names)
+        cr.done()
+        return cv
+    c = p.number("cv")
+    return c if missing is None else tuple(c for _ in model.names)
+
+
 def _truth(t: Reader, model: ModelConfig) -> TruthConfig:
     """``trials.truth``: ``nominal`` (default), ``{param: value}`` for every estimated
     parameter, or ``{draw: {cv: c | {param: c}, seed: int}}``; the subject must be stable."""
-    from oed.model.closed_loop import build_model
-    from oed.population.draws import MAX_CV, PopulationError, cv_vector, draw_subjects
-
-    raw = t.raw("truth", default="nominal")
+    raw = t.raw("truth")
     if raw == "nominal":
         return TruthConfig()
     if not isinstance(raw, dict):
@@ -380,17 +773,9 @@ def _truth(t: Reader, model: ModelConfig) -> TruthConfig:
     tr = t.sub("truth")
     if "draw" in raw:
         tr.only(("draw",))
-        d = tr.sub("draw")
-        seed = d.integer("seed", lo=0, hi=2**63 - 1)
-        if d.has("cv") and isinstance(d.data["cv"], dict):
-            cr = d.sub("cv")
-            for k in cr.data:
-                if k not in model.names:
-                    cr.fail(f"unknown parameter; estimated parameters: {model.names}", str(k))
-            cv = {k: cr.number(k, lo=0.0, hi=MAX_CV) for k in model.names if cr.has(k)}
-            cr.done()
-        else:
-            cv = d.number("cv", lo=0.0, hi=MAX_CV)
+        d = tr.variant("draw").sub("draw")
+        seed = d.integer("seed")
+        cv = _cv_of(d, model)
         d.done()
         try:
             c = cv_vector(model, cv)
@@ -398,6 +783,7 @@ def _truth(t: Reader, model: ModelConfig) -> TruthConfig:
         except PopulationError as exc:
             d.fail(str(exc))
         return TruthConfig("draw", tuple(map(float, theta)), tuple(map(float, c)), seed)
+    tr = tr.variant("values")
     for k in raw:
         if k not in model.names:
             held = model.fixed.get(k) if isinstance(k, str) else None
@@ -415,176 +801,35 @@ def _truth(t: Reader, model: ModelConfig) -> TruthConfig:
     return TruthConfig("values", tuple(values))
 
 
-def load_study(path) -> StudyConfig:
-    """Load and validate a study YAML file (see studies/priess2015.yaml).
-
-    The ``model`` field is a path relative to the study file (or absolute).
-    """
-    path = Path(path)
-    r = Reader(read_yaml(path), str(path))
-    r.only(("name", "model", "estimate", "held", "experiment", "information", "baseline",
-            "design", "trials", "lab_baselines", "robot", "recordings", "estimator",
-            "estimation", "prior"))
-    name = r.string("name", default=path.stem)
-    model_rel = r.string("model")
-    model_path = (path.parent / model_rel) if not Path(model_rel).is_absolute() else Path(model_rel)
-    try:
-        is_file = model_path.is_file()
-    except (OSError, ValueError) as exc:     # a name too long, a NUL byte
-        r.fail(f"cannot use {model_rel[:60]!r} as a model file: {exc}", "model")
-    if not is_file:
-        r.fail(f"model file {str(model_path)!r} does not exist or is not a file", "model")
-    full = load_model(model_path)
-    estimate = r.names("estimate", default=full.names)
-    if not estimate:
-        r.fail("must list at least one parameter", "estimate")
-    held_r = r.sub("held", default={})
-    held = {k: held_r.number(k) for k in held_r.data}
-    model = full.restrict(estimate, held, where=f"{path}: field 'estimate'")
-
-    ex = r.sub("experiment")
-    N = ex.integer("N", lo=8, hi=20000)
-    T = ex.number("T", lo=0.0, hi=10.0, lo_open=True)
-    sigma = _sigma(ex, model)
-    x0 = ex.choice("x0", ["zero"], default="zero")
-    del x0
-    ex.done()
-
-    info = r.sub("information", default={})
-    scaling = info.choice("scaling", ["relative", "none"], default="relative")
-    criterion = info.choice("criterion", ["T", "D", "A", "E"], default="T")
-    info.done()
-
-    b = r.sub("baseline")
-    b.choice("type", ["prbs"], default="prbs")
-    amplitude = b.number("amplitude", lo=0.0, lo_open=True)
-    clock = b.integer("clock_period", lo=1, hi=N)
-    bits = b.integer("register_bits", lo=2, hi=32)
-    seed = b.integer("seed", lo=1, hi=2**bits - 1)
-    b.done()
-    prbs = PRBSConfig(amplitude, clock, bits, seed)
-
-    d = r.sub("design", default={})
-    solver = d.choice("solver", DESIGN_SOLVERS, default="dual")
-    input_limit = d.number("input_limit", lo=0.0, lo_open=True)
-    if input_limit < amplitude:
-        b.fail(f"value {amplitude:g} is outside the allowed range (0, {input_limit:g}] "
-               "(design.input_limit)", "amplitude")
-    ol = d.sub("output_limits")
-    for k in ol.data:
-        if k not in model.output_names:
-            ol.fail(f"unknown output (misspelt?); outputs of model {model.name!r}: "
-                    f"{model.output_names}", k)
-    limits = {k: ol.number(k, lo=0.0, lo_open=True) for k in model.output_names if ol.has(k)}
-    ol.done()
-    ac = d.sub("autocorrelation")
-    beta = ac.number("beta", lo=0.0, hi=2.0, lo_open=True)
-    gamma = ac.number("gamma", lo=0.0, hi=beta, lo_open=True, hi_open=True)
-    max_lag = ac.integer("max_lag", default=N // 2, lo=1, hi=N - 1)
-    ac.done()
-    step = d.number("step_bound", lo=0.0, lo_open=True)
-    stop = d.number("stop_tolerance", lo=0.0, hi=1.0, lo_open=True)
-    maxit = d.integer("max_iterations", default=200, lo=1, hi=100000)
-    qcqp = d.boolean("qcqp_baseline", default=True)
-    stop_rule = d.choice("stop_rule", ["optimality", "relative_change"], default="relative_change")
-    opt_tol = d.number("optimality_tolerance", default=1e-6, lo=0.0, hi=1.0, lo_open=True)
-    adaptive = d.boolean("adaptive_step", default=False)
-    max_step = d.number("max_step_bound", default=min(max(4.0, step), 2.0 * input_limit),
-                        lo=min(step, 2.0 * input_limit), hi=2.0 * input_limit)
-    starts = d.integer("multistart", default=1, lo=1, hi=64)
-    margins = _output_margin(d, limits)
-    nonlinear_check = d.boolean("nonlinear_check", default=True)
-    robust = _robust(d) if d.has("robust") else None
-    d.done()
-    design = DesignConfig(criterion, solver, input_limit, limits, beta, gamma, max_lag, step, stop,
-                          maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts, margins,
-                          nonlinear_check, robust)
-
-    t = r.sub("trials", default={})
-    trials = TrialsConfig(
-        prelim_trials=t.integer("prelim_trials", default=10, lo=1, hi=10000),
-        paper_trials=t.integer("paper_trials", default=10, lo=2, hi=10000),
-        monte_carlo=t.integer("monte_carlo", default=200, lo=0, hi=100000),
-        seed=t.integer("seed", default=2015, lo=0, hi=2**32 - 1),
-        motor_noise=t.number("motor_noise", default=0.0, lo=0.0),
-        multistarts=t.integer("multistarts", default=3, lo=1, hi=100),
-        **_published(t.sub("published", default={}), full),
-        truth=_truth(t, model),
-    )
-    if trials.motor_noise > 0 and model.motor_noise_signal is None:
-        t.fail(f"model {model.name!r} ({model.source}) names no motor_noise signal; "
-               "motor noise needs one", "motor_noise")
-    t.done()
-    lab, robot_rate, recordings = _lab_sections(r, N, T)
-    estimator = r.choice("estimator", list(ESTIMATORS), default="nonlinear")
-    es = r.sub("estimation", default={})
-    compare = tuple(es.names("compare", default=[]))
-    for k in compare:
-        if k not in ESTIMATORS or k == estimator:
-            es.fail(f"{k!r} is not allowed: list estimators other than the study's "
-                    f"estimator {estimator!r}, from {list(ESTIMATORS)}", "compare")
-    substeps = es.integer("substeps", default=2, lo=1, hi=64)
-    es.done()
-    prior = _prior(r.sub("prior"), model, path) if r.has("prior") else None
-    if robust is not None and prior is None:
-        d.fail("a robust design needs the study's 'prior' section (cv and seed, or a file of "
-               "parameter samples)", "robust")
-    r.done()
-    return StudyConfig(name=name, model=model, N=N, T=T, sigma=sigma, scaling=scaling, prbs=prbs,
-                       design=design, trials=trials, source=str(path), full_model=full, lab_baselines=lab,
-                       robot_rate=robot_rate, recordings=recordings, estimator=estimator,
-                       compare_estimators=compare, substeps=substeps, prior=prior)
-
-
-#: Most samples a prior may give a robust design (each costs a set of maps and, with the
-#: nonlinear check, a nonlinear simulation per candidate step).
-MAX_PRIOR_SAMPLES = 200
-
-
 def _robust(d: Reader) -> RobustConfig:
     """``design.robust``: ``{mode: expected | worst_case, include_design_theta: bool}``."""
     rb = d.sub("robust")
-    out = RobustConfig(rb.choice("mode", list(ROBUST_MODES)),
-                       rb.boolean("include_design_theta", default=True))
+    out = RobustConfig(rb.choice("mode"), rb.boolean("include_design_theta"))
     rb.done()
     return out
 
 
-def _prior(p: Reader, model: ModelConfig, path: Path) -> PriorConfig:
+def _prior(r: Reader, model: ModelConfig, path: Path) -> PriorConfig:
     """``prior``: ``{cv: c | {param: c}, seed: int, samples: K}`` or ``{file: F, samples: K}``.
 
     A drawn prior is validated here (the CV range); a file is only named here and read
     when a design uses it (it may be written by an earlier stage, e.g. prelim/estimates.csv).
     """
-    from oed.population.draws import MAX_CV
-
+    p = r.sub("prior")
     if p.has("file"):
-        p.only(("file", "samples", "safety"))
+        p = p.variant("file")
+        p.only()
         rel = p.string("file")
         f = Path(rel) if Path(rel).is_absolute() else path.parent / rel
-        out = PriorConfig("file", p.integer("samples", default=0, lo=0, hi=MAX_PRIOR_SAMPLES),
-                          file=str(f), safety=_safety(p, None))
+        out = PriorConfig("file", p.integer("samples"), file=str(f), safety=_safety(p, None))
         p.done()
         return out
-    if p.has("cv") and isinstance(p.data["cv"], dict):
-        cr = p.sub("cv")
-        for k in cr.data:
-            if k not in model.names:
-                cr.fail(f"unknown parameter; estimated parameters: {model.names}", str(k))
-        cv = tuple(cr.number(n, lo=0.0, hi=MAX_CV) if cr.has(n) else 0.0 for n in model.names)
-        cr.done()
-    else:
-        c = p.number("cv", lo=0.0, hi=MAX_CV)
-        cv = tuple(c for _ in model.names)
-    seed = p.integer("seed", lo=0, hi=2**63 - 1)
-    out = PriorConfig("draw", p.integer("samples", default=10, lo=1, hi=MAX_PRIOR_SAMPLES),
-                      cv, seed, safety=_safety(p, seed))
+    p = p.variant("draw")
+    cv = _cv_of(p, model, missing=0.0)
+    seed = p.integer("seed")
+    out = PriorConfig("draw", p.integer("samples"), cv, seed, safety=_safety(p, seed))
     p.done()
     return out
-
-
-#: Most safety samples of a prior's cover (each costs a nonlinear simulation per check)
-MAX_SAFETY_SAMPLES = 5000
 
 
 def _safety(p: Reader, prior_seed: int | None) -> "SafetyConfig | None":
@@ -594,13 +839,13 @@ def _safety(p: Reader, prior_seed: int | None) -> "SafetyConfig | None":
         return None
     s = p.sub("safety")
     if prior_seed is None:
-        s.only(("samples", "level"))
-        samples = s.integer("samples", default=0, lo=0, hi=MAX_SAFETY_SAMPLES)
+        s.only()
+        samples = s.integer("samples")
         seed = None
     else:
-        samples = s.integer("samples", default=200, lo=1, hi=MAX_SAFETY_SAMPLES)
-        seed = s.integer("seed", lo=0, hi=2**63 - 1) if s.has("seed") else prior_seed + 1
-    level = s.number("level", default=1.0, lo=0.5, hi=1.0)
+        samples = s.integer("samples")
+        seed = s.integer("seed") if s.has("seed") else prior_seed + 1
+    level = s.number("level")
     s.done()
     return SafetyConfig(samples, seed, level)
 
@@ -621,7 +866,7 @@ def _output_margin(d: Reader, limits: dict) -> dict:
             if k not in limits:
                 m.fail(f"not a limited output (misspelt?); outputs with a limit in "
                        f"design.output_limits: {list(limits)}", str(k))
-        out = {k: (m.number(k, lo=0.0, hi=v, hi_open=True) if m.has(k) else 0.0)
+        out = {k: (m.number(k, hi=v, hi_open=True) if m.has(k) else 0.0)
                for k, v in limits.items()}
         m.done()
         return out
@@ -629,20 +874,19 @@ def _output_margin(d: Reader, limits: dict) -> dict:
         d.fail("there is no output limit to take a margin off (design.output_limits is empty)",
                "output_margin")
     # one number for every limited output, each in its own unit
-    value = d.number("output_margin", lo=0.0, hi=min(limits.values()), hi_open=True)
+    value = d.number("output_margin", hi=min(limits.values()), hi_open=True)
     return {k: value for k in limits}
 
 
-def _lab_sections(r: Reader, N: int, T: float):
-    """The optional sections lab_baselines, robot and recordings of a study file."""
-    lb = r.sub("lab_baselines", default={})
+def _lab_baselines(lb: Reader, N: int, T: float) -> LabBaselinesConfig:
+    """``lab_baselines``: the PRTS and the multisine, each optional."""
     prts = multisine = None
     if lb.has("prts"):
         p = lb.sub("prts")
-        digits = p.integer("register_digits", default=4, lo=2, hi=10)
-        prts = PRTSConfig(clock_period=p.integer("clock_period", lo=1, hi=N),
+        digits = p.integer("register_digits")
+        prts = PRTSConfig(clock_period=p.integer("clock_period", hi=N),
                           register_digits=digits,
-                          seed=p.integer("seed", default=1, lo=1, hi=3**digits - 1))
+                          seed=p.integer("seed", hi=3**digits - 1))
         p.done()
     if lb.has("multisine"):
         m = lb.sub("multisine")
@@ -658,22 +902,26 @@ def _lab_sections(r: Reader, N: int, T: float):
             m.fail(f"band {band} Hz holds no DFT line: the lines are spaced 1/(N T) = {df:g} Hz",
                    "band")
         multisine = MultisineConfig(float(band[0]), float(band[1]),
-                                    m.integer("crest_iterations", default=200, lo=0, hi=100000),
-                                    m.boolean("odd_only", default=False))
+                                    m.integer("crest_iterations"), m.boolean("odd_only"))
         m.done()
     lb.done()
+    return LabBaselinesConfig(prts, multisine)
 
-    rb = r.sub("robot", default={})
-    robot_rate = rb.number("rate", default=None, lo=0.0, hi=1e6, lo_open=True) \
-        if rb.has("rate") else None
+
+def _robot(rb: Reader, T: float) -> float | None:
+    """``robot.rate``: the robot's sample rate in Hz (an integer multiple of 1/T), or None."""
+    robot_rate = rb.number("rate") if rb.has("rate") else None
     if robot_rate is not None:
         ratio = robot_rate * T
         if abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0) or round(ratio) < 1:
             rb.fail(f"value {robot_rate:g} Hz is not an integer multiple of 1/T = {1 / T:g} Hz "
                     "(the input is held for whole robot samples)", "rate")
     rb.done()
+    return robot_rate
 
-    rec = r.sub("recordings", default={})
+
+def _recordings(rec: Reader) -> RecordingsConfig:
+    """``recordings.c3d``: the channel of each model signal in the C3D files."""
     channels, resample = {}, False
     if rec.has("c3d"):
         c = rec.sub("c3d")
@@ -685,8 +933,7 @@ def _lab_sections(r: Reader, N: int, T: float):
             e.done()
             channels[str(key)] = ChannelSpec(label, unit)
         ch.done(allowed_extra=tuple(channels))
-        resample = c.boolean("resample", default=False)
+        resample = c.boolean("resample")
         c.done()
     rec.done()
-    return (LabBaselinesConfig(prts, multisine), robot_rate,
-            RecordingsConfig(channels, resample))
+    return RecordingsConfig(channels, resample)
