@@ -121,7 +121,11 @@ class Field:
             if f.name == key:
                 return f
         if self.tag is not None and isinstance(data, dict):
-            for f in self.tagged.get(data.get(self.tag), ()):
+            try:
+                tagged = self.tagged.get(data.get(self.tag), ())
+            except TypeError:             # an unhashable tag value: no tagged fields
+                tagged = ()
+            for f in tagged:
                 if f.name == key:
                     return f
         return None

@@ -33,29 +33,17 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from oed.model.blocks import BLOCK_TYPES
 from oed.model.expressions import ExpressionError, parse
-from oed.reader import ConfigError, Reader, read_yaml
+from oed.reader import OPTIONAL, ConfigError, Field, Reader, Section, read_yaml
 
 __all__ = ["ParamSpec", "OutputSpec", "BlockSpec", "ModelConfig", "load_model", "BLOCK_FIELDS",
-           "MAX_PADE_ORDER"]
+           "MAX_PADE_ORDER", "MODEL"]
 
 #: Orders above 8 make the Gramians of the balanced Pade realization numerically singular.
 MAX_PADE_ORDER = 8
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _RESERVED = {"sin", "cos", "tan", "exp", "log", "sqrt", "tanh", "t"}
-
-#: Fields of each loop block type: field -> (what, required).  ``signal`` fields are
-#: expressions over signals and parameters; ``param`` fields over parameters only;
-#: ``gains`` maps signal names to parameter expressions; ``int`` is an integer.
-BLOCK_FIELDS = {
-    "static": {"expression": ("signal", True)},
-    "gain": {"gains": ("gains", True)},
-    "spring_damper": {"input": ("signal", True), "angle": ("name", True), "rate": ("name", False),
-                      "stiffness": ("param", True), "damping": ("param", True)},
-    "delay": {"input": ("signal", True), "time": ("param", True), "pade_order": ("int", False)},
-    "lag": {"input": ("signal", True), "time_constant": ("param", True), "gain": ("param", False)},
-}
-
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -275,23 +263,161 @@ def _check_mass(m: Reader, T, dq, state_syms, coords, par_syms, fixed, params):
                    "kinetic energy and the masses and inertias", "kinetic")
 
 
-def load_model(path) -> ModelConfig:
-    """Load and validate a model YAML file (see models/seated_balance.yaml and README)."""
-    path = Path(path)
-    r = Reader(read_yaml(path), str(path))
-    r.only(("name", "description", "input", "coordinates", "parameters", "mechanics", "loop",
-            "outputs", "motor_noise"))
-    name = r.string("name", default=path.stem)
-    description = r.string("description", default="")
-    taken: dict[str, str] = {}
+#: Fields of each loop block type: field -> (what, required).  ``signal`` fields are
+#: expressions over signals and parameters; ``param`` fields over parameters only;
+#: ``gains`` maps signal names to parameter expressions; ``int`` is an integer.
+BLOCK_FIELDS = {
+    "static": {"expression": ("signal", True)},
+    "gain": {"gains": ("gains", True)},
+    "spring_damper": {"input": ("signal", True), "angle": ("name", True), "rate": ("name", False),
+                      "stiffness": ("param", True), "damping": ("param", True)},
+    "delay": {"input": ("signal", True), "time": ("param", True), "pade_order": ("int", False)},
+    "lag": {"input": ("signal", True), "time_constant": ("param", True), "gain": ("param", False)},
+}
 
-    # parameters
+_EXPRESSION = {"signal": "an expression over signals and parameters",
+               "param": "an expression over parameters"}
+
+
+def _block_field(fname: str, what: str, required: bool) -> Field:
+    """The declaration of one block field of :data:`BLOCK_FIELDS`."""
+    default = ... if required else OPTIONAL
+    if what in _EXPRESSION:
+        return Field(fname, "expression", fname.replace("_", " "), doc=_EXPRESSION[what],
+                     default=default)
+    if what == "name":
+        return Field(fname, "string", fname, doc="a signal name", default=default)
+    if what == "int":
+        return Field(fname, "integer", "order of the Pade approximation", default=default,
+                     doc="default 5", lo=1, hi=MAX_PADE_ORDER)
+    return Field(fname, "map", "gains", doc="{signal: gain, an expression over parameters}",
+                 default=default, of=Field("gain", "expression", "gain"))
+
+
+def _text(name, title, default="", doc=""):
+    return Field(name, "string", title, doc=doc, default=default)
+
+
+_BLOCK = Section("block", "one loop block", (
+    _text("name", "name of the block", OPTIONAL, "default: its output signal"),
+    Field("type", "choice", "block type", doc="; ".join(
+        f"{t}: {BLOCK_TYPES.summary(t)}" for t in BLOCK_TYPES), choices=tuple(BLOCK_TYPES)),
+    Field("output", "string", "the signal the block outputs"),
+    _text("description", "description"),
+), tag="type", tagged={t: tuple(_block_field(f, *spec) for f, spec in BLOCK_FIELDS[t].items())
+                       for t in BLOCK_TYPES})
+
+#: Every field of a model file: what :func:`load_model` reads and the JSON Schema shows
+MODEL = Section("model", "oed model file", (
+    _text("name", "name of the model", OPTIONAL, "default: the file's name"),
+    _text("description", "description"),
+    Section("input", "the designed input", (
+        _text("name", "its signal name", ...),
+        _text("unit", "its unit"),
+        _text("description", "description"),
+    )),
+    Field("coordinates", "map", "generalized coordinates", doc="{name: {unit, description}}; "
+          "the velocity of q is named dq", of=Section("coordinate", "a coordinate", (
+              _text("unit", "its unit", "rad"),
+              _text("description", "description"),
+          ))),
+    Field("parameters", "map", "parameters", doc="{name: fixed (value) or estimable (nominal, "
+          "lower, upper)}", of=Field("parameter", "any_of", "a parameter", variants=(
+              Section("fixed", "a fixed parameter", (
+                  Field("value", "number", "its value"),
+                  _text("unit", "its unit"),
+                  _text("description", "description"),
+              )),
+              Section("estimable", "an estimable parameter (its box must not contain 0)", (
+                  Field("nominal", "number", "nominal value (in the box)"),
+                  Field("lower", "number", "lower bound of the box"),
+                  Field("upper", "number", "upper bound of the box"),
+                  _text("unit", "its unit"),
+                  _text("description", "description"),
+              ))))),
+    Section("mechanics", "the mechanics, as expressions", (
+        Field("kinetic", "expression", "kinetic energy", doc="over coordinates, velocities "
+              "and parameters"),
+        Field("potential", "expression", "potential energy", doc="over coordinates and "
+              "parameters"),
+        Field("definitions", "map", "helper definitions", doc="{name: expression}, usable "
+              "in the forces", default={}, of=Field("definition", "expression", "definition")),
+        Field("forces", "map", "generalized forces", doc="{coordinate: expression} for every "
+              "coordinate", of=Field("force", "expression", "generalized force")),
+    )),
+    Field("loop", "list", "the feedback loop", doc="blocks wired by signal name",
+          of=_BLOCK),
+    Field("outputs", "map", "outputs", doc="{name: {expression, measured, noise, stops, "
+          "unit}}", of=Section("output", "an output", (
+              Field("expression", "expression", "y as an expression over signals and "
+                    "parameters", doc="default: the signal of the output's name",
+                    default=OPTIONAL),
+              Field("measured", "boolean", "recorded in a trial", default=False),
+              Field("noise", "number", "sensor noise std of a measured output",
+                    "the output's unit", default=OPTIONAL, lo=0.0, lo_open=True),
+              Field("stops", "number", "mechanical limit of the rig on |y|",
+                    "the output's unit", default=OPTIONAL, lo=0.0, lo_open=True),
+              _text("unit", "its unit"),
+              _text("description", "description"),
+          ))),
+    Section("motor_noise", "human motor noise", (
+        _text("signal", "the block output it is added to", OPTIONAL),
+        _text("unit", "its unit"),
+        _text("description", "description"),
+    ), default={}),
+))
+
+
+def load_model(path) -> ModelConfig:
+    """Load and validate a model YAML file (see models/seated_balance.yaml, README and
+    :data:`MODEL`)."""
+    path = Path(path)
+    r = Reader(read_yaml(path), str(path), spec=MODEL)
+    r.only()
+    name = r.string("name", default=path.stem)
+    description = r.string("description")
+    taken: dict[str, str] = {}
+    params, fixed, units = _parameters(r, taken)
+    coords = _coordinates(r, taken)
+    input_name, input_unit = _input(r, taken)
+
+    # loop blocks: their output signals first, so that any expression may use any signal
+    blocks_r = r.sequence("loop")
+    outs = []
+    for b in blocks_r:
+        out = b.string("output")
+        _check_name(b, out, "output", taken, f"the output of block {b.path}")
+        outs.append(out)
+
+    # symbols for the checks
+    par_syms = {n: ca.SX.sym(n) for n in [*fixed, *(p.name for p in params)]}
+    state_syms = {n: ca.SX.sym(n) for q, _ in coords for n in (q, "d" + q)}
+    signal_syms = {**state_syms, input_name: ca.SX.sym(input_name),
+                   **{o: ca.SX.sym(o) for o in outs}}
+
+    defs, forces = _mechanics(r, taken, coords, par_syms, state_syms, signal_syms, fixed, params)
+    blocks = [_block(b, out, par_syms, signal_syms) for b, out in zip(blocks_r, outs)]
+    outputs = _outputs(r, {**par_syms, **signal_syms})
+    motor = _motor_noise(r.sub("motor_noise"), outs)
+    r.done()
+    return ModelConfig(name=name, params=tuple(params), fixed=fixed, all_units=units,
+                       coordinates=tuple(coords), input_name=input_name, input_unit=input_unit,
+                       kinetic=str(r.data["mechanics"]["kinetic"]),
+                       potential=str(r.data["mechanics"]["potential"]),
+                       definitions=tuple(defs), forces=tuple(forces), blocks=tuple(blocks),
+                       outputs=tuple(outputs), motor_noise_signal=motor, description=description,
+                       source=str(path), estimable=tuple(params))
+
+
+def _parameters(r: Reader, taken: dict) -> tuple:
+    """``parameters``: (estimable ParamSpecs, {fixed name: value}, {name: unit})."""
     params, fixed, units = [], {}, {}
     for pname, e in r.items("parameters"):
         _check_name(r.sub("parameters"), pname, pname, taken, "a parameter")
-        unit = e.string("unit", default="")
+        e = e.variant("fixed" if e.has("value") else "estimable")
+        unit = e.string("unit")
         units[pname] = unit
-        e.string("description", default="")
+        e.string("description")
         if e.has("value"):
             fixed[pname] = e.number("value")
             e.done()
@@ -309,41 +435,40 @@ def load_model(path) -> ModelConfig:
     if not params:
         r.fail("the model has no estimable parameter (give one nominal, lower, upper)",
                "parameters")
+    return params, fixed, units
 
-    # coordinates, velocities, input
+
+def _coordinates(r: Reader, taken: dict) -> list:
+    """``coordinates``: [(name, unit)]; their velocities ``d`` + name are taken too."""
     coords = []
     for cname, e in r.items("coordinates"):
         _check_name(r.sub("coordinates"), cname, cname, taken, "a coordinate")
-        coords.append((cname, e.string("unit", default="rad")))
-        e.string("description", default="")
+        coords.append((cname, e.string("unit")))
+        e.string("description")
         e.done()
     if not coords:
         r.fail("at least one generalized coordinate is needed", "coordinates")
     for cname, _ in coords:
         _check_name(r.sub("coordinates"), "d" + cname, cname, taken,
                     f"the velocity of {cname}")
+    return coords
+
+
+def _input(r: Reader, taken: dict) -> tuple:
+    """``input``: (its signal name, its unit)."""
     inp = r.sub("input")
     input_name = inp.string("name")
     _check_name(inp, input_name, "name", taken, "the input")
-    input_unit = inp.string("unit", default="")
-    inp.string("description", default="")
+    input_unit = inp.string("unit")
+    inp.string("description")
     inp.done()
+    return input_name, input_unit
 
-    # loop blocks: their output signals first, so that any expression may use any signal
-    blocks_r = r.sequence("loop")
-    outs = []
-    for b in blocks_r:
-        out = b.string("output")
-        _check_name(b, out, "output", taken, f"the output of block {b.path}")
-        outs.append(out)
 
-    # symbols for the checks
-    sym = lambda n: ca.SX.sym(n)  # noqa: E731
-    par_syms = {n: sym(n) for n in [*fixed, *(p.name for p in params)]}
-    state_syms = {n: sym(n) for q, _ in coords for n in (q, "d" + q)}
-    signal_syms = {**state_syms, input_name: sym(input_name), **{o: sym(o) for o in outs}}
-
-    # mechanics
+def _mechanics(r: Reader, taken, coords, par_syms, state_syms, signal_syms, fixed,
+               params) -> tuple:
+    """``mechanics``: the energies (parsed, the mass matrix checked), the definitions
+    [(name, text)] and the forces [(coordinate, text)]."""
     m = r.sub("mechanics")
     energy_syms = {**par_syms, **state_syms}
     kin = _expr(m, "kinetic", energy_syms)
@@ -351,11 +476,11 @@ def load_model(path) -> ModelConfig:
     dq = ca.vertcat(*[state_syms["d" + q] for q, _ in coords])
     _check_mass(m, kin.value, dq, state_syms, coords, par_syms, fixed, params)
     defs, def_syms = [], {}
-    for dname, text in m.mapping("definitions", default={}).items():
-        _check_name(m.sub("definitions", default={}), dname, dname, taken, "a definition")
+    for dname, text in m.mapping("definitions").items():
+        _check_name(m.sub("definitions"), dname, dname, taken, "a definition")
         dr = Reader({dname: text}, r.file, "mechanics.definitions")
         _expr(dr, dname, {**par_syms, **signal_syms, **def_syms})
-        def_syms[dname] = sym(dname)
+        def_syms[dname] = ca.SX.sym(dname)
         defs.append((dname, str(text)))
     forces_raw = m.mapping("forces")
     fr = Reader(forces_raw, r.file, "mechanics.forces")
@@ -365,83 +490,81 @@ def load_model(path) -> ModelConfig:
         forces.append((q, str(forces_raw[q])))
     fr.done()
     m.done()
+    return defs, forces
 
-    # blocks
-    blocks = []
-    for b, out in zip(blocks_r, outs):
-        bname = b.string("name", default=out)
-        btype = b.choice("type", sorted(BLOCK_FIELDS))
-        vals = {}
-        for fname, (what, required) in BLOCK_FIELDS[btype].items():
-            if not required and not b.has(fname):
-                continue
-            if what == "signal":
-                _expr(b, fname, {**par_syms, **signal_syms})
-                vals[fname] = str(b.raw(fname))
-            elif what == "param":
-                _expr(b, fname, par_syms)
-                vals[fname] = str(b.raw(fname))
-            elif what == "int":
-                vals[fname] = b.integer(fname, lo=1, hi=MAX_PADE_ORDER)
-            elif what == "name":
-                n = b.string(fname)
-                if n not in signal_syms:
-                    b.fail(f"unknown signal {n!r}; signals: {sorted(signal_syms)}", fname)
-                vals[fname] = n
-            elif what == "gains":
-                g = b.mapping(fname)
-                if not g:
-                    b.fail("needs at least one signal: gain", fname)
-                gr = Reader(g, r.file, f"{b.path}.{fname}")
-                for s in g:
-                    if s not in signal_syms:
-                        gr.fail(f"unknown signal {s!r}; signals: {sorted(signal_syms)}", s)
-                    _expr(gr, s, par_syms)
-                vals[fname] = {s: str(v) for s, v in g.items()}
-        if btype == "spring_damper" and "rate" not in vals:
-            rate = "d" + vals["angle"]
-            if rate not in signal_syms:
-                b.fail(f"no signal {rate!r}: give the rate signal of {vals['angle']!r}", "rate")
-            vals["rate"] = rate
-        b.string("description", default="")
-        b.done()
-        blocks.append(BlockSpec(bname, btype, out, vals, b.path))
 
-    # outputs
+def _block(b: Reader, out: str, par_syms: dict, signal_syms: dict) -> BlockSpec:
+    """One ``loop`` block: its type (:data:`oed.model.blocks.BLOCK_TYPES`) and the fields
+    :data:`BLOCK_FIELDS` gives that type."""
+    bname = b.string("name", default=out)
+    btype = b.choice("type")
+    vals = {}
+    for fname, (what, required) in BLOCK_FIELDS[btype].items():
+        if not required and not b.has(fname):
+            continue
+        if what == "signal":
+            _expr(b, fname, {**par_syms, **signal_syms})
+            vals[fname] = str(b.raw(fname))
+        elif what == "param":
+            _expr(b, fname, par_syms)
+            vals[fname] = str(b.raw(fname))
+        elif what == "int":
+            vals[fname] = b.integer(fname)
+        elif what == "name":
+            n = b.string(fname)
+            if n not in signal_syms:
+                b.fail(f"unknown signal {n!r}; signals: {sorted(signal_syms)}", fname)
+            vals[fname] = n
+        elif what == "gains":
+            g = b.mapping(fname)
+            if not g:
+                b.fail("needs at least one signal: gain", fname)
+            gr = Reader(g, b.file, f"{b.path}.{fname}")
+            for s in g:
+                if s not in signal_syms:
+                    gr.fail(f"unknown signal {s!r}; signals: {sorted(signal_syms)}", s)
+                _expr(gr, s, par_syms)
+            vals[fname] = {s: str(v) for s, v in g.items()}
+    if btype == "spring_damper" and "rate" not in vals:
+        rate = "d" + vals["angle"]
+        if rate not in signal_syms:
+            b.fail(f"no signal {rate!r}: give the rate signal of {vals['angle']!r}", "rate")
+        vals["rate"] = rate
+    b.string("description")
+    b.done()
+    return BlockSpec(bname, btype, out, vals, b.path)
+
+
+def _outputs(r: Reader, out_syms: dict) -> list:
+    """``outputs``: [OutputSpec], at least one measured."""
     outputs = []
-    out_syms = {**par_syms, **signal_syms}
     for oname, e in r.items("outputs"):
         if not _NAME.match(oname):
             r.sub("outputs").fail(f"{oname!r} is not a valid name", oname)
         _expr(e, "expression", out_syms, default=oname)
-        measured = e.boolean("measured", default=False)
-        noise = e.number("noise", default=None, lo=0.0, lo_open=True) \
-            if e.has("noise") else None
+        measured = e.boolean("measured")
+        noise = e.number("noise") if e.has("noise") else None
         if noise is not None and not measured:
             e.fail("only a measured output has sensor noise", "noise")
-        stops = e.number("stops", lo=0.0, lo_open=True) if e.has("stops") else None
+        stops = e.number("stops") if e.has("stops") else None
         outputs.append(OutputSpec(oname, str(e.raw("expression", default=oname)),
-                                  e.string("unit", default=""), measured, noise, stops))
-        e.string("description", default="")
+                                  e.string("unit"), measured, noise, stops))
+        e.string("description")
         e.done()
     if not any(o.measured for o in outputs):
         r.fail("no output is measured (set measured: true on at least one)", "outputs")
+    return outputs
 
-    mn = r.sub("motor_noise", default={})
+
+def _motor_noise(mn: Reader, outs: list) -> str | None:
+    """``motor_noise.signal``: the block output motor noise enters, or None."""
     motor = None
     if mn.has("signal"):
         motor = mn.string("signal")
         if motor not in outs:
             mn.fail(f"unknown signal {motor!r}; motor noise enters a block's output, one of "
                     f"{outs}", "signal")
-    mn.string("unit", default="")
-    mn.string("description", default="")
+    mn.string("unit")
+    mn.string("description")
     mn.done()
-    r.done()
-    return ModelConfig(name=name, params=tuple(params), fixed=fixed, all_units=units,
-                       coordinates=tuple(coords), input_name=input_name, input_unit=input_unit,
-                       kinetic=str(r.data["mechanics"]["kinetic"]),
-                       potential=str(r.data["mechanics"]["potential"]),
-                       definitions=tuple(defs), forces=tuple(forces), blocks=tuple(blocks),
-                       outputs=tuple(outputs), motor_noise_signal=motor, description=description,
-                       source=str(path), estimable=tuple(params))
+    return motor
