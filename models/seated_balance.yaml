@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/model.schema.json
 # Seated balance on a backdrivable robotic seat: the model of Priess et al. 2015 (Fig. 3),
 # with the conventions pinned in ../shared/spec/seated-balance-model.md.
 # Nominal values: physiologically plausible choices for a 75 kg, 1.75 m adult, not values

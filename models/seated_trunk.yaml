@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/model.schema.json
 # One-segment seated trunk on the robotic seat: the seat, the pelvis and the trunk move as one
 # inverted pendulum about the robot's pivot, on the robot's virtual spring-damper; the
 # subject's balance control is PD feedback of the trunk angle through a sensory delay and a

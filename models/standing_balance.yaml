@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/model.schema.json
 # Standing balance on a tilting support surface, in the style of Peterka (2002, J.
 # Neurophysiol. 88:1097): the body is an inverted pendulum about the ankles; the platform
 # tilts about the ankle axis by the designed angle FS (the input), so the pivot does not

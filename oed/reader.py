@@ -79,6 +79,8 @@ class Field:
     tag, tagged : a 'section' whose further fields depend on the value of its field
         ``tag``: ``tagged[value]`` holds them
     length : the number of items of 'numbers'
+    empty : a 'section' that may be given empty (the feature is then off) although
+        it has required fields
     """
 
     name: str
@@ -98,6 +100,7 @@ class Field:
     tag: str | None = None
     tagged: dict = field(default_factory=dict)
     length: int | None = None
+    empty: bool = False
 
     def __post_init__(self):
         if self.kind not in _KINDS:
@@ -106,7 +109,12 @@ class Field:
 
     @property
     def required(self) -> bool:
-        return self.default is ...
+        """Must the field be given?  A section left out reads as empty, so one with a
+        required field is required too (unless it may be :attr:`empty`)."""
+        if self.default is ...:
+            return True
+        return (self.kind == "section" and self.default == {} and not self.empty
+                and any(f.required for f in self.fields))
 
     def names(self) -> tuple[str, ...]:
         """The keys a 'section' declares (without the tagged ones)."""
@@ -152,7 +160,7 @@ class Field:
             desc = f"{desc} Unit: {self.unit}." if desc else f"Unit: {self.unit}."
         if desc:
             out["description"] = desc
-        if self.default is not ... and self.default is not OPTIONAL:
+        if not self.required and self.default is not OPTIONAL:
             out["default"] = list(self.default) if isinstance(self.default, tuple) \
                 else self.default
         out.update(self._shape())
@@ -195,7 +203,7 @@ class Field:
             return {"anyOf": [v.json_schema() for v in self.variants]}
         # a section
         if self.tag is None:
-            return _object(self.fields)
+            return _object(self.fields, self.empty)
         return {"type": ["object", "null"], "anyOf": [
             _object([f if f.name != self.tag else
                      Field(f.name, "choice", f.title, doc=f.doc, choices=(value,))
@@ -203,13 +211,18 @@ class Field:
             for value, extra in self.tagged.items()]}
 
 
-def _object(fields) -> dict:
-    """The JSON Schema of a mapping of ``fields`` (no other key allowed)."""
-    out = {"type": ["object", "null"],
+def _object(fields, empty: bool = False) -> dict:
+    """The JSON Schema of a mapping of ``fields`` (no other key allowed; ``empty``: it may
+    also be empty, its required fields required only in a mapping that is not)."""
+    required = [f.name for f in fields if f.required]
+    # an empty entry (``key:``) reads as an empty mapping: valid only without required fields
+    out = {"type": "object" if required and not empty else ["object", "null"],
            "properties": {f.name: f.json_schema() for f in fields},
            "additionalProperties": False}
-    required = [f.name for f in fields if f.required]
-    if required:
+    if required and empty:
+        out["if"] = {"type": "object", "minProperties": 1}
+        out["then"] = {"required": required}
+    elif required:
         out["required"] = required
     return out
 

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/study.schema.json
 # The reference study (studies/priess2015.yaml) with only the control parameters estimated:
 # the feedback gains, the delay and the muscle lag.  The anthropometrics (J1, J2, l1, l12, l2)
 # are held at the model's nominal values, as a lab that measures them would.

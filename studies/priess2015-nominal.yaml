@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/study.schema.json
 # The paper's reproduction: the case study of Priess et al. 2015 (J. Dyn. Sys., Meas.,
 # Control), numbers pinned in shared/spec/study-priess2015.md, with the nominal subject and
 # no motor noise. Identical to studies/priess2015.yaml (the reference study) but for

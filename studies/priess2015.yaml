@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/study.schema.json
 # The reference study: the case study of Priess et al. 2015 (J. Dyn. Sys., Meas., Control),
 # with the numbers its supplement holds pinned in shared/spec/study-priess2015.md, on a
 # virtual subject who is not the prior and carries motor noise (trials.truth, motor_noise).

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/study.schema.json
 # The one-segment seated trunk (models/seated_trunk.yaml) on the robotic seat: the reference
 # study's experiment (30 s at 10 Hz, a PRBS of clock 0.5 s, the paper's design settings)
 # with limits for this model: the seat angle kept 0.06 rad inside its 0.26 rad stops.

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schemas/study.schema.json
 # Standing balance on a tilting platform (models/standing_balance.yaml, Peterka 2002 style):
 # 30 s at 10 Hz, a PRBS tilt of +-1 degree (0.0175 rad) with clock 0.5 s, limits that keep
 # the sway small (0.1 rad) and the tilt within +-2 degrees.

@@ -506,7 +506,7 @@ STUDY = Section("study", "oed study file", (
             Field("variances", "map", "variances per parameter",
                   of=Field("pair", "numbers", "[variance under the PRBS, variance under u*]",
                            lo=0.0, lo_open=True, length=2)),
-        ), default={}),
+        ), default={}, empty=True),
         _TRUTH,
     ), default={}),
     Section("lab_baselines", "further baselines scored at their largest feasible amplitude",
