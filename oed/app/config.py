@@ -6,6 +6,11 @@ out-of-range field is a :class:`ConfigError` naming the file, the field and
 the allowed range.  Nothing is clipped or defaulted silently except the
 documented defaults below.  Model files are read by :mod:`oed.model.file`;
 a study picks the model, the parameters it estimates and the experiment.
+
+:data:`STUDY` declares every field of a study file once (type, range, choices from
+the registries, default, title, unit); the reader takes from it what the code does
+not pass (the bounds that depend on other fields), and :mod:`oed.app.schema` turns
+it into the JSON Schema editors use.
 """
 from __future__ import annotations
 

@@ -385,8 +385,10 @@ def multisine(n_samples: int, sample_time: float, f_min: float, f_max: float,
 #: The excitation signals a study may name: the baseline's ``type`` and the sections of
 #: ``lab_baselines``; name -> generator function.
 SIGNALS = Registry("signal")
-SIGNALS.register("prbs", "maximum-length pseudo-random binary sequence, levels +-amplitude", prbs)
-SIGNALS.register("prts", "maximum-length pseudo-random ternary sequence, levels {-a, 0, +a}", prts)
+SIGNALS.register("prbs", "maximum-length pseudo-random binary sequence, levels +-amplitude",
+                 prbs)
+SIGNALS.register("prts", "maximum-length pseudo-random ternary sequence, levels {-a, 0, +a}",
+                 prts)
 SIGNALS.register("multisine", "low-crest-factor multisine of equal-amplitude lines over a band",
                  multisine)
 
