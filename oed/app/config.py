@@ -324,11 +324,6 @@ MAX_SAFETY_SAMPLES = 5000
 
 
 # --------------------------------------------------------------------------- the fields
-def _names(registry) -> tuple:
-    """The names of a registry as plain strings (a name may be a ``str`` enum member)."""
-    return tuple(str(getattr(n, "value", n)) for n in registry)
-
-
 def _num(name, title, unit="", doc="", default=..., **kw):
     return Field(name, "number", title, unit, doc, default, **kw)
 
@@ -374,8 +369,8 @@ _TRUTH = Field(
 
 #: The signals of the study's ``baseline`` (its ``type``) and of ``lab_baselines`` (its
 #: sections), each a name of :data:`oed.experiment.signals.SIGNALS`
-BASELINE_SIGNALS = tuple(n for n in _names(SIGNALS) if n == "prbs")
-LAB_SIGNALS = tuple(n for n in _names(SIGNALS) if n not in BASELINE_SIGNALS)
+BASELINE_SIGNALS = tuple(n for n in SIGNALS.names() if n == "prbs")
+LAB_SIGNALS = tuple(n for n in SIGNALS.names() if n not in BASELINE_SIGNALS)
 
 _LAB_FIELDS = {
     "prts": Section("prts", "PRTS baseline", (
@@ -444,7 +439,7 @@ STUDY = Section("study", "oed study file", (
     Section("information", "the information criterion", (
         _choice("scaling", "scaling of the sensitivities", ("relative", "none"),
                 "relative: dy/dln(theta); none: dy/dtheta", default="relative"),
-        _choice("criterion", "design criterion", _names(CRITERIA),
+        _choice("criterion", "design criterion", CRITERIA.names(),
                 "; ".join(f"{n}: {CRITERIA.summary(n)}" for n in CRITERIA), default="T"),
     ), default={}),
     Section("baseline", "the baseline signal (a maximum-length PRBS)", (
@@ -456,7 +451,7 @@ STUDY = Section("study", "oed study file", (
         _int("seed", "initial register state (at most 2**register_bits - 1)", lo=1),
     )),
     Section("design", "the optimal design", (
-        _choice("solver", "QP backend of the successive QP", _names(QP_BACKENDS),
+        _choice("solver", "QP backend of the successive QP", QP_BACKENDS.names(),
                 default="dual"),
         _num("input_limit", "input limit |u_k|", "the input's unit", lo=0.0, lo_open=True),
         Field("output_limits", "map", "output limits", doc="{output: limit on |y|}, in the "
@@ -493,7 +488,7 @@ STUDY = Section("study", "oed study file", (
         _bool("nonlinear_check", "enforce the limits on the nonlinear closed loop",
               default=True),
         Section("robust", "robust design over the study's prior", (
-            _choice("mode", "robust mode", _names(ROBUST_MODES)),
+            _choice("mode", "robust mode", ROBUST_MODES.names()),
             _bool("include_design_theta", "the design theta is one more sample",
                   default=True),
         ), default=OPTIONAL),
@@ -531,12 +526,12 @@ STUDY = Section("study", "oed study file", (
                   default=False),
         ), default=OPTIONAL),
     ), default={}),
-    _choice("estimator", "estimator", _names(ESTIMATORS),
+    _choice("estimator", "estimator", ESTIMATORS.names(),
             "; ".join(f"{n}: {ESTIMATORS.summary(n)}" for n in ESTIMATORS),
             default="nonlinear"),
     Section("estimation", "estimation options", (
         Field("compare", "names", "further estimators of the trials",
-              choices=_names(ESTIMATORS), default=[]),
+              choices=ESTIMATORS.names(), default=[]),
         _int("substeps", "RK4 steps per sample of the nonlinear predictor", default=2, lo=1,
              hi=64),
     ), default={}),
@@ -687,7 +682,7 @@ def _estimation(r: Reader) -> tuple:
     estimator = r.choice("estimator")
     es = r.sub("estimation")
     compare = tuple(es.names("compare"))
-    allowed = list(_names(ESTIMATORS))
+    allowed = list(ESTIMATORS.names())
     for k in compare:
         if k not in allowed or k == estimator:
             es.fail(f"{k!r} is not allowed: list estimators other than the study's "
