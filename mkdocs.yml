@@ -37,10 +37,6 @@ plugins:
             extensions:
               - docs/_ext/rest_roles.py:RestRoles
             docstring_style: numpy
-            # the package's docstrings are numpydoc with a few free-form lines in their
-            # Parameters sections; they render as written, without parser warnings
-            docstring_options:
-              warnings: false
             show_source: false
             show_root_heading: true
             show_root_full_path: true

@@ -198,6 +198,8 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     nonlinear : check the output limits on the nonlinear closed loop at
         ``maps_at.theta`` (:mod:`.nonlinear_limits`); None: ``design.nonlinear_check``
 
+    Notes
+    -----
     Each output limit enters as ``limit - design.output_margin[name]``.
     """
     u0 = np.asarray(u0, dtype=float)

@@ -127,6 +127,8 @@ class OutputSet:
         that a set can be checked against the files it claims to come from
         (:func:`check_sources`)
 
+    Notes
+    -----
     Use ``with OutputSet(out, names, stage) as s:`` and write each file to
     ``s.path(name)``; on a clean exit the manifest is written and the set
     renamed into place, on an exception (or a signal) the temporary directory
