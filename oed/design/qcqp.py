@@ -14,9 +14,8 @@ Hessians by algorithmic differentiation, started from the same PRBS.
 
 Ipopt runs with its adaptive barrier update (``mu_strategy: adaptive``, Nocedal,
 Waechter & Waltz 2009) instead of the monotone Fiacco-McCormick default: on the
-reference study (N = 300) the two starts took 154 and 327 iterations (237 s and
-349 s under load; ratios 10.67 and 10.70) with the monotone rule, 80 and 91
-with the adaptive one (ratios 10.68 and 10.80), at the same tolerances.  Each
+reference study (N = 300) the two starts took 154 and 327 iterations (ratios 10.67
+and 10.70) with the monotone rule, 80 and 91 with the adaptive one (ratios 10.68 and 10.80), at the same tolerances.  Each
 iteration factorizes a dense KKT matrix (the output rows are Toeplitz), so the
 iteration count is the cost.
 """
