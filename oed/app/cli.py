@@ -12,6 +12,7 @@ import signal
 import sys
 
 from oed.app import stages
+from oed.report import text
 from oed.app.config import ConfigError
 from oed.design.problem import InfeasibleStartError
 from oed.files.formats import DataError, json_text, write_json
@@ -66,66 +67,22 @@ def _print_json(d) -> None:
     print(json_text(d), end="")
 
 
-# ------------------------------------------------------------------ text of the reports
-def _model_text(r: dict) -> str:
-    lines = [f"model {r['model']}: {len(r['states'])} states {r['states']}",
-             f"outputs {r['outputs']}", "poles (1/s):"]
-    lines += [f"  {re:+.6g} {im:+.6g}j" for re, im in r["poles"]]
-    lines.append(f"DC gain from {r['inputs'][0]}: " +
-                 ", ".join(f"{k} {v:.4g}" for k, v in r["dc_gain"].items()))
-    return "\n".join(lines)
-
-
-def _fim_text(r: dict) -> str:
-    lines = [f"Fisher information of {r['input']} ({r['estimator']} model; N = {r['N']}, "
-             f"T = {r['T']} s, sigma = {r['sigma']}, scaling = {r['scaling']})",
-             f"trace F = {r['trace']:.6g}   log det F = "
-             + (f"{r['logdet']:.6g}" if r["logdet"] is not None else
-                f"-inf (rank {r['rank']} of {len(r['parameters'])}: not identifiable)")]
-    if r["logdet"] is None:
-        return "\n".join(lines)
-    lines.append("Cramer-Rao standard deviations:")
-    for name in r["parameters"]:
-        lines.append(f"  {name:>4}: {r['theta'][name]:>10.4g}  +- {r['crb_std'][name]:.4g} "
-                     f"({100 * r['crb_relative_std'][name]:.3g} %)")
-    return "\n".join(lines)
-
-
-def _design_text(s: dict) -> str:
-    lines = [f"design ({s['solver']}): {s['status']} after {s['iterations']} iterations, "
-             f"{s['seconds']:.2f} s",
-             f"trace F ratio vs PRBS {s['ratio']:.4g}; vs the largest feasible PRBS scaling "
-             f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
-             f"{s['ratio_vs_scaled_prbs']:.4g}",
-             "max violation: " + ", ".join(f"{k} {v:.2g}" for k, v in s["max_violation"].items())]
-    if s.get("multistart") and s["multistart"]["starts"] > 1:
-        ms = s["multistart"]
-        lines.append(f"multistart: {ms['starts']} starts, ratios "
-                     + ", ".join(f"{r:.4g}" for r in ms["ratios"])
-                     + f" (best: {ms['best_label']}; spread {ms['spread']:.3g})")
-    if s["qcqp"]:
-        q = s["qcqp"]
-        lines.append(f"QCQP (Ipopt): {q['status']} after {q['iterations']} iterations, "
-                     f"{q['seconds']:.2f} s, ratio {q['ratio']:.4g}, max violation "
-                     f"{max(q['max_violation'].values()):.2g}")
-    return "\n".join(lines)
-
-
 # ------------------------------------------------------------------ commands
 def cmd_model(a) -> None:
     if a.out:
         check_output_file(a.out, "the model JSON")
-    _emit(stages.model_report(a.model, a.theta), a.json, a.out, _model_text)
+    _emit(stages.model_report(a.model, a.theta), a.json, a.out, text.model_text)
 
 
 def cmd_fim(a) -> None:
     if a.out:
         check_output_file(a.out, "the FIM JSON")
-    _emit(stages.fim_report(a.study, a.input, a.theta, a.estimator), a.json, a.out, _fim_text)
+    _emit(stages.fim_report(a.study, a.input, a.theta, a.estimator), a.json, a.out,
+          text.fim_text)
 
 
 def cmd_design(a) -> None:
-    print(_design_text(stages.run_design(a.study, a.theta, a.out, a.solver,
+    print(text.design_text(stages.run_design(a.study, a.theta, a.out, a.solver,
                                          False if a.no_qcqp else None, root=a.results)))
 
 
@@ -149,79 +106,75 @@ def cmd_fit(a) -> None:
                                a.theta, root=a.results))
 
 
-def _sequential_text(s: dict) -> str:
-    """The Monte-Carlo of `oed sequential --replicates R` per round, as a lab reads it."""
-    mc = s["monte_carlo"]
-    n, conf = mc["replicates"], round(100 * mc["confidence"])
-    lines = [f"sequential redesign, criterion {s['criterion']}: {n} replicates (paired noise "
-             f"seeds), mean [{conf} % interval]; differences sequential - other, < 0: "
-             "sequential better, wins of n"]
-    for m, label, k in (("criterion_at_truth", f"criterion {s['criterion']} at the truth", 1),
-                        ("rms_rel_error", "RMS relative error (%)", 100)):
-        lines.append(f"{label}:")
-        for j, t in enumerate(mc["trials"]):
-            cells = []
-            for st, v in mc["per_strategy"].items():
-                d = v[m]
-                ci = (f" [{k * d['low'][j]:.4g}, {k * d['high'][j]:.4g}]"
-                      if d["low"][j] is not None else "")
-                cells.append(f"{st} {k * d['mean'][j]:.4g}{ci}")
-            if j > 0:
-                for p, v in mc["paired"].items():
-                    d = v[m]
-                    ci = (f" [{k * d['low'][j - 1]:+.3g}, {k * d['high'][j - 1]:+.3g}]"
-                          if d["low"][j - 1] is not None else "")
-                    cells.append(f"{p} {k * d['mean'][j - 1]:+.3g}{ci} wins "
-                                 f"{d['wins'][j - 1]}/{n}")
-            lines.append(f"  {t} trials: " + "; ".join(cells))
-    lines.append("trials past the stops (rounds >= 1): " + ", ".join(
-        f"{st} {v['trials']} of {v['of']}" for st, v in mc["trials_past_stops"].items())
-        + f"; round-0 PRBS {mc['round0_past_stops']['trials']} of "
-          f"{mc['round0_past_stops']['of']}")
-    return "\n".join(lines)
-
-
 def cmd_sequential(a) -> None:
-    from oed.app.stages.sequential import run_sequential_stage
-
-    s = run_sequential_stage(a.study, a.rounds, a.criterion, a.out, root=a.results,
+    s = stages.run_sequential_stage(a.study, a.rounds, a.criterion, a.out, root=a.results,
                              replicates=a.replicates, workers=a.workers,
                              progress=not a.no_progress)
     if a.replicates == 1:
         _print_json(s)
     else:
-        print(_sequential_text(s))
+        print(text.sequential_text(s))
 
 
 def cmd_population(a) -> None:
-    from oed.app.stages.population import run_population_stage
-
-    s = run_population_stage(a.study, a.subjects, a.trials, a.prelim_trials, a.workers, a.seed,
-                             a.out, root=a.results, progress=not a.no_progress)
+    s = stages.run_population_stage(a.study, a.subjects, a.trials, a.prelim_trials, a.workers,
+                                    a.seed, a.out, root=a.results, progress=not a.no_progress)
     print(json_text({k: s[k] for k in ("settings", "checks")}), end="")
-    for d, v in s["designs"].items():
-        print(f"{d:>18}: trace F at truth median {v['trace_F']['median']:.4g}, min "
-              f"{v['trace_F']['min']:.4g}; past stops {v['subjects_past_stops_clean']} "
-              f"(noise-free), {v['subjects_with_trial_past_stops']} (noisy trials) of "
-              f"{v['subjects']}; median RMS relative error {v['rms_relmse_median']:.3g}")
+    print(text.population_text(s))
 
 
 def cmd_next(a) -> None:
-    from oed.app.stages.sequential import run_next
+    _print_json(stages.run_next(a.study, a.data, a.criterion, a.out, a.theta, root=a.results))
 
-    _print_json(run_next(a.study, a.data, a.criterion, a.out, a.theta, root=a.results))
+
+def cmd_schema(a) -> None:
+    from oed.app.schema import schema_json     # written alongside; imported when asked for
+
+    out = schema_json(a.kind)
+    print(out, end="" if out.endswith("\n") else "\n")
 
 
 # ------------------------------------------------------------------ parser
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="oed", description=__doc__.splitlines()[0])
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
-    sub = p.add_subparsers(dest="command", required=True)
-    theta_help = "'nominal' or a JSON file {name: value}"
+_THETA_HELP = "'nominal' or a JSON file {name: value}"
+_WORKERS_HELP = "processes, an integer >= 1 (default: $OED_WORKERS, else all cores)"
 
+
+def _names(registry) -> list[str]:
+    """The names of a registry, as the command line spells them."""
+    return [str(getattr(k, "value", k)) for k in registry]
+
+
+def _solvers() -> list[str]:
+    from oed.design.qp.subproblem import QP_BACKENDS
+
+    return _names(QP_BACKENDS)
+
+
+def _criteria() -> list[str]:
+    from oed.experiment.information import CRITERIA
+
+    return _names(CRITERIA)
+
+
+def _estimators() -> list[str]:
+    from oed.identification.estimator import ESTIMATORS
+
+    return _names(ESTIMATORS)
+
+
+def _stage(sub, name: str, help_: str, func) -> argparse.ArgumentParser:
+    """A subcommand over a study file, with its --results root."""
+    s = sub.add_parser(name, help=help_)
+    s.add_argument("study", help="study YAML file")
+    s.add_argument("--results", default="results", help="results root (default: results)")
+    s.set_defaults(func=func)
+    return s
+
+
+def _add_model_and_fim(sub) -> None:
     m = sub.add_parser("model", help="closed-loop state-space model at theta")
     m.add_argument("model", help="model YAML file (e.g. models/seated_balance.yaml)")
-    m.add_argument("--theta", default="nominal", help=theta_help)
+    m.add_argument("--theta", default="nominal", help=_THETA_HELP)
     m.add_argument("--json", action="store_true", help="print JSON")
     m.add_argument("--out", help="also write the JSON to this file")
     m.set_defaults(func=cmd_model)
@@ -230,58 +183,68 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("study", help="study YAML file")
     f.add_argument("--input", help="input CSV with columns t and the model's input "
                                    "(default: the baseline PRBS)")
-    f.add_argument("--theta", default="nominal", help=theta_help)
-    f.add_argument("--estimator", choices=("nonlinear", "linear"),
+    f.add_argument("--theta", default="nominal", help=_THETA_HELP)
+    f.add_argument("--estimator", choices=_estimators(),
                    help="F of the nonlinear closed loop or of the linearized model "
                         "(default: the study's estimator)")
     f.add_argument("--json", action="store_true", help="print JSON")
     f.add_argument("--out", help="also write the JSON to this file")
     f.set_defaults(func=cmd_fim)
 
-    def stage(name, help_, func):
-        s = sub.add_parser(name, help=help_)
-        s.add_argument("study", help="study YAML file")
-        s.add_argument("--results", default="results", help="results root (default: results)")
-        s.set_defaults(func=func)
-        return s
 
-    d = stage("design", "optimize the input (successive QP) and write design/", cmd_design)
+def _add_design(sub) -> None:
+    d = _stage(sub, "design", "optimize the input (successive QP) and write design/", cmd_design)
     d.add_argument("--theta", default=None,
-                   help=theta_help + " (default: prelim/theta_hat.json if present)")
+                   help=_THETA_HELP + " (default: prelim/theta_hat.json if present)")
     d.add_argument("--out", default=None, help="output directory (default results/STUDY/design)")
-    d.add_argument("--solver", choices=["dual", "highs", "daqp", "qpoases", "osqp"], default=None,
+    d.add_argument("--solver", choices=_solvers(), default=None,
                    help="QP solver (default: the study's design.solver)")
     d.add_argument("--no-qcqp", action="store_true", help="skip the Ipopt QCQP baseline")
 
+
+def _add_trials_and_table(sub) -> None:
     for name, help_, func in (
             ("prelim", "preliminary PRBS trials on the virtual subject -> theta_hat", cmd_prelim),
             ("trials", "simulated trials of the PRBS and u*, each fitted", cmd_trials)):
-        s = stage(name, help_, func)
+        s = _stage(sub, name, help_, func)
         s.add_argument("--out", default=None)
-        s.add_argument("--workers", type=_workers, default=None,
-                       help="processes, an integer >= 1 (default: $OED_WORKERS, else all cores)")
+        s.add_argument("--workers", type=_workers, default=None, help=_WORKERS_HELP)
         s.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="run the trials on Dask: 'local' (a LocalCluster of --workers "
                             "processes) or a scheduler address tcp://HOST:PORT (default: "
                             "$OED_SCHEDULER, else the local process pool)")
-
-    stage("table", "variance table and figure from the trials", cmd_table).add_argument(
+    _stage(sub, "table", "variance table and figure from the trials", cmd_table).add_argument(
         "--out", default=None)
 
-    s = stage("fit", "fit recorded trials (CSV: trial, t, the input, the measured outputs; or "
-                     "one C3D trial)", cmd_fit)
+
+def _add_fit_and_next(sub) -> None:
+    s = _stage(sub, "fit", "fit recorded trials (CSV: trial, t, the input, the measured "
+                           "outputs; or one C3D trial)", cmd_fit)
     s.add_argument("--data", required=True, nargs="+", metavar="FILE",
                    help="CSV with columns trial,t,<input>,<measured outputs> (seated balance: "
                         "trial,t,u,a1,a2), or a .c3d file of one trial (channels mapped by the "
                         "study's recordings.c3d); several files are fitted together")
     s.add_argument("--out", default=None, help="default results/STUDY/fit/DATA")
-    s.add_argument("--theta", default=None, help="first start: " + theta_help +
+    s.add_argument("--theta", default=None, help="first start: " + _THETA_HELP +
                    " (default: prelim/theta_hat.json if present)")
-    s = stage("sequential", "sequential redesign on the virtual subject, against repeating "
-                            "u* and the PRBS", cmd_sequential)
+
+    s = _stage(sub, "next", "fit the recorded trials and write the next input (designed with "
+                            "their information as a prior)", cmd_next)
+    s.add_argument("--data", required=True, metavar="FILE",
+                   help="CSV of the recorded trials, the format of `oed fit`")
+    s.add_argument("--criterion", choices=_criteria(), default=None,
+                   help="criterion of the design (default: the study's)")
+    s.add_argument("--theta", default=None, help="start of the fit: " + _THETA_HELP +
+                   " (default: prelim/theta_hat.json if present)")
+    s.add_argument("--out", default=None, help="default results/STUDY/next")
+
+
+def _add_sequential(sub) -> None:
+    s = _stage(sub, "sequential", "sequential redesign on the virtual subject, against "
+                                  "repeating u* and the PRBS", cmd_sequential)
     s.add_argument("--rounds", type=_rounds, default=3,
                    help="designed rounds after the PRBS trial, 1..20 (default 3)")
-    s.add_argument("--criterion", choices=["T", "D", "A", "E"], default=None,
+    s.add_argument("--criterion", choices=_criteria(), default=None,
                    help="criterion of the redesign (default: the study's)")
     s.add_argument("--replicates", type=_int_range("--replicates", 1, 1000), default=1,
                    help="noise realizations of the whole loop (paired across the strategies), "
@@ -292,18 +255,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", default=None, help="default results/STUDY/sequential")
 
-    s = stage("next", "fit the recorded trials and write the next input (designed with "
-                      "their information as a prior)", cmd_next)
-    s.add_argument("--data", required=True, metavar="FILE",
-                   help="CSV of the recorded trials, the format of `oed fit`")
-    s.add_argument("--criterion", choices=["T", "D", "A", "E"], default=None,
-                   help="criterion of the design (default: the study's)")
-    s.add_argument("--theta", default=None, help="start of the fit: " + theta_help +
-                   " (default: prelim/theta_hat.json if present)")
-    s.add_argument("--out", default=None, help="default results/STUDY/next")
 
-    s = stage("population", "compare the PRBS, the local and the robust designs on virtual "
-                            "subjects drawn from the study's prior", cmd_population)
+def _add_population(sub) -> None:
+    s = _stage(sub, "population", "compare the PRBS, the local and the robust designs on "
+                                  "virtual subjects drawn from the study's prior", cmd_population)
     s.add_argument("--subjects", type=_int_range("--subjects", 1, 1000), default=50,
                    help="virtual subjects, 1..1000 (default 50)")
     s.add_argument("--trials", type=_int_range("--trials", 1, 100), default=4,
@@ -312,10 +267,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PRBS trials of each subject's prelim session, 1..20 (default 3)")
     s.add_argument("--seed", type=_int_range("--seed", 0, 2 ** 32 - 1), default=None,
                    help="the population's seed (default: trials.seed; not the prior's)")
-    s.add_argument("--workers", type=_workers, default=None,
-                   help="processes, an integer >= 1 (default: $OED_WORKERS, else all cores)")
+    s.add_argument("--workers", type=_workers, default=None, help=_WORKERS_HELP)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", default=None, help="default results/STUDY/population")
+
+
+def _add_schema(sub) -> None:
+    s = sub.add_parser("schema", help="the JSON schema of a study or a model file")
+    s.add_argument("kind", choices=["study", "model"], help="which file's schema")
+    s.set_defaults(func=cmd_schema)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``oed`` argument parser: one subcommand per stage, and ``schema``."""
+    p = _Parser(prog="oed", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_model_and_fim(sub)
+    _add_design(sub)
+    _add_trials_and_table(sub)
+    _add_fit_and_next(sub)
+    _add_sequential(sub)
+    _add_population(sub)
+    _add_schema(sub)
     return p
 
 

@@ -35,47 +35,15 @@ from matplotlib.ticker import MaxNLocator
 
 from oed.files.atomic import atomic_path
 from oed.parallel import fork_map
+from oed.report.style import (COLORS, DPI, ESTIMATOR_STYLE, EXTRA_COLORS, INPUT_LABELS,
+                              INPUT_ORDER, LEGEND_OUTSIDE, RC_STYLE, SERIES, SHORT_LABELS,
+                              input_color, math_label, unit_text)
 
-__all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "estimator_figure",
+__all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "estimator_figure", "draw",
+           "design_jobs",
            "COLORS"]
 
 log = logging.getLogger(__name__)
-
-#: Colours shared by all report figures.
-COLORS = {
-    "prbs": "#8a8a8a",      # grey: the baseline PRBS
-    "optimal": "#1450b4",   # strong blue: the optimal input u*
-    "a2": "#d9600c",        # orange: the second angle / second series
-    "bound": "#b22222",     # dark red: constraint bounds
-    "true": "#111111",      # black: true values
-    "band": "#9a9a9a",      # grey fill: autocorrelation band
-}
-_EXTRA_COLORS = ["#2a9d58", "#8e44ad", "#c0392b", "#16a0b5"]
-#: the labs' baselines (oed.design.baselines) keep one colour on every figure
-COLORS.update({"prts": _EXTRA_COLORS[0], "multisine": _EXTRA_COLORS[1]})
-
-_STYLE = {
-    "font.size": 10,
-    "axes.titlesize": 11,
-    "axes.labelsize": 10,
-    "legend.fontsize": 8.5,
-    "xtick.labelsize": 9,
-    "ytick.labelsize": 9,
-    "axes.grid": True,
-    "grid.alpha": 0.35,
-    "grid.linewidth": 0.6,
-    "axes.spines.top": False,
-    "axes.spines.right": False,
-    "legend.framealpha": 0.9,
-}
-_DPI = 150
-_INPUT_ORDER = ("prbs", "optimal")
-_INPUT_LABELS = {"prbs": "PRBS", "optimal": r"optimal $u^\star$", "prts": "PRTS",
-                 "multisine": "multisine"}
-_SHORT_LABELS = {"prbs": "PRBS", "optimal": "optimal", "prts": "PRTS", "multisine": "multisine"}
-#: legend to the right of its axes (constrained layout makes room for it)
-_OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxespad": 0.0}
-
 
 # --------------------------------------------------------------------------- several at once
 def draw(jobs, workers: int = 1) -> list:
@@ -170,7 +138,7 @@ def _save(fig: Figure, out_path) -> Path:
     """Write ``fig`` as PNG atomically; return the target path."""
     out = Path(out_path)
     with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=_DPI)
+        fig.savefig(tmp, format="png", dpi=DPI)
     log.debug("wrote %s", out)
     return out
 
@@ -199,31 +167,58 @@ def _symmetric_ylim(ax, data_max: float, limit: float | None) -> None:
         ax.set_ylim(-1.12 * top, 1.12 * top)
 
 
-def _unit(text: str) -> str:
-    """Unit text for a title: powers as superscripts (``kg m^2`` -> ``kg m²``)."""
-    return text.replace("^2", "²").replace("^3", "³").replace("^-1", "⁻¹")
-
-
-def _input_color(name: str, others: list[str]) -> str:
-    if name in COLORS and name in (*_INPUT_ORDER, "prts", "multisine"):
-        return COLORS[name]
-    return _EXTRA_COLORS[others.index(name) % len(_EXTRA_COLORS)]
-
-
-def _label(name: str) -> str:
-    """A math label of an output name: a1 -> alpha_1 style only for Greek names."""
-    greek = {"a": r"\alpha", "delta": r"\delta", "tau": r"\tau", "theta": r"\theta"}
-    head, _, tail = name.partition("_")
-    if name[:-1] in greek and name[-1].isdigit():
-        return rf"${greek[name[:-1]]}_{name[-1]}$"
-    if name in greek:
-        return rf"${greek[name]}$"
-    if tail:
-        return rf"${head}_{{{tail}}}$"
-    return rf"${name}$" if len(name) == 1 else name
-
-
 # --------------------------------------------------------------------------- Fig. 4
+def _figure4_inputs(ax_u, t, u_opt, u_start, limit, input_name: str,
+                    input_unit: str) -> None:
+    """Fig. 4, top: the start input and u* (steps) against time, with the input limits."""
+    ts, us = _step_xy(t, u_start)
+    ax_u.plot(ts, us, drawstyle="steps-post", color=COLORS["prbs"], lw=1.0, alpha=0.65,
+              label="start (PRBS)")
+    ts, uo = _step_xy(t, u_opt)
+    ax_u.plot(ts, uo, drawstyle="steps-post", color=COLORS["optimal"], lw=1.3,
+              label=r"optimal $u^\star$")
+    if limit is not None:
+        _bounds(ax_u, limit, label=f"limits ±{limit:g} {input_unit}".rstrip())
+    _symmetric_ylim(ax_u, float(max(np.abs(u_opt).max(), np.abs(u_start).max())), limit)
+    ax_u.set_xlim(ts[0], ts[-1])
+    ax_u.set_xlabel("time $t$ (s)")
+    ax_u.set_ylabel(f"input {math_label(input_name)}" + (f" ({input_unit})" if input_unit else ""))
+    ax_u.set_title(r"Optimal input sequence $u^\star$")
+    ax_u.legend(**LEGEND_OUTSIDE)
+
+
+def _figure4_cost(ax_j, h: pd.DataFrame, multistart) -> None:
+    """Fig. 4, bottom: the cost J per iteration, with the trace F ratio (and the starts)."""
+    it, J, trF = h["iteration"].to_numpy(), h["J"].to_numpy(), h["trace_F"].to_numpy()
+    ax_j.plot(it, J, "o-", color=COLORS["optimal"], ms=4, lw=1.0, mfc="white", mew=1.2)
+    start_label = "start (PRBS)" if not multistart or not multistart.get("best") else \
+        f"start ({multistart['best_label']})"
+    ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label=start_label)
+    ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label=r"final $u^\star$")
+    t_opt = bool(np.allclose(J, -trF, rtol=1e-9, atol=0.0))
+    ax_j.set_ylabel(r"cost $J = -\mathrm{tr}\,F$" if t_opt else "cost $J$")
+    ax_j.set_xlabel("iteration $i$")
+    ax_j.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax_j.set_title("Objective against iteration")
+    if it.size > 1:
+        ax_j.set_xlim(it[0] - 0.03 * (it[-1] - it[0]) - 0.5,
+                      it[-1] + 0.03 * (it[-1] - it[0]) + 0.5)
+    ms = multistart if multistart and multistart.get("starts", 1) > 1 else None
+    if trF[0] != 0.0:
+        ratio = trF[-1] / trF[0] if ms is None else ms["ratios"][ms["best"]]
+        extra = "" if ms is None else (
+            f"\nbest of {ms['starts']} starts ({ms['best_label']}); all: "
+            + ", ".join(f"{r:.3g}" for r in ms["ratios"]))
+        ax_j.text(0.98, 0.93,
+                  r"$\mathrm{tr}\,F(u^\star)\,/\,\mathrm{tr}\,F(\mathrm{PRBS})$"
+                  f" = {ratio:.3g}\n"
+                  f"{int(it[-1]) if float(it[-1]).is_integer() else it[-1]:g} iterations"
+                  + extra,
+                  transform=ax_j.transAxes, ha="right", va="top",
+                  bbox={"boxstyle": "round,pad=0.35", "fc": "white", "ec": "0.7"})
+    ax_j.legend(**LEGEND_OUTSIDE)
+
+
 def figure4(t, u_opt, u_start, history, out_path, input_limit=None, multistart=None, *,
             input_name: str = "u", input_unit: str = "Nm") -> Path:
     """Fig. 4 of the paper: the optimal input and the cost against the iteration.
@@ -273,62 +268,113 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None, multistart=N
     h = _history_frame(history)
     limit = None if input_limit is None else _positive("input_limit", input_limit)
 
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(RC_STYLE):
         fig = Figure(figsize=(9, 6.5), layout="constrained")
         ax_u, ax_j = fig.subplots(2, 1, gridspec_kw={"height_ratios": [3, 2]})
 
-        # top: the inputs
-        ts, us = _step_xy(t, u_start)
-        ax_u.plot(ts, us, drawstyle="steps-post", color=COLORS["prbs"], lw=1.0, alpha=0.65,
-                  label="start (PRBS)")
-        ts, uo = _step_xy(t, u_opt)
-        ax_u.plot(ts, uo, drawstyle="steps-post", color=COLORS["optimal"], lw=1.3,
-                  label=r"optimal $u^\star$")
-        if limit is not None:
-            _bounds(ax_u, limit, label=f"limits ±{limit:g} {input_unit}".rstrip())
-        _symmetric_ylim(ax_u, float(max(np.abs(u_opt).max(), np.abs(u_start).max())), limit)
-        ax_u.set_xlim(ts[0], ts[-1])
-        ax_u.set_xlabel("time $t$ (s)")
-        ax_u.set_ylabel(f"input {_label(input_name)}" + (f" ({input_unit})" if input_unit else ""))
-        ax_u.set_title(r"Optimal input sequence $u^\star$")
-        ax_u.legend(**_OUTSIDE)
-
-        # bottom: the cost per iteration
-        it, J, trF = h["iteration"].to_numpy(), h["J"].to_numpy(), h["trace_F"].to_numpy()
-        ax_j.plot(it, J, "o-", color=COLORS["optimal"], ms=4, lw=1.0, mfc="white", mew=1.2)
-        start_label = "start (PRBS)" if not multistart or not multistart.get("best") else \
-            f"start ({multistart['best_label']})"
-        ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label=start_label)
-        ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label=r"final $u^\star$")
-        t_opt = bool(np.allclose(J, -trF, rtol=1e-9, atol=0.0))
-        ax_j.set_ylabel(r"cost $J = -\mathrm{tr}\,F$" if t_opt else "cost $J$")
-        ax_j.set_xlabel("iteration $i$")
-        ax_j.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax_j.set_title("Objective against iteration")
-        if it.size > 1:
-            ax_j.set_xlim(it[0] - 0.03 * (it[-1] - it[0]) - 0.5,
-                          it[-1] + 0.03 * (it[-1] - it[0]) + 0.5)
-        ms = multistart if multistart and multistart.get("starts", 1) > 1 else None
-        if trF[0] != 0.0:
-            ratio = trF[-1] / trF[0] if ms is None else ms["ratios"][ms["best"]]
-            extra = "" if ms is None else (
-                f"\nbest of {ms['starts']} starts ({ms['best_label']}); all: "
-                + ", ".join(f"{r:.3g}" for r in ms["ratios"]))
-            ax_j.text(0.98, 0.93,
-                      r"$\mathrm{tr}\,F(u^\star)\,/\,\mathrm{tr}\,F(\mathrm{PRBS})$"
-                      f" = {ratio:.3g}\n"
-                      f"{int(it[-1]) if float(it[-1]).is_integer() else it[-1]:g} iterations"
-                      + extra,
-                      transform=ax_j.transAxes, ha="right", va="top",
-                      bbox={"boxstyle": "round,pad=0.35", "fc": "white", "ec": "0.7"})
-        ax_j.legend(**_OUTSIDE)
+        _figure4_inputs(ax_u, t, u_opt, u_start, limit, input_name, input_unit)
+        _figure4_cost(ax_j, h, multistart)
         fig.suptitle("Time-domain optimal input design (cf. Priess et al. 2015, Fig. 4)",
                      fontsize=12)
         return _save(fig, out_path)
 
 
 # --------------------------------------------------------------------------- Fig. 5
-_SERIES = [COLORS["optimal"], COLORS["a2"], *_EXTRA_COLORS]
+
+
+def _figure5_names(outputs, units, measured) -> tuple[list, list, list]:
+    """Fig. 5's output names, their units and the measured ones (the top panel), checked."""
+    outputs = list(outputs)
+    ny = len(outputs)
+    if ny < 1 or len(set(outputs)) != ny:
+        raise ValueError(f"outputs must be distinct names, got {outputs!r}")
+    units = [""] * ny if units is None else list(units)
+    if len(units) != ny:
+        raise ValueError(f"units must have {ny} entries, got {len(units)}")
+    top = list(measured) if measured else outputs[:1]
+    if not set(top) <= set(outputs):
+        raise ValueError(f"measured {top!r} are not all among the outputs {outputs!r}")
+    return outputs, units, top
+
+
+def _figure5_limits(limits, outputs: list) -> dict:
+    """``{output: bound > 0}`` of Fig. 5's limits (None: no bound), checked."""
+    if not isinstance(limits, dict):
+        raise ValueError("limits must be a dict {output name: bound}")
+    unknown = [k for k in limits if k not in outputs]
+    if unknown:
+        raise ValueError(f"limits has the key(s) {unknown}, not among the outputs {outputs}")
+    return {k: _positive(f"limits[{k!r}]", v) for k, v in limits.items() if v is not None}
+
+
+def _figure5_rho(lags, rho_opt, rho_prbs, beta, rho_others) -> tuple:
+    """Fig. 5's lags (M,), autocorrelations (M,) each, band half width and further
+    inputs' autocorrelations ``{name: (M,)}``, checked."""
+    lags = _times("lags", lags) if np.size(lags) > 1 else _vector("lags", lags)
+    m = lags.size
+    rho_opt = _vector("rho_opt", rho_opt, m)
+    rho_prbs = _vector("rho_prbs", rho_prbs, m)
+    beta = _positive("beta", beta)
+    rho_others = {k: _vector(f"rho_others[{k!r}]", v, m) for k, v in (rho_others or {}).items()}
+    return lags, rho_opt, rho_prbs, beta, rho_others
+
+
+def _figure5_outputs(ax, names, t_out, y_opt, y_prbs, outputs, units, lim: dict,
+                     first: bool) -> None:
+    """One output panel of Fig. 5: ``names`` under u* (and faintly the PRBS), their bounds."""
+    cols = [outputs.index(o) for o in names]
+    peak = 0.0
+    for k, (o, c) in enumerate(zip(names, cols)):
+        color = SERIES[k % len(SERIES)]
+        if y_prbs is not None:
+            ax.plot(t_out, y_prbs[:, c], color=COLORS["prbs"], lw=0.9, alpha=0.55,
+                    ls="-" if k == 0 else ":", label=f"{math_label(o)} (PRBS)")
+            peak = max(peak, float(np.abs(y_prbs[:, c]).max()))
+        ax.plot(t_out, y_opt[:, c], color=color, lw=1.4,
+                label=rf"{math_label(o)} ($u^\star$)")
+        peak = max(peak, float(np.abs(y_opt[:, c]).max()))
+    bounds = {o: lim[o] for o in names if o in lim}
+    if bounds and len(set(bounds.values())) == 1:
+        b = next(iter(bounds.values()))
+        _bounds(ax, b, label=f"bounds ±{b:g} {units[cols[0]]}".rstrip())
+    else:
+        for k, o in enumerate(names):
+            if o in bounds:
+                _bounds(ax, bounds[o], color=SERIES[k % len(SERIES)],
+                        label=f"{math_label(o)} bounds ±{bounds[o]:g} "
+                              f"{units[outputs.index(o)]}".rstrip())
+    _symmetric_ylim(ax, peak, max(bounds.values()) if bounds else None)
+    unit = units[cols[0]]
+    ax.set_ylabel(", ".join(math_label(o) for o in names) + (f" ({unit})" if unit else ""))
+    title = ("Simulated " if first else "") + ", ".join(math_label(o) for o in names)
+    if len(names) == 1 and names[0] in lim:
+        pk = float(np.abs(y_opt[:, cols[0]]).max())
+        title += f" (peak {pk:.3g} {unit}, {100.0 * pk / lim[names[0]]:.0f} % of bound)"
+    ax.set_title(title, fontsize=10)
+    ax.legend(**LEGEND_OUTSIDE)
+
+
+def _figure5_autocorr(ax_r, lags, rho_opt, rho_prbs, beta: float, rho_others: dict) -> None:
+    """Fig. 5, bottom: the autocorrelation of u* in the band around the PRBS's (Eq. (7))."""
+    m = lags.size
+    lo, hi = rho_prbs - beta, rho_prbs + beta
+    ax_r.fill_between(lags, lo, hi, color=COLORS["band"], alpha=0.22, lw=0,
+                      label=rf"$\rho(\mathrm{{PRBS}}) \pm \beta$, $\beta$ = {beta:g}")
+    ax_r.plot(lags, lo, color=COLORS["bound"], ls="--", lw=0.9)
+    ax_r.plot(lags, hi, color=COLORS["bound"], ls="--", lw=0.9)
+    ax_r.plot(lags, rho_prbs, color=COLORS["prbs"], lw=1.3, label=r"$\rho(\mathrm{PRBS})$")
+    for k, r in rho_others.items():
+        ax_r.plot(lags, r, color=input_color(k, list(rho_others)), lw=0.9, alpha=0.8,
+                  label=rf"$\rho$({INPUT_LABELS.get(k, k)}), band not applied")
+    ax_r.plot(lags, rho_opt, "o-", color=COLORS["optimal"], lw=0.8, ms=2.8 if m > 60 else 4,
+              label=r"$\rho(u^\star)$")
+    ax_r.axhline(0.0, color="0.3", lw=0.6)
+    pad = 0.01 * (lags[-1] - lags[0]) if m > 1 else 0.5
+    ax_r.set_xlim(lags[0] - pad, lags[-1] + pad)
+    ax_r.set_xlabel("lag $j$ (samples)")
+    ax_r.set_ylabel(r"$\rho_j = R_{uu}(j)\,/\,R_{uu}(0)$")
+    ax_r.set_title("Normalized autocorrelation of the input")
+    ax_r.legend(**LEGEND_OUTSIDE)
 
 
 def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
@@ -381,103 +427,144 @@ def figure5(t_out, y_opt, limits, lags, rho_opt, rho_prbs, beta, out_path,
         On arrays of the wrong shape or with non-finite values, a limit for an
         unknown output or a non-positive limit, or a non-positive ``beta``.
     """
-    outputs = list(outputs)
+    outputs, units, top = _figure5_names(outputs, units, measured)
     ny = len(outputs)
-    if ny < 1 or len(set(outputs)) != ny:
-        raise ValueError(f"outputs must be distinct names, got {outputs!r}")
-    units = [""] * ny if units is None else list(units)
-    if len(units) != ny:
-        raise ValueError(f"units must have {ny} entries, got {len(units)}")
-    top = list(measured) if measured else outputs[:1]
-    if not set(top) <= set(outputs):
-        raise ValueError(f"measured {top!r} are not all among the outputs {outputs!r}")
     t_out = _times("t_out", t_out)
     n = t_out.size
     y_opt = _matrix("y_opt", y_opt, (n, ny))
     y_prbs = None if y_prbs is None else _matrix("y_prbs", y_prbs, (n, ny))
-    if not isinstance(limits, dict):
-        raise ValueError("limits must be a dict {output name: bound}")
-    unknown = [k for k in limits if k not in outputs]
-    if unknown:
-        raise ValueError(f"limits has the key(s) {unknown}, not among the outputs {outputs}")
-    lim = {k: _positive(f"limits[{k!r}]", v) for k, v in limits.items() if v is not None}
-    lags = _times("lags", lags) if np.size(lags) > 1 else _vector("lags", lags)
-    m = lags.size
-    rho_opt = _vector("rho_opt", rho_opt, m)
-    rho_prbs = _vector("rho_prbs", rho_prbs, m)
-    beta = _positive("beta", beta)
-    rho_others = {k: _vector(f"rho_others[{k!r}]", v, m) for k, v in (rho_others or {}).items()}
+    lim = _figure5_limits(limits, outputs)
+    lags, rho_opt, rho_prbs, beta, rho_others = _figure5_rho(lags, rho_opt, rho_prbs, beta,
+                                                             rho_others)
 
     panels = [top] + [[o] for o in outputs if o not in top]
-    c_prbs, c_opt = COLORS["prbs"], COLORS["optimal"]
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(RC_STYLE):
         fig = Figure(figsize=(10, 3.2 + 1.9 * len(panels)), layout="constrained")
         axes = fig.subplots(len(panels) + 1, 1, gridspec_kw={
             "height_ratios": [3] + [2] * (len(panels) - 1) + [2.6]})
-        ax_r = axes[-1]
         for ax in axes[1:-1]:
             ax.sharex(axes[0])
         for ax, names in zip(axes[:-1], panels):
-            cols = [outputs.index(o) for o in names]
-            peak = 0.0
-            for k, (o, c) in enumerate(zip(names, cols)):
-                color = _SERIES[k % len(_SERIES)]
-                if y_prbs is not None:
-                    ax.plot(t_out, y_prbs[:, c], color=c_prbs, lw=0.9, alpha=0.55,
-                            ls="-" if k == 0 else ":", label=f"{_label(o)} (PRBS)")
-                    peak = max(peak, float(np.abs(y_prbs[:, c]).max()))
-                ax.plot(t_out, y_opt[:, c], color=color, lw=1.4,
-                        label=rf"{_label(o)} ($u^\star$)")
-                peak = max(peak, float(np.abs(y_opt[:, c]).max()))
-            bounds = {o: lim[o] for o in names if o in lim}
-            if bounds and len(set(bounds.values())) == 1:
-                b = next(iter(bounds.values()))
-                _bounds(ax, b, label=f"bounds ±{b:g} {units[cols[0]]}".rstrip())
-            else:
-                for k, o in enumerate(names):
-                    if o in bounds:
-                        _bounds(ax, bounds[o], color=_SERIES[k % len(_SERIES)],
-                                label=f"{_label(o)} bounds ±{bounds[o]:g} "
-                                      f"{units[outputs.index(o)]}".rstrip())
-            _symmetric_ylim(ax, peak, max(bounds.values()) if bounds else None)
-            unit = units[cols[0]]
-            ax.set_ylabel(", ".join(_label(o) for o in names) + (f" ({unit})" if unit else ""))
-            title = ("Simulated " if ax is axes[0] else "") + ", ".join(_label(o) for o in names)
-            if len(names) == 1 and names[0] in lim:
-                pk = float(np.abs(y_opt[:, cols[0]]).max())
-                title += f" (peak {pk:.3g} {unit}, {100.0 * pk / lim[names[0]]:.0f} % of bound)"
-            ax.set_title(title, fontsize=10)
-            ax.legend(**_OUTSIDE)
+            _figure5_outputs(ax, names, t_out, y_opt, y_prbs, outputs, units, lim,
+                             first=ax is axes[0])
         axes[-2].set_xlabel("time $t$ (s)")
         axes[0].set_xlim(t_out[0], t_out[-1])
         for ax in axes[:-2]:
             ax.tick_params(labelbottom=False)
-
-        # autocorrelation
-        lo, hi = rho_prbs - beta, rho_prbs + beta
-        ax_r.fill_between(lags, lo, hi, color=COLORS["band"], alpha=0.22, lw=0,
-                          label=rf"$\rho(\mathrm{{PRBS}}) \pm \beta$, $\beta$ = {beta:g}")
-        ax_r.plot(lags, lo, color=COLORS["bound"], ls="--", lw=0.9)
-        ax_r.plot(lags, hi, color=COLORS["bound"], ls="--", lw=0.9)
-        ax_r.plot(lags, rho_prbs, color=c_prbs, lw=1.3, label=r"$\rho(\mathrm{PRBS})$")
-        for k, r in rho_others.items():
-            ax_r.plot(lags, r, color=_input_color(k, list(rho_others)), lw=0.9, alpha=0.8,
-                      label=rf"$\rho$({_INPUT_LABELS.get(k, k)}), band not applied")
-        ax_r.plot(lags, rho_opt, "o-", color=c_opt, lw=0.8, ms=2.8 if m > 60 else 4,
-                  label=r"$\rho(u^\star)$")
-        ax_r.axhline(0.0, color="0.3", lw=0.6)
-        pad = 0.01 * (lags[-1] - lags[0]) if m > 1 else 0.5
-        ax_r.set_xlim(lags[0] - pad, lags[-1] + pad)
-        ax_r.set_xlabel("lag $j$ (samples)")
-        ax_r.set_ylabel(r"$\rho_j = R_{uu}(j)\,/\,R_{uu}(0)$")
-        ax_r.set_title("Normalized autocorrelation of the input")
-        ax_r.legend(**_OUTSIDE)
+        _figure5_autocorr(axes[-1], lags, rho_opt, rho_prbs, beta, rho_others)
         fig.suptitle("Simulated response to the optimal input (cf. Priess et al. 2015, Fig. 5)",
                      fontsize=12)
         return _save(fig, out_path)
 
 
 # --------------------------------------------------------------------------- variances
+def _estimates_checked(estimates, theta_true, names, units) -> tuple:
+    """The variance figure's inputs checked: (names, theta_true (p,), units or None,
+    values (trials, p), input labels (trials,))."""
+    if not isinstance(estimates, pd.DataFrame):
+        raise ValueError("estimates must be a pandas DataFrame")
+    names = [str(s) for s in names]
+    p = len(names)
+    if p == 0:
+        raise ValueError("names is empty")
+    if len(set(names)) != p:
+        raise ValueError("names contains duplicates")
+    missing = [c for c in ["input", *names] if c not in estimates.columns]
+    if missing:
+        raise ValueError(f"estimates lacks the column(s) {missing}")
+    if len(estimates) == 0:
+        raise ValueError("estimates has no rows")
+    theta_true = _vector("theta_true", theta_true, p)
+    if units is not None:
+        units = [str(s) for s in units]
+        if len(units) != p:
+            raise ValueError(f"units must have length {p}, got {len(units)}")
+    try:
+        values = estimates[names].to_numpy(dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"estimates must hold numbers: {exc}") from None
+    labels = estimates["input"].astype(str).to_numpy()
+    return names, theta_true, units, values, labels
+
+
+def _crb_sd(crb_var, inputs: list, p: int) -> dict:
+    """``{input: (p,) Cramer-Rao standard deviations}`` of ``crb_var`` (variances), checked."""
+    crb_sd = {}
+    if crb_var is not None:
+        if not isinstance(crb_var, dict):
+            raise ValueError("crb_var must be a dict input -> array of variances")
+        for key, var in crb_var.items():
+            if key not in inputs:
+                raise ValueError(f"crb_var names the input {key!r}, which is not in "
+                                 f"estimates['input'] ({inputs})")
+            v = np.asarray(var, dtype=float)
+            if v.shape != (p,):
+                raise ValueError(f"crb_var[{key!r}] must have shape ({p},), got {v.shape}")
+            if np.any(v[~np.isnan(v)] < 0.0) or np.any(np.isinf(v)):
+                raise ValueError(f"crb_var[{key!r}] must be finite and >= 0 (NaN: unknown)")
+            crb_sd[key] = np.sqrt(v)
+    return crb_sd
+
+
+def _variance_panel(ax, data: list, inputs: list, colors: dict, truth: float, sd: dict,
+                    title: str, rng) -> None:
+    """One parameter of the variance figure: a box per input with its estimates, the
+    truth, the Cramer-Rao interval (``sd``: {input: standard deviation}) and the ratio."""
+    pos = np.arange(len(inputs), dtype=float)
+    data = [d[np.isfinite(d)] for d in data]
+    for x, k in zip(pos, inputs):
+        s = sd.get(k)
+        if s is not None and np.isfinite(s):
+            ax.fill_between([x - 0.42, x + 0.42], truth - s, truth + s, color=colors[k],
+                            alpha=0.13, lw=0.8, ec=colors[k], ls="--", zorder=0)
+    ok = [j for j, d in enumerate(data) if d.size > 0]
+    if ok:
+        bp = ax.boxplot([data[j] for j in ok], positions=pos[ok], widths=0.5,
+                        patch_artist=True, showfliers=False, manage_ticks=False,
+                        medianprops={"color": "black", "lw": 1.2},
+                        whiskerprops={"lw": 0.9}, capprops={"lw": 0.9})
+        for patch, j in zip(bp["boxes"], ok):
+            patch.set_facecolor(colors[inputs[j]])
+            patch.set_alpha(0.35)
+            patch.set_edgecolor(colors[inputs[j]])
+        for j in ok:
+            xj = pos[j] + rng.uniform(-0.12, 0.12, data[j].size)
+            ax.plot(xj, data[j], "o", ms=2.6, color=colors[inputs[j]], alpha=0.8,
+                    mew=0, zorder=3)
+    ax.axhline(truth, color=COLORS["true"], lw=1.1, ls="-", zorder=2)
+    ax.set_xticks(pos, [SHORT_LABELS.get(k, k) for k in inputs],
+                  **({"rotation": 30, "ha": "right", "rotation_mode": "anchor",
+                      "fontsize": 8.5} if len(inputs) > 2 else {}))
+    ax.set_xlim(-0.6, pos[-1] + 0.6)
+    ax.grid(axis="x", visible=False)
+    ax.set_title(title, fontsize=10.5, loc="left")
+    ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4), useOffset=False)
+    if "prbs" in inputs and "optimal" in inputs:
+        vp = data[inputs.index("prbs")]
+        vo = data[inputs.index("optimal")]
+        if vp.size > 1 and vo.size > 1 and np.var(vp, ddof=1) > 0.0:
+            r = np.var(vo, ddof=1) / np.var(vp, ddof=1)
+            ax.set_title(f"ratio {r:.2g}", fontsize=8.5, loc="right", color="0.25")
+
+
+def _variance_legend(ax, inputs: list, colors: dict, crb_sd: dict, labels) -> None:
+    """The variance figure's legend, in its spare panel ``ax``."""
+    handles = [Patch(fc=colors[k], ec=colors[k], alpha=0.5,
+                     label=f"{INPUT_LABELS.get(k, k)} estimates") for k in inputs]
+    handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
+    for k in inputs:
+        if k in crb_sd and np.any(np.isfinite(crb_sd[k])):
+            handles.append(Patch(fc=colors[k], ec=colors[k], alpha=0.13, ls="--",
+                                 label=f"±1σ Cramér-Rao ({INPUT_LABELS.get(k, k)})"))
+    counts = ", ".join(f"{INPUT_LABELS.get(k, k)}: {int(np.sum(labels == k))}"
+                       for k in inputs)
+    if "prbs" in inputs and "optimal" in inputs:
+        handles.append(Line2D([], [], ls="none",
+                              label="ratio: sample variance\noptimal / PRBS"))
+    ax.legend(handles=handles, loc="center", frameon=False, fontsize=9,
+              title=f"trials ({counts})", title_fontsize=8.5)
+
+
 def variance_figure(estimates, theta_true, names, out_path, crb_var=None, units=None) -> Path:
     """Spread of the parameter estimates under the PRBS and the optimal input.
 
@@ -518,118 +605,69 @@ def variance_figure(estimates, theta_true, names, out_path, crb_var=None, units=
         Missing columns, no rows, ``theta_true``/``units``/``crb_var``
         entries of the wrong length, negative variances or unknown inputs.
     """
-    if not isinstance(estimates, pd.DataFrame):
-        raise ValueError("estimates must be a pandas DataFrame")
-    names = [str(s) for s in names]
+    names, theta_true, units, values, labels = _estimates_checked(estimates, theta_true,
+                                                                    names, units)
     p = len(names)
-    if p == 0:
-        raise ValueError("names is empty")
-    if len(set(names)) != p:
-        raise ValueError("names contains duplicates")
-    missing = [c for c in ["input", *names] if c not in estimates.columns]
-    if missing:
-        raise ValueError(f"estimates lacks the column(s) {missing}")
-    if len(estimates) == 0:
-        raise ValueError("estimates has no rows")
-    theta_true = _vector("theta_true", theta_true, p)
-    if units is not None:
-        units = [str(s) for s in units]
-        if len(units) != p:
-            raise ValueError(f"units must have length {p}, got {len(units)}")
-    try:
-        values = estimates[names].to_numpy(dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"estimates must hold numbers: {exc}") from None
-    labels = estimates["input"].astype(str).to_numpy()
     present = list(dict.fromkeys(labels))
-    others = [k for k in present if k not in _INPUT_ORDER]
+    others = [k for k in present if k not in INPUT_ORDER]
     # the PRBS first, u* last, further inputs (the labs' baselines) between them
     inputs = [k for k in ("prbs",) if k in present] + others + \
         [k for k in ("optimal",) if k in present]
-    crb_sd = {}
-    if crb_var is not None:
-        if not isinstance(crb_var, dict):
-            raise ValueError("crb_var must be a dict input -> array of variances")
-        for key, var in crb_var.items():
-            if key not in inputs:
-                raise ValueError(f"crb_var names the input {key!r}, which is not in "
-                                 f"estimates['input'] ({inputs})")
-            v = np.asarray(var, dtype=float)
-            if v.shape != (p,):
-                raise ValueError(f"crb_var[{key!r}] must have shape ({p},), got {v.shape}")
-            if np.any(v[~np.isnan(v)] < 0.0) or np.any(np.isinf(v)):
-                raise ValueError(f"crb_var[{key!r}] must be finite and >= 0 (NaN: unknown)")
-            crb_sd[key] = np.sqrt(v)
+    crb_sd = _crb_sd(crb_var, inputs, p)
 
     ncols = 4
     nrows = math.ceil((p + 1) / ncols)
-    colors = {k: _input_color(k, others) for k in inputs}
+    colors = {k: input_color(k, others) for k in inputs}
     rng = np.random.default_rng(0)       # jitter of the overlaid points (cosmetic only)
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(RC_STYLE):
         fig = Figure(figsize=(10, 2.45 * nrows + 0.6), layout="constrained")
         axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
-        pos = np.arange(len(inputs), dtype=float)
         for i, name in enumerate(names):
-            ax = axes[i]
-            data = [values[labels == k, i] for k in inputs]
-            data = [d[np.isfinite(d)] for d in data]
-            for x, k in zip(pos, inputs):
-                sd = crb_sd.get(k)
-                if sd is not None and np.isfinite(sd[i]):
-                    ax.fill_between([x - 0.42, x + 0.42], theta_true[i] - sd[i],
-                                    theta_true[i] + sd[i], color=colors[k], alpha=0.13,
-                                    lw=0.8, ec=colors[k], ls="--", zorder=0)
-            ok = [j for j, d in enumerate(data) if d.size > 0]
-            if ok:
-                bp = ax.boxplot([data[j] for j in ok], positions=pos[ok], widths=0.5,
-                                patch_artist=True, showfliers=False, manage_ticks=False,
-                                medianprops={"color": "black", "lw": 1.2},
-                                whiskerprops={"lw": 0.9}, capprops={"lw": 0.9})
-                for patch, j in zip(bp["boxes"], ok):
-                    patch.set_facecolor(colors[inputs[j]])
-                    patch.set_alpha(0.35)
-                    patch.set_edgecolor(colors[inputs[j]])
-                for j in ok:
-                    xj = pos[j] + rng.uniform(-0.12, 0.12, data[j].size)
-                    ax.plot(xj, data[j], "o", ms=2.6, color=colors[inputs[j]], alpha=0.8,
-                            mew=0, zorder=3)
-            ax.axhline(theta_true[i], color=COLORS["true"], lw=1.1, ls="-", zorder=2)
-            ax.set_xticks(pos, [_SHORT_LABELS.get(k, k) for k in inputs],
-                          **({"rotation": 30, "ha": "right", "rotation_mode": "anchor",
-                              "fontsize": 8.5} if len(inputs) > 2 else {}))
-            ax.set_xlim(-0.6, pos[-1] + 0.6)
-            ax.grid(axis="x", visible=False)
-            title = name if units is None or not units[i] else f"{name} ({_unit(units[i])})"
-            ax.set_title(title, fontsize=10.5, loc="left")
-            ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4), useOffset=False)
-            if "prbs" in inputs and "optimal" in inputs:
-                vp = data[inputs.index("prbs")]
-                vo = data[inputs.index("optimal")]
-                if vp.size > 1 and vo.size > 1 and np.var(vp, ddof=1) > 0.0:
-                    r = np.var(vo, ddof=1) / np.var(vp, ddof=1)
-                    ax.set_title(f"ratio {r:.2g}", fontsize=8.5, loc="right", color="0.25")
+            title = name if units is None or not units[i] else f"{name} ({unit_text(units[i])})"
+            _variance_panel(axes[i], [values[labels == k, i] for k in inputs], inputs, colors,
+                            theta_true[i], {k: sd[i] for k, sd in crb_sd.items()}, title, rng)
         for ax in axes[p:]:
             ax.set_axis_off()
-        handles = [Patch(fc=colors[k], ec=colors[k], alpha=0.5,
-                         label=f"{_INPUT_LABELS.get(k, k)} estimates") for k in inputs]
-        handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
-        for k in inputs:
-            if k in crb_sd and np.any(np.isfinite(crb_sd[k])):
-                handles.append(Patch(fc=colors[k], ec=colors[k], alpha=0.13, ls="--",
-                                     label=f"±1σ Cramér-Rao ({_INPUT_LABELS.get(k, k)})"))
-        counts = ", ".join(f"{_INPUT_LABELS.get(k, k)}: {int(np.sum(labels == k))}"
-                           for k in inputs)
-        if "prbs" in inputs and "optimal" in inputs:
-            handles.append(Line2D([], [], ls="none",
-                                  label="ratio: sample variance\noptimal / PRBS"))
-        axes[p].legend(handles=handles, loc="center", frameon=False, fontsize=9,
-                       title=f"trials ({counts})", title_fontsize=8.5)
+        _variance_legend(axes[p], inputs, colors, crb_sd, labels)
         fig.suptitle("Parameter estimates: PRBS vs optimal input" if len(inputs) <= 2 else
                      "Parameter estimates under each input", fontsize=12)
         return _save(fig, out_path)
 
 
 # --------------------------------------------------------------------------- baselines
+def _baselines_row(row_axes, t, u, y, color: str, title: str, lim_u: float, lim_y,
+                   input_name: str, input_unit: str, output_name: str,
+                   output_unit: str) -> None:
+    """One input of the baselines figure: its time course, the seat response and its
+    amplitude spectrum."""
+    n = t.size
+    T = float(t[1] - t[0])
+    freq = np.fft.rfftfreq(n, T)
+    ax_u, ax_y, ax_f = row_axes
+    ts, us = _step_xy(t, u)
+    ax_u.plot(ts, us, drawstyle="steps-post", color=color, lw=1.1)
+    _bounds(ax_u, lim_u, label=None, lw=0.9)
+    _symmetric_ylim(ax_u, float(np.abs(u).max()), lim_u)
+    ax_u.set_xlim(ts[0], ts[-1])
+    ax_u.set_ylabel(f"{input_name} ({input_unit})")
+    ax_u.set_title(title, loc="left", fontsize=10)
+    ax_y.plot(t + T, y, color=color, lw=1.1)
+    if lim_y is not None:
+        _bounds(ax_y, lim_y, label=None, lw=0.9)
+    _symmetric_ylim(ax_y, float(np.abs(y).max()), lim_y)
+    ax_y.set_xlim(t[0], t[-1] + T)
+    ax_y.set_ylabel(f"{output_name} ({output_unit})")
+    ax_y.set_title(f"model response {output_name}" + (
+        f" (limit ±{lim_y:g} {output_unit})" if lim_y is not None else ""), loc="left",
+        fontsize=10)
+    amp = np.abs(np.fft.rfft(u)) / n
+    ax_f.vlines(freq[1:], 0.0, amp[1:], color=color, lw=1.0)
+    ax_f.set_xlim(0.0, freq[-1])
+    ax_f.set_ylim(bottom=0.0)
+    ax_f.set_ylabel(f"|U(f)| / N ({input_unit})")
+    ax_f.set_title("amplitude spectrum", loc="left", fontsize=10)
+
+
 def baselines_figure(t, inputs: dict, seat: dict, ratios: dict, input_limit, seat_limit,
                      out_path, output_name: str = "a1", labels: dict | None = None, *,
                      input_name: str = "u", input_unit: str = "Nm",
@@ -677,40 +715,17 @@ def baselines_figure(t, inputs: dict, seat: dict, ratios: dict, input_limit, sea
     y = {k: _vector(f"seat[{k!r}]", seat[k], n) for k in inputs}
     lim_u = _positive("input_limit", input_limit)
     lim_y = None if seat_limit is None else _positive("seat_limit", seat_limit)
-    labels = {**_INPUT_LABELS, **(labels or {})}
-    T = float(t[1] - t[0])
-    freq = np.fft.rfftfreq(n, T)
-    others = [k for k in u if k not in _INPUT_ORDER]
-    with matplotlib.rc_context(_STYLE):
+    labels = {**INPUT_LABELS, **(labels or {})}
+    others = [k for k in u if k not in INPUT_ORDER]
+    with matplotlib.rc_context(RC_STYLE):
         fig = Figure(figsize=(12, 1.9 * len(u) + 0.9), layout="constrained")
         axes = fig.subplots(len(u), 3, squeeze=False,
                             gridspec_kw={"width_ratios": [2.2, 2.2, 1.6]})
         for row, k in enumerate(u):
-            c = _input_color(k, others)
-            ax_u, ax_y, ax_f = axes[row]
-            ts, us = _step_xy(t, u[k])
-            ax_u.plot(ts, us, drawstyle="steps-post", color=c, lw=1.1)
-            _bounds(ax_u, lim_u, label=None, lw=0.9)
-            _symmetric_ylim(ax_u, float(np.abs(u[k]).max()), lim_u)
-            ax_u.set_xlim(ts[0], ts[-1])
-            ax_u.set_ylabel(f"{input_name} ({input_unit})")
-            ax_u.set_title(f"{labels.get(k, k)}: peak {np.abs(u[k]).max():.3g} {input_unit}, "
-                           f"tr F / tr F(PRBS) = {ratios[k]:.3g}", loc="left", fontsize=10)
-            ax_y.plot(t + T, y[k], color=c, lw=1.1)
-            if lim_y is not None:
-                _bounds(ax_y, lim_y, label=None, lw=0.9)
-            _symmetric_ylim(ax_y, float(np.abs(y[k]).max()), lim_y)
-            ax_y.set_xlim(t[0], t[-1] + T)
-            ax_y.set_ylabel(f"{output_name} ({output_unit})")
-            ax_y.set_title(f"model response {output_name}" + (
-                f" (limit ±{lim_y:g} {output_unit})" if lim_y is not None else ""), loc="left",
-                fontsize=10)
-            amp = np.abs(np.fft.rfft(u[k])) / n
-            ax_f.vlines(freq[1:], 0.0, amp[1:], color=c, lw=1.0)
-            ax_f.set_xlim(0.0, freq[-1])
-            ax_f.set_ylim(bottom=0.0)
-            ax_f.set_ylabel(f"|U(f)| / N ({input_unit})")
-            ax_f.set_title("amplitude spectrum", loc="left", fontsize=10)
+            _baselines_row(axes[row], t, u[k], y[k], input_color(k, others),
+                           f"{labels.get(k, k)}: peak {np.abs(u[k]).max():.3g} {input_unit}, "
+                           f"tr F / tr F(PRBS) = {ratios[k]:.3g}", lim_u, lim_y, input_name,
+                           input_unit, output_name, output_unit)
             if row < len(u) - 1:
                 for ax in axes[row]:
                     ax.tick_params(labelbottom=False)
@@ -724,9 +739,23 @@ def baselines_figure(t, inputs: dict, seat: dict, ratios: dict, input_limit, sea
 
 
 # --------------------------------------------------------------------------- estimators
-#: estimator styles of :func:`estimator_figure` (hatching is the second cue in grey print)
-_ESTIMATOR_STYLE = {"linear": {"hatch": "////", "alpha": 0.25, "label": "linear (Padé, linearized)"},
-                    "nonlinear": {"hatch": "", "alpha": 0.55, "label": "nonlinear closed loop"}}
+def _estimator_box(ax, x, pos: float, width: float, c: str, st: dict, rng) -> None:
+    """One (input, estimator) box of the estimator figure: the relative errors ``x`` (%)
+    at ``pos`` with the trials overlaid and the RMS error above."""
+    bp = ax.boxplot([x], positions=[pos], widths=0.8 * width, patch_artist=True,
+                    showfliers=False, manage_ticks=False,
+                    medianprops={"color": "black", "lw": 1.1},
+                    whiskerprops={"lw": 0.8}, capprops={"lw": 0.8})
+    for patch in bp["boxes"]:
+        patch.set_facecolor(c)
+        patch.set_alpha(st["alpha"])
+        patch.set_edgecolor(c)
+        patch.set_hatch(st["hatch"])
+    xj = pos + rng.uniform(-0.18, 0.18, x.size) * width
+    ax.plot(xj, x, "o", ms=1.8, color=c, alpha=0.6, mew=0, zorder=3)
+    rmse = math.sqrt(float(np.mean(x ** 2)))
+    ax.annotate(f"{rmse:.2g}", (pos, 1.0), xycoords=("data", "axes fraction"),
+                ha="center", va="top", fontsize=7, color="0.25")
 
 
 def estimator_figure(estimates, theta_true, names, out_path, units=None,
@@ -765,7 +794,7 @@ def estimator_figure(estimates, theta_true, names, out_path, units=None,
     nrows = math.ceil((p + 1) / ncols)
     rng = np.random.default_rng(0)       # jitter of the overlaid points (cosmetic only)
     width = 0.8 / len(kinds)
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(RC_STYLE):
         fig = Figure(figsize=(10, 2.45 * nrows + 0.6), layout="constrained")
         axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
         for i, name in enumerate(names):
@@ -778,39 +807,72 @@ def estimator_figure(estimates, theta_true, names, out_path, units=None,
                     if x.size == 0:
                         continue
                     pos = gi + (ki - (len(kinds) - 1) / 2) * width
-                    st = _ESTIMATOR_STYLE[kind]
-                    bp = ax.boxplot([x], positions=[pos], widths=0.8 * width, patch_artist=True,
-                                    showfliers=False, manage_ticks=False,
-                                    medianprops={"color": "black", "lw": 1.1},
-                                    whiskerprops={"lw": 0.8}, capprops={"lw": 0.8})
-                    c = COLORS.get(inp, COLORS["optimal"])
-                    for patch in bp["boxes"]:
-                        patch.set_facecolor(c)
-                        patch.set_alpha(st["alpha"])
-                        patch.set_edgecolor(c)
-                        patch.set_hatch(st["hatch"])
-                    xj = pos + rng.uniform(-0.18, 0.18, x.size) * width
-                    ax.plot(xj, x, "o", ms=1.8, color=c, alpha=0.6, mew=0, zorder=3)
-                    rmse = math.sqrt(float(np.mean(x ** 2)))
-                    ax.annotate(f"{rmse:.2g}", (pos, 1.0), xycoords=("data", "axes fraction"),
-                                ha="center", va="top", fontsize=7, color="0.25")
+                    _estimator_box(ax, x, pos, width, COLORS.get(inp, COLORS["optimal"]),
+                                   ESTIMATOR_STYLE[kind], rng)
             ax.axhline(0.0, color=COLORS["true"], lw=1.1, zorder=2)
-            ax.set_xticks(range(len(shown)), [_SHORT_LABELS.get(k, k) for k in shown])
+            ax.set_xticks(range(len(shown)), [SHORT_LABELS.get(k, k) for k in shown])
             ax.set_xlim(-0.6, len(shown) - 0.4)
             ax.grid(axis="x", visible=False)
-            title = name if units is None or not units[i] else f"{name} ({_unit(units[i])})"
+            title = name if units is None or not units[i] else f"{name} ({unit_text(units[i])})"
             ax.set_title(title, fontsize=10.5, loc="left")
             ax.set_ylabel("error (%)" if i % ncols == 0 else "")
         for ax in axes[p:]:
             ax.set_axis_off()
-        handles = [Patch(fc="0.6", ec="0.3", alpha=_ESTIMATOR_STYLE[k]["alpha"] + 0.1,
-                         hatch=_ESTIMATOR_STYLE[k]["hatch"], label=_ESTIMATOR_STYLE[k]["label"])
+        handles = [Patch(fc="0.6", ec="0.3", alpha=ESTIMATOR_STYLE[k]["alpha"] + 0.1,
+                         hatch=ESTIMATOR_STYLE[k]["hatch"], label=ESTIMATOR_STYLE[k]["label"])
                    for k in kinds]
         handles += [Patch(fc=COLORS.get(k, COLORS["optimal"]), alpha=0.5,
-                          label=_INPUT_LABELS.get(k, k)) for k in shown]
+                          label=INPUT_LABELS.get(k, k)) for k in shown]
         handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
         handles.append(Line2D([], [], ls="none", label="numbers: RMS error (%)"))
         axes[p].legend(handles=handles, loc="center", frameon=False, fontsize=9)
         fig.suptitle("Estimates of each estimator against the virtual subject "
                      "(relative error, %)", fontsize=12)
         return _save(fig, out_path)
+
+
+# --------------------------------------------------------------------------- a design run
+def design_jobs(run, study, path) -> list:
+    """The figures of a design run as :func:`draw` jobs: Fig. 4, Fig. 5 and, with lab
+    baselines, the compared inputs (baselines.png).
+
+    Parameters
+    ----------
+    run : oed.studies.design.DesignRun
+    study : oed.app.config.StudyConfig
+        The study designed (its model's names and units, the design's limits).
+    path : callable
+        ``path(file name) -> target path`` (e.g. ``OutputSet.path``).
+
+    Returns
+    -------
+    list of (function, args, kwargs)
+    """
+    from oed.experiment.signals import autocorr
+
+    exp, at, res, u_prbs, d = run.exp, run.at, run.result, run.u_prbs, study.design
+    model, t = study.model, exp.times
+    lags = np.arange(1, d.max_lag + 1)
+    jobs = [
+        (figure4, (t, res.u, u_prbs, run.history, path("figure4.png")),
+         dict(input_limit=d.input_limit, multistart=res.multistart,
+              input_name=model.input_name, input_unit=model.input_unit)),
+        (figure5, (t + study.T, at.outputs(res.u), d.output_limits, lags,
+                   autocorr(res.u, d.max_lag), autocorr(u_prbs, d.max_lag), d.beta,
+                   path("figure5.png")),
+         dict(y_prbs=at.outputs(u_prbs),
+              rho_others={k: autocorr(v, d.max_lag) for k, v in run.lab_inputs.items()},
+              outputs=exp.model.outputs, units=exp.model.output_units,
+              measured=exp.model.measured))]
+    if run.lab_inputs:
+        compare = {"prbs": u_prbs, **run.lab_inputs, "optimal": res.u}
+        seat = exp.model.measured[0]             # the first measured output (the seat angle)
+        jobs.append((baselines_figure, (
+            t, compare, {k: at.outputs(v)[:, exp.model.outputs.index(seat)]
+                         for k, v in compare.items()},
+            {"prbs": 1.0, **{k: v["ratio"] for k, v in run.lab_summary.items()},
+             "optimal": run.summary["ratio"]},
+            d.input_limit, d.output_limits.get(seat), path("baselines.png")),
+            dict(output_name=seat, input_name=model.input_name, input_unit=model.input_unit,
+                 output_unit=model.output(seat).unit)))
+    return jobs

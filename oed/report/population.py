@@ -9,18 +9,24 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from oed.report.style import DESIGN_COLORS, DESIGN_LABELS, STUDY_DPI
 from oed.studies.population import DESIGNS
 
 __all__ = ["population_figures", "population_readme"]
 
 
-def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_path, err_path) -> None:
-    from matplotlib.figure import Figure
+def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_path,
+                       err_path) -> None:
+    """criterion.png (trace F at each subject's truth per design; the subjects past the
+    stops) and errors.png (per parameter, the subjects' RMS relative errors per design).
 
-    labels = {"prbs": "PRBS", "local_nominal": "local @ nominal",
-              "local_theta_hat": "local @ own θ̂", "robust_expected": "robust expected",
-              "robust_worst_case": "robust worst case"}
-    colors = ["0.6", "tab:blue", "tab:cyan", "tab:green", "tab:red"]
+    ``per_subject``: per_subject.csv of `oed population`; ``names``: the p parameter names;
+    ``summary``: the comparison's summary (``designs``: per design its counts).
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    labels, colors = DESIGN_LABELS, DESIGN_COLORS
     s = summary["designs"]
     n_sub = s[DESIGNS[0]]["subjects"]
     fig = Figure(figsize=(11, 4.2))
@@ -62,7 +68,7 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
             title="safety")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(crit_path, dpi=110)
+    fig.savefig(crit_path, dpi=STUDY_DPI)
 
     p = len(names)
     cols = 4
@@ -82,15 +88,14 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
         ax.grid(axis="y", alpha=0.3)
     for ax in axes[p:]:
         ax.axis("off")
-    handles = [__import__("matplotlib.patches", fromlist=["Patch"]).Patch(
-        facecolor=c, alpha=0.6, label=labels[d]) for d, c in zip(DESIGNS, colors)]
+    handles = [Patch(facecolor=c, alpha=0.6, label=labels[d]) for d, c in zip(DESIGNS, colors)]
     axes[p if p < axes.size else -1].legend(handles=handles, loc="center", fontsize=8)
     for ax in axes[::cols]:
         ax.set_ylabel("relative RMS error", fontsize=8)
     fig.suptitle("per subject: sqrt(mean over its trials of (estimate / truth - 1)^2); "
                  "boxes: quartiles, whiskers 5-95 % of the subjects", fontsize=9)
     fig.tight_layout()
-    fig.savefig(err_path, dpi=110)
+    fig.savefig(err_path, dpi=STUDY_DPI)
 
 
 def population_readme(summary: dict, names, command: str) -> str:

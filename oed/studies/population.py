@@ -53,7 +53,8 @@ from oed.parallel import bind_to_parent, default_workers, digest, parse_workers,
 
 __all__ = ["DESIGNS", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
            "check_population_args", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
-           "evaluate_subject", "run_population", "summarize"]
+           "evaluate_subject", "run_population", "summarize", "population_tables",
+           "population_summary"]
 
 log = logging.getLogger(__name__)
 
@@ -435,3 +436,65 @@ def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
                for d in ("robust_expected", "robust_worst_case")}},
     }
     return {"designs": out, "checks": checks}
+
+
+def population_tables(study, exp, thetas: np.ndarray, inputs: dict, results: list) -> tuple:
+    """The files of the comparison and its summary, from :func:`run_population`'s results.
+
+    Returns
+    -------
+    tables : dict
+        ``{"subjects", "inputs", "inputs_theta_hat", "per_subject", "trials"}``: the
+        DataFrames of subjects.csv, inputs.csv (t in s and each shared design),
+        inputs_theta_hat.csv (each subject's local design at its theta_hat),
+        per_subject.csv and trials.csv.
+    summary : dict
+        :func:`summarize` of per_subject, with the prior's ``coverage``.
+    """
+    sub = pd.DataFrame([r["subject"] for r in results])
+    per = pd.DataFrame([row for r in results for row in r["rows"]])
+    fits = pd.DataFrame([row for r in results for row in r["trials"]])
+    times = np.arange(study.N) * study.T
+    inp = pd.DataFrame({"t": times, **{d: inputs[d] for d in DESIGNS if d in inputs}})
+    inp_hat = pd.DataFrame({"t": times, **{f"subject_{r['subject']['subject']}":
+                                           r["u_theta_hat"] for r in results}})
+    summ = summarize(per, study.model.names, study.design.criterion)
+    sub["slowest_pole"] = [slowest_pole(exp.model, th) for th in thetas]
+    summ["coverage"] = coverage(exp, thetas, {
+        d: per.loc[per["design"] == d].sort_values("subject")["clean_past_stops"].to_numpy()
+        for d in ("robust_expected", "robust_worst_case")})
+    return {"subjects": sub, "inputs": inp, "inputs_theta_hat": inp_hat, "per_subject": per,
+            "trials": fits}, summ
+
+
+def population_summary(study, study_path, settings: dict, info: dict, summ: dict,
+                       subjects: pd.DataFrame) -> dict:
+    """summary.json of the comparison.
+
+    ``settings``: the run's settings (subjects, trials, prelim_trials, seed, workers,
+    wall_seconds, shared_design_seconds, command); ``info``: the shared designs' info
+    (:func:`shared_designs`); ``summ``: :func:`population_tables`' summary;
+    ``subjects``: subjects.csv.
+    """
+    st = settings
+    return {
+        "study": str(study_path),
+        "settings": {"study": str(study_path), "subjects": st["subjects"],
+                     "trials": st["trials"], "prelim_trials": st["prelim_trials"],
+                     "seed": st["seed"], "cv": sorted(set(map(float, study.prior.cv))),
+                     "prior_seed": study.prior.seed, "prior_samples": study.prior.samples,
+                     "criterion": study.design.criterion, "estimator": study.estimator,
+                     "motor_noise": study.trials.motor_noise, "workers": st["workers"],
+                     "fit_start": "the subject's theta_hat (its prelim joint fit)",
+                     "wall_seconds": st["wall_seconds"],
+                     "shared_design_seconds": st["shared_design_seconds"],
+                     "command": st["command"]},
+        "designs_info": info,
+        **summ,
+        "theta_hat_unusable": int((~subjects["theta_hat_used"]).sum()),
+        "note": "criterion and trace F: the linear maps' Fisher information at each subject's "
+                "true theta (noise-free); relmse: mean over the subject's trials of "
+                "(estimate / truth - 1)^2; past stops: the noise-free nonlinear simulation "
+                "of the subject (clean) and the noisy trials (hit_stops)",
+    }
+

@@ -28,13 +28,15 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import pandas as pd
 
 from oed.design.sequential import design_next
 from oed.experiment.information import criterion as make_criterion
 from oed.experiment.subject import VirtualSubject
 from oed.identification.estimator import estimator_for
 
-__all__ = ["run_sequential", "STRATEGIES", "RoundResult"]
+__all__ = ["run_sequential", "STRATEGIES", "RoundResult", "rounds_frame", "inputs_frame",
+           "sequential_summary"]
 
 log = logging.getLogger(__name__)
 
@@ -122,3 +124,45 @@ def run_sequential(exp, theta_true, rounds: int = 3, seed: int = 0, criterion_na
             log.info("%s round %d: rms relative error %.4f, criterion %.6g", strategy, r,
                      out[-1].row(names)["rms_rel_error"], out[-1].criterion)
     return out
+
+
+# ------------------------------------------------------------------ the files of one run
+def rounds_frame(results, names) -> pd.DataFrame:
+    """rounds.csv: one row per strategy and round (:meth:`RoundResult.row`)."""
+    return pd.DataFrame([r.row(names) for r in results])
+
+
+def inputs_frame(results, N: int, T: float) -> pd.DataFrame:
+    """inputs.csv: t (s) and every round's input, the PRBS of round 0 once.
+
+    ``results``: the :class:`RoundResult` list of one run; N, T: the study's samples
+    and sample time (s).
+    """
+    return pd.DataFrame({"t": np.arange(N) * T,
+                         **{f"{r.strategy}_{r.round}": r.u for r in results
+                            if r.round > 0 or r.strategy == STRATEGIES[0]}})
+
+
+def sequential_summary(study, study_path, df: pd.DataFrame, rounds: int, criterion: str,
+                       seed: int) -> dict:
+    """summary.json of one noise realization: the final and per-round metrics per strategy.
+
+    ``df``: :func:`rounds_frame` of the run.
+    """
+    names = study.model.names
+    last = df[df["round"] == rounds].set_index("strategy")
+    return {
+        "study": str(study_path), "rounds": rounds, "trials": rounds + 1,
+        "criterion": criterion, "estimator": study.estimator, "seed": seed,
+        "truth": study.trials.truth.describe(names),
+        "final": {s: {"rms_rel_error": float(last.loc[s, "rms_rel_error"]),
+                      "criterion_at_truth": float(last.loc[s, "criterion_at_truth"])}
+                  for s in last.index},
+        "per_round": {s: {"rms_rel_error": g["rms_rel_error"].tolist(),
+                          "criterion_at_truth": g["criterion_at_truth"].tolist()}
+                      for s, g in df.groupby("strategy", sort=False)},
+        "hit_stops": {s: int(g["hit_stops"].sum()) for s, g in df.groupby("strategy")},
+        "note": "one noise realization per round (the same seeds under every strategy); "
+                "the criterion is the study's (or --criterion) of the summed Fisher "
+                "information of the trials so far, at the truth",
+    }

@@ -36,7 +36,8 @@ from oed.parallel import bind_to_parent, default_workers, digest, parse_workers,
 
 __all__ = ["replicate_seed", "replicate_seeds", "run_replicate", "run_replicates",
            "mean_interval", "paired_difference", "summarize_replicates", "METRICS", "PAIRS",
-           "REPLICATE_COLUMNS_DROPPED"]
+           "REPLICATE_COLUMNS_DROPPED",
+           "paired_differences", "monte_carlo_summary"]
 
 log = logging.getLogger(__name__)
 
@@ -248,3 +249,57 @@ def summarize_replicates(df: pd.DataFrame, rounds: int, confidence: float = 0.95
             "trials_past_stops": stops,
             "round0_past_stops": {"trials": int(r0["hit_stops"].astype(bool).sum()),
                                   "of": int(len(r0))}}
+
+
+def paired_differences(df: pd.DataFrame) -> dict:
+    """The paired differences themselves, per round (rounds 1..R, replicates), for the figure:
+    ``{"a-b": {metric: (R, replicates) nested lists}}`` for each pair of :data:`PAIRS`.
+
+    ``df``: :func:`replicates_frame`.
+    """
+    diffs = {}
+    for a, b in PAIRS:
+        diffs[f"{a}-{b}"] = {}
+        for m in METRICS:
+            va = df[df["strategy"] == a].pivot(index="round", columns="replicate", values=m)
+            vb = df[df["strategy"] == b].pivot(index="round", columns="replicate", values=m)
+            diffs[f"{a}-{b}"][m] = (va - vb).loc[1:].to_numpy().tolist()
+    return diffs
+
+
+def monte_carlo_summary(study, study_path, df: pd.DataFrame, mc: dict, rounds: int,
+                        criterion: str, seed: int, seeds: list) -> dict:
+    """summary.json of the Monte-Carlo (`oed sequential --replicates R`).
+
+    ``df``: :func:`replicates_frame`; ``mc``: :func:`summarize_replicates` of it; ``seed``
+    the base seed and ``seeds`` the replicates' seeds.
+    """
+    names = study.model.names
+    replicates = len(seeds)
+    last = df[df["round"] == rounds]
+    stops = mc["trials_past_stops"]
+    return {
+        "study": str(study_path), "rounds": rounds, "trials": rounds + 1,
+        "criterion": criterion, "estimator": study.estimator, "seed": seed,
+        "replicates": replicates, "replicate_seeds": seeds,
+        "truth": study.trials.truth.describe(names),
+        "final": {s: {"rms_rel_error": float(g["rms_rel_error"].mean()),
+                      "criterion_at_truth": float(g["criterion_at_truth"].mean())}
+                  for s, g in last.groupby("strategy", sort=False)},
+        "final_paired": {p: {m: {k: v[-1] for k, v in d[m].items()} for m in d}
+                         for p, d in mc["paired"].items()},
+        "hit_stops": {s: stops[s]["trials"] for s in stops},
+        "monte_carlo": mc,
+        "note": f"{replicates} replicates of the whole loop, each with its own noise seed "
+                "(replicate_seeds; replicate 0 is the single-realization run), shared by the "
+                "three strategies round by round (paired); final: the means after the last "
+                "trial; final_paired and monte_carlo.paired: the paired differences "
+                "sequential - other (< 0: sequential better), mean with the Student-t "
+                f"{100 * mc['confidence']:.0f} % interval, wins = replicates with sequential "
+                "better; per_strategy lists run over the rounds 0..rounds (trials 1..rounds+1),"
+                " paired ones over the rounds 1..rounds; hit_stops and trials_past_stops: "
+                "trials of the rounds >= 1 past the stops (of all replicates); the criterion "
+                "is the study's (or --criterion) of the summed Fisher information of the "
+                "trials so far, at the truth",
+    }
+

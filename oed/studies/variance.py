@@ -10,11 +10,14 @@ fixed seed, so the table is reproducible to the bit).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pandas as pd
 from scipy import stats
 
-__all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line"]
+__all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line",
+           "crb_variances", "EstimatorTable", "estimator_tables", "TRIAL_SETS"]
 
 #: Bootstrap resamples of the MSE-ratio interval, and their seed.
 BOOTSTRAP = 2000
@@ -287,3 +290,99 @@ def _baselines_markdown(table: pd.DataFrame, extra: list) -> str:
     lines += ["", f"{counts} fits (converged only); u*/X = variance under u* / variance under "
               "X (< 1: u* is better); CRB u*/X = the Cramer-Rao prediction of that ratio."]
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ the tables of `oed table`
+#: the trial sets of trials/estimates.csv (column ``set``), in the table's order
+TRIAL_SETS = ("paper", "montecarlo")
+
+
+def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
+    """Predicted variances of one trial per input, at theta, for the ``kind`` estimator.
+
+    Returns ``(crb, bounds)``: ``crb = {input: (p,)}`` the Cramer-Rao variances from
+    the Fisher information of the estimator's model (the linearized maps, or the
+    nonlinear closed loop along its trajectory), sensor noise only; ``bounds`` =
+    ``{'crb_total': {...}, 'sandwich': {...}}`` when the study simulates motor noise:
+    the Cramer-Rao variances with the output covariance the motor noise adds
+    (:func:`oed.experiment.noise.fisher_total`) and the estimator's asymptotic variance under
+    it (:func:`oed.experiment.noise.sandwich`), from the same sensitivities.
+    """
+    from oed.experiment.information import cramer_rao
+    from oed.experiment.noise import motor_output_covariance, noise_bounds, total_output_covariance
+
+    study = exp.study
+    pred = exp.predictor() if kind == "nonlinear" else None
+    q = study.trials.motor_noise
+    tot = None
+    if q > 0:
+        motor = motor_output_covariance(exp.model, theta, study.T, study.N, q)
+        tot = total_output_covariance(study.Sigma, study.N, motor,
+                                      len(exp.model.measured))
+    crb, bounds = {}, {"crb_total": {}, "sandwich": {}} if q > 0 else {}
+    at = exp.maps.at(theta) if pred is None else None
+    for name, u in inputs.items():
+        F = at.fim(u) if pred is None else pred.fim(theta, u)
+        crb[name] = np.diag(cramer_rao(F, theta, study.scaling).covariance)
+        if tot is not None:
+            S = at.sensitivity(u) if pred is None else pred.sensitivity(theta, u)
+            nb = noise_bounds(S, theta, study.Sigma, tot, study.scaling)
+            bounds["crb_total"][name] = np.diag(nb.total)
+            bounds["sandwich"][name] = np.diag(nb.sandwich)
+    return crb, bounds
+
+
+@dataclass
+class EstimatorTable:
+    """The variance table of one estimator and trial set, and what it finds.
+
+    Attributes
+    ----------
+    estimator : the estimator's name; set_name : 'paper' or 'montecarlo'
+    title : what the set is (the Markdown table's title)
+    table : the table (:func:`variance_table`, with the columns ``table`` and ``estimator``
+        in front)
+    findings : :func:`findings` of it
+    """
+
+    estimator: str
+    set_name: str
+    title: str
+    table: pd.DataFrame
+    findings: dict
+
+
+def estimator_tables(est: pd.DataFrame, kinds: list, model, truth, crbs: dict, bounds: dict,
+                     trials) -> list:
+    """The variance tables of each estimator ``kinds`` and trial set of ``est``.
+
+    Parameters
+    ----------
+    est : trials/estimates.csv (columns ``estimator``, ``set``, ``input``, the parameters)
+    kinds : the estimators, in order
+    model : the model file (parameter names and units)
+    truth : (p,) the virtual subject
+    crbs, bounds : per estimator, :func:`crb_variances` at the truth
+    trials : the study's trials section (set sizes, published variances)
+
+    Returns
+    -------
+    list of EstimatorTable, per estimator its sets in :data:`TRIAL_SETS` order (empty
+    sets left out)
+    """
+    titles = {"paper": f"{trials.paper_trials} trials each (as the paper's Table 1)",
+              "montecarlo": f"{trials.monte_carlo} Monte-Carlo trials each"}
+    out = []
+    for kind in kinds:
+        ek = est[est["estimator"] == kind]
+        for set_name in TRIAL_SETS:
+            sub = ek[ek["set"] == set_name]
+            if sub.empty:
+                continue
+            t = variance_table(sub, model.names, model.units, truth, crbs[kind],
+                               published=trials.published, bounds=bounds[kind])
+            t.insert(0, "estimator", kind)
+            t.insert(0, "table", set_name)
+            out.append(EstimatorTable(kind, set_name, titles[set_name], t, findings(t)))
+    return out
+

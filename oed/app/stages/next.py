@@ -1,0 +1,68 @@
+"""``oed next``: the next input after the recorded trials, written to results/STUDY/next/:
+input.csv (as the design stage writes it), the robot file and its sidecar, theta.json (the
+joint fit) and summary.json."""
+from __future__ import annotations
+
+import numpy as np
+
+from oed.app.config import load_study
+from oed.app.export import write_robot_input
+from oed.app.stages.common import design_theta, output_dir, read_trials_csv
+from oed.design.sequential import design_next
+from oed.experiment.setup import Experiment
+from oed.files.formats import DataError, write_input_csv, write_json
+from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.identification.estimator import estimator_for
+
+__all__ = ["run_next", "NEXT_FILES"]
+
+NEXT_FILES = ("input.csv", "robot_input.csv", "robot_input.json", "theta.json", "summary.json")
+
+
+def _summary(study, study_path, data_path, ids, criterion, res) -> dict:
+    """summary.json of `oed next`: the criterion with the next input and with the PRBS."""
+    return {"study": str(study_path), "data": str(data_path), "trials": len(ids),
+            "criterion": criterion or study.design.criterion,
+            "J_total": res.J, "J_total_prbs": res.J0,
+            "trace_F_total": res.trace_F, "trace_F_total_prbs": res.trace_F0,
+            "status": res.status, "iterations": res.iterations,
+            "output_limits": res.outputs,
+            "note": "J_total and trace_F_total: the criterion of the recorded trials' "
+                    "information plus the next input's, at the joint estimate; _prbs: with "
+                    "the PRBS as the next input"}
+
+
+def run_next(study_path, data_path, criterion=None, out_dir=None, theta_spec=None,
+             root="results") -> dict:
+    """Fit the recorded trials jointly and write the next input, designed at the joint
+    estimate with their information as a prior (F_total = F_prior + F(u)).
+
+    ``data_path``: a CSV in the format of ``oed fit`` (trial, t, the input, the measured
+    outputs; :func:`oed.app.stages.read_trials_csv`).
+    """
+    study = load_study(study_path)
+    out = output_dir(out_dir, study_path, root, "next")
+    check_output_dir(out, NEXT_FILES, "oed next")
+    ids, U, Y = read_trials_csv(data_path, study.N, study.T, study.model)
+    if not ids:
+        raise DataError(f"{data_path}: no trial")
+    theta0, source = design_theta(study, study_path, theta_spec, root)
+    exp = Experiment.from_study(study)
+    exp.model.check_stable(theta0, source, "fits started there")
+    fit = estimator_for(exp).fit(U, Y, theta0=theta0, multistarts=study.trials.multistarts, seed=0)
+    if not np.all(np.isfinite(fit.theta)) or not exp.model.is_stable(fit.theta):
+        raise DataError(f"{data_path}: the joint fit of the {len(ids)} trial(s) gives no stable "
+                        "estimate; the next input cannot be designed there")
+    u, res = design_next(exp, fit.theta, list(U), criterion)
+    theta_json = {"theta": dict(zip(study.model.names, map(float, fit.theta))),
+                  "source": f"joint fit of the {len(ids)} recorded trial(s)",
+                  "estimator": study.estimator, "cost": float(fit.cost),
+                  "converged": bool(fit.converged), "start": source, "data": str(data_path)}
+    summary = _summary(study, study_path, data_path, ids, criterion, res)
+    with OutputSet(out, NEXT_FILES, "oed next", sources=study_sources(study)) as s:
+        write_input_csv(s.path("input.csv"), u, study.T, study.model.input_name)
+        write_json(s.path("theta.json"), theta_json)
+        write_json(s.path("summary.json"), summary)
+        write_robot_input(s.tmp, u, study, fit.theta, "joint fit of the recorded trials",
+                          summary)
+    return summary

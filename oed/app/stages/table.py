@@ -1,0 +1,94 @@
+"""``oed table``: the variance tables and figures of the trials, and results/STUDY/README.md."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from oed.app.config import ESTIMATORS, load_study
+from oed.app.stages.common import (TABLE_FILES, design_theta, read_estimates_csv, results_dir,
+                                   stage_inputs)
+from oed.experiment.setup import Experiment
+from oed.files.formats import DataError, write_csv, write_json, write_text
+from oed.files.outputs import OutputSet, check_output_dir, check_output_file, study_sources, \
+    verify_set
+from oed.reader import read_json
+
+__all__ = ["run_table"]
+
+
+def _readme(root, study, variance_md: str) -> str:
+    """The text of results/STUDY/README.md, with the design's lines when it ran (a
+    malformed design/summary.json is a DataError)."""
+    from oed.report.text import results_readme
+
+    summ = root / "design" / "summary.json"
+    design = read_json(summ, "design summary", DataError) if summ.exists() else None
+    try:
+        return results_readme(study, variance_md, design)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise DataError(f"{summ}: field {exc}: missing or malformed; rerun `oed design "
+                        f"{study.source}`") from None
+
+
+def _predictions(exp, study, kinds, truth, inputs) -> tuple[dict, dict]:
+    """Per estimator the Cramer-Rao variances and noise bounds at the truth (the variances
+    the Monte-Carlo trials should show; the design's own prediction, at theta_hat, is in
+    design/summary.json)."""
+    from oed.studies.variance import crb_variances
+
+    crbs, bounds = {}, {}
+    for k in kinds:
+        crbs[k], bounds[k] = crb_variances(exp, k, truth, inputs)
+    return crbs, bounds
+
+
+def run_table(study_path, out_dir=None, root="results") -> dict:
+    """table/variance.csv, variance.md, variance.png, estimators.png and findings.json from
+    trials/estimates.csv: one table per estimator and trial set (findings.json:
+    ``{estimator: {set: findings}}``)."""
+    from oed.report import figures as report
+    from oed.report.text import variance_markdown
+    from oed.studies.variance import estimator_tables
+
+    study = load_study(study_path)
+    cfg = study.model
+    root = results_dir(study_path, root)
+    out = Path(out_dir) if out_dir else root / "table"
+    check_output_dir(out, TABLE_FILES, "oed table")
+    check_output_file(root / "README.md", "the results README")
+    est_path = root / "trials" / "estimates.csv"
+    verify_set(est_path.parent, ("estimates.csv",), "oed trials", study_path)
+    est = read_estimates_csv(est_path, cfg.names)
+    theta_hat, source = design_theta(study, study_path, None, root.parent)
+    exp = Experiment.from_study(study)
+    exp.model.check_stable(theta_hat, source, "its Cramer-Rao bounds")
+    inputs = stage_inputs(exp, study, study_path, root)
+    truth = study.theta_true
+    exp.model.check_stable(truth, "the study's virtual subject", "its Cramer-Rao bounds")
+    kinds = [k for k in (*study.estimators, *ESTIMATORS) if (est["estimator"] == k).any()]
+    kinds = list(dict.fromkeys(kinds))
+    crbs, bounds = _predictions(exp, study, kinds, truth, inputs)
+    tables = estimator_tables(est, kinds, cfg, truth, crbs, bounds, study.trials)
+    if not tables:
+        raise DataError(f"{est_path}: has no rows of the sets 'paper' or 'montecarlo' "
+                        "(column 'set'); rerun `oed trials`")
+    facts = {k: {} for k in kinds}
+    for t in tables:
+        facts[t.estimator][t.set_name] = t.findings
+    md = variance_markdown(study, source, kinds, tables)
+    big_set = "montecarlo" if (est["set"] == "montecarlo").any() else "paper"
+    big = est[(est["set"] == big_set) & est["converged"].astype(bool)]
+    primary = kinds[0]
+    readme = _readme(root, study, md)
+    with OutputSet(out, TABLE_FILES, "oed table", sources=study_sources(study)) as s:
+        write_csv(s.path("variance.csv"), pd.concat([t.table for t in tables],
+                                                    ignore_index=True))
+        write_text(s.path("variance.md"), md)
+        report.variance_figure(big[big["estimator"] == primary], truth, cfg.names,
+                               s.path("variance.png"), crb_var=crbs[primary], units=cfg.units)
+        report.estimator_figure(big, truth, cfg.names, s.path("estimators.png"),
+                                units=cfg.units)
+        write_json(s.path("findings.json"), facts)
+    write_text(root / "README.md", readme)
+    return facts
