@@ -289,6 +289,30 @@ class VirtualSubject:
         return s
 
     # ------------------------------------------------------------------ CasADi
+    def _history_lines(self, S) -> tuple[list, list, list, list]:
+        """The delay lines in the sample's state ``S`` (SX, (n_state,)).
+
+        Per delay, Python lists of SX scalars (the delay line is renamed, not copied):
+        ``V``, ``DR`` the right limits v(t_j+), v'(t_j+) at abs. n0-B .. n0-1, ``VL``,
+        ``DL`` the left limits v(t_j-), v'(t_j-) at abs. n0-B+1 .. n0.
+        """
+        V, DR, VL, DL = [], [], [], []
+        off = self.nx
+        for B in self.history:
+            V.append([S[off + i] for i in range(B)])              # v(t_j+)
+            DR.append([S[off + B + i] for i in range(B)])         # v'(t_j+)
+            VL.append([S[off + 2 * B + i] for i in range(B)])     # v(t_j-)
+            DL.append([S[off + 3 * B + i] for i in range(B)])     # v'(t_j-)
+            off += 4 * B
+        return V, DR, VL, DL
+
+    def _next_state(self, x, V, DR, VL, DL):
+        """The state after the sample: x (nx,) and the last B entries of each delay line."""
+        hist = []
+        for k, B in enumerate(self.history):
+            hist += [*V[k][-B:], *DR[k][-B:], *VL[k][-B:], *DL[k][-B:]]
+        return ca.vertcat(x, *hist)
+
     def _build_sample(self) -> ca.Function:
         """One sample period: (state, u_k, w_k) -> (state', outputs (ny,), peaks (s,))."""
         cut = self.model.cut
@@ -301,16 +325,7 @@ class VirtualSubject:
         u = ca.SX.sym("u")
         w = ca.SX.sym("w")
         x = S[0:nx]
-        # per delay: Python lists of SX scalars (the delay line is renamed, not copied);
-        # right limits at abs. n0-B .. n0-1, left limits at abs. n0-B+1 .. n0
-        V, DR, VL, DL = [], [], [], []
-        off = nx
-        for B in self.history:
-            V.append([S[off + i] for i in range(B)])              # v(t_j+)
-            DR.append([S[off + B + i] for i in range(B)])         # v'(t_j+)
-            VL.append([S[off + 2 * B + i] for i in range(B)])     # v(t_j-)
-            DL.append([S[off + 3 * B + i] for i in range(B)])     # v'(t_j-)
-            off += 4 * B
+        V, DR, VL, DL = self._history_lines(S)
 
         xs = ca.SX.sym("xs", nx)
         xd = ca.SX.sym("xd", nx)
@@ -370,10 +385,7 @@ class VirtualSubject:
             if peaks:
                 yi = cut.y(x, u, w, dvec(d1), th)
                 peaks = [ca.fmax(p, ca.fabs(yi[j])) for p, j in zip(peaks, self._stop_index)]
-        hist = []
-        for k, B in enumerate(self.history):
-            hist += [*V[k][-B:], *DR[k][-B:], *VL[k][-B:], *DL[k][-B:]]
-        S_next = ca.vertcat(x, *hist)
+        S_next = self._next_state(x, V, DR, VL, DL)
         y = cut.y(x, u, w, dvec(d1), th)
         pk = ca.vertcat(*peaks) if peaks else ca.SX(0, 1)
         return ca.Function("virtual_subject_sample", [S, u, w], [S_next, y, pk],

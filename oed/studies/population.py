@@ -251,6 +251,58 @@ def _init_worker(parent: int, study) -> None:
     _context(study)
 
 
+def _evaluate_design(c: dict, subject, at_true, index: int, d: str, u, theta_true,
+                     theta_hat, seed: int, trials: int) -> tuple[dict, list]:
+    """One design on one subject: its per_subject.csv row and its trials.csv rows.
+
+    ``c``: the worker's context (:func:`_context`); ``at_true``: the maps at the subject's
+    ``theta_true``; ``u`` (N,): the design's input; the
+    noisy trials' seeds are ``(seed, index, 1, j)``, the fits start at ``theta_hat``.
+    """
+    study, est, crit = c["study"], c["est"], c["crit"]
+    names = study.model.names
+    stops = dict(zip(subject.stop_outputs, subject.stops))
+    noisy = [np.random.SeedSequence([seed, index, 1, j]) for j in range(trials)]
+    fits = []
+    F = at_true.fim(u)
+    clean, peak = subject.simulate_clean(u)
+    past = bool(not np.all(np.isfinite(clean)) or np.any(peak > subject.stops))
+    errs, hits, conv, fell = [], 0, 0, 0
+    for j, ss in enumerate(noisy):
+        tr = subject.simulate(u, seed=ss)
+        if tr.finite:
+            f = est.fit(u, tr.y, theta0=theta_hat, multistarts=study.trials.multistarts,
+                        seed=j)
+            est_theta, converged, cost = f.theta, bool(f.converged), float(f.cost)
+            rel = est_theta / theta_true - 1.0
+            errs.append(rel)
+        else:            # the loop diverged (the subject fell): no data to fit
+            est_theta, converged, cost = np.full(len(names), np.nan), False, np.nan
+            rel = est_theta
+            fell += 1
+        hits += bool(tr.hit_stops)
+        conv += converged
+        fits.append({"subject": index, "design": d, "trial": j,
+                     **dict(zip(names, map(float, est_theta))),
+                     **{f"relerr_{n}": float(v) for n, v in zip(names, rel)},
+                     "converged": converged, "cost": cost, "diverged": not tr.finite,
+                     "hit_stops": bool(tr.hit_stops),
+                     **{f"peak_{n}": float(v) for n, v in zip(subject.stop_outputs,
+                                                               tr.peak)}})
+    errs = np.array(errs).reshape(-1, len(names))      # the fitted trials only
+    relmse = np.mean(errs ** 2, axis=0) if len(errs) else np.full(len(names), np.nan)
+    row = {"subject": index, "design": d,
+           "criterion_at_truth": float(crit.value(F)),
+           "trace_F_at_truth": float(np.trace(F)),
+           **{f"clean_peak_{n}": float(v) for n, v in zip(stops, peak)},
+           "clean_past_stops": past, "trials": trials,
+           "trials_hit_stops": int(hits), "trials_converged": int(conv),
+           "trials_diverged": int(fell),
+           **{f"relmse_{n}": float(v) for n, v in zip(names, relmse)},
+           "rms_relmse": float(np.sqrt(np.mean(relmse)))}
+    return row, fits
+
+
 def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
                      trials: int, prelim_trials: int, solver=None) -> dict:
     """Everything the comparison measures on one virtual subject.
@@ -295,47 +347,12 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
                                 "iterations": 0, "seconds": 0.0, "ratio": 1.0}
     all_inputs = {**inputs, "local_theta_hat": u_hat}
     at_true = exp.maps.at(theta_true)
-    stops = dict(zip(subject.stop_outputs, subject.stops))
-    noisy = [np.random.SeedSequence([seed, index, 1, j]) for j in range(trials)]
     rows, fits = [], []
     for d in DESIGNS:
-        u = all_inputs[d]
-        F = at_true.fim(u)
-        clean, peak = subject.simulate_clean(u)
-        past = bool(not np.all(np.isfinite(clean)) or np.any(peak > subject.stops))
-        errs, hits, conv, fell = [], 0, 0, 0
-        for j, ss in enumerate(noisy):
-            tr = subject.simulate(u, seed=ss)
-            if tr.finite:
-                f = est.fit(u, tr.y, theta0=theta_hat, multistarts=study.trials.multistarts,
-                            seed=j)
-                est_theta, converged, cost = f.theta, bool(f.converged), float(f.cost)
-                rel = est_theta / theta_true - 1.0
-                errs.append(rel)
-            else:            # the loop diverged (the subject fell): no data to fit
-                est_theta, converged, cost = np.full(len(names), np.nan), False, np.nan
-                rel = est_theta
-                fell += 1
-            hits += bool(tr.hit_stops)
-            conv += converged
-            fits.append({"subject": index, "design": d, "trial": j,
-                         **dict(zip(names, map(float, est_theta))),
-                         **{f"relerr_{n}": float(v) for n, v in zip(names, rel)},
-                         "converged": converged, "cost": cost, "diverged": not tr.finite,
-                         "hit_stops": bool(tr.hit_stops),
-                         **{f"peak_{n}": float(v) for n, v in zip(subject.stop_outputs,
-                                                                   tr.peak)}})
-        errs = np.array(errs).reshape(-1, len(names))      # the fitted trials only
-        relmse = np.mean(errs ** 2, axis=0) if len(errs) else np.full(len(names), np.nan)
-        rows.append({"subject": index, "design": d,
-                     "criterion_at_truth": float(crit.value(F)),
-                     "trace_F_at_truth": float(np.trace(F)),
-                     **{f"clean_peak_{n}": float(v) for n, v in zip(stops, peak)},
-                     "clean_past_stops": past, "trials": trials,
-                     "trials_hit_stops": int(hits), "trials_converged": int(conv),
-                     "trials_diverged": int(fell),
-                     **{f"relmse_{n}": float(v) for n, v in zip(names, relmse)},
-                     "rms_relmse": float(np.sqrt(np.mean(relmse)))})
+        row, design_fits = _evaluate_design(c, subject, at_true, index, d, all_inputs[d],
+                                            theta_true, theta_hat, seed, trials)
+        rows.append(row)
+        fits += design_fits
     sub = {"subject": index, **{n: float(v) for n, v in zip(names, theta_true)},
            **{f"theta_hat_{n}": float(v) for n, v in zip(names, theta_hat)},
            "prelim_trials": prelim_trials, "prelim_fitted": len(ys),
