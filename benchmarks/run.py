@@ -145,6 +145,109 @@ def run_sub(args: list, cap: float) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _maps_section(args, sizes: list, studies: dict) -> None:
+    """The model build and the maps' evaluation against N, then every shipped study."""
+    print("== model + experiment maps (fresh process each; seconds) ==")
+    print(f"{'N':>6} {'import':>8} {'build':>8} {'maps':>8} {'F(u)':>8} {'Q':>8} "
+          f"{'cold total':>11}")
+    for N in [n for n in (300, 1200) if n in sizes] or sizes:
+        r = run_sub(["maps", str(studies[N])], args.cap)
+        if "error" in r:
+            print(f"{N:>6} {r['error']}")
+            continue
+        print(f"{N:>6} {r['import']:8.3f} {r['build']:8.3f} {r['maps_eval']:8.3f} "
+              f"{r['fim']:8.4f} {r['Q']:8.4f} {r['cold_total']:11.3f}")
+    print()
+    print("== model file -> closed loop + maps, every shipped study (fresh process "
+          "each) ==")
+    print(f"{'study':>18} {'model':>17} {'states':>6} {'p':>3} {'N':>5} {'build':>7} "
+          f"{'cold total':>11}")
+    for path in sorted((ROOT / "studies").glob("*.yaml")):
+        r = run_sub(["maps", str(path)], args.cap)
+        if "error" in r:
+            print(f"{path.stem:>18} {r['error']}")
+            continue
+        print(f"{path.stem:>18} {r['model']:>17} {r['states']:>6} {r['p']:>3} "
+              f"{r['N']:>5} {r['build']:7.3f} {r['cold_total']:11.3f}")
+
+
+def _memory_section(args, studies: dict, tmp: Path) -> None:
+    """The peak memory of `oed fim` against N."""
+    mem_sizes = [300, 2000] if args.quick else [300, 2000, 5000, 10000, 20000]
+    print()
+    print("== peak memory of `oed fim` against N (fresh process each; FFT products "
+          "above N = 1024) ==")
+    print(f"{'N':>6} {'seconds':>8} {'peak MB':>8}")
+    for N in mem_sizes:
+        r = run_sub(["memory", str(studies.get(N) or study_for(N, tmp))], args.cap)
+        if "error" in r:
+            print(f"{N:>6} {r['error']}")
+            continue
+        print(f"{N:>6} {r['seconds']:8.2f} {r['peak_mb']:8.0f}")
+        sys.stdout.flush()
+
+
+def _design_run(args, N: int, study: Path, method: str, setting: str, timed_out: set,
+                per_it: dict, last_wall: dict) -> None:
+    """One design run of the table (skipped when the cap would be hit), printed."""
+    key = (method, setting)
+    if key in timed_out:
+        print(f"{N:>6} {method:>8} {setting:>8} skipped (hit the cap at a smaller N)")
+        return
+    prev = last_wall.get(key)
+    if prev is not None and 4 * prev[1] > args.cap:
+        # even quadratic growth from the last N would exceed the cap
+        print(f"{N:>6} {method:>8} {setting:>8} skipped ({prev[1]:.0f} s at N = "
+              f"{prev[0]}; x4 for doubling N exceeds the cap)")
+        timed_out.add(key)
+        return
+    r = run_sub(["design", str(study), method, setting], args.cap)
+    if "error" in r:
+        print(f"{N:>6} {method:>8} {setting:>8} {r['error']}")
+        if "timeout" in r["error"]:
+            timed_out.add(key)
+        return
+    per_it.setdefault(key, []).append((N, r["per_iteration"]))
+    last_wall[key] = (N, r["wall_incl_build"])
+    print(f"{N:>6} {method:>8} {setting:>8} {r['wall_incl_build']:8.2f} "
+          f"{r['setup']:7.2f} {r['iterations']:6d} {r['per_iteration']:8.3f} "
+          f"{r['qp_seconds']:7.2f} {r['ratio']:7.4f} {r['max_violation']:9.2g} "
+          f"{r['fallbacks']:5d}  {r['status']}")
+    sys.stdout.flush()
+
+
+def _design_section(args, sizes: list, studies: dict) -> None:
+    """The input design's wall time per QP backend against N, its growth, the multistart."""
+    print()
+    print(f"== input design (wall time incl. model build; cap {args.cap:g} s per run) ==")
+    print(f"{'N':>6} {'method':>8} {'setting':>8} {'wall(s)':>8} {'setup':>7} {'iters':>6} "
+          f"{'s/iter':>8} {'QP s':>7} {'ratio':>7} {'max viol':>9} {'fallb':>5}  status")
+    runs = [(m, "paper") for m in ("dual", "highs", "daqp", "qpoases", "osqp")] + \
+           [(m, "default") for m in ("dual", "highs", "daqp", "qpoases")] + [("ipopt", "-")]
+    timed_out: set = set()
+    per_it: dict = {}
+    last_wall: dict = {}
+    for N in sizes:
+        for method, setting in runs:
+            _design_run(args, N, studies[N], method, setting, timed_out, per_it, last_wall)
+    print()
+    print("== growth exponent of time per iteration in N (slope of log-log fit) ==")
+    for key, pts in per_it.items():
+        print(f"{key[0]:>8} {key[1]:>8}  {growth_exponent(pts):5.2f}   "
+              f"(N = {', '.join(str(n) for n, _ in pts)})")
+    if 300 in sizes:
+        print()
+        print("== multistart: N = 300, default setting, dual, 4 starts on the available cores ==")
+        r = run_sub(["design", str(studies[300]), "dual", "default", "4"], args.cap)
+        if "error" in r:
+            print(r["error"])
+        else:
+            ms = r["multistart"]
+            print(f"wall {r['wall_incl_build']:.2f} s (starts {ms['wall_seconds']:.2f} s); "
+                  f"best ratio {r['ratio']:.4f}; all: "
+                  + ", ".join(f"{lab} {x:.4f}" for lab, x in zip(ms["labels"], ms["ratios"])))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
@@ -169,98 +272,11 @@ def main() -> None:
         tmp = Path(tmp)
         studies = {N: study_for(N, tmp) for N in sizes}
         if args.only in (None, "maps"):
-            print("== model + experiment maps (fresh process each; seconds) ==")
-            print(f"{'N':>6} {'import':>8} {'build':>8} {'maps':>8} {'F(u)':>8} {'Q':>8} "
-                  f"{'cold total':>11}")
-        for N in ([n for n in (300, 1200) if n in sizes] or sizes) if args.only in (None, "maps") \
-                else []:
-            r = run_sub(["maps", str(studies[N])], args.cap)
-            if "error" in r:
-                print(f"{N:>6} {r['error']}")
-                continue
-            print(f"{N:>6} {r['import']:8.3f} {r['build']:8.3f} {r['maps_eval']:8.3f} "
-                  f"{r['fim']:8.4f} {r['Q']:8.4f} {r['cold_total']:11.3f}")
-        if args.only in (None, "maps"):
-            print()
-            print("== model file -> closed loop + maps, every shipped study (fresh process "
-                  "each) ==")
-            print(f"{'study':>18} {'model':>17} {'states':>6} {'p':>3} {'N':>5} {'build':>7} "
-                  f"{'cold total':>11}")
-            for path in sorted((ROOT / "studies").glob("*.yaml")):
-                r = run_sub(["maps", str(path)], args.cap)
-                if "error" in r:
-                    print(f"{path.stem:>18} {r['error']}")
-                    continue
-                print(f"{path.stem:>18} {r['model']:>17} {r['states']:>6} {r['p']:>3} "
-                      f"{r['N']:>5} {r['build']:7.3f} {r['cold_total']:11.3f}")
-        if args.only not in (None, "memory"):
-            mem_sizes = []
-        else:
-            mem_sizes = [300, 2000] if args.quick else [300, 2000, 5000, 10000, 20000]
-            print()
-            print("== peak memory of `oed fim` against N (fresh process each; FFT products "
-                  "above N = 1024) ==")
-            print(f"{'N':>6} {'seconds':>8} {'peak MB':>8}")
-        for N in mem_sizes:
-            r = run_sub(["memory", str(studies.get(N) or study_for(N, tmp))], args.cap)
-            if "error" in r:
-                print(f"{N:>6} {r['error']}")
-                continue
-            print(f"{N:>6} {r['seconds']:8.2f} {r['peak_mb']:8.0f}")
-            sys.stdout.flush()
-        if args.only not in (None, "design"):
-            return
-        print()
-        print(f"== input design (wall time incl. model build; cap {args.cap:g} s per run) ==")
-        print(f"{'N':>6} {'method':>8} {'setting':>8} {'wall(s)':>8} {'setup':>7} {'iters':>6} "
-              f"{'s/iter':>8} {'QP s':>7} {'ratio':>7} {'max viol':>9} {'fallb':>5}  status")
-        runs = [(m, "paper") for m in ("dual", "highs", "daqp", "qpoases", "osqp")] + \
-               [(m, "default") for m in ("dual", "highs", "daqp", "qpoases")] + [("ipopt", "-")]
-        timed_out: set = set()
-        per_it: dict = {}
-        last_wall: dict = {}
-        for N in sizes:
-            for method, setting in runs:
-                key = (method, setting)
-                if key in timed_out:
-                    print(f"{N:>6} {method:>8} {setting:>8} skipped (hit the cap at a smaller N)")
-                    continue
-                prev = last_wall.get(key)
-                if prev is not None and 4 * prev[1] > args.cap:
-                    # even quadratic growth from the last N would exceed the cap
-                    print(f"{N:>6} {method:>8} {setting:>8} skipped ({prev[1]:.0f} s at N = "
-                          f"{prev[0]}; x4 for doubling N exceeds the cap)")
-                    timed_out.add(key)
-                    continue
-                r = run_sub(["design", str(studies[N]), method, setting], args.cap)
-                if "error" in r:
-                    print(f"{N:>6} {method:>8} {setting:>8} {r['error']}")
-                    if "timeout" in r["error"]:
-                        timed_out.add(key)
-                    continue
-                per_it.setdefault(key, []).append((N, r["per_iteration"]))
-                last_wall[key] = (N, r["wall_incl_build"])
-                print(f"{N:>6} {method:>8} {setting:>8} {r['wall_incl_build']:8.2f} "
-                      f"{r['setup']:7.2f} {r['iterations']:6d} {r['per_iteration']:8.3f} "
-                      f"{r['qp_seconds']:7.2f} {r['ratio']:7.4f} {r['max_violation']:9.2g} "
-                      f"{r['fallbacks']:5d}  {r['status']}")
-                sys.stdout.flush()
-        print()
-        print("== growth exponent of time per iteration in N (slope of log-log fit) ==")
-        for key, pts in per_it.items():
-            print(f"{key[0]:>8} {key[1]:>8}  {growth_exponent(pts):5.2f}   "
-                  f"(N = {', '.join(str(n) for n, _ in pts)})")
-        if 300 in sizes:
-            print()
-            print("== multistart: N = 300, default setting, dual, 4 starts on the available cores ==")
-            r = run_sub(["design", str(studies[300]), "dual", "default", "4"], args.cap)
-            if "error" in r:
-                print(r["error"])
-            else:
-                ms = r["multistart"]
-                print(f"wall {r['wall_incl_build']:.2f} s (starts {ms['wall_seconds']:.2f} s); "
-                      f"best ratio {r['ratio']:.4f}; all: "
-                      + ", ".join(f"{lab} {x:.4f}" for lab, x in zip(ms["labels"], ms["ratios"])))
+            _maps_section(args, sizes, studies)
+        if args.only in (None, "memory"):
+            _memory_section(args, studies, tmp)
+        if args.only in (None, "design"):
+            _design_section(args, sizes, studies)
 
 
 if __name__ == "__main__":

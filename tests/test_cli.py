@@ -460,3 +460,56 @@ def test_help_lists_every_subcommand(capsys):
     out = capsys.readouterr().out
     for cmd in ("model", "fim", "design", "prelim", "trials", "table", "fit"):
         assert cmd in out
+
+
+# ------------------------------------------------------------------ provenance, choices, schema
+def _sha256(path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def test_model_json_records_its_source(model_json):
+    src = model_json["sources"]["model"]
+    assert src["sha256"] == _sha256(REPO / src["path"])
+    assert Path(src["path"]).name == MODEL.name
+
+
+def test_fim_json_records_the_study_and_model_files(fim_json, small):
+    study = small[0]
+    src = fim_json["sources"]
+    assert set(src) == {"study", "model"}
+    assert src["study"]["sha256"] == _sha256(study.source)
+    assert src["model"]["sha256"] == _sha256(study.model.source)
+
+
+def test_choices_come_from_the_registries():
+    from oed.app.cli import build_parser
+    from oed.design.qp.subproblem import QP_BACKENDS
+    from oed.experiment.information import CRITERIA
+    from oed.identification.estimator import ESTIMATORS
+
+    def choices(command, option):
+        sub = next(a for a in build_parser()._actions if a.dest == "command").choices[command]
+        return next(a for a in sub._actions if option in a.option_strings).choices
+
+    assert choices("design", "--solver") == [getattr(k, "value", k) for k in QP_BACKENDS]
+    for command in ("sequential", "next"):
+        assert choices(command, "--criterion") == list(CRITERIA)
+    assert choices("fim", "--estimator") == list(ESTIMATORS)
+
+
+@pytest.mark.parametrize("kind", ["study", "model"])
+def test_schema_prints_the_json_schema(capsys, kind):
+    schema = pytest.importorskip("oed.app.schema")
+    rc, out, err = run(capsys, "schema", kind)
+    assert rc == 0, err
+    assert json.loads(out) == json.loads(schema.schema_json(kind))
+
+
+def test_schema_of_an_unknown_kind_exits_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["schema", "results"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'results'" in err and err.count("\n") == 1

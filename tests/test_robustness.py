@@ -1,4 +1,4 @@
-"""Issue 9, "Nothing gets past": each class of failure a careful user or a tester hits.
+"""Failure handling: each class of failure a careful user or a tester hits, end to end.
 
 Every bad input ends with exit status 2 and one line naming the file and the
 field (row, option); a signal ends the run with 130/143 and one line; a stage's

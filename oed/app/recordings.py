@@ -86,6 +86,77 @@ def _analogs(path: Path):
     return labels, units, rate, data
 
 
+def _check_channel_map(recordings, study_file: str, names: list, path: Path) -> None:
+    """The study's channel map names exactly the ``names`` signals (else a DataError)."""
+    missing = [s for s in names if s not in recordings.channels]
+    if missing:
+        raise DataError(f"{study_file}: field 'recordings.c3d.channels.{missing[0]}': is missing "
+                        f"(required to read {path}; the map needs {names})")
+    unknown = sorted(set(recordings.channels) - set(names))
+    if unknown:
+        raise DataError(f"{study_file}: field 'recordings.c3d.channels.{unknown[0]}': unknown "
+                        f"signal; allowed: {names}")
+
+
+def _channel_columns(path: Path, recordings, signals: dict, labels: list,
+                     units: list) -> list:
+    """Per signal ``(name, channel label, analog index, factor to its SI unit)``."""
+    columns = []
+    for s in signals:
+        spec = recordings.channels[s]
+        where = f"{path}: channel '{spec.label}' ({s})"
+        if spec.label not in labels:
+            raise DataError(f"{where}: not in the file; its analog channels are {labels}")
+        i = labels.index(spec.label)
+        unit = units[i] or (spec.unit or "")
+        if not unit:
+            raise DataError(f"{where}: the file states no unit and the study gives none "
+                            f"(recordings.c3d.channels.{s}.unit); allowed: "
+                            f"{sorted(UNITS[signals[s]])}")
+        factor = unit_factor(unit, signals[s])
+        if factor is None:
+            raise DataError(f"{where}: unknown unit {unit!r}; allowed for {signals[s]}: "
+                            f"{sorted(UNITS[signals[s]])}")
+        if spec.unit is not None and _normalize(spec.unit) != _normalize(unit):
+            raise DataError(f"{where}: the file's unit is {unit!r}, the study expects "
+                            f"{spec.unit!r} (recordings.c3d.channels.{s}.unit)")
+        columns.append((s, spec.label, i, factor))
+    return columns
+
+
+def _frames(path: Path, first: str, rate: float, T: float, N: int, frames: int,
+            resample: bool) -> tuple[int, int]:
+    """``(r, need)``: analog frames per study sample (``rate * T``, a whole number, 1
+    unless ``resample``) and the frames the trial needs, ``N r + 1`` (else a DataError)."""
+    ratio = rate * T
+    r = int(round(ratio))
+    whole = r >= 1 and abs(ratio - r) <= 1e-9 * max(ratio, 1.0)
+    if not whole or (r != 1 and not resample):
+        hint = (" (set recordings.c3d.resample: true in the study to decimate it)"
+                if whole else ", nor a whole multiple of it")
+        raise DataError(f"{path}: channel '{first}': analog rate {rate:g} Hz is not the study's "
+                        f"1/T = {1 / T:g} Hz{hint}")
+    need = N * r + 1
+    if frames < need:
+        raise DataError(f"{path}: channel '{first}': {frames} frames at {rate:g} Hz, the study "
+                        f"needs N r + 1 = {need} (N = {N} samples of {r} frames, and the "
+                        "angles at the end of the last)")
+    if frames > need:
+        log.info("%s: %d frames after the %d of the trial ignored", path, frames - need, need)
+    return r, need
+
+
+def _check_stops(path: Path, columns: list, y: np.ndarray, r: int, stops) -> None:
+    """No measured output ``y`` (N, m) beyond its stops (``{name: limit in rad}``)."""
+    for (s, label, _, _), c in zip(columns, range(y.shape[1])):
+        lim = (stops or {}).get(s)
+        if lim is not None and np.any(np.abs(y[:, c]) > lim):
+            k = int(np.argmax(np.abs(y[:, c]) > lim))
+            raise DataError(f"{path}: channel '{label}' ({s}), frame {(k + 1) * r}: "
+                            f"{y[k, c]:g} rad is beyond the seat's stops +-{lim:g} rad "
+                            "(a trial that hits the stops cannot be fitted by this model)")
+
+
 def read_c3d_trial(path, recordings, study_file: str, signals: dict, N: int, T: float,
                    stops: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Read one trial from a C3D file through the study's channel map.
@@ -114,53 +185,10 @@ def read_c3d_trial(path, recordings, study_file: str, signals: dict, N: int, T: 
     """
     path = Path(path)
     names = list(signals)
-    missing = [s for s in names if s not in recordings.channels]
-    if missing:
-        raise DataError(f"{study_file}: field 'recordings.c3d.channels.{missing[0]}': is missing "
-                        f"(required to read {path}; the map needs {names})")
-    unknown = sorted(set(recordings.channels) - set(names))
-    if unknown:
-        raise DataError(f"{study_file}: field 'recordings.c3d.channels.{unknown[0]}': unknown "
-                        f"signal; allowed: {names}")
+    _check_channel_map(recordings, study_file, names, path)
     labels, units, rate, data = _analogs(path)
-    columns = []
-    for s in names:
-        spec = recordings.channels[s]
-        where = f"{path}: channel '{spec.label}' ({s})"
-        if spec.label not in labels:
-            raise DataError(f"{where}: not in the file; its analog channels are {labels}")
-        i = labels.index(spec.label)
-        unit = units[i] or (spec.unit or "")
-        if not unit:
-            raise DataError(f"{where}: the file states no unit and the study gives none "
-                            f"(recordings.c3d.channels.{s}.unit); allowed: "
-                            f"{sorted(UNITS[signals[s]])}")
-        factor = unit_factor(unit, signals[s])
-        if factor is None:
-            raise DataError(f"{where}: unknown unit {unit!r}; allowed for {signals[s]}: "
-                            f"{sorted(UNITS[signals[s]])}")
-        if spec.unit is not None and _normalize(spec.unit) != _normalize(unit):
-            raise DataError(f"{where}: the file's unit is {unit!r}, the study expects "
-                            f"{spec.unit!r} (recordings.c3d.channels.{s}.unit)")
-        columns.append((s, spec.label, i, factor))
-
-    first = columns[0][1]
-    ratio = rate * T
-    r = int(round(ratio))
-    whole = r >= 1 and abs(ratio - r) <= 1e-9 * max(ratio, 1.0)
-    if not whole or (r != 1 and not recordings.resample):
-        hint = (" (set recordings.c3d.resample: true in the study to decimate it)"
-                if whole else ", nor a whole multiple of it")
-        raise DataError(f"{path}: channel '{first}': analog rate {rate:g} Hz is not the study's "
-                        f"1/T = {1 / T:g} Hz{hint}")
-    need = N * r + 1
-    frames = data.shape[1]
-    if frames < need:
-        raise DataError(f"{path}: channel '{first}': {frames} frames at {rate:g} Hz, the study "
-                        f"needs N r + 1 = {need} (N = {N} samples of {r} frames, and the "
-                        "angles at the end of the last)")
-    if frames > need:
-        log.info("%s: %d frames after the %d of the trial ignored", path, frames - need, need)
+    columns = _channel_columns(path, recordings, signals, labels, units)
+    r, need = _frames(path, columns[0][1], rate, T, N, data.shape[1], recordings.resample)
     out = []
     for s, label, i, factor in columns:
         x = data[i, :need] * factor
@@ -171,13 +199,7 @@ def read_c3d_trial(path, recordings, study_file: str, signals: dict, N: int, T: 
         out.append(x)
     u = out[0][:N * r].reshape(N, r).mean(axis=1)
     y = np.column_stack([x[r::r][:N] for x in out[1:]])
-    for (s, label, _, _), c in zip(columns[1:], range(y.shape[1])):
-        lim = (stops or {}).get(s)
-        if lim is not None and np.any(np.abs(y[:, c]) > lim):
-            k = int(np.argmax(np.abs(y[:, c]) > lim))
-            raise DataError(f"{path}: channel '{label}' ({s}), frame {(k + 1) * r}: "
-                            f"{y[k, c]:g} rad is beyond the seat's stops +-{lim:g} rad "
-                            "(a trial that hits the stops cannot be fitted by this model)")
+    _check_stops(path, columns[1:], y, r, stops)
     log.info("%s: one trial of N = %d samples from %d frames at %g Hz (%d per sample)", path, N,
              need, rate, r)
     return u, y
