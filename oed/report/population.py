@@ -12,7 +12,7 @@ import pandas as pd
 from oed.report.style import DESIGN_COLORS, DESIGN_LABELS, STUDY_DPI
 from oed.studies.population import DESIGNS
 
-__all__ = ["population_figures", "population_readme"]
+__all__ = ["population_figures", "criterion_figure", "errors_figure", "population_readme"]
 
 
 def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_path,
@@ -23,8 +23,15 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
     ``per_subject``: per_subject.csv of `oed population`; ``names``: the p parameter names;
     ``summary``: the comparison's summary (``designs``: per design its counts).
     """
+    criterion_figure(per_subject, summary, crit_path)
+    errors_figure(per_subject, names, err_path)
+
+
+def criterion_figure(per_subject: pd.DataFrame, summary: dict, path) -> None:
+    """criterion.png: trace F at each subject's truth per design (box plot, log scale) and
+    the subjects each design takes past the stops (noise-free, and in a noisy trial)."""
+
     from matplotlib.figure import Figure
-    from matplotlib.patches import Patch
 
     labels, colors = DESIGN_LABELS, DESIGN_COLORS
     s = summary["designs"]
@@ -68,8 +75,16 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
             title="safety")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(crit_path, dpi=STUDY_DPI)
+    fig.savefig(path, dpi=STUDY_DPI)
 
+
+def errors_figure(per_subject: pd.DataFrame, names, path) -> None:
+    """errors.png: per parameter, the subjects' RMS relative errors per design (box plots,
+    log scale)."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    labels, colors = DESIGN_LABELS, DESIGN_COLORS
     p = len(names)
     cols = 4
     rows = -(-p // cols)
@@ -95,7 +110,7 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
     fig.suptitle("per subject: sqrt(mean over its trials of (estimate / truth - 1)^2); "
                  "boxes: quartiles, whiskers 5-95 % of the subjects", fontsize=9)
     fig.tight_layout()
-    fig.savefig(err_path, dpi=STUDY_DPI)
+    fig.savefig(path, dpi=STUDY_DPI)
 
 
 def population_readme(summary: dict, names, command: str) -> str:
