@@ -35,7 +35,7 @@ from matplotlib.ticker import MaxNLocator
 
 from oed.files.atomic import atomic_path
 from oed.parallel import fork_map
-from oed.report.style import (COLORS, DPI, ESTIMATOR_STYLE, EXTRA_COLORS, INPUT_LABELS,
+from oed.report.style import (COLORS, DPI, ESTIMATOR_STYLE, INPUT_LABELS,
                               INPUT_ORDER, LEGEND_OUTSIDE, RC_STYLE, SERIES, SHORT_LABELS,
                               input_color, math_label, unit_text)
 
