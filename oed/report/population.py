@@ -9,18 +9,31 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from oed.report.style import DESIGN_COLORS, DESIGN_LABELS, STUDY_DPI
 from oed.studies.population import DESIGNS
 
-__all__ = ["population_figures", "population_readme"]
+__all__ = ["population_figures", "criterion_figure", "errors_figure", "population_readme"]
 
 
-def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_path, err_path) -> None:
+def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_path,
+                       err_path) -> None:
+    """criterion.png (trace F at each subject's truth per design; the subjects past the
+    stops) and errors.png (per parameter, the subjects' RMS relative errors per design).
+
+    ``per_subject``: per_subject.csv of `oed population`; ``names``: the p parameter names;
+    ``summary``: the comparison's summary (``designs``: per design its counts).
+    """
+    criterion_figure(per_subject, summary, crit_path)
+    errors_figure(per_subject, names, err_path)
+
+
+def criterion_figure(per_subject: pd.DataFrame, summary: dict, path) -> None:
+    """criterion.png: trace F at each subject's truth per design (box plot, log scale) and
+    the subjects each design takes past the stops (noise-free, and in a noisy trial)."""
+
     from matplotlib.figure import Figure
 
-    labels = {"prbs": "PRBS", "local_nominal": "local @ nominal",
-              "local_theta_hat": "local @ own θ̂", "robust_expected": "robust expected",
-              "robust_worst_case": "robust worst case"}
-    colors = ["0.6", "tab:blue", "tab:cyan", "tab:green", "tab:red"]
+    labels, colors = DESIGN_LABELS, DESIGN_COLORS
     s = summary["designs"]
     n_sub = s[DESIGNS[0]]["subjects"]
     fig = Figure(figsize=(11, 4.2))
@@ -62,8 +75,16 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
             title="safety")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(crit_path, dpi=110)
+    fig.savefig(path, dpi=STUDY_DPI)
 
+
+def errors_figure(per_subject: pd.DataFrame, names, path) -> None:
+    """errors.png: per parameter, the subjects' RMS relative errors per design (box plots,
+    log scale)."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    labels, colors = DESIGN_LABELS, DESIGN_COLORS
     p = len(names)
     cols = 4
     rows = -(-p // cols)
@@ -82,15 +103,14 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
         ax.grid(axis="y", alpha=0.3)
     for ax in axes[p:]:
         ax.axis("off")
-    handles = [__import__("matplotlib.patches", fromlist=["Patch"]).Patch(
-        facecolor=c, alpha=0.6, label=labels[d]) for d, c in zip(DESIGNS, colors)]
+    handles = [Patch(facecolor=c, alpha=0.6, label=labels[d]) for d, c in zip(DESIGNS, colors)]
     axes[p if p < axes.size else -1].legend(handles=handles, loc="center", fontsize=8)
     for ax in axes[::cols]:
         ax.set_ylabel("relative RMS error", fontsize=8)
     fig.suptitle("per subject: sqrt(mean over its trials of (estimate / truth - 1)^2); "
                  "boxes: quartiles, whiskers 5-95 % of the subjects", fontsize=9)
     fig.tight_layout()
-    fig.savefig(err_path, dpi=110)
+    fig.savefig(path, dpi=STUDY_DPI)
 
 
 def population_readme(summary: dict, names, command: str) -> str:
