@@ -12,11 +12,16 @@ import signal
 import sys
 
 from oed.app import stages
-from oed.report import text
 from oed.app.config import ConfigError
+from oed.app.schema import SCHEMA_KINDS, schema_json
 from oed.design.problem import InfeasibleStartError
+from oed.design.qp.subproblem import QP_BACKENDS
+from oed.experiment.information import CRITERIA
 from oed.files.formats import DataError, json_text, write_json
 from oed.files.outputs import check_output_file
+from oed.identification.estimator import ESTIMATORS
+from oed.parallel import parse_workers
+from oed.report import text
 
 log = logging.getLogger("oed")
 
@@ -45,8 +50,6 @@ class _Parser(argparse.ArgumentParser):
 
 def _workers(text: str) -> int:
     """--workers: an integer >= 1."""
-    from oed.parallel import parse_workers
-
     try:
         return parse_workers(text)
     except ConfigError as exc:
@@ -128,8 +131,6 @@ def cmd_next(a) -> None:
 
 
 def cmd_schema(a) -> None:
-    from oed.app.schema import schema_json     # written alongside; imported when asked for
-
     out = schema_json(a.kind)
     print(out, end="" if out.endswith("\n") else "\n")
 
@@ -141,24 +142,18 @@ _WORKERS_HELP = "processes, an integer >= 1 (default: $OED_WORKERS, else all cor
 
 def _names(registry) -> list[str]:
     """The names of a registry, as the command line spells them."""
-    return [str(getattr(k, "value", k)) for k in registry]
+    return list(registry.names())
 
 
 def _solvers() -> list[str]:
-    from oed.design.qp.subproblem import QP_BACKENDS
-
     return _names(QP_BACKENDS)
 
 
 def _criteria() -> list[str]:
-    from oed.experiment.information import CRITERIA
-
     return _names(CRITERIA)
 
 
 def _estimators() -> list[str]:
-    from oed.identification.estimator import ESTIMATORS
-
     return _names(ESTIMATORS)
 
 
@@ -274,7 +269,7 @@ def _add_population(sub) -> None:
 
 def _add_schema(sub) -> None:
     s = sub.add_parser("schema", help="the JSON schema of a study or a model file")
-    s.add_argument("kind", choices=["study", "model"], help="which file's schema")
+    s.add_argument("kind", choices=list(SCHEMA_KINDS), help="which file's schema")
     s.set_defaults(func=cmd_schema)
 
 

@@ -140,7 +140,7 @@ def population_readme(summary: dict, names, command: str) -> str:
     a, b = c["worst_case_worst_criterion_at_least_local"], \
         c["robust_designs_keep_population_inside_stops"]
     u = c["worst_case_worst_usable_criterion_at_least_local"]
-    lines += ["", "Checks of the issue's done-means:", "",
+    lines += ["", "Checks of the robust designs:", "",
               f"* robust worst case's worst criterion no worse than the local designs': "
               f"**{'holds' if a['holds'] else 'does not hold'}** (worst J: robust worst case "
               f"{a['robust_worst_case']:.4g}, local nominal {a['local_nominal']:.4g}, local "

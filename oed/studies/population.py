@@ -324,7 +324,7 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     ``u_theta_hat`` (N,)
     """
     c = _context(study)
-    study, exp, est, crit = c["study"], c["exp"], c["est"], c["crit"]
+    study, exp, est = c["study"], c["exp"], c["est"]
     names = study.model.names
     theta_true = np.asarray(theta_true, dtype=float)
     t0 = time.perf_counter()
@@ -385,7 +385,7 @@ def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials:
 def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
     """Per design: the criterion's distribution over the subjects, the relative MSE per
     parameter (mean and median over the subjects) and the stop counts; and the two
-    checks of the issue's done-means.
+    checks of the robust designs (worst criterion, subjects kept inside the stops).
 
     Parameters
     ----------
