@@ -51,6 +51,7 @@ plugins:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - Examples: examples.md
   - User guide:
       - Model files: model-files.md
       - Writing a study: study.md
