@@ -234,7 +234,7 @@ def test_stale_temporaries_of_a_killed_run_are_cleaned(tmp_path):
 
 
 def test_kill_after_input_csv_cannot_feed_trials_a_mixed_set(capsys, tmp_path):
-    """The issue's scenario: new input.csv beside an old set; trials refuses it."""
+    """A new input.csv beside an old set: trials refuses it."""
     root = tmp_path / "res"
     d = root / "small" / "design"
     names = ("input.csv", "prts.csv", "multisine.csv")   # what the small study's trials read
