@@ -127,51 +127,103 @@ def write_c3d(path: Path, study, frames_u, frames_y, rate: float) -> Path:
     return path
 
 
-def main(argv=None) -> int:
-    """Record, read back and fit one trial; print the results, save the figure; 0."""
-    args = parse_args(argv)
-    t_start = time.perf_counter()
+@dataclasses.dataclass
+class Recording:
+    """One trial as recorded and as read back at the study's sample time.
+
+    Attributes
+    ----------
+    path : the C3D file
+    frames : int, analog frames in the file (N r + 1)
+    r : int, frames per sample
+    u : (N,) the input read back, Nm
+    y : (N, m) the measured angles read back, rad, in the model's ``measured`` order
+    """
+
+    path: Path
+    frames: int
+    r: int
+    u: np.ndarray
+    y: np.ndarray
+
+
+@dataclasses.dataclass
+class Fit:
+    """The estimator's fit of one recording and its standard deviations.
+
+    Attributes
+    ----------
+    estimator : the study's estimator (:func:`oed.identification.estimator.estimator_for`)
+    result : its fit (``theta``, ``cost``, ``converged``, ``n_iterations``, ``seconds``)
+    crb_std : (p,) Cramer-Rao standard deviation at the estimate (sensor noise only)
+    sandwich_std : (p,) standard deviation under sensor plus motor noise (the sandwich), or
+        None without motor noise or without a nonlinear predictor
+    """
+
+    estimator: object
+    result: object
+    crb_std: np.ndarray
+    sandwich_std: np.ndarray | None
+
+
+def study_and_rate(args: argparse.Namespace):
+    """The reference study (``--quick``: N shortened) and the analog rate (Hz) of ``args``."""
     from oed.app.config import load_study
-    from oed.app.recordings import read_c3d_trial
-    from oed.experiment.noise import (motor_output_covariance, noise_bounds,
-                                      total_output_covariance)
-    from oed.experiment.setup import Experiment
-    from oed.identification.estimator import estimator_for
 
     study = load_study(STUDY)
     rate = args.rate if args.rate is not None else QUICK["rate"] if args.quick else RATE
     if args.quick:
         study = dataclasses.replace(study, N=QUICK["N"])
+    return study, rate
+
+
+def record_trial(study, u, out: Path, rate: float, seed: int) -> Recording:
+    """Simulate one trial of input ``u`` (N,) on the virtual subject at ``study.theta_true``,
+    write it as ``out/trial.c3d`` and read it back as the study's ``recordings`` say."""
+    from oed.app.recordings import read_c3d_trial
+
     model = study.model
-    names = model.names
-    exp = Experiment.from_study(study)
-    truth = study.theta_true
-    u = exp.baseline()                               # the study's PRBS
-    args.out.mkdir(parents=True, exist_ok=True)
-
-    frames_u, frames_y, r = simulate_recording(study, truth, u, rate, args.seed)
-    c3d = write_c3d(args.out / "trial.c3d", study, frames_u, frames_y, rate)
-
+    out.mkdir(parents=True, exist_ok=True)
+    frames_u, frames_y, r = simulate_recording(study, study.theta_true, u, rate, seed)
+    c3d = write_c3d(out / "trial.c3d", study, frames_u, frames_y, rate)
     signals = {model.input_name: model.input_unit,
                **{n: model.output(n).unit for n in model.measured}}
     stops = {n: v for n, v in model.stops.items() if n in model.measured}
     u_rec, y_rec = read_c3d_trial(c3d, study.recordings, study.source, signals, study.N,
                                   study.T, stops)
+    return Recording(c3d, frames_u.size, r, u_rec, y_rec)
 
+
+def fit_recording(study, exp, rec: Recording) -> Fit:
+    """Fit the recording with the study's estimator, started at the nominal, and its
+    Cramer-Rao and (with motor noise) sandwich standard deviations at the estimate."""
+    from oed.experiment.noise import (motor_output_covariance, noise_bounds,
+                                      total_output_covariance)
+    from oed.identification.estimator import estimator_for
+
+    model = study.model
     est = estimator_for(exp)
-    fit = est.fit(u_rec, y_rec, theta0=model.nominal, multistarts=study.trials.multistarts)
+    fit = est.fit(rec.u, rec.y, theta0=model.nominal, multistarts=study.trials.multistarts)
     theta = fit.theta
-    crb_std = np.sqrt(np.diag(est.covariance(theta, u_rec)))
+    crb_std = np.sqrt(np.diag(est.covariance(theta, rec.u)))
     sw_std = None
     q = study.trials.motor_noise
     if q > 0 and est.predictor is not None:
         motor = motor_output_covariance(exp.model, theta, study.T, study.N, q)
         tot = total_output_covariance(study.Sigma, study.N, motor, len(model.measured))
-        S = est.predictor.sensitivity(theta, u_rec)
+        S = est.predictor.sensitivity(theta, rec.u)
         sw_std = noise_bounds(S, theta, study.Sigma, tot, study.scaling).std()["sandwich"]
+    return Fit(est, fit, crb_std, sw_std)
 
-    print(f"recording: {c3d.name}, {frames_u.size} frames at {rate:g} Hz "
-          f"({r} per sample), N = {study.N} samples of T = {study.T:g} s")
+
+def print_results(study, rate: float, rec: Recording, f: Fit) -> None:
+    """Print the recording, the fit, one row per parameter (truth, estimate, standard
+    deviations, error / std) and how many estimates lie within 2 std of the truth."""
+    names, truth = study.model.names, study.theta_true
+    est, fit, crb_std, sw_std = f.estimator, f.result, f.crb_std, f.sandwich_std
+    theta = fit.theta
+    print(f"recording: {rec.path.name}, {rec.frames} frames at {rate:g} Hz "
+          f"({rec.r} per sample), N = {study.N} samples of T = {study.T:g} s")
     print(f"fit ({est.kind} estimator, start at the nominal): cost {fit.cost:.6g}, "
           f"converged {fit.converged}, {fit.n_iterations} iterations, {fit.seconds:.2f} s")
     head = f"{'parameter':>9} {'truth':>11} {'estimate':>11} {'CRB std':>10}"
@@ -186,14 +238,19 @@ def main(argv=None) -> int:
     print(f"within 2 std of the truth: {within} of {len(names)} parameters "
           f"({'sandwich' if sw_std is not None else 'Cramer-Rao'} std)")
 
-    # the figure: the recorded angles with the fit's prediction; the estimates' errors
-    y_hat = est.predictor.outputs(theta, u_rec) if est.predictor is not None else \
-        exp.maps.at(theta, derivatives=False).outputs(u_rec)
+
+def draw_figure(path: Path, study, exp, rate: float, rec: Recording, f: Fit) -> None:
+    """Save the figure: the recorded angles with the fit's prediction; the estimates'
+    relative errors with their +-2 std bars."""
+    model, names, truth = study.model, study.model.names, study.theta_true
+    est, theta, crb_std, sw_std = f.estimator, f.result.theta, f.crb_std, f.sandwich_std
+    y_hat = est.predictor.outputs(theta, rec.u) if est.predictor is not None else \
+        exp.maps.at(theta, derivatives=False).outputs(rec.u)
     idx = [exp.model.outputs.index(n) for n in model.measured]
     t = exp.times + study.T
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(9, 7), constrained_layout=True)
     for j, n in enumerate(model.measured):
-        line, = ax0.plot(t, np.degrees(y_rec[:, j]), ".", ms=3, label=f"{n} recorded")
+        line, = ax0.plot(t, np.degrees(rec.y[:, j]), ".", ms=3, label=f"{n} recorded")
         ax0.plot(t, np.degrees(y_hat[:, idx[j]]), "-", color=line.get_color(), lw=1,
                  label=f"{n} predicted at the estimate")
     ax0.set_xlabel("t (s)")
@@ -212,8 +269,23 @@ def main(argv=None) -> int:
     ax1.set_xticks(x, names)
     ax1.set_ylabel("relative error (%)")
     ax1.legend(fontsize=8)
-    fig.savefig(args.out / "fit_c3d.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def main(argv=None) -> int:
+    """Record, read back and fit one trial; print the results, save the figure; 0."""
+    args = parse_args(argv)
+    t_start = time.perf_counter()
+    from oed.experiment.setup import Experiment
+
+    study, rate = study_and_rate(args)
+    exp = Experiment.from_study(study)
+    u = exp.baseline()                               # the study's PRBS
+    rec = record_trial(study, u, args.out, rate, args.seed)
+    fit = fit_recording(study, exp, rec)
+    print_results(study, rate, rec, fit)
+    draw_figure(args.out / "fit_c3d.png", study, exp, rate, rec, fit)
     print(f"figure: {args.out / 'fit_c3d.png'} ({time.perf_counter() - t_start:.1f} s)")
     return 0
 

@@ -78,29 +78,55 @@ def small_prior_study(study, samples: int, N: int | None = None,
                                prior=prior)
 
 
-def main(argv=None) -> int:
-    """Run the local and the robust design, print the results, save the figure; 0."""
-    args = parse_args(argv)
-    t_start = time.perf_counter()
+@dataclasses.dataclass
+class Designs:
+    """The local and the robust design of one study, and the prior samples they serve.
+
+    Attributes
+    ----------
+    exp : oed.experiment.setup.Experiment
+    u_prbs : (N,) the study's PRBS, Nm
+    local : the local design's result (successive QP at the design theta)
+    robust : the robust design's result
+    problem : the robust problem (its ``K`` samples, their FIMs and output peaks)
+    thetas : (K, p) the samples; row 0 is the design theta
+    prior : str, a description of the prior the samples were drawn from
+    """
+
+    exp: object
+    u_prbs: np.ndarray
+    local: object
+    robust: object
+    problem: object
+    thetas: np.ndarray
+    prior: str
+
+
+def study_for(args: argparse.Namespace):
+    """The reference study with the draws (and, with ``--quick``, the budget) of ``args``."""
     from oed.app.config import load_study
+
+    study = load_study(STUDY)
+    samples = args.samples if args.samples is not None else \
+        QUICK["samples"] if args.quick else SAMPLES
+    if args.quick:
+        return small_prior_study(study, samples, QUICK["N"], QUICK["max_iterations"],
+                                 QUICK["multistart"])
+    return small_prior_study(study, samples)
+
+
+def run_designs(study, mode: str) -> Designs:
+    """The local design at the model's nominal theta, then the robust design (``mode``)
+    over the study's prior samples, both from the study's PRBS starts."""
     from oed.design import (SCPOptions, build_problem, prbs_starts, run_multistart,
                             successive_qp)
     from oed.design.safety import robust_design
     from oed.experiment.setup import Experiment
     from oed.population.prior import prior_samples
 
-    study = load_study(STUDY)
-    samples = args.samples if args.samples is not None else \
-        QUICK["samples"] if args.quick else SAMPLES
-    if args.quick:
-        study = small_prior_study(study, samples, QUICK["N"], QUICK["max_iterations"],
-                                  QUICK["multistart"])
-    else:
-        study = small_prior_study(study, samples)
     d = study.design
-    model = study.model
     exp = Experiment.from_study(study)
-    theta = model.nominal.copy()                      # the design theta
+    theta = study.model.nominal.copy()                # the design theta
     u_prbs = exp.baseline()
     local = build_problem(exp.maps.at(theta), d, u_prbs, source=str(STUDY))
     options = SCPOptions.from_config(d)
@@ -110,23 +136,39 @@ def main(argv=None) -> int:
 
     res_local = run_multistart(local, successive_qp, options, starts(local))
     thetas, desc = prior_samples(study, theta)        # sample 0: the design theta
-    cres = robust_design(local, exp.maps, thetas, args.mode, options, starts)
-    res_robust, rp = cres.result, cres.problem
+    cres = robust_design(local, exp.maps, thetas, mode, options, starts)
+    return Designs(exp, u_prbs, res_local, cres.result, cres.problem, thetas, desc)
 
-    inputs = {"PRBS": u_prbs, "local": res_local.u, "robust": res_robust.u}
+
+def sample_scores(designs: Designs) -> tuple[dict, dict]:
+    """Per sample, trace F and the largest peak / effective limit of each input.
+
+    Returns
+    -------
+    trace : {"PRBS", "local", "robust"} -> (K,) trace F at every sample
+    worst : the same keys -> (K,) the largest nonlinear peak / effective limit over the
+        limited outputs at every sample
+    """
+    rp = designs.problem
+    inputs = {"PRBS": designs.u_prbs, "local": designs.local.u, "robust": designs.robust.u}
     trace = {k: np.trace(rp.sample_fims(u), axis1=1, axis2=2) for k, u in inputs.items()}
     peaks = {k: rp.output_summary(u) for k, u in inputs.items()}
     outs = list(peaks["PRBS"])
     # per sample: the largest peak / effective limit over the limited outputs
     worst = {k: np.max([np.asarray(p[o]["nonlinear_peak_per_sample"]) / p[o]["effective_limit"]
                         for o in outs], axis=0) for k, p in peaks.items()}
+    return trace, worst
 
+
+def print_results(study, designs: Designs, mode: str, trace: dict, worst: dict) -> None:
+    """Print the study, both designs' runs, the per-sample table and the summaries."""
+    d, rp = study.design, designs.problem
     print(f"study: {study.name}, N = {study.N} samples of T = {study.T:g} s, criterion "
-          f"{d.criterion} (maximize trace F), {len(model.names)} parameters")
-    print(f"prior: {desc} ({rp.K} samples; the design theta is sample 0)")
-    for name, r in (("local", res_local), ("robust", res_robust)):
+          f"{d.criterion} (maximize trace F), {len(study.model.names)} parameters")
+    print(f"prior: {designs.prior} ({rp.K} samples; the design theta is sample 0)")
+    for name, r in (("local", designs.local), ("robust", designs.robust)):
         print(f"{name} design: {r.status} after {r.iterations} iterations, {r.seconds:.1f} s")
-    print(f"robust mode: {args.mode}; the limits hold for every sample on its nonlinear "
+    print(f"robust mode: {mode}; the limits hold for every sample on its nonlinear "
           "closed loop (no safety cover)")
     print(f"{'sample':>6} {'trF PRBS':>10} {'trF local':>10} {'trF robust':>10} "
           f"{'peak/limit PRBS':>15} {'local':>6} {'robust':>6}")
@@ -140,19 +182,29 @@ def main(argv=None) -> int:
               f"x the PRBS's), worst sample {np.min(trace[k]):.5g}; samples past a limit: "
               f"{int(np.sum(worst[k] > 1.0 + 1e-9))} of {rp.K}")
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    t = exp.times
-    np.savetxt(args.out / "u_local.csv", np.column_stack([t, res_local.u]), delimiter=",",
-               header=f"t,{model.input_name}", comments="", fmt="%.17g")
-    np.savetxt(args.out / "u_robust.csv", np.column_stack([t, res_robust.u]), delimiter=",",
-               header=f"t,{model.input_name}", comments="", fmt="%.17g")
-    np.savetxt(args.out / "samples.csv", thetas, delimiter=",", header=",".join(model.names),
-               comments="", fmt="%.17g")
 
+def write_csvs(out: Path, model, designs: Designs) -> None:
+    """Write ``u_local.csv`` and ``u_robust.csv`` (t in s, the input in Nm) and
+    ``samples.csv`` (one prior sample per row, one column per parameter) into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    t = designs.exp.times
+    np.savetxt(out / "u_local.csv", np.column_stack([t, designs.local.u]), delimiter=",",
+               header=f"t,{model.input_name}", comments="", fmt="%.17g")
+    np.savetxt(out / "u_robust.csv", np.column_stack([t, designs.robust.u]), delimiter=",",
+               header=f"t,{model.input_name}", comments="", fmt="%.17g")
+    np.savetxt(out / "samples.csv", designs.thetas, delimiter=",",
+               header=",".join(model.names), comments="", fmt="%.17g")
+
+
+def draw_figure(path: Path, study, designs: Designs, mode: str, trace: dict,
+                worst: dict) -> None:
+    """Save the figure: both inputs; trace F per sample relative to the PRBS's; the
+    largest peak / effective limit per sample under the PRBS and both designs."""
+    model, rp, t = study.model, designs.problem, designs.exp.times
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), constrained_layout=True)
     ax = axes[0]
-    ax.step(t, res_local.u, where="post", color="C1", lw=1, label="local (nominal)")
-    ax.step(t, res_robust.u, where="post", color="C0", lw=1.2, label=f"robust ({args.mode})")
+    ax.step(t, designs.local.u, where="post", color="C1", lw=1, label="local (nominal)")
+    ax.step(t, designs.robust.u, where="post", color="C0", lw=1.2, label=f"robust ({mode})")
     ax.set_xlabel("t (s)")
     ax.set_ylabel(f"{model.input_name} ({model.input_unit})")
     ax.set_title(f"{study.name}: local vs robust design over {rp.K} prior samples")
@@ -174,8 +226,20 @@ def main(argv=None) -> int:
     ax.set_xticks(x, ["0 (design theta)", *map(str, x[1:])])
     ax.set_xlabel("prior sample")
     ax.legend(fontsize=8)
-    fig.savefig(args.out / "robust_design.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def main(argv=None) -> int:
+    """Run the local and the robust design, print the results, save the figure; 0."""
+    args = parse_args(argv)
+    t_start = time.perf_counter()
+    study = study_for(args)
+    designs = run_designs(study, args.mode)
+    trace, worst = sample_scores(designs)
+    print_results(study, designs, args.mode, trace, worst)
+    write_csvs(args.out, study.model, designs)
+    draw_figure(args.out / "robust_design.png", study, designs, args.mode, trace, worst)
     print(f"figure: {args.out / 'robust_design.png'} ({time.perf_counter() - t_start:.1f} s)")
     return 0
 
