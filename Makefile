@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	MPLBACKEND=Agg $(PY) -m pytest -q
+	MPLBACKEND=Agg $(PY) -m pytest -q -n auto
 
 # the documentation site (docs/, mkdocs.yml) into site/; the docs extra is installed once
 DOCS_STAMP := $(VENV)/.docs-installed
