@@ -17,6 +17,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from oed.registry import Registry
+from oed.model.expressions import parse
 
 __all__ = ["Block", "connect", "static_gain", "first_order_lag", "pade_coefficients", "pade",
            "SISO", "BLOCK_TYPES", "siso_block"]
@@ -271,8 +272,6 @@ BLOCK_TYPES.register("lag", "first-order lag: time_constant y' = gain * input - 
 def siso_block(spec, symbols: dict) -> SISO:
     """Build the :class:`SISO` block of a model-file ``BlockSpec`` over ``symbols``
     (parameter and signal names -> SX)."""
-    from oed.model.expressions import parse
-
     def ex(text):
         return parse(text, symbols).value
 

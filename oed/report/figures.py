@@ -38,6 +38,7 @@ from oed.parallel import fork_map
 from oed.report.style import (COLORS, DPI, ESTIMATOR_STYLE, INPUT_LABELS,
                               INPUT_ORDER, LEGEND_OUTSIDE, RC_STYLE, SERIES, SHORT_LABELS,
                               input_color, math_label, unit_text)
+from oed.experiment.signals import autocorr
 
 __all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "estimator_figure", "draw",
            "design_jobs",
@@ -848,8 +849,6 @@ def design_jobs(run, study, path) -> list:
     -------
     list of (function, args, kwargs)
     """
-    from oed.experiment.signals import autocorr
-
     exp, at, res, u_prbs, d = run.exp, run.at, run.result, run.u_prbs, study.design
     model, t = study.model, exp.times
     lags = np.arange(1, d.max_lag + 1)

@@ -11,6 +11,7 @@ Every function takes the dicts the stages return (or write as JSON) and returns 
 from __future__ import annotations
 
 from oed.design.baselines import LABELS
+from oed.studies.variance import summary_line, to_markdown
 
 __all__ = ["model_text", "fim_text", "design_text", "sequential_text", "population_text",
            "variance_markdown", "results_readme", "design_lines"]
@@ -116,8 +117,6 @@ def population_text(s: dict) -> str:
 # ------------------------------------------------------------------ the variance table
 def _findings_lines(kind: str, set_name: str, f: dict) -> list:
     """The prose of one table's findings (``f``: :func:`oed.studies.variance.findings`)."""
-    from oed.studies.variance import summary_line
-
     lines = [f"**Summary ({kind} estimator, {set_name}):** " + summary_line(f) + "\n",
              f"u* lowers the variance of {f['lower_variance']} of {f['n_parameters']} "
              f"parameters ({f['significantly_lower']} with the 95 % interval of the "
@@ -146,8 +145,6 @@ def variance_markdown(study, source: str, kinds: list, tables: list) -> str:
     kinds : the estimators with estimates, in order (a heading each when more than one)
     tables : list of :class:`oed.studies.variance.EstimatorTable`
     """
-    from oed.studies.variance import to_markdown
-
     tr = study.trials
     md = [f"# Variance of the estimates: {study.name}", "",
           f"Virtual subject theta_true = "

@@ -16,6 +16,8 @@ from oed.design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run
                         scaled_baseline, solve_qcqp, successive_qp)
 from oed.design.baselines import lab_signals, score_lab_baselines
 from oed.errors import DataError
+from oed.design.safety import prior_safety_cover, robust_design
+from oed.population.prior import prior_samples
 
 __all__ = ["DesignRun", "design_study", "check_start_information", "HISTORY_COLUMNS"]
 
@@ -94,9 +96,6 @@ def _block(res, scaled) -> dict:
 
 def _robust(study, exp, problem, theta, solver):
     """The robust design over the study's prior: (result, problem, robust summary block)."""
-    from oed.design.safety import prior_safety_cover, robust_design
-    from oed.population.prior import prior_samples
-
     d = study.design
     thetas, prior_desc = prior_samples(study, theta)
     cover, cover_desc = prior_safety_cover(study, problem)

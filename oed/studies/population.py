@@ -50,6 +50,8 @@ from oed.population.draws import draw_subjects
 from oed.experiment.setup import Experiment
 from oed.experiment.subject import VirtualSubject
 from oed.parallel import bind_to_parent, default_workers, digest, parse_workers, run_tasks
+from oed.population.prior import prior_samples
+from oed.design.safety import prior_safety_cover, robust_design
 
 __all__ = ["DESIGNS", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
            "check_population_args", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
@@ -139,8 +141,6 @@ def coverage(exp, subjects: np.ndarray, past: dict | None = None) -> dict:
     the samples' range and, per design in ``past``, how many of its subjects past the
     stops are outside it
     """
-    from oed.population.prior import prior_samples
-
     thetas, desc = prior_samples(exp.study, exp.study.model.nominal)
     ps = np.array([slowest_pole(exp.model, th) for th in thetas])
     pp = np.array([slowest_pole(exp.model, th) for th in subjects])
@@ -197,9 +197,6 @@ def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, 
     (inputs {name: (N,)}, info {name: dict}); the robust designs' info holds the prior's
     description, K and each mode's criterion over its samples.
     """
-    from oed.design.safety import prior_safety_cover, robust_design
-    from oed.population.prior import prior_samples
-
     study = exp.study
     nominal = study.model.nominal
     u_prbs = exp.baseline()

@@ -15,6 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 from scipy import stats
+from oed.design.baselines import LABELS as label
+from oed.experiment.information import cramer_rao
+from oed.experiment.noise import motor_output_covariance, noise_bounds, total_output_covariance
 
 __all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line",
            "crb_variances", "EstimatorTable", "estimator_tables", "TRIAL_SETS"]
@@ -272,7 +275,6 @@ def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> 
 
 def _baselines_markdown(table: pd.DataFrame, extra: list) -> str:
     """The variances under every input side by side, with u* against each lab baseline."""
-    from oed.design.baselines import LABELS as label
     heads = ["param", "var PRBS", *[f"var {label.get(k, k)}" for k in extra], "var u*",
              *[f"u*/{label.get(k, k)} (95% CI)" for k in extra],
              *[f"CRB u*/{label.get(k, k)}" for k in extra]]
@@ -308,9 +310,6 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
     (:func:`oed.experiment.noise.fisher_total`) and the estimator's asymptotic variance under
     it (:func:`oed.experiment.noise.sandwich`), from the same sensitivities.
     """
-    from oed.experiment.information import cramer_rao
-    from oed.experiment.noise import motor_output_covariance, noise_bounds, total_output_covariance
-
     study = exp.study
     pred = exp.predictor() if kind == "nonlinear" else None
     q = study.trials.motor_noise

@@ -10,6 +10,8 @@ from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_input_csv, write_json
 from oed.files.outputs import OutputSet, check_output_dir, study_sources
 from oed.parallel import default_workers
+from oed.report.figures import design_jobs, draw
+from oed.studies.design import design_study
 
 __all__ = ["run_design"]
 
@@ -41,9 +43,6 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     -------
     dict : the summary written to summary.json
     """
-    from oed.report.figures import design_jobs, draw
-    from oed.studies.design import design_study
-
     study = load_study(study_path)
     _check_size(study, study_path)
     theta, source = design_theta(study, study_path, theta_spec, root)

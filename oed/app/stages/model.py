@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from oed.app.config import load_model, load_theta
 from oed.files.outputs import source_entry
+from oed.model.closed_loop import build_model
 
 __all__ = ["model_report"]
 
@@ -18,8 +19,6 @@ def model_report(model_path, theta_spec=None) -> dict:
         ``[real, imag]`` pairs (1/s), ``dc_gain`` per output, and ``sources``
         (``{"model": {"path", "sha256"}}``, the model file read).
     """
-    from oed.model.closed_loop import build_model
-
     cfg = load_model(model_path)
     theta = load_theta(theta_spec, cfg)
     model = build_model(cfg)

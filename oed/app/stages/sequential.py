@@ -25,6 +25,7 @@ from oed.files.outputs import OutputSet, check_output_dir, study_sources
 from oed.report.sequential import monte_carlo_figure, sequential_figure
 from oed.studies.sequential import (inputs_frame, rounds_frame, run_sequential,
                                     sequential_summary)
+from oed.studies.sequential_mc import monte_carlo_summary, paired_differences, replicate_seeds, replicates_frame, run_replicates, summarize_replicates
 
 __all__ = ["run_sequential_stage", "SEQUENTIAL_FILES", "MONTE_CARLO_FILES"]
 
@@ -41,10 +42,6 @@ _BOTH = tuple(dict.fromkeys(SEQUENTIAL_FILES + MONTE_CARLO_FILES))
 def _monte_carlo_stage(study_path, study, out, rounds, crit, seed, replicates, workers,
                        progress) -> dict:
     """``oed sequential --replicates R`` (R > 1): run, aggregate and write the output set."""
-    from oed.studies.sequential_mc import (monte_carlo_summary, paired_differences,
-                                           replicate_seeds, replicates_frame, run_replicates,
-                                           summarize_replicates)
-
     seeds = replicate_seeds(seed, replicates)
     t0 = time.perf_counter()
     results = run_replicates(study, seeds, rounds, crit, workers, progress)

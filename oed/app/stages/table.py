@@ -13,6 +13,9 @@ from oed.files.formats import DataError, write_csv, write_json, write_text
 from oed.files.outputs import OutputSet, check_output_dir, check_output_file, study_sources, \
     verify_set
 from oed.reader import read_json
+from oed.report import figures as report
+from oed.report.text import results_readme, variance_markdown
+from oed.studies.variance import crb_variances, estimator_tables
 
 __all__ = ["run_table"]
 
@@ -20,8 +23,6 @@ __all__ = ["run_table"]
 def _readme(root, study, variance_md: str) -> str:
     """The text of results/STUDY/README.md, with the design's lines when it ran (a
     malformed design/summary.json is a DataError)."""
-    from oed.report.text import results_readme
-
     summ = root / "design" / "summary.json"
     design = read_json(summ, "design summary", DataError) if summ.exists() else None
     try:
@@ -35,8 +36,6 @@ def _predictions(exp, study, kinds, truth, inputs) -> tuple[dict, dict]:
     """Per estimator the Cramer-Rao variances and noise bounds at the truth (the variances
     the Monte-Carlo trials should show; the design's own prediction, at theta_hat, is in
     design/summary.json)."""
-    from oed.studies.variance import crb_variances
-
     crbs, bounds = {}, {}
     for k in kinds:
         crbs[k], bounds[k] = crb_variances(exp, k, truth, inputs)
@@ -47,10 +46,6 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     """table/variance.csv, variance.md, variance.png, estimators.png and findings.json from
     trials/estimates.csv: one table per estimator and trial set (findings.json:
     ``{estimator: {set: findings}}``)."""
-    from oed.report import figures as report
-    from oed.report.text import variance_markdown
-    from oed.studies.variance import estimator_tables
-
     study = load_study(study_path)
     cfg = study.model
     root = results_dir(study_path, root)
