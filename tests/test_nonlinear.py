@@ -251,3 +251,25 @@ def test_matrix_cache_gives_the_uncached_results(seated, u_big):
     m0 = np.array(P._mats0(th1)).ravel()
     m, _ = (np.array(a) for a in P._mats(th1))
     np.testing.assert_array_equal(m0, m.ravel())
+
+
+def test_trajectory_in_blocks_equals_one_call(seated, u_big):
+    """The trajectory in blocks (the state and its sensitivity carried from block to
+    block, the last block padded) gives the one-call trajectory's outputs and
+    sensitivities to round-off, with the work space of one block."""
+    model, P = seated                                   # N = 60: one block
+    B = NonlinearPredictor(model, N, T, SIGMA, compile=False, max_block=25)
+    assert (B.blocks, B.block, P.blocks, P.block) == (3, 20, 1, 60)
+    B7 = NonlinearPredictor(model, N, T, SIGMA, compile=False, max_block=7)
+    assert B7.blocks * B7.block > N                     # 9 blocks of 7: the last padded
+    th = model.config.nominal * np.exp(0.05 * np.random.default_rng(8).standard_normal(P.p))
+    y1 = P.outputs(th, u_big)
+    Y1, S1 = P.outputs_and_sensitivity(th, u_big, whiten=True)
+    for Q in (B, B7):
+        np.testing.assert_allclose(Q.outputs(th, u_big), y1, rtol=1e-12, atol=1e-14)
+        Y, S = Q.outputs_and_sensitivity(th, u_big, whiten=True)
+        np.testing.assert_allclose(Y, Y1, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(S, S1, rtol=1e-11, atol=1e-11 * np.abs(S1).max())
+        np.testing.assert_allclose(Q.fim(th, u_big), P.fim(th, u_big), rtol=1e-11)
+    # the derivative's work space is that of one block, not of all N samples
+    assert B7._jac.sz_w() < P._jac.sz_w() / 5

@@ -45,6 +45,14 @@ derivatives of the whole sampled trajectory (through the matrix exponentials
 and the ``mapaccum`` over the samples): exact for the scheme, and checked
 against finite differences in the tests.
 
+Memory: the trajectory runs in blocks of at most :data:`MAX_BLOCK` samples, each block
+one call of the same function, carrying the state and its sensitivity ``dx / dtheta``
+from block to block.  The forward derivatives of a ``mapaccum`` keep every
+intermediate of every sample of the call (about 75 kB per sample for the seated
+model), so one call over all N samples needed 1.5 GB of work space at N = 20000; in
+blocks it needs that of one block.  The blocks are the same chain rule, split: the
+results equal the one-call trajectory to round-off (the tests check it).
+
 Compiled code: the trajectory and its Jacobian are one CasADi function each,
 generated as C and compiled with the machine's C compiler once; the shared
 library is cached under ``$OED_CACHE`` (default ``~/.cache/oed``) keyed by the
@@ -78,6 +86,8 @@ log = logging.getLogger(__name__)
 
 #: Default substeps per sample period (see the module docstring).
 DEFAULT_SUBSTEPS = 2
+#: Most samples per call of the compiled trajectory (see "Memory" in the module docstring).
+MAX_BLOCK = 1000
 _CFLAGS = ["-O2", "-fPIC", "-shared", "-fno-math-errno"]
 
 
@@ -155,16 +165,21 @@ class NonlinearPredictor:
         Integrating-factor RK4 steps per sample period.
     compile : bool
         Generate C and compile it (cached; see :func:`compiled`).
+    max_block : int
+        Most samples per call of the trajectory (default :data:`MAX_BLOCK`); the N samples
+        run in ``ceil(N / max_block)`` blocks of equal length ``K`` (the last padded with
+        zero input, whose outputs are dropped).
 
     Attributes
     ----------
     groups : output groups (as the maps'); ``p``, ``n``, ``ny``
+    block, blocks : samples per block ``K`` and the number of blocks
     build_seconds : time to build (and compile or load) the functions (s)
     """
 
     def __init__(self, model: ClosedLoopModel, N: int, T: float, sigma=1.0,
                  scaling: str = "relative", substeps: int = DEFAULT_SUBSTEPS,
-                 compile: bool = True):
+                 compile: bool = True, max_block: int = MAX_BLOCK):
         t0 = time.perf_counter()
         if scaling not in ("relative", "none"):
             raise ValueError(f"scaling must be 'relative' or 'none', got {scaling!r}")
@@ -172,7 +187,11 @@ class NonlinearPredictor:
             raise ValueError(f"N must be a positive integer, got {N!r}")
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        if int(max_block) != max_block or max_block < 1:
+            raise ValueError(f"max_block must be a positive integer, got {max_block!r}")
         self.model, self.N, self.T = model, int(N), float(T)
+        self.blocks = -(-self.N // int(max_block))
+        self.block = -(-self.N // self.blocks)
         self.scaling, self.substeps = scaling, int(substeps)
         self.sigma = sigma
         self.groups = output_groups(model)
@@ -188,8 +207,9 @@ class NonlinearPredictor:
                                                    ("mats", self._mats),
                                                    ("mats0", self._mats0))}
         self.build_seconds = time.perf_counter() - t0
-        log.info("nonlinear predictor: N=%d, %d substeps of %g s, built in %.2f s", self.N,
-                 self.substeps, self.T / self.substeps, self.build_seconds)
+        log.info("nonlinear predictor: N=%d (%d blocks of %d), %d substeps of %g s, built in "
+                 "%.2f s", self.N, self.blocks, self.block, self.substeps,
+                 self.T / self.substeps, self.build_seconds)
 
     # ------------------------------------------------------------------ CasADi
     def _step(self) -> ca.Function:
@@ -225,16 +245,17 @@ class NonlinearPredictor:
 
     def _build(self):
         """Three functions: the ZOH matrices of the substeps and their theta-Jacobian (CasADi
-        VM: a few dense matrix nodes), and the trajectory without and with its forward
-        derivatives (to be compiled: only the sample loop, small C code).
+        VM: a few dense matrix nodes), and one block of the trajectory without and with its
+        forward derivatives (to be compiled: only the sample loop, small C code).
 
-        The trajectory takes the matrices as inputs, ``z = [theta; vec(Eh, Gh, Eh2, Gh2)]``,
-        and its sensitivities are p forward directional derivatives seeded with
-        ``[I_p; d vec(E, G) / d theta]``, i.e. the chain rule through the exponentials.
+        A block takes its start state and the matrices, ``w = [x0; theta; vec(Eh, Gh, Eh2,
+        Gh2)]``, and returns its outputs and end state; its sensitivities are p forward
+        directional derivatives seeded with ``[dx0 / dtheta; I_p; d vec(E, G) / d theta]``,
+        i.e. the chain rule through the exponentials and the previous blocks.
         """
-        m, n, p, N = self.model, self.n, self.p, self.N
+        m, n, p, K = self.model, self.n, self.p, self.block
         step = self._step()
-        acc = step.mapaccum("nl_trajectory", N)
+        acc = step.mapaccum("nl_trajectory", K)
         th = ca.MX.sym("theta", p)
         A, B = m.ss(th)[:2]
         h = self.T / self.substeps
@@ -247,23 +268,31 @@ class NonlinearPredictor:
                                  ["theta"], ["m", "dm"])
         # the matrices alone (a fifth of the cost: the trajectory needs no Jacobian of them)
         self._mats0 = ca.Function("nl_mats0", [th], [mats], ["theta"], ["m"])
-        z = ca.MX.sym("z", p + nm)
-        U = ca.MX.sym("u", 1, N)
-        tz, mz = z[:p], z[p:]
+        w = ca.MX.sym("w", n + p + nm)
+        U = ca.MX.sym("u", 1, K)
+        x0, tz, mz = w[:n], w[n:n + p], w[n + p:]
         o = 0
         parts = []
         for shape in ((n, n), (n, 1), (n, n), (n, 1)):
             k = shape[0] * shape[1]
             parts.append(ca.reshape(mz[o:o + k], *shape))
             o += k
-        _, Y = acc(ca.DM.zeros(n), U, tz, *parts)              # Y: (ny, N)
+        X, Y = acc(x0, U, tz, *parts)                          # X, Y: (n, K), (ny, K)
+        xK = X[:, K - 1]
         Ym = Y[self.measured, :]
-        seeds = ca.MX.sym("seeds", p + nm, p)
-        dY = ca.jtimes(ca.vec(Ym), z, seeds)                   # (m N, p), vec column-major
-        sim = ca.Function("nl_sim", [U, z], [Y], ["u", "z"], ["y"])
-        jac = ca.Function("nl_sim_jac", [U, z, seeds], [Y, dY], ["u", "z", "seeds"],
-                          ["y", "dy"])
+        seeds = ca.MX.sym("seeds", n + p + nm, p)
+        d = ca.jtimes(ca.vertcat(ca.vec(Ym), xK), w, seeds)    # vec column-major, then dxK
+        c = len(self.measured)
+        sim = ca.Function("nl_sim", [U, w], [Y, xK], ["u", "w"], ["y", "x"])
+        jac = ca.Function("nl_sim_jac", [U, w, seeds], [Y, d[:c * K, :], xK, d[c * K:, :]],
+                          ["u", "w", "seeds"], ["y", "dy", "x", "dx"])
         return sim, jac
+
+    def _padded(self, u):
+        """The input in blocks: (blocks, K), zero after the N samples."""
+        U = np.zeros(self.blocks * self.block)
+        U[:self.N] = u
+        return U.reshape(self.blocks, self.block)
 
     # ------------------------------------------------------------------ numeric
     def _args(self, theta, u):
@@ -295,7 +324,12 @@ class NonlinearPredictor:
         """Noise-free outputs y_1..y_N of every model output: (N, ny)."""
         theta, u = self._args(theta, u)
         mats = self._matrices(theta, derivatives=False)[0]
-        return self._fast["sim"](u, np.concatenate([theta, mats]))[0].T
+        x = np.zeros(self.n)
+        Y = []
+        for ub in self._padded(u):
+            yb, x = self._fast["sim"](ub, np.concatenate([x.ravel(), theta, mats]))
+            Y.append(yb)
+        return np.hstack(Y)[:, :self.N].T
 
     def outputs_and_sensitivity(self, theta, u, whiten: bool = False):
         """Outputs (N, ny) and measured-output sensitivities dy_k/dtheta (scaled): (N, m, p).
@@ -305,11 +339,17 @@ class NonlinearPredictor:
         """
         theta, u = self._args(theta, u)
         mats, dmats = self._matrices(theta, derivatives=True)
-        seeds = np.vstack([np.eye(self.p), dmats])
-        Y, dY = self._fast["jac"](u, np.concatenate([theta, mats]), seeds)
-        Y = Y.T
-        c = len(self.measured)
-        S = dY.reshape(self.N, c, self.p)        # vec of (c, N): index j + c k
+        c, K = len(self.measured), self.block
+        dz = np.vstack([np.eye(self.p), dmats])
+        x, dx = np.zeros(self.n), np.zeros((self.n, self.p))
+        Y, S = [], []
+        for ub in self._padded(u):
+            yb, dyb, x, dx = self._fast["jac"](ub, np.concatenate([x.ravel(), theta, mats]),
+                                               np.vstack([dx, dz]))
+            Y.append(yb)
+            S.append(dyb.reshape(K, c, self.p))       # vec of (c, K): index j + c k
+        Y = np.hstack(Y)[:, :self.N].T
+        S = np.concatenate(S)[:self.N]
         if self.scaling == "relative":
             S = S * theta
         if whiten:
