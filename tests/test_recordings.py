@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from oed.app.cli import main
-from oed.app.config import load_study
+from oed.app.config import ConfigError, load_study
 from oed.experiment.maps import ExperimentMaps
 from oed.model.closed_loop import build_model
 from oed.experiment.signals import prbs
@@ -157,13 +157,28 @@ def _bad(tmp_path, trial, case):
         data = data.copy()
         data[1, 7] = 0.3
         needles = ["SeatAngle", "frame 7"]
+    elif case == "beyond_stops_between_samples":
+        # 4 frames per sample: the fit samples frames 4, 8, ...; frame 22 is between them
+        rate, data = 4 / study.T, frames(u, y, 4)
+        data[1, 22] = 0.5
+        needles = ["SeatAngle", "(a1)", "frame 22", "0.5 rad", "stops"]
+    elif case == "nan_between_samples":
+        rate, data = 4 / study.T, frames(u, y, 4)
+        data[2, 13] = np.nan
+        needles = ["TrunkAngle", "(a2)", "frame 13", "not a finite number"]
+    elif case == "other_rate_than_the_study":
+        sp = variant(tmp_path, rate=20.0)
+        rate, data = 4 / study.T, frames(u, y, 4)
+        needles = ["SeatTorque", "40 Hz", "20 Hz", "recordings.c3d.rate", str(sp)]
     path = write_c3d(tmp_path / f"{case}.c3d", labels, units, rate, data)
     return sp, path, needles
 
 
 @pytest.mark.parametrize("case", ["missing_channel", "other_rate",
                                   "rate_multiple_without_resample", "unknown_unit",
-                                  "unit_mismatch", "too_few_frames", "beyond_stops"])
+                                  "unit_mismatch", "too_few_frames", "beyond_stops",
+                                  "beyond_stops_between_samples", "nan_between_samples",
+                                  "other_rate_than_the_study"])
 def test_bad_c3d_exits_2_naming_file_and_channel(capsys, tmp_path, trial, case):
     sp, path, needles = _bad(tmp_path, trial, case)
     out = tmp_path / "out"
@@ -224,3 +239,52 @@ def test_several_c3d_files_are_fitted_together_like_one_csv_of_their_trials(caps
     jb = json.loads((tmp_path / "fit_csv" / "theta.json").read_text())
     assert ja["theta"] == jb["theta"] and ja["n_trials"] == 2
     assert ja["data"] == [str(p) for p in paths]
+
+
+def _channels(**change):
+    chan = {"a1": {"label": "SeatAngle", "unit": "rad"}, "a2": {"label": "TrunkAngle",
+            "unit": "rad"}, "u": {"label": "SeatTorque", "unit": "N.m"}}
+    for k, v in change.items():
+        if v is None:
+            del chan[k]
+        else:
+            chan[k] = {**chan.get(k, {}), **v}
+    return chan
+
+
+@pytest.mark.parametrize("c3d, field, needles", [
+    ({"channels": _channels(a2={"label": "SeatAngle"})}, "recordings.c3d.channels.a2.label",
+     ["'SeatAngle'", "a1"]),
+    ({"channels": _channels(a1={"label": ""})}, "recordings.c3d.channels.a1.label",
+     ["empty"]),
+    ({"channels": _channels(a1={"label": "  "})}, "recordings.c3d.channels.a1.label",
+     ["empty"]),
+    ({"channels": _channels(a1={"unit": "furlong"})}, "recordings.c3d.channels.a1.unit",
+     ["'furlong'", "deg"]),
+    ({"channels": _channels(u={"unit": "deg"})}, "recordings.c3d.channels.u.unit",
+     ["'deg'", "N.m"]),
+    ({"channels": _channels(a3={"label": "Head"})}, "recordings.c3d.channels.a3",
+     ["unknown signal"]),
+    ({"channels": _channels(u=None)}, "recordings.c3d.channels.u", ["is missing"]),
+    ({"rate": 15.0}, "recordings.c3d.rate", ["15 Hz", "10 Hz"]),
+    ({"rate": 40.0, "resample": False}, "recordings.c3d.rate", ["40 Hz", "resample"]),
+])
+def test_channel_map_is_checked_when_the_study_is_loaded(capsys, tmp_path, c3d, field,
+                                                         needles):
+    """A bad recordings.c3d section is refused by every command that loads the study (here
+    `oed fim`, which reads no C3D file), naming the study file and the field."""
+    sp = variant(tmp_path, **c3d)
+    with pytest.raises(ConfigError) as exc:
+        load_study(sp)
+    msg = str(exc.value)
+    assert "\n" not in msg
+    for n in [str(sp), f"field '{field}'", *needles]:
+        assert n in msg, f"{n!r} not in {msg!r}"
+    assert main(["fim", str(sp), "--estimator", "linear"]) == 2
+    assert f"field '{field}'" in capsys.readouterr().err
+
+
+def test_a_rate_the_study_states_is_the_rate_the_file_must_have(tmp_path):
+    study = load_study(variant(tmp_path, rate=40.0))
+    assert study.recordings.rate == 40.0 and study.recordings.resample
+    assert load_study(SMALL).recordings.rate is None

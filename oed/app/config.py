@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oed.app.recordings import UNITS, recorded_signals, unit_factor
 from oed.design.qp.subproblem import QP_BACKENDS
 from oed.design.robust import ROBUST_MODES
 from oed.experiment.information import CRITERIA
@@ -249,11 +250,13 @@ class RecordingsConfig:
 
     ``resample``: an analog rate that is an integer multiple of 1/T is decimated
     (input averaged over each sample interval, angles taken at its end); without
-    it the rate must be 1/T.
+    it the rate must be 1/T.  ``rate``: the analog rate every file must have.
     """
 
     channels: dict = field(default_factory=dict)
     resample: bool = False
+    #: the analog rate the files must have (Hz; None: any that fits T and resample)
+    rate: float | None = None
 
 
 @dataclass(frozen=True)
@@ -524,6 +527,9 @@ STUDY = Section("study", "oed study file", (
                   ))),
             _bool("resample", "decimate an analog rate that is a multiple of 1/T",
                   default=False),
+            _num("rate", "analog rate of the files (a whole multiple of 1/T; 1/T without "
+                 "resample)", "Hz", doc="default: the file's rate, checked when it is read",
+                 default=OPTIONAL, lo=0.0, hi=1e6, lo_open=True),
         ), default=OPTIONAL),
     ), default={}),
     _choice("estimator", "estimator", ESTIMATORS.names(),
@@ -563,7 +569,7 @@ def load_study(path) -> StudyConfig:
     trials = _trials(r.sub("trials"), model, full)
     lab = _lab_baselines(r.sub("lab_baselines"), N, T)
     robot_rate = _robot(r.sub("robot"), T)
-    recordings = _recordings(r.sub("recordings"))
+    recordings = _recordings(r.sub("recordings"), model, T)
     estimator, compare, substeps = _estimation(r)
     prior = _prior(r, model, path) if r.has("prior") else None
     if design.robust is not None and prior is None:
@@ -920,20 +926,69 @@ def _robot(rb: Reader, T: float) -> float | None:
     return robot_rate
 
 
-def _recordings(rec: Reader) -> RecordingsConfig:
-    """``recordings.c3d``: the channel of each model signal in the C3D files."""
-    channels, resample = {}, False
+def _recordings(rec: Reader, model: ModelConfig, T: float) -> RecordingsConfig:
+    """``recordings.c3d``: the channel of each model signal in the C3D files, checked here
+    (not only when a file is read): the model's input and every measured output, each
+    a label of its own that is not empty, a known unit, and an analog ``rate`` that is
+    a whole multiple of 1/T (1/T itself without ``resample``)."""
+    channels, resample, rate = {}, False, None
     if rec.has("c3d"):
         c = rec.sub("c3d")
         ch = c.sub("channels")
-        for key in list(ch.data):
-            e = ch.sub(key)
-            label = e.string("label")
-            unit = e.string("unit", default=None) if e.has("unit") else None
-            e.done()
-            channels[str(key)] = ChannelSpec(label, unit)
+        signals = recorded_signals(model)
+        for key in ch.data:
+            if key not in signals:
+                ch.fail(f"unknown signal; the C3D channels map the model's input and its "
+                        f"measured outputs: {list(signals)}", str(key))
+        for key in signals:
+            if key not in ch.data:
+                ch.fail(f"is missing: a C3D trial needs the input and every measured output "
+                        f"{list(signals)}", key)
+        taken = {}
+        for key, target in signals.items():
+            channels[key] = _channel(ch.sub(key), key, target, taken, model)
         ch.done(allowed_extra=tuple(channels))
         resample = c.boolean("resample")
+        rate = _c3d_rate(c, T, resample) if c.has("rate") else None
         c.done()
     rec.done()
-    return RecordingsConfig(channels, resample)
+    return RecordingsConfig(channels, resample, rate)
+
+
+def _channel(e: Reader, key: str, target: str | None, taken: dict,
+             model: ModelConfig) -> ChannelSpec:
+    """``recordings.c3d.channels.<key>``: its label (not empty, not another signal's) and
+    its unit (one of :data:`oed.app.recordings.UNITS` for the signal's SI unit)."""
+    label = e.string("label").strip()
+    if not label:
+        e.fail("is empty: give the label of the signal's analog channel in the C3D files",
+               "label")
+    if label in taken:
+        e.fail(f"{label!r} is already the channel of {taken[label]!r} (recordings.c3d."
+               f"channels.{taken[label]}.label); each signal needs a channel of its own",
+               "label")
+    taken[label] = key
+    if target is None:
+        unit = model.input_unit if key == model.input_name else model.output(key).unit
+        e.fail(f"the model gives {key!r} in {unit!r}; C3D channels are read for signals in "
+               f"{sorted(UNITS)}", "label")
+    unit = e.string("unit") if e.has("unit") else None
+    if unit is not None and unit_factor(unit, target) is None:
+        e.fail(f"unknown unit {unit!r}; allowed for {target}: {sorted(UNITS[target])}", "unit")
+    e.done()
+    return ChannelSpec(label, unit)
+
+
+def _c3d_rate(c: Reader, T: float, resample: bool) -> float:
+    """``recordings.c3d.rate``: the analog rate of the files, a whole multiple of 1/T."""
+    rate = c.number("rate")
+    ratio = rate * T
+    r = round(ratio)
+    if r < 1 or abs(ratio - r) > 1e-9 * max(ratio, 1.0):
+        c.fail(f"value {rate:g} Hz is not a whole multiple of 1/T = {1 / T:g} Hz (rate * T = "
+               f"{ratio:g}; each sample must span whole analog frames)", "rate")
+    if r != 1 and not resample:
+        c.fail(f"value {rate:g} Hz is {r} frames per sample; allowed without "
+               f"recordings.c3d.resample: 1/T = {1 / T:g} Hz (set resample: true to decimate)",
+               "rate")
+    return rate

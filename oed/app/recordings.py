@@ -25,6 +25,10 @@ of the CSV format and of the maps.  A file needs at least ``N r + 1``
 frames; later frames are ignored.  ``r`` must be 1 unless the study sets
 ``resample: true``, and then a whole number.
 
+Every analog frame of the trial is checked at the file's full rate, not only the
+frames the fit samples: a NaN or infinity (a gap) anywhere in the ``N r + 1``
+frames, or an angle beyond its output's stops at any frame, is refused.
+
 Every problem (unreadable file, missing channel, another rate, an unknown
 unit, too few frames, a NaN, an angle beyond the stops) is a
 :class:`oed.files.formats.DataError` naming the file and the channel.
@@ -39,7 +43,7 @@ import numpy as np
 
 from oed.files.formats import DataError
 
-__all__ = ["read_c3d_trial", "UNITS", "unit_factor"]
+__all__ = ["read_c3d_trial", "UNITS", "unit_factor", "recorded_signals"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +66,21 @@ def _normalize(unit: str) -> str:
 def unit_factor(unit: str, target: str) -> float | None:
     """Factor from ``unit`` to the SI ``target`` ('rad' or 'Nm'); None if unknown."""
     return UNITS[target].get(_normalize(unit))
+
+
+def _si_unit(unit: str) -> str | None:
+    """The key of :data:`UNITS` a model unit names ('rad', 'Nm'), or None."""
+    for target, factors in UNITS.items():
+        if _normalize(unit) == target or factors.get(_normalize(unit)) == 1.0:
+            return target
+    return None
+
+
+def recorded_signals(model) -> dict:
+    """``{signal: SI unit}`` a C3D trial maps: the model's input, then its measured outputs,
+    the unit a key of :data:`UNITS` (None: a unit C3D channels cannot be read in)."""
+    return {model.input_name: _si_unit(model.input_unit),
+            **{n: _si_unit(model.output(n).unit) for n in model.measured}}
 
 
 def _analogs(path: Path):
@@ -146,15 +165,21 @@ def _frames(path: Path, first: str, rate: float, T: float, N: int, frames: int,
     return r, need
 
 
-def _check_stops(path: Path, columns: list, y: np.ndarray, r: int, stops) -> None:
-    """No measured output ``y`` (N, m) beyond its stops (``{name: limit in rad}``)."""
-    for (s, label, _, _), c in zip(columns, range(y.shape[1])):
-        lim = (stops or {}).get(s)
-        if lim is not None and np.any(np.abs(y[:, c]) > lim):
-            k = int(np.argmax(np.abs(y[:, c]) > lim))
-            raise DataError(f"{path}: channel '{label}' ({s}), frame {(k + 1) * r}: "
-                            f"{y[k, c]:g} rad is beyond the seat's stops +-{lim:g} rad "
-                            "(a trial that hits the stops cannot be fitted by this model)")
+def _check_frames(path: Path, columns: list, out: list, stops) -> None:
+    """Every analog frame of the trial, at the file's full rate: finite (a NaN or an
+    infinity is a gap in the recording), and no measured output beyond its stops
+    (``{name: limit in rad}``), also between the frames the fit samples."""
+    for k, ((s, label, _, _), x) in enumerate(zip(columns, out)):
+        bad = ~np.isfinite(x)
+        if bad.any():
+            raise DataError(f"{path}: channel '{label}' ({s}), frame {int(np.argmax(bad))}: "
+                            "not a finite number (a gap in the recording)")
+        lim = (stops or {}).get(s) if k > 0 else None
+        if lim is not None and np.any(np.abs(x) > lim):
+            i = int(np.argmax(np.abs(x) > lim))
+            raise DataError(f"{path}: channel '{label}' ({s}), frame {i}: {x[i]:g} rad is "
+                            f"beyond the seat's stops +-{lim:g} rad (model output {s!r}; a "
+                            "trial that hits the stops cannot be fitted by this model)")
 
 
 def read_c3d_trial(path, recordings, study_file: str, signals: dict, N: int, T: float,
@@ -188,18 +213,15 @@ def read_c3d_trial(path, recordings, study_file: str, signals: dict, N: int, T: 
     _check_channel_map(recordings, study_file, names, path)
     labels, units, rate, data = _analogs(path)
     columns = _channel_columns(path, recordings, signals, labels, units)
+    want = getattr(recordings, "rate", None)
+    if want is not None and abs(rate - want) > 1e-9 * want:
+        raise DataError(f"{path}: channel '{columns[0][1]}': analog rate {rate:g} Hz, the study "
+                        f"expects {want:g} Hz (recordings.c3d.rate of {study_file})")
     r, need = _frames(path, columns[0][1], rate, T, N, data.shape[1], recordings.resample)
-    out = []
-    for s, label, i, factor in columns:
-        x = data[i, :need] * factor
-        bad = ~np.isfinite(x)
-        if bad.any():
-            raise DataError(f"{path}: channel '{label}' ({s}), frame {int(np.argmax(bad))}: "
-                            "not a finite number")
-        out.append(x)
+    out = [data[i, :need] * factor for _, _, i, factor in columns]
+    _check_frames(path, columns, out, stops)
     u = out[0][:N * r].reshape(N, r).mean(axis=1)
     y = np.column_stack([x[r::r][:N] for x in out[1:]])
-    _check_stops(path, columns[1:], y, r, stops)
     log.info("%s: one trial of N = %d samples from %d frames at %g Hz (%d per sample)", path, N,
              need, rate, r)
     return u, y

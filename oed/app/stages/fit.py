@@ -21,10 +21,9 @@ def read_recorded(path, study):
     """(trial ids, inputs (m, N), outputs (m, N, c)) of one CSV or C3D file (one C3D = one trial)."""
     model = study.model
     if Path(path).suffix.lower() == ".c3d":
-        from oed.app.recordings import read_c3d_trial
+        from oed.app.recordings import read_c3d_trial, recorded_signals
 
-        signals = {model.input_name: model.input_unit,
-                   **{n: model.output(n).unit for n in model.measured}}
+        signals = recorded_signals(model)
         stops = {n: v for n, v in model.stops.items() if n in model.measured}
         u, y = read_c3d_trial(path, study.recordings, study.source, signals, study.N, study.T,
                               stops)
