@@ -511,10 +511,36 @@ def read_yaml(path: Path) -> Any:
         raise ConfigError(f"{path}: invalid YAML: {type(exc).__name__}: {exc}") from exc
 
 
+class _NotANumber:
+    """Stands for a NaN or Infinity literal while a JSON file is parsed (then reported)."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+
+def _first_constant(data, path=()):
+    """(dotted key, literal) of the first :class:`_NotANumber` in ``data``, in document
+    order (a depth-first walk of mappings and lists in their order); None if none."""
+    if isinstance(data, _NotANumber):
+        return ".".join(path) or "<top level>", data.name
+    items = data.items() if isinstance(data, dict) else enumerate(data) \
+        if isinstance(data, list) else ()
+    for k, v in items:
+        hit = _first_constant(v, (*path, str(k)))
+        if hit is not None:
+            return hit
+    return None
+
+
+#: a JSON string (skipped) or a NaN / Infinity literal, for the line of the first literal
+_JSON_CONSTANT = re.compile(r'"(?:[^"\\]|\\.)*"|(-?Infinity|NaN)')
+
+
 def read_json(path, what: str = "JSON file", error=ConfigError) -> Any:
     """Load a JSON file strictly: UTF-8, no duplicate keys, no NaN/Infinity literals.
 
-    Raises ``error`` (ConfigError by default) naming the file, the line and the problem.
+    Raises ``error`` (ConfigError by default) naming the file, the line and the problem
+    (for a NaN or Infinity: its line and its dotted key).
     """
     text = read_text(path, error, what)
 
@@ -526,12 +552,19 @@ def read_json(path, what: str = "JSON file", error=ConfigError) -> Any:
             out[k] = v
         return out
 
-    def constant(name):
-        raise ValueError(f"{name} is not a JSON number (write a finite number)")
-
     try:
-        return json.loads(text, object_pairs_hook=unique, parse_constant=constant)
+        data = json.loads(text, object_pairs_hook=unique, parse_constant=_NotANumber)
     except json.JSONDecodeError as exc:
         raise error(f"{path}: line {exc.lineno}: invalid {what}: {exc.msg}") from exc
     except (ValueError, RecursionError) as exc:
         raise error(f"{path}: invalid {what}: {exc}") from exc
+    try:
+        hit = _first_constant(data)
+    except RecursionError:                      # nested deeper than the walk goes
+        hit = ("<deeply nested>", "NaN or Infinity")
+    if hit is not None:
+        m = next((m for m in _JSON_CONSTANT.finditer(text) if m.group(1)), None)
+        line = text[:m.start()].count("\n") + 1 if m else 1
+        raise error(f"{path}: line {line}, field '{hit[0]}': {hit[1]} is not a JSON number "
+                    f"(write a finite number) in the {what}")
+    return data

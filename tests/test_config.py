@@ -231,9 +231,14 @@ BAD_SUBSETS = [
     ("a fixed parameter", {"estimate": ["K1", "g"]}, ["'g'", "fixed parameter"]),
     ("listed twice", {"estimate": ["K1", "K1"]}, ["'estimate'", "twice"]),
     ("empty", {"estimate": []}, ["'estimate'", "at least one"]),
-    ("held and estimated", {"estimate": ["K1"], "held": {"K1": -300.0}}, ["'K1'", "both"]),
-    ("held outside its box", {"estimate": ["K1"], "held": {"J1": 9.0}}, ["J1", "outside the box"]),
-    ("held unknown", {"estimate": ["K1"], "held": {"M9": 9.0}}, ["'M9'", "not an estimable"]),
+    ("held and estimated", {"estimate": ["K1"], "held": {"K1": -300.0}},
+     ["field 'held.K1'", "both"]),
+    ("held outside its box", {"estimate": ["K1"], "held": {"J1": 9.0}},
+     ["field 'held.J1'", "9", "[0.5, 8]"]),
+    ("held unknown", {"estimate": ["K1"], "held": {"M9": 9.0}},
+     ["field 'held.M9'", "'M9'", "not an estimable"]),
+    ("held fixed", {"estimate": ["K1"], "held": {"g": 9.0}},
+     ["field 'held.g'", "fixed parameter"]),
 ]
 
 
@@ -301,6 +306,19 @@ def test_load_theta_bad(tmp_path, model_cfg):
     _bad_theta(tmp_path, model_cfg, {**d, "K2": 10.0}, "'K2'", "outside the allowed range")
     with pytest.raises(ConfigError, match="cannot read"):
         load_theta(str(tmp_path / "absent.json"), model_cfg)
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_load_theta_names_the_key_and_line_of_a_nan(tmp_path, model_cfg, literal):
+    d = _theta_dict(model_cfg)
+    text = json.dumps({"theta": d}, indent=2).replace(repr(d["J2"]), literal)
+    line = next(i for i, ln in enumerate(text.splitlines(), 1) if literal in ln)
+    assert line == 8
+    _bad_theta(tmp_path, model_cfg, text, "line 8", "field 'theta.J2'", literal,
+               "not a JSON number")
+    # a string that reads "NaN" is no number either, but the literal is what is named
+    text = json.dumps({"note": "NaN", **d}, indent=1).replace(repr(d["l1"]), literal)
+    _bad_theta(tmp_path, model_cfg, text, "line 9", "field 'l1'")
 
 
 # --------------------------------------------------------------------------- bad study files
@@ -507,3 +525,24 @@ def test_truth_draw_without_a_stable_subject(tmp_path, monkeypatch):
     msg = expect_error(load_study, write(tmp_path, d, "s2.yaml"), "trials.truth.draw",
                        "no stable closed loop in 1 draws", "lower the cv")
     assert "\n" not in msg
+
+
+def test_an_unstable_loop_of_the_held_values_names_the_study_and_held(tmp_path, capsys):
+    """Held at the edge of its box, the delay makes the loop at the nominal gains unstable:
+    the error names the study file and its field 'held', not the model's nominal values."""
+    from oed.app.cli import main
+
+    d = yaml.safe_load((REPO / "tests" / "data" / "small.yaml").read_text())
+    d.update(model=str(MODEL_FILE), estimate=["K1", "K2", "K3", "K4"], held={"tau": 0.2})
+    p = write(tmp_path, d, "held.yaml")
+    assert main(["fim", str(p), "--estimator", "linear"]) == 2
+    err = capsys.readouterr().err
+    for f in (f"{p}: field 'held'", "tau = 0.2", "unstable", f"nominal values of {MODEL_FILE}"):
+        assert f in err, (f, err)
+    # an unstable theta of its own: named, and the held values with it
+    theta = tmp_path / "theta.json"
+    theta.write_text(json.dumps({"K1": -50.0, "K2": -50.0, "K3": -5.0, "K4": -5.0}))
+    assert main(["fim", str(p), "--estimator", "linear", "--theta", str(theta)]) == 2
+    err = capsys.readouterr().err
+    for f in (str(theta), "tau = 0.2", f"{p}: field 'held'", "unstable"):
+        assert f in err, (f, err)

@@ -599,8 +599,18 @@ def _study_model(r: Reader, path: Path) -> tuple:
     if not estimate:
         r.fail("must list at least one parameter", "estimate")
     held_r = r.sub("held")
-    held = {k: held_r.number(k) for k in held_r.data}
-    return full, full.restrict(estimate, held, where=f"{path}: field 'estimate'")
+    box = {p.name: p for p in full.params}
+    held = {}
+    for k in held_r.data:
+        if k not in box:
+            why = " (a fixed parameter of the model)" if k in full.fixed else ""
+            held_r.fail(f"cannot hold {k!r}: not an estimable parameter of model "
+                        f"{full.name!r} ({full.source}){why}; estimable: {full.names}", str(k))
+        if k in estimate:
+            held_r.fail(f"{k!r} is both estimated (field 'estimate') and held at a value", k)
+        held[k] = held_r.number(k, lo=box[k].lower, hi=box[k].upper)
+    return full, full.restrict(estimate, held, where=f"{path}: field 'estimate'",
+                               held_source=str(path))
 
 
 def _experiment(ex: Reader, model: ModelConfig) -> tuple:

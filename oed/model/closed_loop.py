@@ -19,7 +19,7 @@ free input ``d``, so that the simulator can feed an exact transport delay.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -159,12 +159,30 @@ class ClosedLoopModel:
         shown = ", ".join(_pole_text(p) for p in _conjugate_once(bad)[:6])
         where = (f"nominal (the nominal values of {self.config.source})" if source == "nominal"
                  else str(source))
+        poles = f"({bad.size} pole(s) with Re >= 0, 1/s: {shown})"
+        meaningless = f"; {purpose} would be meaningless" if purpose else ""
+        cfg = self.config
+        if cfg.held:
+            held = ", ".join(f"{n} = {v:g}" for n, v in cfg.held.items())
+            if self._stable_without_held(theta):
+                raise UnstableModelError(
+                    f"{cfg.held_source}: field 'held': the closed loop of model {cfg.name!r} "
+                    f"is unstable with the held values {held} at theta {where} {poles}; with "
+                    f"those parameters at their nominal values it is stable{meaningless}; "
+                    "hold values with a stable closed loop")
+            where += f" with the held values {held} ({cfg.held_source}: field 'held')"
         raise UnstableModelError(
-            f"{where}: the closed loop of model {self.config.name!r} is unstable at this theta "
-            f"({bad.size} pole(s) with Re >= 0, 1/s: {shown})"
-            + (f"; {purpose} would be meaningless" if purpose else "")
-            + "; give a theta whose closed loop is stable (e.g. stronger gains or a shorter "
-              "delay)")
+            f"{where}: the closed loop of model {cfg.name!r} is unstable at this theta "
+            f"{poles}{meaningless}; give a theta whose closed loop is stable (e.g. stronger "
+            "gains or a shorter delay)")
+
+    def _stable_without_held(self, theta=None) -> bool:
+        """True if the loop at theta is stable with the held parameters at their nominals."""
+        cfg = self.config
+        nominal = {p.name: p.nominal for p in cfg.estimable}
+        fixed = {**cfg.fixed, **{n: nominal[n] for n in cfg.held if n in nominal}}
+        free = build_model(replace(cfg, fixed=fixed, held={}))
+        return free.is_stable(theta)
 
     def dc_gain(self, theta=None) -> np.ndarray:
         """Steady-state gain from u to the outputs, (ny,)."""

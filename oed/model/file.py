@@ -125,6 +125,9 @@ class ModelConfig:
     description: str = ""
     source: str = "<memory>"
     estimable: tuple = field(default=())
+    #: the values a study holds (its ``held``: {name: value}) and that study file
+    held: dict = field(default_factory=dict)
+    held_source: str = ""
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -184,7 +187,8 @@ class ModelConfig:
                     f"[{p.lower:g}, {p.upper:g}] {p.unit}")
         return theta
 
-    def restrict(self, estimate, held=None, where: str = "estimate") -> "ModelConfig":
+    def restrict(self, estimate, held=None, where: str = "estimate",
+                 held_source: str = "") -> "ModelConfig":
         """The same model with only ``estimate`` estimable; the others are fixed.
 
         Parameters
@@ -197,6 +201,9 @@ class ModelConfig:
             their nominal values); each must lie in its box.
         where : str
             Prefix of error messages (the study file and field).
+        held_source : str
+            The file ``held`` comes from (named when the held values make the loop
+            unstable).
         """
         held = dict(held or {})
         known = {p.name: p for p in self.params}
@@ -221,7 +228,9 @@ class ModelConfig:
             if p.name not in estimate:
                 fixed[p.name] = float(held.get(p.name, p.nominal))
         return replace(self, params=tuple(known[n] for n in estimate), fixed=fixed,
-                       estimable=self.estimable or tuple(self.params))
+                       estimable=self.estimable or tuple(self.params),
+                       held={**self.held, **{n: float(v) for n, v in held.items()}},
+                       held_source=held_source or self.held_source)
 
 
 # --------------------------------------------------------------------------- loading
