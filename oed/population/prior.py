@@ -94,7 +94,8 @@ def prior_samples(study, theta_design=None) -> tuple[np.ndarray, str]:
     Raises
     ------
     ConfigError
-        The study has no prior, or its prior file does not exist.
+        The study has no prior, its prior file does not exist, or ``prior.samples``
+        asks for more samples than the file's usable rows.
     DataError
         A bad prior file (see :func:`read_prior_file`).
     """
@@ -112,6 +113,10 @@ def prior_samples(study, theta_design=None) -> tuple[np.ndarray, str]:
             raise ConfigError(f"{study.source}: field 'prior.file': {prior.file!r} does not exist "
                               "or is not a file")
         thetas = read_prior_file(prior.file, study.model)
+        if prior.samples > len(thetas):
+            raise ConfigError(f"{study.source}: field 'prior.samples': {prior.samples} samples "
+                              f"asked, but the prior file {prior.file!r} has {len(thetas)} "
+                              f"usable row(s); allowed: 0 (all) to {len(thetas)}")
         if prior.samples:
             thetas = thetas[: prior.samples]
         desc = f"{len(thetas)} samples of {prior.file}"
@@ -133,7 +138,8 @@ def safety_samples(study) -> tuple[np.ndarray, str] | None:
     Raises
     ------
     ConfigError
-        A file prior with no rows left for the safety samples.
+        A file prior with no rows left for the safety samples, or fewer than
+        ``prior.safety.samples``.
     """
     prior = study.prior
     if prior is None or prior.safety is None:
@@ -145,12 +151,17 @@ def safety_samples(study) -> tuple[np.ndarray, str] | None:
     else:
         rows = read_prior_file(prior.file, study.model)
         rest = rows[prior.samples:] if prior.samples else rows[:0]
-        if sc.samples:
-            rest = rest[: sc.samples]
         if not len(rest):
             raise ConfigError(f"{study.source}: field 'prior.safety': the prior file "
                               f"{prior.file!r} has no rows after the first {prior.samples} "
                               "(the criterion's samples) to serve as safety samples")
+        if sc.samples > len(rest):
+            raise ConfigError(f"{study.source}: field 'prior.safety.samples': {sc.samples} "
+                              f"safety samples asked, but the prior file {prior.file!r} has "
+                              f"{len(rest)} usable row(s) after the first {prior.samples}; "
+                              f"allowed: 0 (all) to {len(rest)}")
+        if sc.samples:
+            rest = rest[: sc.samples]
         thetas = rest
         desc = f"{len(rest)} safety rows of {prior.file}, level {sc.level:g}"
     log.info("prior safety cover: %s", desc)
