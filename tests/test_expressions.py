@@ -93,3 +93,25 @@ def test_not_an_expression(bad):
 def test_deep_nesting_is_an_error_not_a_crash():
     with pytest.raises(ExpressionError):
         parse("(" * 5000 + "x" + ")" * 5000, SYMS)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("-" * 9000 + "x", "more than 100 signs in a row"),
+    ("- " * 101 + "x", "more than 100 signs in a row"),
+    ("(" * 101 + "x" + ")" * 101, "more than 100 nested parentheses"),
+    ("+".join(["x"] * 501), "at most 500 levels of operators"),
+    ("+".join(["x"] * 3000), "at most 500 levels of operators"),
+    ("x" + "**x" * 3000, "at most 500 levels of operators"),
+    ("x" + " + x" * 2500, "10001 characters long; allowed: at most 10000"),
+])
+def test_length_and_depth_are_bounded_with_one_line(text, fragment):
+    with pytest.raises(ExpressionError) as exc:
+        parse(text, SYMS)
+    assert fragment in str(exc.value) and "\n" not in str(exc.value)
+    assert len(str(exc.value)) < 200
+
+
+def test_at_the_bounds_an_expression_parses():
+    assert value("-" * 100 + "x") == 0.7
+    assert value("(" * 100 + "x" + ")" * 100) == 0.7
+    assert value("+".join(["x"] * 500)) == pytest.approx(500 * 0.7)

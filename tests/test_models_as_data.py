@@ -160,6 +160,47 @@ def test_misspelt_energy_symbol_is_one_line_exit_2(pendulum, capsys):
     assert "'LL'" in err
 
 
+@pytest.mark.parametrize("old, new, fragments", [
+    ("time: tau,", "time: 0,", ["loop[1].time", "delay time must be > 0", "is 0"]),
+    ("time_constant: Tm,", "time_constant: 0,", ["loop[2].time_constant", "> 0"]),
+    ("time: tau,", "time: tau - 0.05,", ["loop[1].time", "lower-box", "-0.03"]),
+    ("time_constant: Tm,", "time_constant: -Tm,", ["loop[2].time_constant", "nominal", "-0.05"]),
+    ("phi: torque - c*dphi + act", "phi: " + "-" * 9000 + "torque - c*dphi + act",
+     ["mechanics.forces.phi", "nested too deeply", "100 signs"]),
+    ("phi: torque - c*dphi + act", "phi: torque - c*dphi + act" + " + 0*c" * 600,
+     ["mechanics.forces.phi", "nested too deeply", "500 levels"]),
+    ("time_constant: Tm,", "time_constant: 0.05,", ["parameters.Tm", "appears in no expression"]),
+])
+def test_bad_block_times_deep_expressions_unused_parameters_exit_2(pendulum, capsys, old, new,
+                                                                  fragments):
+    """A zero delay or time constant (numbers, or parameter expressions at the nominal or
+    a corner of the box), an expression nested too deeply, an estimable parameter in no
+    expression: one line naming the model file and the field, exit 2 (not a traceback)."""
+    model = pendulum.parent / "pendulum.yaml"
+    assert old in PENDULUM
+    model.write_text(PENDULUM.replace(old, new))
+    assert main(["fim", str(pendulum)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err
+    for f in (f"{model}: field '", *fragments):
+        assert f in err, (f, err)
+
+
+def test_an_unused_fixed_parameter_is_a_warning(tmp_path, caplog):
+    p = tmp_path / "m.yaml"
+    p.write_text(PENDULUM.replace("  c:   {value: 1.0, unit: Nms/rad}\n",
+                                  "  c:   {value: 1.0, unit: Nms/rad}\n  z: {value: 2.0}\n"))
+    with caplog.at_level("WARNING", logger="oed.model.file"):
+        cfg = load_model(p)
+    assert cfg.fixed["z"] == 2.0
+    assert [r.getMessage() for r in caplog.records] == [
+        f"{p}: field 'parameters.z': the fixed parameter 'z' appears in no expression (unused)"]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="oed.model.file"):
+        load_model(REPO / "models" / "seated_balance.yaml")
+    assert not caplog.records
+
+
 def test_not_an_equilibrium(tmp_path):
     p = tmp_path / "m.yaml"
     p.write_text(PENDULUM.replace("phi: torque - c*dphi + act", "phi: torque - c*dphi + act + 0.1"))

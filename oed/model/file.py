@@ -26,6 +26,7 @@ input that nothing produces, a disallowed construct or a parse failure is a
 """
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -39,6 +40,8 @@ from oed.reader import OPTIONAL, ConfigError, Field, Reader, Section, read_yaml
 
 __all__ = ["ParamSpec", "OutputSpec", "BlockSpec", "ModelConfig", "load_model", "BLOCK_FIELDS",
            "MAX_PADE_ORDER", "MODEL"]
+
+log = logging.getLogger(__name__)
 
 #: Orders above 8 make the Gramians of the balanced Pade realization numerically singular.
 MAX_PADE_ORDER = 8
@@ -242,13 +245,43 @@ def _check_name(r: Reader, name: str, key: str, taken: dict, what: str):
     taken[name] = what
 
 
-def _expr(r: Reader, key, symbols, default=...):
-    """Parse one expression field against ``symbols``; ConfigError names file and field."""
+def _expr(r: Reader, key, symbols, default=..., used: set | None = None):
+    """Parse one expression field against ``symbols``; ConfigError names file and field.
+    The names it uses are added to ``used``."""
     text = r.raw(key, default)
     try:
-        return parse(text, symbols)
+        parsed = parse(text, symbols)
     except ExpressionError as exc:
         r.fail(str(exc), key)
+    if used is not None:
+        used.update(parsed.names)
+    return parsed
+
+
+def _box_values(par_syms: dict, fixed: dict, params) -> list:
+    """``(label, f)`` for the nominal values and the box's two corners (every estimable
+    parameter at its lower, then at its upper bound), ``f(expr) -> float``: a parameter
+    expression evaluated there (the fixed parameters at their values)."""
+    syms = ca.vertcat(*[par_syms[n] for n in [*fixed, *(p.name for p in params)]])
+    out = []
+    for label, est in (("nominal", [p.nominal for p in params]),
+                       ("lower-box", [p.lower for p in params]),
+                       ("upper-box", [p.upper for p in params])):
+        vals = [*fixed.values(), *est]
+        out.append((label, lambda e, v=vals: float(ca.Function("v", [syms], [e])(v))))
+    return out
+
+
+def _check_positive(b: Reader, fname: str, value, corners: list, what: str) -> None:
+    """A block's time (``what``) must be > 0 at the nominal values and the box's corners."""
+    for label, at in corners:
+        v = at(value)
+        if not v > 0:
+            where = "" if ca.SX(value).is_constant() else f" at the {label} parameters"
+            b.fail(f"the {what} must be > 0 s; its value{where} is {v:g}"
+                   + ("" if ca.SX(value).is_constant() else
+                      " (it is checked at the nominal values and at the corners of the box)"),
+                   fname)
 
 
 def _check_mass(m: Reader, T, dq, state_syms, coords, par_syms, fixed, params):
@@ -271,6 +304,9 @@ def _check_mass(m: Reader, T, dq, state_syms, coords, par_syms, fixed, params):
                    f"{label} parameters (smallest eigenvalue {np.min(w):.3g}): check the "
                    "kinetic energy and the masses and inertias", "kinetic")
 
+
+#: Block fields that must be a positive time: (type, field) -> what it is.
+POSITIVE_TIMES = {("delay", "time"): "delay time", ("lag", "time_constant"): "time constant"}
 
 #: Fields of each loop block type: field -> (what, required).  ``signal`` fields are
 #: expressions over signals and parameters; ``param`` fields over parameters only;
@@ -404,10 +440,15 @@ def load_model(path) -> ModelConfig:
     signal_syms = {**state_syms, input_name: ca.SX.sym(input_name),
                    **{o: ca.SX.sym(o) for o in outs}}
 
-    defs, forces = _mechanics(r, taken, coords, par_syms, state_syms, signal_syms, fixed, params)
-    blocks = [_block(b, out, par_syms, signal_syms) for b, out in zip(blocks_r, outs)]
-    outputs = _outputs(r, {**par_syms, **signal_syms})
+    used: set[str] = set()
+    defs, forces = _mechanics(r, taken, coords, par_syms, state_syms, signal_syms, fixed, params,
+                              used)
+    corners = _box_values(par_syms, fixed, params)
+    blocks = [_block(b, out, par_syms, signal_syms, corners, used)
+              for b, out in zip(blocks_r, outs)]
+    outputs = _outputs(r, {**par_syms, **signal_syms}, used)
     motor = _motor_noise(r.sub("motor_noise"), outs)
+    _check_used(r, params, fixed, used)
     r.done()
     return ModelConfig(name=name, params=tuple(params), fixed=fixed, all_units=units,
                        coordinates=tuple(coords), input_name=input_name, input_unit=input_unit,
@@ -416,6 +457,21 @@ def load_model(path) -> ModelConfig:
                        definitions=tuple(defs), forces=tuple(forces), blocks=tuple(blocks),
                        outputs=tuple(outputs), motor_noise_signal=motor, description=description,
                        source=str(path), estimable=tuple(params))
+
+
+def _check_used(r: Reader, params, fixed: dict, used: set) -> None:
+    """Every estimable parameter appears in some expression (else it changes no output and
+    cannot be estimated: a ConfigError); an unused fixed parameter is logged."""
+    pr = r.sub("parameters")
+    for p in params:
+        if p.name not in used:
+            pr.fail(f"estimable parameter {p.name!r} appears in no expression (mechanics, loop "
+                    "or outputs): it changes no output and cannot be estimated; use it, or "
+                    "give it a value (a fixed parameter)", p.name)
+    for n in fixed:
+        if n not in used:
+            log.warning("%s: field 'parameters.%s': the fixed parameter %r appears in no "
+                        "expression (unused)", r.file, n, n)
 
 
 def _parameters(r: Reader, taken: dict) -> tuple:
@@ -475,36 +531,38 @@ def _input(r: Reader, taken: dict) -> tuple:
 
 
 def _mechanics(r: Reader, taken, coords, par_syms, state_syms, signal_syms, fixed,
-               params) -> tuple:
+               params, used: set) -> tuple:
     """``mechanics``: the energies (parsed, the mass matrix checked), the definitions
     [(name, text)] and the forces [(coordinate, text)]."""
     m = r.sub("mechanics")
     energy_syms = {**par_syms, **state_syms}
-    kin = _expr(m, "kinetic", energy_syms)
-    _expr(m, "potential", energy_syms)
+    kin = _expr(m, "kinetic", energy_syms, used=used)
+    _expr(m, "potential", energy_syms, used=used)
     dq = ca.vertcat(*[state_syms["d" + q] for q, _ in coords])
     _check_mass(m, kin.value, dq, state_syms, coords, par_syms, fixed, params)
     defs, def_syms = [], {}
     for dname, text in m.mapping("definitions").items():
         _check_name(m.sub("definitions"), dname, dname, taken, "a definition")
         dr = Reader({dname: text}, r.file, "mechanics.definitions")
-        _expr(dr, dname, {**par_syms, **signal_syms, **def_syms})
+        _expr(dr, dname, {**par_syms, **signal_syms, **def_syms}, used=used)
         def_syms[dname] = ca.SX.sym(dname)
         defs.append((dname, str(text)))
     forces_raw = m.mapping("forces")
     fr = Reader(forces_raw, r.file, "mechanics.forces")
     forces = []
     for q, _ in coords:
-        _expr(fr, q, {**par_syms, **signal_syms, **def_syms})
+        _expr(fr, q, {**par_syms, **signal_syms, **def_syms}, used=used)
         forces.append((q, str(forces_raw[q])))
     fr.done()
     m.done()
     return defs, forces
 
 
-def _block(b: Reader, out: str, par_syms: dict, signal_syms: dict) -> BlockSpec:
+def _block(b: Reader, out: str, par_syms: dict, signal_syms: dict, corners: list,
+           used: set) -> BlockSpec:
     """One ``loop`` block: its type (:data:`oed.model.blocks.BLOCK_TYPES`) and the fields
-    :data:`BLOCK_FIELDS` gives that type."""
+    :data:`BLOCK_FIELDS` gives that type; a time of :data:`POSITIVE_TIMES` must be > 0
+    at the nominal values and the box's corners (``corners``: :func:`_box_values`)."""
     bname = b.string("name", default=out)
     btype = b.choice("type")
     vals = {}
@@ -512,10 +570,12 @@ def _block(b: Reader, out: str, par_syms: dict, signal_syms: dict) -> BlockSpec:
         if not required and not b.has(fname):
             continue
         if what == "signal":
-            _expr(b, fname, {**par_syms, **signal_syms})
+            _expr(b, fname, {**par_syms, **signal_syms}, used=used)
             vals[fname] = str(b.raw(fname))
         elif what == "param":
-            _expr(b, fname, par_syms)
+            value = _expr(b, fname, par_syms, used=used).value
+            if (btype, fname) in POSITIVE_TIMES:
+                _check_positive(b, fname, value, corners, POSITIVE_TIMES[btype, fname])
             vals[fname] = str(b.raw(fname))
         elif what == "int":
             vals[fname] = b.integer(fname)
@@ -532,7 +592,8 @@ def _block(b: Reader, out: str, par_syms: dict, signal_syms: dict) -> BlockSpec:
             for s in g:
                 if s not in signal_syms:
                     gr.fail(f"unknown signal {s!r}; signals: {sorted(signal_syms)}", s)
-                _expr(gr, s, par_syms)
+                _expr(gr, s, par_syms, used=used)
+                used.add(s)
             vals[fname] = {s: str(v) for s, v in g.items()}
     if btype == "spring_damper" and "rate" not in vals:
         rate = "d" + vals["angle"]
@@ -544,13 +605,13 @@ def _block(b: Reader, out: str, par_syms: dict, signal_syms: dict) -> BlockSpec:
     return BlockSpec(bname, btype, out, vals, b.path)
 
 
-def _outputs(r: Reader, out_syms: dict) -> list:
+def _outputs(r: Reader, out_syms: dict, used: set) -> list:
     """``outputs``: [OutputSpec], at least one measured."""
     outputs = []
     for oname, e in r.items("outputs"):
         if not _NAME.match(oname):
             r.sub("outputs").fail(f"{oname!r} is not a valid name", oname)
-        _expr(e, "expression", out_syms, default=oname)
+        _expr(e, "expression", out_syms, default=oname, used=used)
         measured = e.boolean("measured")
         noise = e.number("noise") if e.has("noise") else None
         if noise is not None and not measured:
