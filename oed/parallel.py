@@ -2,17 +2,20 @@
 
 * :func:`default_workers` reads ``$OED_WORKERS`` strictly (an integer >= 1);
   :func:`parse_workers` validates a ``--workers`` value.
-* :func:`bind_to_parent` runs first in every worker process: on Linux it asks the
-  kernel to send SIGKILL to the worker when its parent dies
-  (``prctl(PR_SET_PDEATHSIG)``), and on every platform a watchdog thread ends the
-  worker once its parent process is gone (re-parenting changes ``os.getppid()``), so
-  that a SIGKILL or SIGTERM of a command never leaves workers running that hold the
-  caller's pipes.  The worker also ignores SIGINT: the parent handles Ctrl-C and
-  shuts the pool down.
-* :func:`run_pool` and :func:`run_tasks` run independent tasks on a spawned process
-  pool, in order, with a progress bar; :func:`fork_map` runs ``fn(i)`` for
-  ``i < n`` in forked processes (the state is inherited, not pickled), for the
-  design's multistart and the figures.
+* One layer starts every worker process of the package: :func:`run_pool` and
+  :func:`run_tasks` (trials, population, sequential replicates: spawned processes)
+  and :func:`fork_map` (the design's multistart: forked processes, the state
+  inherited, not pickled).  A worker is bound to its parent (:func:`bind_to_parent`)
+  before it runs anything else: on Linux the kernel sends it SIGKILL when the parent
+  dies (``prctl(PR_SET_PDEATHSIG)``), it exits at once if the parent died before
+  that, and on every platform a watchdog thread ends it once the parent is gone
+  (re-parenting changes ``os.getppid()``).  A spawned worker imports nothing but
+  this module before the binding (neither the parent's ``__main__`` nor the task's
+  modules), so a SIGKILL of a command at any moment leaves no worker that holds the
+  caller's pipes for longer than a Python start-up.  The workers ignore SIGINT: the
+  parent handles Ctrl-C and SIGTERM and ends its workers (SIGTERM, then SIGKILL)
+  before it raises.  Tasks go over one pipe per worker; there are no helper threads
+  or locks in the parent that a signal could interrupt half-way.
 * :func:`dask_client` gives a Client of a new LocalCluster or of a running scheduler
   (``--scheduler`` / ``$OED_SCHEDULER``).
 * BLAS threads, in two places that need two mechanisms: worker processes are
@@ -37,13 +40,13 @@ import pickle
 import signal
 import sys
 import threading
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import time
 from contextlib import contextmanager
 
 from oed.errors import ConfigError
 
 __all__ = ["parse_workers", "default_workers", "bind_to_parent", "PR_SET_PDEATHSIG",
-           "run_pool", "run_tasks", "fork_map", "stop_pool", "default_scheduler", "dask_client",
+           "run_pool", "run_tasks", "fork_map", "WorkerError", "default_scheduler", "dask_client",
            "one_blas_thread_in_children", "single_threaded_blas", "digest"]
 
 log = logging.getLogger(__name__)
@@ -106,29 +109,24 @@ def _watch(parent: int, interval: float) -> None:
 def bind_to_parent(parent: int | None = None, interval: float = 0.5) -> None:
     """Make this (worker) process end when ``parent`` (default: its parent now) ends.
 
-    Sets ``PR_SET_PDEATHSIG`` on Linux, starts a daemon watchdog thread that
-    exits once the parent pid changes, and ignores SIGINT (the parent owns Ctrl-C).
+    Sets ``PR_SET_PDEATHSIG`` on Linux (the kernel sends SIGKILL when the thread that
+    started this process ends; the pools here start and end their workers in one call
+    of one thread), exits at once if ``parent`` is already gone (it died before the
+    binding took effect), starts a daemon watchdog thread that exits once the parent
+    pid changes (every platform), ignores SIGINT (the parent owns Ctrl-C) and restores
+    the default SIGTERM and SIGHUP (a forked worker inherits the parent's handlers,
+    which would turn the parent's SIGTERM of the worker into an exception).
     """
     parent = os.getppid() if parent is None else int(parent)
     _set_pdeathsig()
     if os.getppid() != parent:       # the parent died before prctl took effect
         os._exit(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_DFL)
     threading.Thread(target=_watch, args=(parent, interval), daemon=True,
                      name="oed-parent-watchdog").start()
-
-
-def stop_pool(pool) -> None:
-    """End a process pool now: cancel what is queued and terminate the workers."""
-    procs = list(getattr(pool, "_processes", {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for p in procs:
-        if p.is_alive():
-            p.terminate()
-    for p in procs:
-        p.join(timeout=5)
-        if p.is_alive():  # pragma: no cover
-            p.kill()
 
 
 @contextmanager
@@ -147,26 +145,17 @@ def one_blas_thread_in_children():
 
 
 def run_pool(fn, arglists, workers: int, initializer, initargs: tuple, bar) -> list:
-    """``[fn(*args) for args in arglists]`` on a spawn process pool, in order.
+    """``[fn(*args) for args in arglists]`` on spawned worker processes, in order.
 
-    One BLAS thread per worker (the parallelism is across tasks); each finished
-    task updates ``bar``; on any exception (a failed task, SIGINT/SIGTERM) the
-    queued tasks are cancelled and the workers terminated, without waiting.
+    Each worker is bound to this process (:func:`bind_to_parent`) before it imports
+    anything beyond :mod:`oed.parallel`, then runs ``initializer(*initargs)`` and its
+    tasks; one BLAS thread per worker (the parallelism is across tasks).  Each finished
+    task updates ``bar``.  On any exception (a failed task, SIGINT/SIGTERM) the
+    workers are ended at once and the exception is raised here.
     """
-    results: list = [None] * len(arglists)
+    setup = pickle.dumps((fn, initializer, initargs))
     with one_blas_thread_in_children():
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer,
-                                 initargs=initargs) as pool:
-            try:
-                futures = {pool.submit(fn, *a): i for i, a in enumerate(arglists)}
-                for fut in as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update()
-            except BaseException:
-                stop_pool(pool)
-                raise
-    return results
+        return _run_workers("spawn", setup, arglists, workers, lambda i: bar.update())
 
 
 def run_tasks(fn, arglists, workers: int, initializer, initargs: tuple, *, desc: str,
@@ -199,40 +188,215 @@ def run_tasks(fn, arglists, workers: int, initializer, initargs: tuple, *, desc:
         bar.close()
     return results
 
-_FORK: dict = {}
-
-
-def _fork_one(i: int):
-    return _FORK["fn"](i)
-
-
-def _init_forked(parent: int) -> None:
-    bind_to_parent(parent)
-
 
 def fork_map(fn, n: int, workers: int) -> list:
     """``[fn(i) for i in range(n)]``, in forked worker processes when ``workers > 1``.
 
     The workers inherit this process's state (``fn`` and what it closes over are not
-    pickled) and end with it (:func:`bind_to_parent`).  Serial with one worker or
-    where the platform cannot fork.  Results in order; an exception in any task is
-    raised here.
+    pickled) and are bound to it (:func:`bind_to_parent`) before they run a task.
+    Serial with one worker or where the platform cannot fork.  Results in order; an
+    exception in any task is raised here, after the workers have been ended.
     """
     workers = max(1, min(int(workers), int(n)))
     if workers == 1 or "fork" not in mp.get_all_start_methods():
         return [fn(i) for i in range(n)]
     _FORK["fn"] = fn
     try:
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"),
-                                 initializer=_init_forked, initargs=(os.getpid(),)) as pool:
-            try:
-                return list(pool.map(_fork_one, range(n)))
-            except BaseException:
-                stop_pool(pool)
-                raise
+        return _run_workers("fork", None, [(i,) for i in range(n)], workers, None)
     finally:
         _FORK.clear()
 
+
+# ------------------------------------------------------------------ the worker processes
+#: what forked workers inherit: the function of :func:`fork_map`
+_FORK: dict = {}
+#: seconds a worker has to end after SIGTERM before it is killed
+_END_GRACE = 2.0
+
+
+class WorkerError(RuntimeError):
+    """A worker process ended without sending its result (killed, out of memory, a crash)."""
+
+
+class _RemoteTraceback(Exception):
+    """The traceback of an exception raised in a worker (the ``__cause__`` raised here)."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
+
+
+def _portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives pickling, else a RuntimeError with its text."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:          # noqa: BLE001 - any pickling failure
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+
+
+def _failure(i: int, exc: BaseException) -> tuple:
+    import traceback
+
+    return ("err", i, (_portable(exc), traceback.format_exc()))
+
+
+def _worker_main(conn, parent: int, setup) -> None:
+    """A worker process: bound to ``parent`` first, then set up, then tasks until told to end.
+
+    ``setup`` is the pickle of ``(fn, initializer, initargs)`` for spawned workers --
+    unpickled only after the binding, as it imports the modules the tasks need -- or
+    None for forked workers, which inherit ``fn`` in ``_FORK``.  Tasks ``(i, args)``
+    arrive on ``conn``, ``("ok", i, fn(*args))`` or ``("err", i, ...)`` goes back;
+    ``None`` or a closed pipe ends the worker.
+    """
+    bind_to_parent(parent)
+    try:
+        if setup is None:
+            fn = _FORK["fn"]
+        else:
+            fn, initializer, initargs = pickle.loads(setup)
+            if initializer is not None:
+                initializer(*initargs)
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(_failure(-1, exc))
+        os._exit(1)
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            msg = None
+        if msg is None:
+            os._exit(0)
+        i, args = msg
+        try:
+            reply = ("ok", i, fn(*args))
+        except BaseException as exc:  # noqa: BLE001
+            reply = _failure(i, exc)
+        try:
+            conn.send(reply)
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            conn.send(_failure(i, RuntimeError(f"the result of task {i} cannot be sent to "
+                                               f"the parent process: {exc}")))
+
+
+@contextmanager
+def _no_main_in_children(enabled: bool = True):
+    """Spawned processes do not re-run the parent's ``__main__`` before their own code.
+
+    multiprocessing's spawn imports the parent's main module in every child before the
+    child runs anything of its own; run as the ``oed`` console script that is the whole
+    package (seconds), a time in which the child is not yet bound to its parent.  The
+    workers' functions all live in ``oed`` modules, so they need no main module
+    (``enabled`` False keeps it: a caller's task defined in ``__main__``).
+    """
+    from multiprocessing import spawn
+
+    real = getattr(spawn, "get_preparation_data", None)
+    if real is None or not enabled:
+        yield
+        return
+
+    def preparation(name):
+        data = real(name)
+        data.pop("init_main_from_path", None)
+        data.pop("init_main_from_name", None)
+        return data
+
+    spawn.get_preparation_data = preparation
+    try:
+        yield
+    finally:
+        spawn.get_preparation_data = real
+
+
+class _Workers:
+    """Worker processes, each with a pipe; started bound to this process, ended by :meth:`end`."""
+
+    def __init__(self, method: str):
+        self.ctx = mp.get_context(method)
+        self.procs: list = []
+        self.conns: list = []
+
+    def start(self, count: int, setup) -> None:
+        parent = os.getpid()
+        with _no_main_in_children(setup is None or b"__main__" not in setup):
+            for k in range(count):
+                ours, theirs = self.ctx.Pipe()
+                self.conns.append(ours)
+                p = self.ctx.Process(target=_worker_main, args=(theirs, parent, setup),
+                                     name=f"oed-worker-{k + 1}")
+                self.procs.append(p)
+                p.start()
+                theirs.close()
+
+    def run(self, arglists, done) -> list:
+        """Each task to the next idle worker; the results in task order."""
+        from multiprocessing.connection import wait
+
+        results: list = [None] * len(arglists)
+        idle, busy, nxt = list(reversed(self.conns)), {}, 0
+        while nxt < len(arglists) or busy:
+            while idle and nxt < len(arglists):
+                conn = idle.pop()
+                conn.send((nxt, arglists[nxt]))
+                busy[conn] = nxt
+                nxt += 1
+            for conn in wait(list(busy)):
+                kind, i, value = self._receive(conn, busy[conn])
+                if kind == "err":
+                    exc, text = value
+                    raise exc from _RemoteTraceback(text)
+                results[i] = value
+                del busy[conn]
+                idle.append(conn)
+                if done is not None:
+                    done(i)
+        return results
+
+    def _receive(self, conn, task: int) -> tuple:
+        try:
+            return conn.recv()
+        except (EOFError, OSError):
+            p = self.procs[self.conns.index(conn)]
+            p.join(1.0)
+            raise WorkerError(f"worker process {p.pid} ended (exit code {p.exitcode}) while "
+                              f"running task {task}") from None
+
+    def end(self, now: bool) -> None:
+        """End every started worker: asked to (``now`` False) or SIGTERM, then SIGKILL."""
+        for conn in self.conns:
+            if not now:
+                try:
+                    conn.send(None)
+                except OSError:
+                    pass
+            conn.close()
+        started = [p for p in self.procs if p.pid is not None]
+        if now:
+            for p in started:
+                if p.is_alive():
+                    p.terminate()
+        deadline = time.monotonic() + (_END_GRACE if now else 10.0)
+        for p in started:
+            p.join(max(0.0, deadline - time.monotonic()))
+        for p in started:
+            if p.is_alive():
+                p.kill()
+                p.join(1.0)
+
+
+def _run_workers(method: str, setup, arglists, workers: int, done) -> list:
+    """Start ``workers`` processes (``method`` spawn or fork), run the tasks, end them."""
+    arglists = list(arglists)
+    pool = _Workers(method)
+    try:
+        pool.start(max(1, min(int(workers), len(arglists))), setup)
+        results = pool.run(arglists, done)
+    except BaseException:
+        pool.end(now=True)
+        raise
+    pool.end(now=False)
+    return results
 
 def digest(obj) -> str:
     """The SHA-256 of ``obj``'s pickle: a key for what a worker process has built from it."""
@@ -267,7 +431,7 @@ def _dask_client_of(scheduler, workers, Client, LocalCluster):
         # one BLAS thread per worker process, as in the process pool; no statistical
         # profiler: sampling the stacks every 10 ms slowed these Python-heavy fits by ~1.5x
         with one_blas_thread_in_children(), dask.config.set({"distributed.worker.profile.enabled": False}), \
-                LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                _no_main_in_children(), LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                              dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
                 Client(cluster) as client:
             log.info("Dask: LocalCluster with %d workers at %s", workers,

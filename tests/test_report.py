@@ -290,18 +290,14 @@ def test_colors_are_shared():
     assert report.COLORS["prbs"] != report.COLORS["optimal"]
 
 
-def test_draw_in_forked_processes_gives_the_same_pngs(tmp_path, fig4_args, fig5_args):
-    """report.draw with 2 workers writes byte-identical PNGs to drawing them here, and an
-    exception in a job reaches the caller."""
+def test_draw_writes_every_job_and_raises_a_failing_one(tmp_path, fig4_args, fig5_args):
+    """report.draw draws each job here, in job order, and an exception in a job reaches
+    the caller."""
     from oed.report.figures import draw
 
-    for sub, workers in (("seq", 1), ("par", 2)):
-        d = tmp_path / sub
-        d.mkdir()
-        draw([(figure4, (), dict(fig4_args, out_path=d / "f4.png")),
-              (figure5, (), dict(fig5_args, out_path=d / "f5.png"))], workers=workers)
-    for name in ("f4.png", "f5.png"):
-        assert (tmp_path / "par" / name).read_bytes() == (tmp_path / "seq" / name).read_bytes()
+    draw([(figure4, (), dict(fig4_args, out_path=tmp_path / "f4.png")),
+          (figure5, (), dict(fig5_args, out_path=tmp_path / "f5.png"))])
+    assert (tmp_path / "f4.png").stat().st_size > 0 and (tmp_path / "f5.png").stat().st_size > 0
     with pytest.raises(ValueError):
         draw([(figure5, (), dict(fig5_args, beta=0.0, out_path=tmp_path / "x.png")),
-              (figure4, (), dict(fig4_args, out_path=tmp_path / "y.png"))], workers=2)
+              (figure4, (), dict(fig4_args, out_path=tmp_path / "y.png"))])

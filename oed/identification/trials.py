@@ -11,7 +11,6 @@ same bit for bit on either, for any number of workers.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 from dataclasses import dataclass
 
@@ -21,8 +20,8 @@ from tqdm import tqdm
 from oed.experiment.setup import Experiment
 from oed.experiment.subject import VirtualSubject
 from oed.identification.estimator import estimator_for
-from oed.parallel import (bind_to_parent, dask_client, digest, default_scheduler, default_workers,
-                          parse_workers, run_pool)
+from oed.parallel import (dask_client, digest, default_scheduler, default_workers, parse_workers,
+                          run_pool)
 
 __all__ = ["TrialTask", "trial_seed", "run_trials", "default_workers", "default_scheduler",
            "parse_workers"]
@@ -79,14 +78,6 @@ def _make_context(study, theta_true, theta0, inputs: dict, multistarts: int,
 def _init_worker(*init_args):
     _CTX.clear()
     _CTX.update(_make_context(*init_args))
-
-
-def _init_bound_worker(parent: int, *init_args):
-    """Pool initializer: end with the parent process (see :mod:`oed.parallel`), then init."""
-    bind_to_parent(parent)
-    _init_worker(*init_args)
-
-
 
 
 def _run_task(task: TrialTask, ctx: dict | None = None) -> dict:
@@ -191,8 +182,8 @@ def run_trials(study, tasks, inputs: dict, theta_true, theta0, multistarts: int,
                 results[i] = _run_task(t)
                 bar.update()
         else:
-            results = run_pool(_run_task, [(t,) for t in tasks], workers, _init_bound_worker,
-                               (os.getpid(), *init_args), bar)
+            results = run_pool(_run_task, [(t,) for t in tasks], workers, _init_worker,
+                               init_args, bar)
     finally:
         bar.close()
     for name in sorted({t.input_name for t in tasks}):

@@ -34,7 +34,6 @@ from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
 from oed.files.atomic import atomic_path
-from oed.parallel import fork_map
 from oed.report.style import (COLORS, DPI, ESTIMATOR_STYLE, INPUT_LABELS,
                               INPUT_ORDER, LEGEND_OUTSIDE, RC_STYLE, SERIES, SHORT_LABELS,
                               input_color, math_label, unit_text)
@@ -47,22 +46,16 @@ __all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "estimat
 log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------- several at once
-def draw(jobs, workers: int = 1) -> list:
+def draw(jobs) -> list:
     """Draw several figures: ``jobs`` = [(function, args, kwargs), ...] of this module.
 
-    With ``workers > 1`` (and the fork start method) the figures are drawn in
-    forked processes at the same time -- they are independent, and matplotlib's
-    layout and rasterizing dominate a design run's wall time otherwise; the PNGs
-    are the same as drawn here.  Returns the functions' results in job order;
-    an exception in any job is raised here.
+    The figures are drawn here, one after the other: they take a few seconds of a
+    design run (about 4.5 s of CPU for the three of the small study), and drawing
+    them in forked processes saved at most half of that on idle cores and nothing
+    on busy ones, for worker processes a kill could leave behind.  Returns the
+    functions' results in job order; an exception in a job is raised here.
     """
-    jobs = list(jobs)
-
-    def one(i):
-        fn, args, kwargs = jobs[i]
-        return fn(*args, **kwargs)
-
-    return fork_map(one, len(jobs), workers)
+    return [fn(*args, **kwargs) for fn, args, kwargs in jobs]
 
 
 # --------------------------------------------------------------------------- validation

@@ -34,7 +34,6 @@ A computation that returns data; the ``oed population`` stage writes the files.
 from __future__ import annotations
 
 import logging
-import os
 import time
 
 import numpy as np
@@ -49,7 +48,7 @@ from oed.experiment.information import criterion as make_criterion
 from oed.population.draws import draw_subjects
 from oed.experiment.setup import Experiment
 from oed.experiment.subject import VirtualSubject
-from oed.parallel import bind_to_parent, default_workers, digest, parse_workers, run_tasks
+from oed.parallel import default_workers, digest, parse_workers, run_tasks
 from oed.population.prior import prior_samples
 from oed.design.safety import prior_safety_cover, robust_design
 
@@ -242,8 +241,7 @@ def _context(study) -> dict:
     return _CTX
 
 
-def _init_worker(parent: int, study) -> None:
-    bind_to_parent(parent)
+def _init_worker(study) -> None:
     logging.getLogger("oed").setLevel(logging.ERROR)     # the parent summarizes
     _context(study)
 
@@ -374,7 +372,7 @@ def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials:
     shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
     args = [(study, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver)
             for i, th in enumerate(subjects)]
-    return run_tasks(evaluate_subject, args, workers, _init_worker, (os.getpid(), study),
+    return run_tasks(evaluate_subject, args, workers, _init_worker, (study,),
                      desc="population", unit="subject", progress=progress)
 
 

@@ -25,14 +25,13 @@ writes the files.
 from __future__ import annotations
 
 import logging
-import os
 
 import numpy as np
 import pandas as pd
 
 from oed.studies.sequential import STRATEGIES, run_sequential
 from oed.experiment.setup import Experiment
-from oed.parallel import bind_to_parent, default_workers, digest, parse_workers, run_tasks
+from oed.parallel import default_workers, digest, parse_workers, run_tasks
 
 __all__ = ["replicate_seed", "replicate_seeds", "run_replicate", "run_replicates",
            "mean_interval", "paired_difference", "summarize_replicates", "METRICS", "PAIRS",
@@ -90,8 +89,7 @@ def _context(study) -> dict:
     return _CTX
 
 
-def _init_worker(parent: int, study) -> None:
-    bind_to_parent(parent)
+def _init_worker(study) -> None:
     logging.getLogger("oed").setLevel(logging.ERROR)     # the parent summarizes
     _context(study)
 
@@ -136,7 +134,7 @@ def run_replicates(study, seeds, rounds: int, criterion=None, workers: int | Non
     workers = max(1, min(workers, len(seeds)))
     args = [(study, i, s, int(rounds), criterion, solver) for i, s in enumerate(seeds)]
     # per-trial stop warnings are counted in the summary, not logged
-    return run_tasks(run_replicate, args, workers, _init_worker, (os.getpid(), study),
+    return run_tasks(run_replicate, args, workers, _init_worker, (study,),
                      desc="sequential", unit="replicate", progress=progress)
 
 

@@ -9,7 +9,6 @@ from oed.app.stages.common import MAX_DESIGN_N, design_files, design_theta, outp
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_input_csv, write_json
 from oed.files.outputs import OutputSet, check_output_dir, study_sources
-from oed.parallel import default_workers
 from oed.report.figures import design_jobs, draw
 from oed.studies.design import design_study
 
@@ -60,7 +59,7 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         for lab, u in run.lab_inputs.items():
             write_input_csv(s.path(f"{lab}.csv"), u, study.T, name)
         write_csv(s.path("history.csv"), run.history)
-        draw(design_jobs(run, study, s.path), workers=default_workers())   # at the same time
+        draw(design_jobs(run, study, s.path))
         write_json(s.path("summary.json"), summary)
         write_robot_input(s.tmp, res.u, study, theta, source, summary)
     log.info("design: trace F ratio %.4g (vs scaled PRBS %.4g) in %d iterations, %.2f s -> %s",
