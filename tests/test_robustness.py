@@ -181,7 +181,8 @@ def test_output_set_commits_as_a_unit_and_keeps_the_old_set_on_failure(tmp_path)
             s.path("a.txt").write_text("2")
             raise RuntimeError("boom")
     assert (out / "a.txt").read_text() == "1"
-    assert [p.name for p in tmp_path.iterdir()] == ["design"], "temporary left behind"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".design.state.json", "design"], \
+        "temporary left behind"
     verify_set(out, ("a.txt",), "oed test")
     (out / "a.txt").write_text("2")                  # a mixed set
     with pytest.raises(DataError, match=r"a\.txt: does not match manifest\.json"):
@@ -209,7 +210,7 @@ def test_signal_between_the_two_renames_keeps_the_previous_set(tmp_path, monkeyp
             s.path("a.txt").write_text("new")
     assert len(calls) == 3, "the previous set was not put back"
     assert (out / "a.txt").read_text() == "previous"
-    assert [p.name for p in tmp_path.iterdir()] == ["design"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".design.state.json", "design"]
     verify_set(out, ("a.txt",), "oed test")
 
 

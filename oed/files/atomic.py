@@ -17,6 +17,8 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from oed.errors import DataError
+
 __all__ = ["atomic_path", "recover", "sha256", "umask"]
 
 log = logging.getLogger(__name__)
@@ -76,17 +78,32 @@ def recover(path) -> None:
 
 @contextmanager
 def atomic_path(path, suffix=None):
-    """Yield a temporary path next to ``path``; rename it onto ``path`` on success."""
+    """Yield a temporary path next to ``path``; rename it onto ``path`` on success.
+
+    Raises
+    ------
+    DataError
+        The temporary file cannot be created or cannot replace ``path`` (an OS error:
+        permissions, an immutable file); ``path`` is left as it was.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    recover(path)              # temporary files of killed runs
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-",
-                               suffix=suffix or path.suffix, dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        recover(path)              # temporary files of killed runs
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-",
+                                   suffix=suffix or path.suffix, dir=path.parent)
+    except OSError as exc:
+        raise DataError(f"{path}: cannot write a file in {path.parent} "
+                        f"({exc.strerror or exc}); choose another output path") from None
     os.close(fd)
     try:
         yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~umask())   # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
+        try:
+            os.chmod(tmp, 0o666 & ~umask())   # mkstemp makes 0600; give the usual permissions
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise DataError(f"{path}: cannot replace it ({exc.strerror or exc}); it is "
+                            "unchanged") from None
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

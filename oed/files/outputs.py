@@ -11,35 +11,91 @@ plus, at worst, a stale hidden sibling, which the next run cleans up
 previous set parked as ``.design.old-PID-XXXX`` is put back if the kill came
 between the two renames.
 
+Beside the set directory ``design/`` live two hidden files of its own:
+
+* ``.design.state.json``, written atomically in each commit, records that the set
+  was written with a manifest (its format); it survives deleting ``manifest.json``,
+  so a set whose manifest is gone is refused rather than trusted.  A set without
+  either (written before manifests existed) is accepted with a warning.
+* ``.design.lock``, which a run holds (``fcntl.flock``) from its output check before
+  the computation to the end of its commit: a second run on the same directory is
+  refused at once, naming the process that holds it.  The kernel releases the lock
+  of a killed process, so there is no stale lock; the file is removed on release.
+
 The next stage calls :func:`verify_set` before it reads: a file that does
 not match the manifest (changed, truncated or deleted after the stage wrote
-it) is a :class:`~oed.files.formats.DataError` naming the file and the stage to rerun.
+it), or a missing manifest of a set that had one, is a
+:class:`~oed.errors.DataError` naming the file and the stage to rerun.
 
-:func:`check_output_dir` and :func:`check_output_file` run before the
-computation, so that a read-only location or a file where a directory should
-be (or the reverse) fails in a second rather than after the work.
+:meth:`OutputSet.reserve` (with :func:`check_output_dir` and
+:func:`check_output_file`) runs before the computation, so that a read-only or
+immutable location, a file where a directory should be (or the reverse) or a set
+another run is writing fails in a second rather than after the work; an OS error
+while committing is a one-line DataError too, and the previous set stays as it was.
 """
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
 import shutil
 import tempfile
+import weakref
 from pathlib import Path
 
 from oed import __version__
 from oed.errors import ConfigError, DataError
-from oed.files.atomic import recover, sha256, umask
+from oed.files.atomic import atomic_path, recover, sha256, umask
 from oed.reader import read_json
 
-__all__ = ["MANIFEST", "OutputSet", "check_output_dir", "check_output_file", "recover",
-           "verify_set", "sha256", "source_entry", "study_sources", "check_sources"]
+__all__ = ["MANIFEST", "SET_FORMAT", "OutputSet", "check_output_dir", "check_output_file",
+           "recover", "verify_set", "sha256", "source_entry", "study_sources", "check_sources",
+           "state_path", "lock_path"]
 
 log = logging.getLogger(__name__)
 
 #: The manifest of an output set: {"stage": ..., "files": {name: sha256}}; written last.
 MANIFEST = "manifest.json"
+#: The format of the sets this version writes (recorded beside the set, see :func:`state_path`).
+SET_FORMAT = 1
+#: chattr flags (linux/fs.h) that forbid replacing or removing a file: immutable, append-only
+_FS_IOC_GETFLAGS, _FS_NO_REPLACE = 0x80086601, 0x00000010 | 0x00000020
+
+
+def state_path(directory) -> Path:
+    """The state file of the set in ``directory``: ``.NAME.state.json`` beside it."""
+    directory = Path(directory)
+    return directory.parent / f".{directory.name}.state.json"
+
+
+def lock_path(directory) -> Path:
+    """The lock file of the set in ``directory``: ``.NAME.lock`` beside it."""
+    directory = Path(directory)
+    return directory.parent / f".{directory.name}.lock"
+
+
+def _oserror(exc: OSError) -> str:
+    return exc.strerror or str(exc) or type(exc).__name__
+
+
+def _no_replace(path: Path) -> bool:
+    """True if ``path`` carries the immutable or append-only flag (``chattr +i`` / ``+a``)."""
+    try:
+        import array
+        import fcntl
+
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
+    except (ImportError, OSError):
+        return False
+    try:
+        flags = array.array("l", [0])
+        fcntl.ioctl(fd, _FS_IOC_GETFLAGS, flags)
+        return bool(flags[0] & _FS_NO_REPLACE)
+    except OSError:          # a file system without these flags
+        return False
+    finally:
+        os.close(fd)
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -80,7 +136,22 @@ def check_output_file(path, what: str = "the output file") -> Path:
         raise DataError(f"{path}: is a directory where {what} (a file) should be written; "
                         "give a file name")
     _check_parents(path, what)
+    if path.is_file() and _no_replace(path):
+        raise DataError(f"{path}: is immutable or append-only (chattr +i / +a), so {what} "
+                        "cannot replace it; remove the flag or choose another output path")
     return path
+
+
+def _check_replaceable(path: Path, what: str) -> None:
+    """The existing set directory ``path`` can be renamed away and its files removed."""
+    entries = [path, *path.iterdir()]
+    fixed = next((p for p in entries if _no_replace(p)), None)
+    if fixed is not None:
+        raise DataError(f"{fixed}: is immutable or append-only (chattr +i / +a), so {what} "
+                        "cannot replace it; remove the flag or choose another --out")
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise DataError(f"{path}: is not writable, so {what} cannot replace its files; make "
+                        "it writable or choose another --out")
 
 
 def check_output_dir(path, names=(), stage: str = "the stage") -> Path:
@@ -108,7 +179,109 @@ def check_output_dir(path, names=(), stage: str = "the stage") -> Path:
             raise DataError(f"{path}: holds {foreign[0]!r}, which {stage} did not write; the "
                             "stage replaces its directory as a whole: choose a new or empty "
                             "--out")
+        _check_replaceable(path, what)
     return path
+
+
+# ------------------------------------------------------------------ the lock of a set
+#: the sets this process holds the lock of: real path -> [fd, lock file, holders, the
+#: directories made for the lock file (removed again if still empty)]
+_HELD: dict = {}
+
+
+def _holder(fd: int) -> str:
+    try:
+        text = os.pread(fd, 200, 0).decode("utf-8", "replace").split()
+    except OSError:
+        text = []
+    return f"pid {text[0]}" if text and text[0].isdigit() else "a process that is starting"
+
+
+def _try_lock(path: Path, final: Path, stage: str):
+    """The fd of ``path`` locked by this process; None when its holder just removed it."""
+    import fcntl
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~umask())
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        who = _holder(fd)
+        os.close(fd)
+        if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES):
+            raise DataError(f"{final}: another run ({who}) is writing this output set; "
+                            f"wait for it to end, or run {stage} with another --out") from None
+        log.warning("%s: cannot lock %s (%s); a second run on the same set is not detected",
+                    final, path, _oserror(exc))
+        return -1
+    try:
+        same = os.path.samestat(os.fstat(fd), os.stat(path))
+    except FileNotFoundError:
+        same = False
+    if not same:             # locked the file its previous holder removed: try again
+        os.close(fd)
+        return None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()} {stage}\n".encode(), 0)
+    return fd
+
+
+def _make_parents(directory: Path) -> list:
+    """``mkdir -p directory``; the directories it made, deepest first."""
+    made, p = [], directory
+    while not (p.exists() or p.is_symlink()) and p != p.parent:
+        made.append(p)
+        p = p.parent
+    directory.mkdir(parents=True, exist_ok=True)
+    return made
+
+
+def _lock(final: Path, stage: str) -> str:
+    """Take the lock of the set ``final`` (re-entrant in this process); its key."""
+    key = os.path.realpath(final)
+    if key in _HELD:
+        _HELD[key][2] += 1
+        return key
+    path, made = lock_path(final), []
+    try:
+        for _ in range(20):
+            try:
+                made += _make_parents(path.parent)
+                fd = _try_lock(path, final, stage)
+            except FileNotFoundError:       # its directory was just removed: again
+                continue
+            if fd is not None:
+                _HELD[key] = [fd, path, 1, made]
+                return key
+    except ImportError:  # pragma: no cover - no fcntl (not POSIX)
+        _HELD[key] = [-1, path, 1, made]
+        return key
+    except OSError as exc:
+        raise DataError(f"{path}: cannot create the lock file of the output set "
+                        f"({_oserror(exc)}); choose another --out") from None
+    raise DataError(f"{final}: cannot lock the output set: its lock file keeps being "
+                    "replaced; another run is writing it")
+
+
+def _unlock(key: str) -> None:
+    held = _HELD.get(key)
+    if held is None:
+        return
+    held[2] -= 1
+    if held[2] > 0:
+        return
+    del _HELD[key]
+    fd, path, made = held[0], held[1], held[3]
+    if fd >= 0:
+        try:
+            os.unlink(path)     # while still holding it (see _try_lock)
+        except OSError:
+            pass
+        os.close(fd)
+    for d in made:              # a run that wrote nothing leaves no directory behind
+        try:
+            os.rmdir(d)
+        except OSError:
+            break
 
 
 class OutputSet:
@@ -142,13 +315,35 @@ class OutputSet:
         self.stage = stage
         self.sources = {role: source_entry(path) for role, path in (sources or {}).items()}
         self.tmp: Path | None = None
+        self._release = None
+
+    def reserve(self) -> "OutputSet":
+        """Before the computation: check the output path and take the set's lock.
+
+        Raises
+        ------
+        DataError
+            The path cannot hold the set (see :func:`check_output_dir`; also an
+            immutable or unwritable existing set), or another run holds the set's lock
+            (the message names its pid).  The lock is held until the set is committed
+            or abandoned (``with`` exits, the object is collected, or the process ends).
+        """
+        if self._release is None or not self._release.alive:
+            check_output_dir(self.final, self.names + self.replaces, self.stage)
+            self._release = weakref.finalize(self, _unlock, _lock(self.final, self.stage))
+        return self
 
     def __enter__(self) -> "OutputSet":
-        check_output_dir(self.final, self.names + self.replaces, self.stage)
-        self.final.parent.mkdir(parents=True, exist_ok=True)
-        recover(self.final)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.tmp-{os.getpid()}-",
-                                         dir=self.final.parent))
+        self.reserve()
+        try:
+            self.final.parent.mkdir(parents=True, exist_ok=True)
+            recover(self.final)
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.tmp-{os.getpid()}-",
+                                             dir=self.final.parent))
+        except OSError as exc:
+            self._release()
+            raise DataError(f"{self.final.parent}: cannot write the output set of "
+                            f"{self.stage} here ({_oserror(exc)})") from None
         return self
 
     def path(self, name: str) -> Path:
@@ -158,25 +353,41 @@ class OutputSet:
         return self.tmp / name
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            return False
         try:
-            self._commit()
-        except BaseException:
+            if exc_type is None:
+                self._commit()
+        finally:
             shutil.rmtree(self.tmp, ignore_errors=True)
-            raise
+            self._release()
         return False
 
     def _commit(self) -> None:
         missing = [n for n in self.names if not (self.tmp / n).is_file()]
         if missing:
             raise RuntimeError(f"{self.stage}: {missing[0]} was not written")
+        try:
+            self._write_manifest()
+            self._swap()
+        except OSError as exc:
+            where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+            raise DataError(f"{self.final}: cannot commit the output set of {self.stage}: "
+                            f"{_oserror(exc)}{where}; the previous set is unchanged") from None
+        log.info("%s: committed %d files to %s", self.stage, len(self.names), self.final)
+
+    def _write_manifest(self) -> None:
         manifest = {"stage": self.stage, "version": __version__, "sources": self.sources,
                     "files": {n: sha256(self.tmp / n) for n in sorted(self.names)}}
         (self.tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n",
                                          encoding="utf-8")
         os.chmod(self.tmp, 0o777 & ~umask())       # mkdtemp makes 0700
+        state = {"format": SET_FORMAT, "stage": self.stage, "version": __version__,
+                 "manifest": MANIFEST}
+        # before the swap: a kill between the two leaves the previous set, refused if
+        # it has no manifest (rerun), never a new set whose manifest is not required
+        with atomic_path(state_path(self.final)) as tmp:
+            tmp.write_text(json.dumps(state, indent=2) + "\n", encoding="utf-8")
+
+    def _swap(self) -> None:
         old = None
         try:
             if self.final.exists():
@@ -186,13 +397,16 @@ class OutputSet:
                 os.rename(self.final, old)
             os.rename(self.tmp, self.final)
         except BaseException:
-            # interrupted between the two renames: put the previous set back
+            # failed or interrupted between the two renames: put the previous set back
             if old is not None and old.exists() and not self.final.exists():
                 os.rename(old, self.final)
             raise
         if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-        log.info("%s: committed %d files to %s", self.stage, len(self.names), self.final)
+            shutil.rmtree(old, onerror=self._left_behind)
+
+    def _left_behind(self, func, path, exc_info) -> None:   # noqa: ARG002
+        log.warning("%s: the previous set's %s could not be removed (%s); the new set is "
+                    "committed", self.final, path, _oserror(exc_info[1]))
 
 
 def source_entry(path) -> dict:
@@ -246,10 +460,11 @@ def verify_set(directory, needed, stage: str, study_path=None) -> Path:
     Raises
     ------
     DataError
-        The directory or a needed file is missing, or a file does not match the
-        set's manifest (changed, truncated or deleted since ``stage`` wrote it).
-        A set without a manifest (written before manifests existed) is accepted
-        and its files are validated by their readers.
+        The directory or a needed file is missing, a file does not match the
+        set's manifest (changed, truncated or deleted since ``stage`` wrote it), or
+        the manifest is missing while the set's state file records one.  A set
+        without either (written before manifests existed) is accepted with a
+        warning and its files are validated by their readers.
     """
     directory = Path(directory)
     recover(directory)
@@ -259,6 +474,11 @@ def verify_set(directory, needed, stage: str, study_path=None) -> Path:
             raise DataError(f"{directory / name}: missing; {hint} first")
     mpath = directory / MANIFEST
     if not mpath.exists():
+        state = state_path(directory)
+        if state.exists() or state.is_symlink():
+            raise DataError(f"{mpath}: missing, but the set was written with a manifest "
+                            f"(recorded in {state.name} beside it); its files cannot be "
+                            f"checked: {hint} again")
         log.warning("%s: no %s (a set written before manifests); its files are only "
                     "validated by content", directory, MANIFEST)
         return directory

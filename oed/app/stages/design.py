@@ -8,7 +8,7 @@ from oed.app.export import write_robot_input
 from oed.app.stages.common import MAX_DESIGN_N, design_files, design_theta, output_dir
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_input_csv, write_json
-from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.files.outputs import OutputSet, study_sources
 from oed.report.figures import design_jobs, draw
 from oed.studies.design import design_study
 
@@ -47,13 +47,13 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     theta, source = design_theta(study, study_path, theta_spec, root)
     out = output_dir(out_dir, study_path, root, "design")
     files = design_files(study)
-    check_output_dir(out, files, "oed design")
+    outset = OutputSet(out, files, "oed design", sources=study_sources(study)).reserve()
     exp = Experiment.from_study(study)
     exp.model.check_stable(theta, source, "the design (the output limits of an unstable "
                                           "model)")
     run = design_study(study, exp, theta, source, study_path, solver, qcqp)
     res, summary, name = run.result, run.summary, study.model.input_name
-    with OutputSet(out, files, "oed design", sources=study_sources(study)) as s:
+    with outset as s:
         write_input_csv(s.path("input.csv"), res.u, study.T, name)
         write_input_csv(s.path("baseline.csv"), run.u_prbs, study.T, name)
         for lab, u in run.lab_inputs.items():

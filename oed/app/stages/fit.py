@@ -11,7 +11,7 @@ from oed.app.stages.common import (FIT_FILES, design_theta, finite_or_fail, read
                                    results_dir, theta_json)
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_json
-from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.files.outputs import OutputSet, study_sources
 from oed.identification.estimator import estimator_for
 
 __all__ = ["run_fit", "read_recorded"]
@@ -62,7 +62,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
     Y = np.concatenate([part[2] for part in parts])
     stem = Path(paths[0]).stem + (f"_and_{len(paths) - 1}_more" if len(paths) > 1 else "")
     out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / stem
-    check_output_dir(out, FIT_FILES, "oed fit")
+    outset = OutputSet(out, FIT_FILES, "oed fit", sources=study_sources(study)).reserve()
     theta0, source = design_theta(study, study_path, theta_spec, root)
     exp = Experiment.from_study(study)
     exp.model.check_stable(theta0, source, "fits started there")
@@ -77,7 +77,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
                          else None,
                          n_trials=len(ids), n_converged=int(len(ok)), start=source,
                          data=str(paths[0]) if len(paths) == 1 else [str(p) for p in paths])
-    with OutputSet(out, FIT_FILES, "oed fit", sources=study_sources(study)) as s:
+    with outset as s:
         write_csv(s.path("estimates.csv"), df)
         write_json(s.path("theta.json"), summary)
     return summary

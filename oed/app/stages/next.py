@@ -11,7 +11,7 @@ from oed.app.stages.common import design_theta, output_dir, read_trials_csv
 from oed.design.sequential import design_next
 from oed.experiment.setup import Experiment
 from oed.files.formats import DataError, write_input_csv, write_json
-from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.files.outputs import OutputSet, study_sources
 from oed.identification.estimator import estimator_for
 
 __all__ = ["run_next", "NEXT_FILES"]
@@ -42,7 +42,7 @@ def run_next(study_path, data_path, criterion=None, out_dir=None, theta_spec=Non
     """
     study = load_study(study_path)
     out = output_dir(out_dir, study_path, root, "next")
-    check_output_dir(out, NEXT_FILES, "oed next")
+    outset = OutputSet(out, NEXT_FILES, "oed next", sources=study_sources(study)).reserve()
     ids, U, Y = read_trials_csv(data_path, study.N, study.T, study.model)
     if not ids:
         raise DataError(f"{data_path}: no trial")
@@ -59,7 +59,7 @@ def run_next(study_path, data_path, criterion=None, out_dir=None, theta_spec=Non
                   "estimator": study.estimator, "cost": float(fit.cost),
                   "converged": bool(fit.converged), "start": source, "data": str(data_path)}
     summary = _summary(study, study_path, data_path, ids, criterion, res)
-    with OutputSet(out, NEXT_FILES, "oed next", sources=study_sources(study)) as s:
+    with outset as s:
         write_input_csv(s.path("input.csv"), u, study.T, study.model.input_name)
         write_json(s.path("theta.json"), theta_json)
         write_json(s.path("summary.json"), summary)

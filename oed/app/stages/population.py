@@ -8,7 +8,7 @@ from oed.app.config import load_study
 from oed.app.stages.common import output_dir
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_json
-from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.files.outputs import OutputSet, study_sources
 from oed.parallel import default_workers, parse_workers
 from oed.report.population import population_figures, population_readme
 from oed.studies.population import (DESIGNS, check_population_args, population_subjects,
@@ -47,7 +47,8 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     seed = check_population_args(study, subjects, trials, prelim_trials, seed)
     workers = default_workers() if workers is None else parse_workers(workers)
     out = output_dir(out_dir, study_path, root, "population")
-    check_output_dir(out, POPULATION_FILES, "oed population")
+    outset = OutputSet(out, POPULATION_FILES, "oed population",
+                       sources=study_sources(study)).reserve()
     exp = Experiment.from_study(study)
     if study.estimator == "nonlinear":
         exp.predictor()                    # compile (or load) once, before the workers
@@ -66,7 +67,7 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
                 "shared_design_seconds": t_design, "command": command}
     summary = population_summary(study, study_path, settings, info, summ, tables["subjects"])
     names = study.model.names
-    with OutputSet(out, POPULATION_FILES, "oed population", sources=study_sources(study)) as s:
+    with outset as s:
         for name, frame in tables.items():
             write_csv(s.path(f"{name}.csv"), frame)
         write_json(s.path("summary.json"), summary)

@@ -8,7 +8,7 @@ from oed.app.stages.common import (PRELIM_FILES, estimates_frame, output_dir, th
                                    trials_frame)
 from oed.experiment.setup import Experiment
 from oed.files.formats import DataError, write_csv, write_json
-from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.files.outputs import OutputSet, study_sources
 from oed.identification.trials import TrialTask, run_trials, trial_seed
 
 __all__ = ["run_prelim", "check_subject"]
@@ -32,7 +32,7 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     study = load_study(study_path)
     names = study.model.names
     out = output_dir(out_dir, study_path, root, "prelim")
-    check_output_dir(out, PRELIM_FILES, "oed prelim")
+    outset = OutputSet(out, PRELIM_FILES, "oed prelim", sources=study_sources(study)).reserve()
     exp = Experiment.from_study(study)
     u = exp.baseline()
     theta_true = study.theta_true          # the virtual subject (trials.truth)
@@ -56,7 +56,7 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
                          n_trials=len(est), n_converged=int(len(ok)),
                          theta_true=dict(zip(names, map(float, theta_true))),
                          truth=study.trials.truth.describe(names))
-    with OutputSet(out, PRELIM_FILES, "oed prelim", sources=study_sources(study)) as s:
+    with outset as s:
         write_csv(s.path("trials.csv"), data)
         write_csv(s.path("estimates.csv"), est)
         write_json(s.path("theta_hat.json"), summary)

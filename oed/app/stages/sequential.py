@@ -21,7 +21,7 @@ from oed.app.config import load_study
 from oed.app.stages.common import output_dir
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_json
-from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.files.outputs import OutputSet, study_sources
 from oed.report.sequential import monte_carlo_figure, sequential_figure
 from oed.studies.sequential import (inputs_frame, rounds_frame, run_sequential,
                                     sequential_summary)
@@ -39,7 +39,7 @@ MONTE_CARLO_FILES = ("replicates.csv", "inputs.csv", "summary.json", "sequential
 _BOTH = tuple(dict.fromkeys(SEQUENTIAL_FILES + MONTE_CARLO_FILES))
 
 
-def _monte_carlo_stage(study_path, study, out, rounds, crit, seed, replicates, workers,
+def _monte_carlo_stage(study_path, study, outset, rounds, crit, seed, replicates, workers,
                        progress) -> dict:
     """``oed sequential --replicates R`` (R > 1): run, aggregate and write the output set."""
     seeds = replicate_seeds(seed, replicates)
@@ -49,14 +49,13 @@ def _monte_carlo_stage(study_path, study, out, rounds, crit, seed, replicates, w
     df = replicates_frame(results, seeds, study.model.names)
     mc = summarize_replicates(df, rounds)
     summary = monte_carlo_summary(study, study_path, df, mc, rounds, crit, seed, seeds)
-    with OutputSet(out, MONTE_CARLO_FILES, "oed sequential", replaces=_BOTH,
-                   sources=study_sources(study)) as s:
+    with outset as s:
         write_csv(s.path("replicates.csv"), df)
         write_csv(s.path("inputs.csv"), inputs_frame(results[0], study.N, study.T))
         write_json(s.path("summary.json"), summary)
         monte_carlo_figure({**mc, "differences": paired_differences(df)}, crit,
                            s.path("sequential.png"))
-    log.info("sequential: %d rounds x %d replicates -> %s", rounds, replicates, out)
+    log.info("sequential: %d rounds x %d replicates -> %s", rounds, replicates, outset.final)
     return summary
 
 
@@ -89,15 +88,15 @@ def run_sequential_stage(study_path, rounds: int = 3, criterion=None, out_dir=No
     out = output_dir(out_dir, study_path, root, "sequential")
     crit = criterion or study.design.criterion
     seed = study.trials.seed if seed is None else int(seed)
-    check_output_dir(out, _BOTH, "oed sequential")
+    outset = OutputSet(out, MONTE_CARLO_FILES if replicates > 1 else SEQUENTIAL_FILES,
+                       "oed sequential", replaces=_BOTH, sources=study_sources(study)).reserve()
     if replicates > 1:
-        return _monte_carlo_stage(study_path, study, out, rounds, crit, seed, replicates,
+        return _monte_carlo_stage(study_path, study, outset, rounds, crit, seed, replicates,
                                   workers, progress)
     res = run_sequential(Experiment.from_study(study), study.theta_true, rounds, seed, crit)
     df = rounds_frame(res, study.model.names)
     summary = sequential_summary(study, study_path, df, rounds, crit, seed)
-    with OutputSet(out, SEQUENTIAL_FILES, "oed sequential", replaces=_BOTH,
-                   sources=study_sources(study)) as s:
+    with outset as s:
         write_csv(s.path("rounds.csv"), df)
         write_csv(s.path("inputs.csv"), inputs_frame(res, study.N, study.T))
         write_json(s.path("summary.json"), summary)

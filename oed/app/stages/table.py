@@ -10,7 +10,7 @@ from oed.app.stages.common import (TABLE_FILES, design_theta, read_estimates_csv
                                    stage_inputs)
 from oed.experiment.setup import Experiment
 from oed.files.formats import DataError, write_csv, write_json, write_text
-from oed.files.outputs import OutputSet, check_output_dir, check_output_file, study_sources, \
+from oed.files.outputs import OutputSet, check_output_file, study_sources, \
     verify_set
 from oed.reader import read_json
 from oed.report import figures as report
@@ -50,7 +50,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     cfg = study.model
     root = results_dir(study_path, root)
     out = Path(out_dir) if out_dir else root / "table"
-    check_output_dir(out, TABLE_FILES, "oed table")
+    outset = OutputSet(out, TABLE_FILES, "oed table", sources=study_sources(study)).reserve()
     check_output_file(root / "README.md", "the results README")
     est_path = root / "trials" / "estimates.csv"
     verify_set(est_path.parent, ("estimates.csv",), "oed trials", study_path)
@@ -76,7 +76,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     big = est[(est["set"] == big_set) & est["converged"].astype(bool)]
     primary = kinds[0]
     readme = _readme(root, study, md)
-    with OutputSet(out, TABLE_FILES, "oed table", sources=study_sources(study)) as s:
+    with outset as s:
         write_csv(s.path("variance.csv"), pd.concat([t.table for t in tables],
                                                     ignore_index=True))
         write_text(s.path("variance.md"), md)

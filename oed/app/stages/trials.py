@@ -13,7 +13,7 @@ from oed.app.stages.common import (TRIALS_FILES, design_theta, estimates_frame, 
 from oed.app.stages.prelim import check_subject
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_json
-from oed.files.outputs import OutputSet, check_output_dir, study_sources
+from oed.files.outputs import OutputSet, study_sources
 from oed.identification.trials import TrialTask, run_trials, trial_seed
 
 __all__ = ["run_trials_stage", "fit_times"]
@@ -47,7 +47,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     study = load_study(study_path)
     root = results_dir(study_path, root)
     out = Path(out_dir) if out_dir else root / "trials"
-    check_output_dir(out, TRIALS_FILES, "oed trials")
+    outset = OutputSet(out, TRIALS_FILES, "oed trials", sources=study_sources(study)).reserve()
     exp = Experiment.from_study(study)
     theta0, source = design_theta(study, study_path, None, root.parent)
     theta_true = study.theta_true
@@ -67,7 +67,7 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
         log.info("trials: %s estimator: %d fits, %d converged, %.3f s per fit (median; "
                  "max %.3f s)", k, v["fits"], v["converged"], v["median_seconds"],
                  v["max_seconds"])
-    with OutputSet(out, TRIALS_FILES, "oed trials", sources=study_sources(study)) as s:
+    with outset as s:
         write_csv(s.path("estimates.csv"), est)
         write_json(s.path("fits.json"), fits)
     log.info("trials: %d fits (%d converged), fits started at %s -> %s", len(est),
