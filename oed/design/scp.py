@@ -479,8 +479,10 @@ class _Run:
         step = float(np.max(np.abs(cand.d)))
         row = _row(it, x.J, x.F, step, self.cons, x.u, self.t0, radius, x.chi)
         x.history.append(row)
+        # the predicted decrease is measured under the optimality rule only: not "nan"
+        predicted = f", predicted {x.chi:.2e}" if self.opt.stop_rule == "optimality" else ""
         log.info("iteration %d: J = %.6g, trace F = %.6g, step %.3g (bound %.3g), rel. change "
-                 "%.2e, predicted %.2e", it, x.J, row["trace_F"], step, radius, rel, x.chi)
+                 "%.2e%s", it, x.J, row["trace_F"], step, radius, rel, predicted)
         if self.progress is not None:
             self.progress(row, x.u)
         if self.opt.adaptive_step:
