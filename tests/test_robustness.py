@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -304,47 +305,71 @@ def _children(pid: int) -> list:
     return kids
 
 
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+def _group(pgid: int) -> list:
+    """The live (not zombie) processes of the process group ``pgid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                out.append(int(d.name))
+    return out
+
+
+def _poll(predicate, timeout: float, step: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(step)
+    return predicate()
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
 @pytest.mark.parametrize("sig,status", [(signal.SIGKILL, -9), (signal.SIGTERM, 143),
                                         (signal.SIGINT, 130)], ids=["KILL", "TERM", "INT"])
 def test_trials_workers_end_with_their_parent(tmp_path, sig, status):
+    """A signal at a random moment of the workers' life (from their start on): the
+    caller's communicate() returns, and nothing of the command's process group is alive
+    2 s after it ended.  The waits are generous but bounded (a busy machine slows the
+    run, it does not fail it): 3 min to start the pool, 2 min for the command to end."""
     root = tmp_path / "res"
     legacy_design(root)
     p = subprocess.Popen([PYTHON, "-m", "oed", "trials", str(SMALL), "--results", str(root),
                           "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         cwd=REPO)
+                         cwd=REPO, start_new_session=True)
+    delay = random.uniform(0.0, 1.5)
     try:
-        t0 = time.time()
-        while len(_children(p.pid)) < 3 and time.time() - t0 < 60:   # 2 workers + tracker
-            time.sleep(0.1)
-        time.sleep(1.0)                                            # the workers are fitting
+        # 2 workers + the resource tracker
+        assert _poll(lambda: len(_children(p.pid)) >= 3 or p.poll() is not None, 180, 0.005)
+        time.sleep(delay)
         kids = _children(p.pid)
-        assert len(kids) >= 2, "the pool did not start"
+        assert len(kids) >= 2, f"the pool did not start (rc {p.poll()})"
         os.kill(p.pid, sig)
-        out, err = p.communicate(timeout=30)          # would hang if workers held the pipe
+        out, err = p.communicate(timeout=120)      # would hang if workers held the pipe
+        ended = time.monotonic()
+        gone = _poll(lambda: not _group(p.pid), 2.0)
+        left, waited = _group(p.pid), time.monotonic() - ended
     finally:
+        for pid in _group(p.pid):
+            os.kill(pid, signal.SIGKILL)
         if p.poll() is None:
             p.kill()
     assert p.returncode == status
-    t0 = time.time()
-    while any(_alive(k) for k in kids) and time.time() - t0 < 10:
-        time.sleep(0.1)
-    assert not any(_alive(k) for k in kids), "a worker outlived its parent"
+    assert gone, (f"{left} of the process group still alive {waited:.1f} s after the command "
+                  f"ended (signal {delay:.2f} s after the pool started)")
     text = err.decode()
     assert "Traceback" not in text
     if sig != signal.SIGKILL:
         lines = [ln for ln in text.splitlines() if "oed: " in ln and "SIG" in ln]
         assert len(lines) == 1 and signal.Signals(sig).name in lines[0], text
     assert not (root / "small" / "trials").exists()
-    assert not [q for q in (root / "small").iterdir() if q.name.startswith(".")]
+    hidden = [q.name for q in (root / "small").iterdir() if q.name.startswith(".")]
+    # a SIGKILL cannot remove the run's lock file (the kernel has released the lock)
+    assert hidden in ([], [".trials.lock"] if sig == signal.SIGKILL else []), hidden
 
 
 @pytest.mark.parametrize("env,flag", [("0", None), ("-1", None), ("abc", None), ("1.5", None),
