@@ -332,10 +332,11 @@ def _poll(predicate, timeout: float, step: float = 0.02) -> bool:
 @pytest.mark.parametrize("sig,status", [(signal.SIGKILL, -9), (signal.SIGTERM, 143),
                                         (signal.SIGINT, 130)], ids=["KILL", "TERM", "INT"])
 def test_trials_workers_end_with_their_parent(tmp_path, sig, status):
-    """A signal at a random moment of the workers' life (from their start on): the
-    caller's communicate() returns, and nothing of the command's process group is alive
-    2 s after it ended.  The waits are generous but bounded (a busy machine slows the
-    run, it does not fail it): 3 min to start the pool, 2 min for the command to end."""
+    """A signal at a random moment of the workers' life (from their start on): nothing
+    of the command's process group is alive 2 s after the command ended, and the
+    caller's communicate() returns.  The other waits are generous but bounded (a busy
+    machine slows the run, it does not fail it): 3 min to start the pool, 2 min for the
+    command to end."""
     root = tmp_path / "res"
     legacy_design(root)
     p = subprocess.Popen([PYTHON, "-m", "oed", "trials", str(SMALL), "--results", str(root),
@@ -349,10 +350,11 @@ def test_trials_workers_end_with_their_parent(tmp_path, sig, status):
         kids = _children(p.pid)
         assert len(kids) >= 2, f"the pool did not start (rc {p.poll()})"
         os.kill(p.pid, sig)
-        out, err = p.communicate(timeout=120)      # would hang if workers held the pipe
+        p.wait(timeout=120)              # the command itself (TERM, INT: after its cleanup)
         ended = time.monotonic()
         gone = _poll(lambda: not _group(p.pid), 2.0)
         left, waited = _group(p.pid), time.monotonic() - ended
+        out, err = p.communicate(timeout=60)       # would hang if workers held the pipe
     finally:
         for pid in _group(p.pid):
             os.kill(pid, signal.SIGKILL)
