@@ -240,6 +240,14 @@ def _failure(i: int, exc: BaseException) -> tuple:
     return ("err", i, (_portable(exc), traceback.format_exc()))
 
 
+def _raise_failure(reply: tuple) -> tuple:
+    """``reply`` of a worker; its exception raised here if it is a failure."""
+    if reply[0] == "err":
+        exc, text = reply[2]
+        raise exc from _RemoteTraceback(text)
+    return reply
+
+
 def _worker_main(conn, parent: int, setup) -> None:
     """A worker process: bound to ``parent`` first, then set up, then tasks until told to end.
 
@@ -338,14 +346,14 @@ class _Workers:
         while nxt < len(arglists) or busy:
             while idle and nxt < len(arglists):
                 conn = idle.pop()
-                conn.send((nxt, arglists[nxt]))
+                try:
+                    conn.send((nxt, arglists[nxt]))
+                except OSError:           # the worker is gone: its last word, or WorkerError
+                    _raise_failure(self._receive(conn, nxt))
                 busy[conn] = nxt
                 nxt += 1
             for conn in wait(list(busy)):
-                kind, i, value = self._receive(conn, busy[conn])
-                if kind == "err":
-                    exc, text = value
-                    raise exc from _RemoteTraceback(text)
+                _, i, value = _raise_failure(self._receive(conn, busy[conn]))
                 results[i] = value
                 del busy[conn]
                 idle.append(conn)
@@ -354,6 +362,7 @@ class _Workers:
         return results
 
     def _receive(self, conn, task: int) -> tuple:
+        """The reply on ``conn``; WorkerError when its worker ended without one."""
         try:
             return conn.recv()
         except (EOFError, OSError):
