@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 
+from oed.errors import DataError
 from oed.report import figures as report
 from oed.report.figures import figure4, figure5, variance_figure
 
@@ -171,7 +172,7 @@ def test_out_path_is_directory_leaves_nothing_behind(tmp_path, all_args, kind):
     target = tmp_path / "plot.png"
     target.mkdir()
     (target / "keep.txt").write_text("x")
-    with pytest.raises(OSError):
+    with pytest.raises(DataError, match="Is a directory"):     # one line, not an OSError
         _call(kind, all_args[kind], target)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plot.png"]
     assert [p.name for p in target.iterdir()] == ["keep.txt"]
