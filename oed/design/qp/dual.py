@@ -28,7 +28,11 @@ A point is returned only when the KKT conditions hold to ``tol`` (rows
 feasible to ``tol``, complementary, ``mu >= 0``; the box holds exactly by
 construction), so the answer is the exact solution up to ``tol``; otherwise
 :class:`DualQPFailure` is raised and the caller retries with a general
-solver.
+solver.  The method never returns or iterates on a non-finite number: data
+that are not finite, a dual that rises without bound along a ray (the rows
+cannot all hold inside the box: the ray is a Farkas certificate), a singular
+Newton system and multipliers that overflow each raise at once, naming the
+breakdown.
 """
 from __future__ import annotations
 
@@ -66,26 +70,36 @@ def dual_active_set(g, rho, l, u, A, b, mu0=None, tol=1e-10, max_iter=200):
     Raises
     ------
     DualQPFailure
-        No KKT point within ``max_iter`` iterations.
+        Non-finite data, rows infeasible within the box, a singular Newton system,
+        a numerical breakdown, or no KKT point within ``max_iter`` iterations.
     """
     A = np.asarray(A, dtype=float)
     g = np.asarray(g, dtype=float)
     b = np.asarray(b, dtype=float)
+    l, u = np.asarray(l, dtype=float), np.asarray(u, dtype=float)
     m = A.shape[0]
     mu = np.zeros(m) if mu0 is None else np.maximum(np.asarray(mu0, dtype=float), 0.0)
+    _check_data(g, rho, l, u, A, b, mu)
 
     def evaluate(mu):
-        z = -(g + A.T @ mu) / rho
-        d = np.clip(z, l, u)
-        c = A @ d - b
-        return z, d, c, float(g @ d + 0.5 * rho * (d @ d) + mu @ c)
+        with np.errstate(over="ignore", invalid="ignore"):      # overflow is checked below
+            z = -(g + A.T @ mu) / rho
+            d = np.clip(z, l, u)
+            c = A @ d - b
+            psi = float(g @ d + 0.5 * rho * (d @ d) + mu @ c)
+        if not (np.isfinite(psi) and np.all(np.isfinite(c))):
+            raise DualQPFailure("numerical breakdown: the multipliers overflow "
+                                f"(largest {float(np.max(mu, initial=0.0)):.3g})")
+        return z, d, c, psi
 
+    _check_rows(A, b, l, u, tol)
     z, d, c, psi = evaluate(mu)
     for it in range(1, max_iter + 1):
         res = max(float(np.max(c, initial=0.0)),
                   float(np.max(np.abs(c[mu > 0]), initial=0.0)))
         if res <= tol:
             return d, mu, it
+        _farkas(mu, -(rho * z + g), b, l, u, tol)
         free = (z > l) & (z < u)
         # rows held at zero: mu_i = 0 and satisfied (the gradient points out of mu >= 0)
         hold = (mu <= 0.0) & (c < 0.0)
@@ -103,6 +117,12 @@ def dual_active_set(g, rho, l, u, A, b, mu0=None, tol=1e-10, max_iter=200):
         neg = step < 0
         a_max = float(np.min(mu[neg] / -step[neg])) if neg.any() else np.inf
         a = _ray_maximum(z, l, u, -(A.T @ step) / rho, rho, float(step @ c), a_max)
+        if a == np.inf:
+            # step >= 0 and the dual rises linearly for ever: with every coordinate at
+            # the box vertex that minimizes step^T A d, step^T (A d - b) > 0 -- no d in
+            # the box satisfies the rows (Farkas)
+            raise DualQPFailure(f"the {int(np.sum(step > 0))} working rows are infeasible "
+                                "within the box (the dual is unbounded)")
         if not a > 0.0:
             break
         trial = mu + a * step
@@ -117,6 +137,46 @@ def dual_active_set(g, rho, l, u, A, b, mu0=None, tol=1e-10, max_iter=200):
     if res <= tol:
         return d, mu, max_iter
     raise DualQPFailure(f"no KKT point after {max_iter} Newton iterations (residual {res:.3g})")
+
+
+def _check_data(g, rho, l, u, A, b, mu) -> None:
+    """Raise :class:`DualQPFailure` naming the first non-finite or inconsistent datum."""
+    for name, x in (("g", g), ("l", l), ("u", u), ("A", A), ("b", b), ("mu0", mu)):
+        if not np.all(np.isfinite(x)):
+            raise DualQPFailure(f"non-finite data: {int(np.sum(~np.isfinite(x)))} entries of "
+                                f"{name}")
+    if not (np.isfinite(rho) and rho > 0.0):
+        raise DualQPFailure(f"non-finite data: rho = {rho!r} (needs a finite rho > 0)")
+    if np.any(l > u):
+        raise DualQPFailure(f"infeasible box: l > u at {int(np.sum(l > u))} coordinates")
+
+
+def _check_rows(A, b, l, u, tol) -> None:
+    """Raise if a single row cannot hold anywhere in the box: ``min_box A_i d > b_i``."""
+    low = np.minimum(A * l, A * u).sum(axis=1) - b
+    bad = low > tol
+    if bad.any():
+        i = int(np.argmax(low))
+        raise DualQPFailure(f"{int(bad.sum())} rows are infeasible within the box (row {i} "
+                            f"needs {b[i]:.6g}, its least value in the box is "
+                            f"{low[i] + b[i]:.6g})")
+
+
+def _farkas(mu, w, b, l, u, tol) -> None:
+    """Raise if the multipliers mu (m,) >= 0 certify that the rows are infeasible.
+
+    ``w = A^T mu``.  For every d in the box ``mu^T (A d - b) >= min_box w^T d - mu^T b``;
+    a positive bound contradicts ``A d <= b``.  When the rows are infeasible the dual
+    rises without bound and ``mu / |mu|`` tends to such a certificate.
+    """
+    total = float(mu.sum())
+    if total <= 0.0:
+        return
+    gap = float(np.minimum(w * l, w * u).sum() - mu @ b)
+    if gap > 10.0 * tol * total:
+        raise DualQPFailure(f"the {int(np.sum(mu > 0))} working rows are infeasible within "
+                            f"the box (a Farkas certificate: {gap / total:.3g} per unit of "
+                            "multiplier)")
 
 
 def _newton_step(A, c, rho, free, rows):
@@ -137,6 +197,8 @@ def _newton_step(A, c, rho, free, rows):
         raise DualQPFailure(f"singular Newton system of {R.size} rows") from exc
     x = cho_solve(cf, c[R], check_finite=False)
     x += cho_solve(cf, c[R] - M @ x, check_finite=False)     # one refinement
+    if not np.all(np.isfinite(x)):
+        raise DualQPFailure(f"singular Newton system of {R.size} rows (non-finite direction)")
     step[R] = x
     return step
 

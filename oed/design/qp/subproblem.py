@@ -31,7 +31,8 @@ import numpy as np
 from oed.design.qp.dual import DualQPFailure, dual_active_set
 from oed.registry import Registry
 
-__all__ = ["QPBackend", "QP_BACKENDS", "StepQP", "SubproblemSolver", "QPFailure"]
+__all__ = ["QPBackend", "QP_BACKENDS", "StepQP", "SubproblemSolver", "QPFailure",
+           "HotStartQP", "check_data"]
 
 log = logging.getLogger(__name__)
 
@@ -88,10 +89,16 @@ QP_BACKENDS.register(
     "daqp", "DAQP by constraint generation (HiGHS retries)",
     QPBackend("daqp", {"error_on_fail": False, "daqp": {"iter_limit": 10**7}},
               1e-9, False, "cg", "highs"))
+# qpOASES: every row scaled to unit 2-norm (the output-limit rows have norms of 4e-4
+# to 2e-2 against a Hessian of order 1e-3; unscaled, its TQ and Cholesky factorizations
+# divide by zero on the reference study even from a cold start) and its dense linear
+# algebra (the sparse variant breaks down where the dense one does not, when a hot start
+# refactorizes the previous working set for a new step radius); a failed hot start is
+# retried from a cold start (:class:`HotStartQP`)
 QP_BACKENDS.register(
-    "qpoases", "qpOASES on every row, hot-started from the previous working set",
+    "qpoases", "qpOASES on every row (unit-norm), hot-started from the previous working set",
     QPBackend("qpoases", {"printLevel": "none", "error_on_fail": False, "nWSR": 100000,
-                          "sparse": True, "enableFarBounds": False}, 1e-9, True))
+                          "sparse": False, "enableFarBounds": False}, 1e-9, True))
 QP_BACKENDS.register(
     "osqp", "OSQP (ADMM) on the screened rows",
     QPBackend("osqp", {"error_on_fail": False,
@@ -171,9 +178,10 @@ class SubproblemSolver:
     ``m_var`` rows (the linearized autocorrelation band) change at every
     iteration.  Rows that screening leaves out have infinite bounds.
 
-    * Hot-starting backends (qpOASES): ``A_fixed`` enters the QP as a
-      constant and the structure never changes, so the solver restarts from
-      the previous working set; one Opti function in all.
+    * Hot-starting backends (qpOASES): every row, scaled to unit norm, in one
+      ``casadi.conic`` whose structure never changes, so that the solver restarts
+      from the previous working set; a failed hot start is repeated from a cold
+      start (:class:`HotStartQP`).
     * Constraint-generation backends (dual, HiGHS, DAQP): see
       :class:`ConstraintGeneration`; only the working rows reach the solver.
     * Other backends (OSQP): screened-out rows are removed and the remaining
@@ -198,10 +206,11 @@ class SubproblemSolver:
         self._cache: dict[int, ca.Function] = {}
         self.n_solves = 0
         self._cg = None
+        self._hot = None
         if self.backend.method == "cg":
             self._cg = ConstraintGeneration(self.N, self.A_fixed, self.backend)
         elif self.backend.hot_start:
-            self._f = self._build(self.A_fixed, self.m_var)
+            self._hot = HotStartQP(self.N, self.A_fixed, self.m_var, self.backend)
 
     @staticmethod
     def normalized(g) -> np.ndarray:
@@ -217,12 +226,14 @@ class SubproblemSolver:
     def n_builds(self) -> int:
         if self._cg is not None:
             return len(self._cg.cache)
-        return 1 if self.backend.hot_start else len(self._cache)
+        return self._hot.builds if self._hot is not None else len(self._cache)
 
     @property
     def stats(self) -> dict:
-        """Counters of the constraint-generation backends (empty for the others)."""
-        return {} if self._cg is None else dict(self._cg.stats)
+        """Counters of the constraint-generation and hot-starting backends (empty for OSQP)."""
+        if self._cg is not None:
+            return dict(self._cg.stats)
+        return {} if self._hot is None else dict(self._hot.stats)
 
     def _build(self, A_const, m_param: int) -> ca.Function:
         N = self.N
@@ -280,19 +291,16 @@ class SubproblemSolver:
         fixed_bounds : (lo, hi) for the fixed rows, each (m_f,); +-inf = screened out
         var_rows : (A, lo, hi) with A (m_var, N)
         """
-        if self._cg is not None:
-            d = self._cg.solve(np.asarray(g, float), float(rho), np.asarray(lbd, float),
-                               np.asarray(ubd, float), fixed_bounds, var_rows)
+        g, rho = np.asarray(g, float), float(rho)
+        lbd, ubd = np.asarray(lbd, float), np.asarray(ubd, float)
+        check_data(g, rho, lbd, ubd, fixed_bounds, var_rows)
+        if self._cg is not None or self._hot is not None:
+            d = (self._cg or self._hot).solve(g, rho, lbd, ubd, fixed_bounds, var_rows)
             self.n_solves += 1
+            if not np.all(np.isfinite(d)):       # the backends check; never pass one on
+                raise QPFailure(f"{self.solver} returned a non-finite step")
             return d
-        if self.backend.hot_start:
-            f, args = self._f, [g, rho, lbd, ubd]
-            if self.A_fixed.shape[0]:
-                args += list(fixed_bounds)
-            if self.m_var:
-                args += list(var_rows)
-        else:
-            f, args = self._args_screened(g, rho, lbd, ubd, fixed_bounds, var_rows)
+        f, args = self._args_screened(g, rho, lbd, ubd, fixed_bounds, var_rows)
         try:
             with _quiet_stdout():
                 d = f(*args)
@@ -303,6 +311,125 @@ class SubproblemSolver:
         if not np.all(np.isfinite(d)):
             raise QPFailure(f"{self.solver} returned a non-finite step")
         return d
+
+
+def check_data(g, rho, lbd, ubd, fixed_bounds=None, var_rows=None) -> None:
+    """Raise :class:`QPFailure` naming the first non-finite or inconsistent QP datum.
+
+    ``g``, ``rho``, the step bounds and the row matrices must be finite, ``rho > 0``
+    and ``lbd <= ubd``; row bounds may be infinite (a screened-out row) but not NaN.
+    A solver given a NaN may return a plausible-looking answer (qpOASES reports success
+    on a NaN gradient), so the data are checked before any backend sees them.
+    """
+    if not np.all(np.isfinite(g)):
+        raise QPFailure(f"non-finite data: the linear term has {int(np.sum(~np.isfinite(g)))} "
+                        "non-finite entries")
+    if not (np.isfinite(rho) and rho > 0.0):
+        raise QPFailure(f"non-finite data: the proximal weight is {rho!r} (needs > 0)")
+    if not (np.all(np.isfinite(lbd)) and np.all(np.isfinite(ubd))):
+        raise QPFailure("non-finite data: the step bounds are not finite")
+    if np.any(lbd > ubd):
+        raise QPFailure(f"infeasible step bounds at {int(np.sum(lbd > ubd))} samples "
+                        "(lower above upper)")
+    bounds = [] if fixed_bounds is None else list(fixed_bounds)
+    if var_rows is not None:
+        if not np.all(np.isfinite(var_rows[0])):
+            raise QPFailure("non-finite data: the autocorrelation rows are not finite")
+        bounds += [var_rows[1], var_rows[2]]
+    if any(np.any(np.isnan(b)) for b in bounds):
+        raise QPFailure("non-finite data: a row bound is NaN")
+
+
+class HotStartQP:
+    """qpOASES on every row, restarted from the previous call's working set.
+
+    Every row (``A_fixed`` and the ``m_var`` parameter rows) is scaled to unit 2-norm,
+    so that qpOASES's absolute tolerances and pivot tests act on numbers of order one.
+    The solver is one ``casadi.conic`` kept across calls, which qpOASES restarts from
+    its previous working set (a homotopy from the previous QP).  When a call fails --
+    qpOASES cannot refactorize the previous working set, or any other reported
+    failure -- the instance is dropped and the same QP is solved from a cold start;
+    a failed instance would fail every later hot start ("previous QP is not solved").
+
+    Parameters
+    ----------
+    N : int  number of input samples
+    A_fixed : (m_f, N) array  the rows constant over the run
+    m_var : int  number of rows that change at every call
+    backend : QPBackend  plugin and options
+
+    Attributes
+    ----------
+    stats : dict  ``cold_starts`` (the first call included), ``restarts`` (hot starts
+        that failed and were repeated cold), ``iterations`` (qpOASES working-set changes)
+    builds : int  solver instances created
+    """
+
+    def __init__(self, N: int, A_fixed, m_var: int, backend: QPBackend):
+        self.N, self.m_var, self.backend = int(N), int(m_var), backend
+        A_fixed = np.asarray(A_fixed, dtype=float).reshape(-1, self.N)
+        scale = np.linalg.norm(A_fixed, axis=1)
+        scale[scale == 0.0] = 1.0
+        self.scale_fixed = scale
+        self.A_fixed = A_fixed / scale[:, None]
+        self.m = self.A_fixed.shape[0] + self.m_var
+        self._solver = None
+        self.builds = 0
+        self.stats = {"cold_starts": 0, "restarts": 0, "iterations": 0}
+
+    def _new_solver(self) -> ca.Function:
+        sp = {"h": ca.Sparsity.diag(self.N), "a": ca.Sparsity.dense(self.m, self.N)}
+        with _quiet_stdout():
+            f = ca.conic(f"hot_{self.backend.plugin}", self.backend.plugin, sp,
+                         dict(self.backend.options))
+        self.builds += 1
+        log.debug("built %s QP: N = %d, %d rows", self.backend.plugin, self.N, self.m)
+        return f
+
+    def _rows(self, fixed_bounds, var_rows):
+        mats, los, his = [self.A_fixed], [np.zeros(0)], [np.zeros(0)]
+        if self.A_fixed.shape[0]:
+            los = [np.asarray(fixed_bounds[0], float) / self.scale_fixed]
+            his = [np.asarray(fixed_bounds[1], float) / self.scale_fixed]
+        if self.m_var:
+            Av = np.asarray(var_rows[0], float)
+            sv = np.linalg.norm(Av, axis=1)
+            sv[sv == 0.0] = 1.0
+            mats.append(Av / sv[:, None])
+            los.append(np.asarray(var_rows[1], float) / sv)
+            his.append(np.asarray(var_rows[2], float) / sv)
+        return np.vstack(mats), np.concatenate(los), np.concatenate(his)
+
+    def solve(self, g, rho, lbd, ubd, fixed_bounds=None, var_rows=None) -> np.ndarray:
+        """The step d (N,); see :meth:`SubproblemSolver.solve`.  Raises :class:`QPFailure`."""
+        A, lo, hi = self._rows(fixed_bounds, var_rows)
+        H = ca.DM(ca.Sparsity.diag(self.N), rho)
+        status = "?"
+        for attempt in ("hot", "cold"):
+            if self._solver is None:
+                self._solver = self._new_solver()
+                self.stats["cold_starts"] += 1
+                attempt = "cold"
+            try:
+                with _quiet_stdout():
+                    r = self._solver(h=H, g=g, a=A, lba=lo, uba=hi, lbx=lbd, ubx=ubd)
+                st = self._solver.stats()
+                ok, status = bool(st.get("success", False)), str(st.get("return_status", "?"))
+                self.stats["iterations"] += int(st.get("iter_count", 0))
+            except RuntimeError as exc:
+                ok, status = False, (str(exc).splitlines() or ["error"])[-1]
+            if ok:
+                d = np.array(r["x"], dtype=float).ravel()
+                if np.all(np.isfinite(d)):
+                    return d
+                ok, status = False, "non-finite solution"
+            self._solver = None          # a failed instance cannot hot-start again
+            if attempt == "cold":
+                break
+            self.stats["restarts"] += 1
+            log.info("%s: hot start failed (%s); solving from a cold start",
+                     self.backend.plugin, status)
+        raise QPFailure(f"{self.backend.plugin} failed: {status}")
 
 
 class ConstraintGeneration:
@@ -392,15 +519,17 @@ class ConstraintGeneration:
         errors = []
         for k, (plugin, options) in enumerate(self.plugins):
             if plugin == "dual":
+                self.stats["inner_solves"] += 1
                 try:
                     d, lam = self._solve_dual(options, g, rho, lbd, ubd, Aw[:m], lw[:m], uw[:m],
                                               lam0 * scale)
                 except DualQPFailure as exc:
-                    self.stats["inner_solves"] += 1
                     errors.append(f"dual: {exc}")
                     continue
-                self.stats["inner_solves"] += 1
-                return d, lam / scale
+                if np.all(np.isfinite(d)) and np.all(np.isfinite(lam)):
+                    return d, lam / scale
+                errors.append("dual: non-finite solution")
+                continue
             f = self._solver(plugin, options, mb)
             try:
                 with _quiet_stdout():
@@ -414,11 +543,10 @@ class ConstraintGeneration:
             if ok:
                 d = np.array(r["x"], dtype=float).ravel()
                 lam = np.array(r["lam_a"], dtype=float).ravel()[:m] / scale
-                if np.all(np.isfinite(d)):
+                if np.all(np.isfinite(d)) and np.all(np.isfinite(lam)):
                     if k:
                         self.stats["fallbacks"] += 1
-                        log.debug("%s failed (%s); %s solved the QP", self.plugins[0][0],
-                                  errors[0], plugin)
+                        log.info("%s; %s solved the QP", errors[0], plugin)
                     return d, lam
                 status = "non-finite solution"
             errors.append(f"{plugin}: {status}")
@@ -476,6 +604,8 @@ class ConstraintGeneration:
             self.stats["rounds"] += 1
         else:
             raise QPFailure(f"constraint generation did not settle in {self.max_rounds} rounds")
+        if not np.all(np.isfinite(d)):
+            raise QPFailure("constraint generation: non-finite step")
         self.stats["max_rows"] = max(self.stats["max_rows"], int(work.sum()))
         self._lam = lam_all
         return d
