@@ -95,24 +95,10 @@ def dual_active_set(g, rho, l, u, A, b, mu0=None, tol=1e-10, max_iter=200):
     _check_rows(A, b, l, u, tol)
     z, d, c, psi = evaluate(mu)
     for it in range(1, max_iter + 1):
-        res = max(float(np.max(c, initial=0.0)),
-                  float(np.max(np.abs(c[mu > 0]), initial=0.0)))
-        if res <= tol:
+        if _residual(c, mu) <= tol:
             return d, mu, it
         _farkas(mu, -(rho * z + g), b, l, u, tol)
-        free = (z > l) & (z < u)
-        # rows held at zero: mu_i = 0 and satisfied (the gradient points out of mu >= 0)
-        hold = (mu <= 0.0) & (c < 0.0)
-        step = _newton_step(A, c, rho, free, ~hold)
-        # rows at mu_i = 0 that the step would push negative are held too (once;
-        # components still negative at zero are then dropped from the direction)
-        bad = (mu <= 0.0) & (step < 0.0) & ~hold
-        if bad.any():
-            step = _newton_step(A, c, rho, free, ~(hold | bad))
-            step[(mu <= 0.0) & (step < 0.0)] = 0.0
-        if not float(step @ c) > 0.0:
-            # no ascent: the projected gradient (always an ascent direction here)
-            step = np.where((mu <= 0.0) & (c < 0.0), 0.0, c)
+        step = _direction(A, c, rho, (z > l) & (z < u), mu)
         # exact search along the ray mu + a step, up to the first mu_i reaching zero
         neg = step < 0
         a_max = float(np.min(mu[neg] / -step[neg])) if neg.any() else np.inf
@@ -133,10 +119,33 @@ def dual_active_set(g, rho, l, u, A, b, mu0=None, tol=1e-10, max_iter=200):
         if np.array_equal(trial, mu):
             break
         mu, z, d, c, psi = trial, zt, dt, ct, pt
-    res = max(float(np.max(c, initial=0.0)), float(np.max(np.abs(c[mu > 0]), initial=0.0)))
+    res = _residual(c, mu)
     if res <= tol:
         return d, mu, max_iter
     raise DualQPFailure(f"no KKT point after {max_iter} Newton iterations (residual {res:.3g})")
+
+
+def _residual(c, mu) -> float:
+    """The KKT residual: the largest row violation and complementarity gap (NaN stays NaN)."""
+    return max(float(np.max(c, initial=0.0)), float(np.max(np.abs(c[mu > 0]), initial=0.0)))
+
+
+def _direction(A, c, rho, free, mu):
+    """The projected Newton direction (m,) at the multipliers mu, or the projected
+    gradient where the Newton direction is no ascent."""
+    # rows held at zero: mu_i = 0 and satisfied (the gradient points out of mu >= 0)
+    hold = (mu <= 0.0) & (c < 0.0)
+    step = _newton_step(A, c, rho, free, ~hold)
+    # rows at mu_i = 0 that the step would push negative are held too (once;
+    # components still negative at zero are then dropped from the direction)
+    bad = (mu <= 0.0) & (step < 0.0) & ~hold
+    if bad.any():
+        step = _newton_step(A, c, rho, free, ~(hold | bad))
+        step[(mu <= 0.0) & (step < 0.0)] = 0.0
+    if not float(step @ c) > 0.0:
+        # no ascent: the projected gradient (always an ascent direction here)
+        step = np.where((mu <= 0.0) & (c < 0.0), 0.0, c)
+    return step
 
 
 def _check_data(g, rho, l, u, A, b, mu) -> None:
