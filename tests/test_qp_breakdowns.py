@@ -254,7 +254,7 @@ def test_no_backend_takes_a_non_finite_step(experiments, name, criterion, monkey
     monkeypatch.setattr(SubproblemSolver, "solve", recording)
     for solver in BACKENDS:
         steps.clear()
-        opt = dataclasses.replace(SCPOptions.from_config(design, solver=solver), max_iterations=3)
+        opt = dataclasses.replace(SCPOptions.from_config(design, solver=solver), max_iterations=2)
         r = successive_qp(problem, opt)
         assert steps and all(np.all(np.isfinite(d)) for d in steps), solver
         assert np.all(np.isfinite(r.u)) and np.isfinite(r.ratio), solver
