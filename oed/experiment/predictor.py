@@ -174,6 +174,8 @@ class NonlinearPredictor:
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
         self.model, self.N, self.T = model, int(N), float(T)
         self.scaling, self.substeps = scaling, int(substeps)
+        self.compile = bool(compile)
+        self._rows_fun = None              # the input Jacobian's rows (built on first use)
         self.sigma = sigma
         self.groups = output_groups(model)
         self.measured = list(self.groups["measured"])
@@ -325,3 +327,102 @@ class NonlinearPredictor:
         S = self.sensitivity(theta, u, whiten=True).reshape(-1, self.p)
         F = S.T @ S
         return 0.5 * (F + F.T)
+
+    # ------------------------------------------------------------------ input Jacobian
+    #: adjoint directions per call of the compiled adjoint recursion
+    ROW_BATCH = 32
+
+    def _rows_functions(self):
+        """Three compiled functions for the input Jacobian's rows, built once per model and N:
+
+        * ``states``: (u (1, N), z) -> x_1..x_N (n, N), the trajectory's states;
+        * ``local``: the step's Jacobians at every sample, (x_0..x_(N-1), u, z) ->
+          (Fx (n, n N), Fu (n, N), Hx (ny, n N), Hu (ny, N)) with
+          ``x_(k+1) = F(x_k, u_k)``, ``y_k = H(x_(k+1), u_k)`` (Hu: the direct term);
+        * ``adjoint``: the backward recursion over the samples (a ``mapaccum`` over the
+          reversed sequences), (mu (n, B), Fx, Fu, Hx, Hu, W (ny, B) per sample) ->
+          (mu_k, row_k (1, B)) with ``mu_(k+1) += W_k Hx_k``, ``row_k = mu_(k+1) Fu_k
+          + W_k Hu_k``, ``mu_k = mu_(k+1) Fx_k``: reverse-mode AD of the trajectory,
+          with the chain rule through the samples written out, so that one evaluation of
+          the step Jacobians serves every row.
+        """
+        if self._rows_fun is None:
+            n, p, N, ny, B = self.n, self.p, self.N, self.ny, self.ROW_BATCH
+            step = self._step()
+            nm = 2 * (n * n + n)
+            z = ca.MX.sym("z", p + nm)
+            o, parts = p, []
+            for shape in ((n, n), (n, 1), (n, n), (n, 1)):
+                k = shape[0] * shape[1]
+                parts.append(ca.reshape(z[o:o + k], *shape))
+                o += k
+            U = ca.MX.sym("u", 1, N)
+            X, _ = step.mapaccum("nl_trajectory", N)(ca.DM.zeros(n), U, z[:p], *parts)
+            states = ca.Function("nl_states", [U, z], [X], ["u", "z"], ["x"])
+            x, u = ca.MX.sym("x", n), ca.MX.sym("u")
+            x1, _ = step(x, u, z[:p], *parts)
+            # H's Jacobians are taken at x_(k+1): the mapped function gets the shifted states
+            x1s = ca.MX.sym("x1", n)
+            y1 = self.model.h(x1s, u, 0, z[:p])
+            loc = ca.Function("nl_local", [x, x1s, u, z],
+                              [ca.jacobian(x1, x), ca.jacobian(x1, u),
+                               ca.jacobian(y1, x1s), ca.jacobian(y1, u)])
+            Xp, Um = ca.MX.sym("xp", n, N), ca.MX.sym("um", 1, N)
+            X1 = ca.MX.sym("x1n", n, N)
+            mapped = loc.map(N)(Xp, X1, Um, ca.repmat(z, 1, N))
+            local = ca.Function("nl_local_jacobians", [Xp, X1, Um, z], list(mapped),
+                                ["x", "x1", "u", "z"], ["fx", "fu", "hx", "hu"])
+            mu = ca.MX.sym("mu", B, n)
+            Fx, Fu = ca.MX.sym("fx", n, n), ca.MX.sym("fu", n, 1)
+            Hx, Hu = ca.MX.sym("hx", ny, n), ca.MX.sym("hu", ny, 1)
+            Wk = ca.MX.sym("w", B, ny)
+            mu1 = mu + ca.mtimes(Wk, Hx)
+            row = ca.mtimes(mu1, Fu) + ca.mtimes(Wk, Hu)
+            back = ca.Function("nl_adjoint_step", [mu, Fx, Fu, Hx, Hu, Wk],
+                               [ca.mtimes(mu1, Fx), row])
+            adjoint = back.mapaccum("nl_adjoint", N)
+            self._rows_fun = {k: FastCall(compiled(f, self.compile)) for k, f in
+                              (("states", states), ("local", local), ("adjoint", adjoint))}
+        return self._rows_fun
+
+    def input_jacobian_rows(self, theta, u, outputs, samples) -> np.ndarray:
+        """Rows of the input Jacobian of the noise-free trajectory: (K, N).
+
+        Row i is ``d y[samples[i]][outputs[i]] / d u``, the derivative of output
+        ``outputs[i]`` (an index into the model's outputs) at sample ``samples[i]``
+        (0-based: t = (samples[i] + 1) T) with respect to the inputs u_0..u_(N-1),
+        by reverse-mode algorithmic differentiation of the integrating-factor
+        scheme (exact for it): the step's Jacobians at every sample once, then one
+        backward recursion per :data:`ROW_BATCH` rows.  The rows are causal:
+        entries j > samples[i] are zero.
+        """
+        theta, u = self._args(theta, u)
+        outputs = np.asarray(outputs, dtype=int).reshape(-1)
+        samples = np.asarray(samples, dtype=int).reshape(-1)
+        if outputs.shape != samples.shape:
+            raise ValueError("outputs and samples must have the same length")
+        if np.any((outputs < 0) | (outputs >= self.ny)) or \
+                np.any((samples < 0) | (samples >= self.N)):
+            raise ValueError("output or sample index out of range")
+        f = self._rows_functions()
+        n, N, ny, B = self.n, self.N, self.ny, self.ROW_BATCH
+        zv = np.concatenate([theta, self._matrices(theta, derivatives=False)[0]])
+        X = f["states"](u.reshape(1, -1), zv)[0]                     # x_1..x_N
+        Xp = np.hstack([np.zeros((n, 1)), X[:, :-1]])                # x_0..x_(N-1)
+        Fx, Fu, Hx, Hu = f["local"](Xp, X, u.reshape(1, -1), zv)
+        # the recursion runs backwards: the per-sample blocks in reversed order
+        rev = np.arange(N)[::-1]
+        Fx_r = Fx.reshape(n, N, n)[:, rev].reshape(n, N * n, order="C")
+        Fu_r, Hu_r = Fu[:, rev], Hu[:, rev]
+        Hx_r = Hx.reshape(ny, N, n)[:, rev].reshape(ny, N * n, order="C")
+        K = outputs.size
+        rows = np.zeros((K, N))
+        for start in range(0, K, B):            # batches of adjoint directions, not samples
+            idx = np.arange(start, min(start + B, K))
+            W = np.zeros((B, N, ny))                                  # seeds per sample
+            W[np.arange(idx.size), N - 1 - samples[idx], outputs[idx]] = 1.0
+            _, R = f["adjoint"](np.zeros((B, n)), Fx_r, Fu_r, Hx_r, Hu_r,
+                                W.reshape(B, N * ny))
+            rows[idx] = R[:idx.size, ::-1]
+        return rows
+
