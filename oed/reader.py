@@ -439,7 +439,13 @@ class DuplicateKeyError(yaml.YAMLError):
         self.key, self.line, self.first = key, line, first
 
 
-class UniqueKeyLoader(yaml.SafeLoader):
+#: libyaml's parser where PyYAML was built with it (ten times faster than the pure-Python
+#: one: a study and its model file load in a few ms instead of a few hundred); the safe
+#: constructor and resolver are PyYAML's either way
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class UniqueKeyLoader(_SAFE_LOADER):
     """A SafeLoader that rejects a key given twice in one mapping.
 
     PyYAML keeps the last of duplicate keys silently (``N: 60`` then
