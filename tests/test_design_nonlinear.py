@@ -70,7 +70,7 @@ def test_margin_is_respected_on_the_nonlinear_subject(small):
     subject = small[3]
     margin = {"a1": 0.01, "a2": 0.0, "delta": 0.0, "u_h": 0.0}
     problem, res, _ = _design(small, True, output_margin=margin)
-    assert res.status in ("converged", "stalled_at_nonlinear_limit")
+    assert res.status == "converged" and res.converged
     assert res.ratio > 1.5
     peak = _peak(subject, res.u, "a1")
     assert peak <= 0.26 - 0.01 + 1e-12

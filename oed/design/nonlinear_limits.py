@@ -37,9 +37,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oed.experiment.predictor import DEFAULT_SUBSTEPS, NonlinearPredictor, compile_default
 from oed.experiment.subject import VirtualSubject
 
-__all__ = ["NonlinearOutputs", "NonlinearState", "SCREEN_FACTOR", "ROW_GAMMA"]
+__all__ = ["NonlinearOutputs", "NonlinearState", "SCREEN_FACTOR", "ROW_GAMMA", "jacobian_engine"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,42 @@ class NonlinearState:
     y: dict
     peak: dict
     finite: bool
+    samples: dict | None = None
+
+
+#: one predictor per (closed loop, N, T): its compiled row-Jacobian function serves every
+#: theta (the design's, each robust sample's), so it is built and compiled once
+_ENGINES: dict = {}
+
+
+def jacobian_engine(model, N: int, T: float) -> NonlinearPredictor:
+    """The :class:`~oed.experiment.predictor.NonlinearPredictor` that differentiates the
+    limited outputs of ``model`` (a ClosedLoopModel) at N samples of T s, built once."""
+    key = (id(model), int(N), float(T))
+    hit = _ENGINES.get(key)
+    if hit is None or hit[0] is not model:
+        hit = (model, NonlinearPredictor(model, int(N), float(T), substeps=DEFAULT_SUBSTEPS,
+                                         compile=compile_default()))
+        _ENGINES[key] = hit
+    return hit[1]
+
+
+def _extreme_position(samples, extreme, idx) -> np.ndarray:
+    """Where in the interval (k - 1, k] the extreme of row k lies: w = (t* - t_(k-1)) / T.
+
+    The parabola with vertex value P = |extreme_k| through the end samples y_(k-1),
+    y_k (signed along the extreme, ``e = sign(extreme) y``) has its vertex at
+    ``w = sqrt(P - e_(k-1)) / (sqrt(P - e_(k-1)) + sqrt(P - e_k))`` (y_(-1) = 0, the
+    subject at rest).  (K,) in [0, 1].
+    """
+    idx = np.asarray(idx, dtype=int)
+    s = np.sign(extreme[idx])
+    P = np.abs(extreme[idx])
+    before = np.where(idx > 0, samples[np.maximum(idx - 1, 0)], 0.0)
+    a = np.sqrt(np.maximum(P - s * before, 0.0))
+    b = np.sqrt(np.maximum(P - s * samples[idx], 0.0))
+    total = a + b
+    return np.where(total > 0.0, a / np.where(total > 0.0, total, 1.0), 1.0)
 
 
 class NonlinearOutputs:
@@ -102,8 +139,12 @@ class NonlinearOutputs:
         self.index = {k: outputs.index(k) for k in self.limits}
         stops = list(self.subject.stop_outputs)
         self.peak_index = {k: stops.index(k) for k in self.limits if k in stops}
+        self.theta = np.asarray(theta, dtype=float).reshape(-1)
+        self.T = float(T)
         self.evaluations = 0
         self.seconds = 0.0
+        self.jacobian_rows = 0
+        self.jacobian_seconds = 0.0
         self.build_seconds = time.perf_counter() - t0
 
     def evaluate(self, u) -> NonlinearState:
@@ -120,9 +161,10 @@ class NonlinearOutputs:
         self.evaluations += 1
         self.seconds += time.perf_counter() - t0
         finite = bool(np.all(np.isfinite(clean)) and np.all(np.isfinite(pk)))
-        y, peak = {}, {}
+        y, peak, samples = {}, {}, {}
         for name, j in self.index.items():
             yk = clean[:, j]
+            samples[name] = yk
             if name in self.peak_index and finite:
                 prev = np.concatenate([[0.0], yk[:-1]])
                 sign = np.where(np.abs(yk) >= np.abs(prev), np.sign(yk), np.sign(prev))
@@ -130,7 +172,68 @@ class NonlinearOutputs:
             top = float(np.max(np.abs(yk))) if finite else np.inf
             y[name] = yk
             peak[name] = top
-        return NonlinearState(y, peak, finite)
+        return NonlinearState(y, peak, finite, samples)
+
+    def jacobian(self, u, state: NonlinearState, rows: dict) -> dict:
+        """The input Jacobian of the limited outputs' rows at u: name -> (len(rows[name]), N).
+
+        ``rows[name]`` are row indices k (the row of sample t = (k + 1) T, as in
+        ``state.y``).  The derivatives are those of the model's nonlinear closed loop
+        (reverse-mode AD of :class:`~oed.experiment.predictor.NonlinearPredictor`,
+        with the Pade delay of the design model); for an output with stops, row k
+        holds the interval extreme between samples k - 1 and k, and takes the
+        derivative of the extreme on the engine's substep grid (:data:`JACOBIAN_SUBSTEPS`
+        steps per sample: the derivative of max |y| there, by the envelope theorem
+        ``sign(y) dy/du`` at the substep end where it is reached).
+
+        Parameters
+        ----------
+        u : (N,) the input the state was simulated at (Nm)
+        state : NonlinearState  :meth:`evaluate` at u
+        rows : dict name -> (K_name,) int array
+        """
+        t0 = time.perf_counter()
+        u = np.asarray(u, dtype=float).reshape(-1)
+        engine = jacobian_engine(self.subject.model, u.size, self.T)
+        plan, sizes = [], {}
+        for name, idx in rows.items():
+            idx = np.asarray(idx, dtype=int).reshape(-1)
+            j = self.index[name]
+            if name in self.peak_index:
+                w = _extreme_position(state.samples[name], state.y[name], idx)
+                plan.append((j, idx, w))
+            else:
+                plan.append((j, idx, None))
+            sizes[name] = idx.size
+        J = self._rows(engine, u, plan) if sum(sizes.values()) else np.zeros((0, u.size))
+        out, o = {}, 0
+        for name, k in sizes.items():
+            out[name] = J[o:o + k]
+            o += k
+        self.jacobian_rows += o
+        self.jacobian_seconds += time.perf_counter() - t0
+        return out
+
+    def _rows(self, engine, u, plan) -> np.ndarray:
+        """The rows of ``plan`` [(output index, rows (K,), w (K,) or None)] in one AD call."""
+        outs, ks = [], []
+        for j, idx, w in plan:
+            outs.append(np.full(idx.size, j))
+            ks.append(idx)
+            if w is not None:                    # the samples before, for the interpolation
+                outs.append(np.full(idx.size, j))
+                ks.append(np.maximum(idx - 1, 0))
+        R = engine.input_jacobian_rows(self.theta, u, np.concatenate(outs), np.concatenate(ks))
+        parts, o = [], 0
+        for j, idx, w in plan:
+            end = R[o:o + idx.size]
+            o += idx.size
+            if w is not None:
+                before = np.where((idx > 0)[:, None], R[o:o + idx.size], 0.0)
+                o += idx.size
+                end = (1.0 - w)[:, None] * before + w[:, None] * end
+            parts.append(end)
+        return np.vstack(parts)
 
     def violations(self, state: NonlinearState) -> dict:
         """Per limited output: max(0, peak - effective limit) (inf if the loop diverged)."""

@@ -264,16 +264,40 @@ class SampleOutputs:
     def seconds(self) -> float:
         return sum(nl.seconds for nl in self.per_sample)
 
+    @property
+    def jacobian_rows(self) -> int:
+        return sum(nl.jacobian_rows for nl in self.per_sample)
+
+    @property
+    def jacobian_seconds(self) -> float:
+        return sum(nl.jacobian_seconds for nl in self.per_sample)
+
     def evaluate(self, u) -> NonlinearState:
         """Simulate u (N,) on every sample; one :class:`NonlinearState` over all their outputs."""
-        y, peak, finite = {}, {}, True
+        y, peak, samples, finite = {}, {}, {}, True
         for k, nl in enumerate(self.per_sample):
             st = nl.evaluate(u)
             finite = finite and st.finite
             for n in nl.limits:
                 key = sample_name(n, k)
                 y[key], peak[key] = st.y[n], st.peak[n]
-        return NonlinearState(y, peak, finite)
+                samples[key] = st.samples[n] if st.samples is not None else st.y[n]
+        return NonlinearState(y, peak, finite, samples)
+
+    def jacobian(self, u, state: NonlinearState, rows: dict) -> dict:
+        """The input Jacobian of the rows ``rows`` (name ``a1[k]`` -> row indices) on each
+        sample's nonlinear loop (:meth:`.nonlinear_limits.NonlinearOutputs.jacobian`)."""
+        out = {}
+        for k, nl in enumerate(self.per_sample):
+            mine = {n: rows[sample_name(n, k)] for n in nl.limits if sample_name(n, k) in rows}
+            if not mine:
+                continue
+            sub = NonlinearState({n: state.y[sample_name(n, k)] for n in nl.limits},
+                                 {n: state.peak[sample_name(n, k)] for n in nl.limits},
+                                 state.finite,
+                                 {n: state.samples[sample_name(n, k)] for n in nl.limits})
+            out.update({sample_name(n, k): J for n, J in nl.jacobian(u, sub, mine).items()})
+        return out
 
     def violations(self, state: NonlinearState) -> dict:
         """Per output of every sample: max(0, peak - limit); inf only for the outputs of

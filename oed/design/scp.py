@@ -18,25 +18,35 @@ At the iterate ``u_bar``:
    and with the nonlinear check (:mod:`.nonlinear_limits`, the default of a study)
    the output limits on the noise-free nonlinear closed loop -- and lowers
    the true criterion; otherwise the radius is halved and the QP solved
-   again.  With the nonlinear check the output rows of step 1 are the linear
-   rows shifted by the nonlinear-minus-linear outputs at ``u_bar`` (exact at
-   d = 0, first order in d; for an output with stops the row of sample k
-   takes the extreme of the trajectory over the interval ending at k, so the
-   overshoot between samples is shifted row by row), and, after a candidate
-   failed the check, tightened by the violation it showed (halved again after
-   every accepted step); a rejected candidate also moves the shift to its own
-   nonlinear-minus-linear difference (a second-order correction).  The rows
-   keep the linear model's gradient, which differs from the nonlinear loop's
-   by some 10 % at these amplitudes, so once the iterate sits on a nonlinear
-   limit the accepted steps become tiny: the run then stops with status
-   ``stalled_at_nonlinear_limit`` when the criterion moved by less than
-   ``optimality_tolerance`` (relative) over the last :data:`STALL_WINDOW`
-   accepted steps (feasible, at a somewhat lower trace F than the linear
-   design reaches when it ignores the nonlinear outputs).
+   again.  With the nonlinear check the output rows are those of the
+   nonlinear loop: rows near activity (nonlinear ``|y| >= NEAR_ACTIVE``
+   times the limit, at most :data:`NEAR_ROWS`, nearest first) model
+   ``y_nl(u_bar + d) ~ y_nl(u_bar) + J d`` with ``J`` the input Jacobian of
+   the model's nonlinear closed loop at ``u_bar`` by algorithmic
+   differentiation (:meth:`.nonlinear_limits.NonlinearOutputs.jacobian`;
+   for an output with stops the row of sample k is the trajectory's extreme
+   over the interval ending at k, differentiated where it is reached); the
+   other rows, which cannot become active at first order, keep the linear
+   rows shifted by the nonlinear-minus-linear outputs.  Rows aim at
+   ``(1 - ROW_GAMMA)`` times their limit, the check accepts up to the limit.
+   A candidate that the check rejects teaches the rows what it showed: the
+   rows it violated join the near-active set (constraint generation), the
+   near-active rows get Broyden's rank-one secant update along the step (so
+   they reproduce the candidate exactly; the update is kept for that row
+   at later iterates, as a correction of the design model's Jacobian
+   against the exact-delay subject), and the QP is solved once more at the
+   same radius (a second-order correction) before the radius is halved.
+   Should the criterion still move by less than ``optimality_tolerance``
+   (relative) over :data:`STALL_WINDOW` accepted steps after a rejection,
+   the run stops as ``stalled`` -- a failure to converge, reported as such
+   (:attr:`DesignResult.converged` is False).
 4. Stop rule ``optimality`` (default): stop when the decrease that the QP
    predicts at the full step bound, ``-g^T d / |J|``, is below
-   ``optimality_tolerance`` -- a stationarity measure of the linearized
-   problem, which does not stop while J still moves slowly.  Stop rule
+   ``optimality_tolerance`` -- the criticality measure of the linearized
+   problem (zero exactly at a KKT point of it; with the nonlinear check the
+   linearization of the nonlinear-constrained problem, its active rows
+   carrying the nonlinear loop's Jacobian), which does not stop while J
+   still moves slowly.  Stop rule
    ``relative_change`` (the paper's): stop when ``|J_new - J_old| / |J_old|
    < E_stop``.  Either way at most ``max_iterations``; the reason is reported.
 5. Step bound: fixed at ``step_bound`` (the paper's), or with
@@ -64,6 +74,15 @@ log = logging.getLogger(__name__)
 #: With the nonlinear check: stop as stalled when J moved by less than the optimality
 #: tolerance (relative) over this many accepted steps after the check rejected a candidate.
 STALL_WINDOW = 5
+
+#: With the nonlinear check, a row is "near activity" when its nonlinear |y| is at least
+#: this fraction of its limit: its QP row is the nonlinear loop's input Jacobian.
+NEAR_ACTIVE = 0.9
+
+#: At most this many near-active rows get the nonlinear Jacobian at an iterate (those
+#: nearest their limits; rows a rejected candidate violated first).  The others keep the
+#: linear rows shifted to the nonlinear outputs.
+NEAR_ROWS = 48
 
 
 @dataclass
@@ -135,7 +154,8 @@ class DesignResult:
     see :func:`.multistart.run_multistart` (None for a single start);
     ``outputs``: per limited output its limit, margin, linear and nonlinear
     peak (:meth:`.problem.DesignProblem.output_summary`); ``nonlinear``: the
-    nonlinear check's counters (None without it).
+    nonlinear check's counters (None without it), with ``jacobian_rows`` (rows
+    differentiated on the nonlinear loop) and ``jacobian_seconds``.
     """
 
     u: np.ndarray
@@ -164,9 +184,18 @@ class DesignResult:
     def ratio(self) -> float:
         return self.trace_F / self.trace_F0
 
+    @property
+    def converged(self) -> bool:
+        """True only for the first-order optimality stop (status ``converged``): the
+        criticality measure held to the tolerance, with the nonlinear loop's Jacobian on
+        the rows near activity when the outputs are checked on it.  ``stalled``,
+        ``step_too_small`` and ``max_iterations`` are failures to converge."""
+        return self.status == "converged"
+
     def summary(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k not in ("u", "history")}
         d["ratio"] = self.ratio
+        d["converged"] = self.converged
         if not np.isfinite(self.optimality):        # not measured (paper's rule, Ipopt)
             d["optimality"] = None
         return d
@@ -219,6 +248,10 @@ class _Iterate:
     rejections : int, candidates the nonlinear check rejected
     qp_time : float, seconds spent in the QPs
     shrinks : int, halvings of the step radius
+    near : dict name -> (rows (K,) int, J (K, N)): the rows near activity at u and their
+        input Jacobian on the nonlinear loop (the QP rows; :data:`NEAR_ACTIVE`)
+    corr : dict (name, row) -> (N,), what the secant updates added to a row's Jacobian
+        (the design model's error against the checked subject), kept across iterates
     """
 
     u: np.ndarray
@@ -235,6 +268,8 @@ class _Iterate:
     rejections: int = 0
     qp_time: float = 0.0
     shrinks: int = 0
+    near: dict = field(default_factory=dict)
+    corr: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -291,19 +326,26 @@ class _Run:
         # output limits that no input in the box can reach are dropped for good
         self.live = live_outputs(problem)
         self.nl = nl = problem.nonlinear
-        self.nl_start = (nl.evaluations, nl.seconds) if nl is not None else (0, 0.0)
+        self.nl_start = (nl.evaluations, nl.seconds, getattr(nl, "jacobian_rows", 0),
+                         getattr(nl, "jacobian_seconds", 0.0)) if nl is not None \
+            else (0, 0.0, 0, 0.0)
         state = problem.nonlinear_state(u)           # the nonlinear outputs at the iterate
         backoff = {c.name: 0.0 for c in self.live}
         shift = self.correction(u, state) if state is not None else {}
         A_fixed = np.vstack([c.G for c in self.live]) if self.live else np.zeros((0, problem.N))
-        m_var = cons.autocorr.max_lag if cons.autocorr is not None else 0
+        self.m_band = cons.autocorr.max_lag if cons.autocorr is not None else 0
+        # rows near activity take the nonlinear loop's Jacobian: NEAR_ROWS parameter rows
+        self.k_max = NEAR_ROWS if (state is not None and self.live
+                                   and hasattr(nl, "jacobian")) else 0
         # the problem poses the QP of its linear model g (a gradient, or e.g. a robust
         # design's pieces)
-        self.qp = problem.step_qp(A_fixed, m_var, opt.solver)
+        self.qp = problem.step_qp(A_fixed, self.m_band + self.k_max, opt.solver)
         self.margin = self.qp.backend.margin if opt.margin is None else opt.margin
         self.r_ref = opt.step_bound                  # the "full" step bound of the stop rule
         self.r_max = max(opt.max_step_bound, self.r_ref) if opt.adaptive_step else self.r_ref
         self.x = _Iterate(u, J, g, F, state, shift, backoff, self.r_ref, history)
+        if self.k_max:
+            self.x.near = self.near_rows(u, state)
 
     def run(self) -> DesignResult:
         """Iterate until a stop rule holds; the result at the last accepted iterate."""
@@ -363,9 +405,71 @@ class _Run:
                         for c in self.live]
             fixed = (np.concatenate([r[1] for r in rows]),
                      np.concatenate([r[2] for r in rows])) if rows else None
+            if self.k_max:
+                var = self.with_near_rows(var, fixed)
             return self.qp.solve(lin.gn, self.opt.prox / radius, lbd, ubd, fixed, var)
         finally:
             x.qp_time += time.perf_counter() - tq
+
+    # ------------------------------------------------------------------ rows near activity
+    def near_rows(self, u, state, first=None) -> dict:
+        """The rows near activity at u and their input Jacobian on the nonlinear loop.
+
+        Rows with ``|y_nl| >= NEAR_ACTIVE * limit`` (and the rows ``first``, name ->
+        indices, that a rejected candidate violated), at most :data:`NEAR_ROWS`, nearest
+        their limits first.  Returns name -> (rows (K,), J (K, N)).
+        """
+        picks = []
+        for c in self.live:
+            y = state.y[c.name]
+            if not np.all(np.isfinite(y)):
+                continue
+            ratio = np.abs(y) / c.limit
+            idx = np.flatnonzero(ratio >= NEAR_ACTIVE)
+            extra = np.asarray((first or {}).get(c.name, ()), dtype=int)
+            picks += [(1, ratio[k], c.name, int(k)) for k in np.setdiff1d(extra, idx)]
+            picks += [(0, ratio[k], c.name, int(k)) for k in idx]
+        picks.sort(key=lambda t: (-t[0], -t[1], t[2], t[3]))
+        rows: dict = {}
+        for _, _, name, k in picks[:self.k_max]:
+            rows.setdefault(name, []).append(k)
+        rows = {n: np.array(sorted(v), dtype=int) for n, v in rows.items()}
+        J = self.nl.jacobian(u, state, rows) if rows else {}
+        for n in rows:
+            for i, k in enumerate(rows[n]):
+                if (n, int(k)) in self.x.corr:
+                    J[n][i] += self.x.corr[(n, int(k))]
+        return {n: (rows[n], J[n]) for n in rows}
+
+    def with_near_rows(self, var, fixed):
+        """The parameter rows: the band's, then the near-active rows (padded to NEAR_ROWS).
+
+        A near-active row models ``y_nl(u + d) ~ y_nl(u) + J d`` (J: (K, N), the nonlinear
+        loop's input Jacobian); its linear row is freed (infinite bounds).
+        """
+        x, N = self.x, self.problem.N
+        A = np.zeros((self.k_max, N))
+        lo, hi = np.full(self.k_max, -np.inf), np.full(self.k_max, np.inf)
+        flo, fhi = fixed[0].copy(), fixed[1].copy()
+        offset = {c.name: i * N for i, c in enumerate(self.live)}
+        o = 0
+        for c in self.live:
+            if c.name not in x.near:
+                continue
+            ks, J = x.near[c.name]
+            y = x.nonlinear.y[c.name][ks]
+            # the rows aim at (1 - ROW_GAMMA) L less the back-off, the check accepts up to L;
+            # a row already beyond that target may only not move outwards (d = 0 feasible)
+            L = c.limit * (1.0 - self.margin)
+            L = np.maximum(L - x.backoff[c.name] - ROW_GAMMA * c.limit, np.minimum(np.abs(y), L))
+            A[o:o + ks.size] = J
+            lo[o:o + ks.size], hi[o:o + ks.size] = -L - y, L - y
+            flo[offset[c.name] + ks], fhi[offset[c.name] + ks] = -np.inf, np.inf
+            o += ks.size
+        fixed[0][:], fixed[1][:] = flo, fhi
+        if var is None:
+            return A, lo, hi
+        return np.vstack([var[0], A]), np.concatenate([var[1], lo]), np.concatenate([var[2], hi])
 
     def optimality(self, lin: _Linearization, d, radius: float) -> bool:
         """Update ``chi`` from the first step d (N,) of an iterate; True below the tolerance.
@@ -393,7 +497,7 @@ class _Run:
         """
         x, opt = self.x, self.opt
         radius = x.radius0 if opt.adaptive_step else self.r_ref
-        converged = False
+        converged, retried = False, False
         lin = self.linearize()
         for k in range(opt.max_shrinks + 1):
             try:
@@ -407,11 +511,20 @@ class _Run:
                 cand = self.candidate(it, lin, d)
                 if self.acceptable(cand, radius):
                     return cand, radius, converged
+                if self.k_max and cand.nonlinear is not None and not retried:
+                    # the nonlinear check rejected it: the rows now hold what it showed
+                    # (secant update); the second-order correction retries the same radius
+                    retried = True
+                    log.debug("iteration %d: candidate rejected (violation %.3g); "
+                              "second-order correction at radius %.3g", it, cand.violation,
+                              radius)
+                    continue
                 log.debug("iteration %d: candidate rejected (violation %.3g, dJ %.3g); "
                           "radius %.3g -> %.3g", it, cand.violation, cand.J - x.J, radius,
                           radius / 2)
             radius /= 2
             x.shrinks += 1
+            retried = False
         return None, radius, converged
 
     def candidate(self, it: int, lin: _Linearization, d) -> _Candidate:
@@ -457,9 +570,58 @@ class _Run:
             for name, amount in nv.items():
                 if amount > 0.0 and name in x.backoff and name in sane:
                     x.backoff[name] = max(x.backoff[name], 0.5 * amount)
+            if self.k_max:
+                self.secant_rows(v, sv)
+                self.learn_rows(sv)
             log.debug("iteration %d: nonlinear outputs beyond their limits: %s",
                       it, {k: f"{a:.3g}" for k, a in nv.items() if a > 0})
         return viol
+
+    def secant_rows(self, v, sv) -> None:
+        """Broyden's rank-one update of the near-active rows along the rejected step
+        d = v - u: each row then reproduces the nonlinear outputs sv at v exactly,
+        ``y(u) + J d = y_nl(v)``.  Between the samples (outputs with stops) the extreme
+        moves with the rows' end-sample Jacobian only to first order; the update takes
+        up what the candidate showed, at this iterate only (the next one recomputes J)."""
+        x = self.x
+        d = v - x.u
+        dd = float(d @ d)
+        if dd <= 0.0:
+            return
+        for name, (ks, J) in x.near.items():
+            y1 = sv.y[name][ks]
+            if not np.all(np.isfinite(y1)) or sv.peak[name] > SOC_TRUST * self.nl.limits[name]:
+                continue
+            e = y1 - x.nonlinear.y[name][ks] - J @ d
+            step = np.outer(e, d) / dd
+            x.near[name] = (ks, J + step)
+            for i, k in enumerate(ks):
+                key = (name, int(k))
+                x.corr[key] = x.corr.get(key, 0.0) + step[i]
+
+    def learn_rows(self, sv) -> None:
+        """Rows that the rejected candidate's nonlinear outputs sv violated and that are not
+        yet near-active rows at u join them (constraint generation on the nonlinear rows)."""
+        x, nl = self.x, self.nl
+        first = {}
+        for c in self.live:
+            y = sv.y.get(c.name)
+            if y is None or not np.all(np.isfinite(y)) or sv.peak[c.name] > SOC_TRUST * c.limit:
+                continue
+            bad = np.flatnonzero(np.abs(y) > nl.limits[c.name])
+            have = x.near[c.name][0] if c.name in x.near else np.zeros(0, int)
+            new = np.setdiff1d(bad, have)
+            if new.size:
+                first[c.name] = np.union1d(new, have)
+        if first:
+            old = x.near
+            x.near = self.near_rows(x.u, x.nonlinear, first)
+            for name, (ks, J) in x.near.items():       # keep what the secant updates learnt
+                if name in old:
+                    pos = {int(k): i for i, k in enumerate(old[name][0])}
+                    for i, k in enumerate(ks):
+                        if int(k) in pos:
+                            J[i] = old[name][1][pos[int(k)]]
 
     def acceptable(self, cand: _Candidate, radius: float) -> bool:
         """Feasible (exactly), J not increased, and within the step bound."""
@@ -476,6 +638,8 @@ class _Run:
             x.nonlinear = cand.nonlinear
             x.shift = self.correction(x.u, x.nonlinear)
             x.backoff = {k: 0.5 * b for k, b in x.backoff.items()}
+            if self.k_max:
+                x.near = self.near_rows(x.u, x.nonlinear)
         step = float(np.max(np.abs(cand.d)))
         row = _row(it, x.J, x.F, step, self.cons, x.u, self.t0, radius, x.chi)
         x.history.append(row)
@@ -502,7 +666,7 @@ class _Run:
             if abs(x.J - J_then) <= opt.optimality_tolerance * max(abs(x.J), 1e-300):
                 # pinned on a nonlinear limit: the shifted rows no longer predict the
                 # loop well enough for any step of useful size (see the module docstring)
-                return "stalled_at_nonlinear_limit"
+                return "stalled"
         if opt.stop_rule == "relative_change" and rel < opt.stop_tolerance:
             return "converged"
         if converged:
@@ -518,7 +682,10 @@ class _Run:
         if nl is not None:
             nl_info = {"evaluations": nl.evaluations - self.nl_start[0],
                        "seconds": nl.seconds - self.nl_start[1], "rejections": x.rejections,
-                       "backoff": x.backoff, "live_outputs": [c.name for c in self.live]}
+                       "backoff": x.backoff, "live_outputs": [c.name for c in self.live],
+                       "jacobian_rows": getattr(nl, "jacobian_rows", 0) - self.nl_start[2],
+                       "jacobian_seconds": getattr(nl, "jacobian_seconds", 0.0)
+                       - self.nl_start[3]}
             log.info("nonlinear check: %d simulations (%.2f s), %d candidates rejected by it",
                      nl_info["evaluations"], nl_info["seconds"], x.rejections)
         log.info("successive QP (%s) stopped: %s after %d iterations, %.2f s (QP %.2f s); "
