@@ -12,7 +12,7 @@ MODEL_FIELD := $(shell sed -nE "s/^model:[[:space:]]*[\"']?([^\"'[:space:]\#]+).
 MODEL  := $(if $(filter /%,$(MODEL_FIELD)),$(MODEL_FIELD),$(dir $(STUDY))$(MODEL_FIELD))
 SRC    := $(shell find oed -name '*.py')
 
-.PHONY: all test docs bench bench-robust sequential population population-bound clean model fim prelim design trials table
+.PHONY: all test test-slow docs bench bench-robust sequential population population-bound clean model fim prelim design trials table
 
 # the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
 all: model fim table
@@ -23,8 +23,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# the tests (a few minutes); `make test-slow` runs the end-to-end ones (marked slow), CI both
 test: $(STAMP)
-	MPLBACKEND=Agg $(PY) -m pytest -q -n auto
+	MPLBACKEND=Agg $(PY) -m pytest -q -n auto -m "not slow"
+
+test-slow: $(STAMP)
+	MPLBACKEND=Agg $(PY) -m pytest -q -n auto -m slow
 
 # the documentation site (docs/, mkdocs.yml) into site/; the docs extra is installed once
 DOCS_STAMP := $(VENV)/.docs-installed
