@@ -72,7 +72,7 @@ from oed.fastcall import FastCall
 from oed.experiment.maps import _noise_whitener, output_groups
 from oed.model.closed_loop import ClosedLoopModel
 
-__all__ = ["NonlinearPredictor", "cache_dir", "compiled", "compile_default"]
+__all__ = ["NonlinearPredictor", "cache_dir", "compiled", "compile_default", "lawson_rk4"]
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +136,29 @@ def compiled(fun: ca.Function, enabled: bool = True) -> ca.Function:
                 return fun
             log.info("compiled %s in %.1f s -> %s", fun.name(), time.perf_counter() - t0, lib)
     return ca.external(fun.name(), str(lib))
+
+
+def lawson_rk4(g, x, u, h: float, Eh, Gh, Eh2, Gh2):
+    """One integrating-factor RK4 step of length h (the scheme of the module docstring).
+
+    Parameters
+    ----------
+    g : callable x -> the remainder f(x, u) - A x - B u at the held input (CasADi)
+    x : (n,) state at the start of the step;  u : the held input
+    h : step (s)
+    Eh, Gh, Eh2, Gh2 : the zero-order-hold maps (E_t, G_t) for t = h and t = h / 2
+
+    Returns
+    -------
+    (n,) the state after the step (same CasADi type as x)
+    """
+    xa = ca.mtimes(Eh2, x) + Gh2 * u
+    xb = ca.mtimes(Eh, x) + Gh * u
+    k1 = g(x)
+    k2 = g(xa + 0.5 * h * ca.mtimes(Eh2, k1))
+    k3 = g(xa + 0.5 * h * k2)
+    k4 = g(xb + h * ca.mtimes(Eh2, k3))
+    return xb + h / 6.0 * (ca.mtimes(Eh, k1) + 2.0 * ca.mtimes(Eh2, k2 + k3) + k4)
 
 
 class NonlinearPredictor:
@@ -214,13 +237,7 @@ class NonlinearPredictor:
         h = self.T / self.substeps
         xk = x
         for _ in range(self.substeps):
-            xa = ca.mtimes(Eh2, xk) + Gh2 * u
-            xb = ca.mtimes(Eh, xk) + Gh * u
-            k1 = g(xk, u, th)
-            k2 = g(xa + 0.5 * h * ca.mtimes(Eh2, k1), u, th)
-            k3 = g(xa + 0.5 * h * k2, u, th)
-            k4 = g(xb + h * ca.mtimes(Eh2, k3), u, th)
-            xk = xb + h / 6.0 * (ca.mtimes(Eh, k1) + 2.0 * ca.mtimes(Eh2, k2 + k3) + k4)
+            xk = lawson_rk4(lambda xx: g(xx, u, th), xk, u, h, Eh, Gh, Eh2, Gh2)
         return ca.Function("nl_step", [x, u, th, Eh, Gh, Eh2, Gh2], [xk, hy(xk, u, th)])
 
     def _build(self):
