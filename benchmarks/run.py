@@ -123,6 +123,42 @@ def worker_design(study_path: str, method: str, setting: str = "paper",
     return out
 
 
+def worker_nonlinear_baseline(study_path: str, theta_source: str) -> dict:
+    """The design as `oed design` runs it (multistart successive QP) and the Ipopt baseline
+    from the same starts, both on the nonlinear output limits, checked on the virtual
+    subject (1 ms peaks); at the nominal or at results/.../prelim/theta_hat.json."""
+    t0 = time.perf_counter()
+    import numpy as np
+
+    from oed.app.config import load_study
+    from oed.design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run_multistart,
+                            solve_qcqp, successive_qp)
+    from oed.experiment.setup import Experiment
+
+    study = load_study(study_path)
+    exp = Experiment.from_study(study)
+    if theta_source == "nominal":
+        theta = np.asarray(study.model.nominal, dtype=float)
+    else:
+        est = json.loads(Path(theta_source).read_text())["theta"]
+        theta = np.array([est[k] for k in study.model.names], dtype=float)
+    problem = build_problem(exp.maps.at(theta), study.design, exp.baseline())
+    starts = prbs_starts(problem, study.prbs, study.design.multistart)
+    out = {"N": study.N, "setup": time.perf_counter() - t0, "starts": len(starts)}
+    for name, solve, opts in (("scp", successive_qp, SCPOptions.from_config(study.design)),
+                              ("ipopt", solve_qcqp, QCQPOptions())):
+        t1 = time.perf_counter()
+        res = run_multistart(problem, solve, opts, starts)
+        ms = res.multistart
+        out[name] = {"wall": time.perf_counter() - t1, "ratio": res.ratio,
+                     "ratios": ms["ratios"], "iterations": ms["iterations"],
+                     "seconds": ms["seconds"], "status": ms["status"],
+                     "max_violation": ms["max_violation"],
+                     "best_violation": max(problem.violations(res.u).values()),
+                     "nonlinear": res.nonlinear if name == "ipopt" else None}
+    return out
+
+
 def growth_exponent(points) -> float:
     """Slope of log(time per iteration) against log N (least squares); nan if < 2 points."""
     import numpy as np
@@ -248,18 +284,45 @@ def _design_section(args, sizes: list, studies: dict) -> None:
                   + ", ".join(f"{lab} {x:.4f}" for lab, x in zip(ms["labels"], ms["ratios"])))
 
 
+def _nonlinear_baseline_section(args) -> None:
+    """The successive QP against Ipopt on the same nonlinear-limit problem (reference study,
+    N = 300), at the nominal and at the preliminary theta_hat."""
+    print()
+    print(f"== successive QP vs Ipopt on the nonlinear output limits (reference study, "
+          f"multistart as `oed design`; cap {args.cap:g} s per theta) ==")
+    print(f"{'theta':>9} {'method':>6} {'wall(s)':>8} {'ratio':>7} {'iters per start':>16} "
+          f"{'VS viol':>8}  status")
+    theta_hat = ROOT / "results" / "priess2015" / "prelim" / "theta_hat.json"
+    for label, source in (("nominal", "nominal"), ("theta_hat", str(theta_hat))):
+        r = run_sub(["nonlinear_baseline", str(STUDY), source], args.cap)
+        if "error" in r:
+            print(f"{label:>9} {r['error']}")
+            continue
+        for name in ("scp", "ipopt"):
+            q = r[name]
+            its = "/".join(str(i) for i in q["iterations"])
+            print(f"{label:>9} {name:>6} {q['wall']:8.1f} {q['ratio']:7.3f} {its:>16} "
+                  f"{max(q['max_violation']):8.2g}  {', '.join(sorted(set(q['status'])))}")
+        nl = r["ipopt"]["nonlinear"] or {}
+        print(f"{'':>9} ipopt rows {nl.get('rows')}, {nl.get('solves')} solve(s) of the best "
+              f"start, back-off {nl.get('backoff')}, fine-grid overshoot bound "
+              f"{nl.get('overshoot_bound')}")
+        sys.stdout.flush()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true", help="N = 150 and 300 only")
     ap.add_argument("--cap", type=float, default=300.0, help="time cap per run (s)")
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="override the N list")
-    ap.add_argument("--only", choices=["maps", "memory", "design", "robust"],
+    ap.add_argument("--only", choices=["maps", "memory", "design", "robust", "ipopt"],
                     help="run one section only")
     args = ap.parse_args()
     if args.worker:
         kind, *rest = args.worker
-        res = {"maps": worker_maps, "memory": worker_memory}.get(kind, worker_design)(*rest)
+        res = {"maps": worker_maps, "memory": worker_memory,
+               "nonlinear_baseline": worker_nonlinear_baseline}.get(kind, worker_design)(*rest)
         print(json.dumps(res))
         return
 
@@ -277,6 +340,8 @@ def main() -> None:
             _memory_section(args, studies, tmp)
         if args.only in (None, "design"):
             _design_section(args, sizes, studies)
+        if args.only in (None, "ipopt"):
+            _nonlinear_baseline_section(args)
 
 
 if __name__ == "__main__":

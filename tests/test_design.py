@@ -122,7 +122,7 @@ def test_linearization_majorizes_T_criterion(small):
 
 
 def test_qcqp_baseline_is_feasible_and_improves(small):
-    problem = _problem(small)
+    problem = _problem(small, nonlinear=False)   # the nonlinear rows: test_qcqp_nonlinear.py
     q = solve_qcqp(problem)
     assert q.status == "Solve_Succeeded"
     assert max(q.max_violation.values()) == 0.0

@@ -237,8 +237,13 @@ class NonlinearTrajectory:
         J = ca.vertcat(*[ca.reshape(D[i, :], N, N).T for i in range(r)])
         jac = compiled(ca.Function("nl_design_jac", [U, *csym], [ca.vec(R2.T), J]),
                        self._compile)
-        self._values = ca.Function("nl_design_values_at", [U], values(U, *consts))
-        self._jac = ca.Function("nl_design_jac_at", [U], jac(U, *consts))
+        v_at, J_at = jac(U, *consts)
+        self._jac = ca.Function("nl_design_jac_at", [U], [v_at, J_at])
+        # the rows as a Function whose derivatives are the compiled Jacobian (for Ipopt)
+        nominal = ca.MX.sym("rows", v_at.shape[0])
+        jac_at = ca.Function("jac_nl_design_rows", [U, nominal], [J_at])
+        self._values = ca.Function("nl_design_rows", [U], [values(U, *consts)[0]],
+                                   {"custom_jacobian": jac_at, "jac_penalty": 0})
         # numeric calls on numpy buffers (no DM conversion of the (m, N) Jacobian)
         self._consts = [np.array(c) for c in consts]
         self._fast_values, self._fast_jac = FastCall(values), FastCall(jac)
@@ -257,7 +262,7 @@ class NonlinearTrajectory:
     # ------------------------------------------------------------------ numeric
     def casadi_values(self, u) -> ca.MX:
         """The stacked rows as a CasADi expression of u (N,) (MX)."""
-        return self._values(ca.reshape(u, 1, self.N))[0]
+        return self._values(ca.reshape(u, 1, self.N))
 
     def casadi_jacobian(self, u):
         """(rows (m,), Jacobian (m, N)) as CasADi expressions of u (N,) (MX)."""
