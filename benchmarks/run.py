@@ -9,9 +9,11 @@ The design solvers run in two settings: ``paper`` (fixed step bound 0.5 Nm,
 stop on the relative change of J below E_stop = 1e-3, as in the paper) and
 ``default`` (the study's: optimality stop rule, adaptive step bound).  The
 growth exponent is the least-squares slope of log(time per iteration)
-against log N.
+against log N.  The ``ipopt`` section runs the reference study's design as
+``oed design`` does and the Ipopt baseline from the same starts, both on the
+nonlinear output limits, at the nominal and at the preliminary theta_hat.
 
-    python benchmarks/run.py [--quick] [--cap SECONDS] [--sizes N ...]
+    python benchmarks/run.py [--quick] [--cap SECONDS] [--sizes N ...] [--only SECTION]
 """
 from __future__ import annotations
 
@@ -289,12 +291,12 @@ def _nonlinear_baseline_section(args) -> None:
     N = 300), at the nominal and at the preliminary theta_hat."""
     print()
     print(f"== successive QP vs Ipopt on the nonlinear output limits (reference study, "
-          f"multistart as `oed design`; cap {args.cap:g} s per theta) ==")
+          f"multistart as `oed design`; cap {args.ipopt_cap:g} s per theta) ==")
     print(f"{'theta':>9} {'method':>6} {'wall(s)':>8} {'ratio':>7} {'iters per start':>16} "
           f"{'VS viol':>8}  status")
     theta_hat = ROOT / "results" / "priess2015" / "prelim" / "theta_hat.json"
     for label, source in (("nominal", "nominal"), ("theta_hat", str(theta_hat))):
-        r = run_sub(["nonlinear_baseline", str(STUDY), source], args.cap)
+        r = run_sub(["nonlinear_baseline", str(STUDY), source], args.ipopt_cap)
         if "error" in r:
             print(f"{label:>9} {r['error']}")
             continue
@@ -315,6 +317,8 @@ def main() -> None:
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true", help="N = 150 and 300 only")
     ap.add_argument("--cap", type=float, default=300.0, help="time cap per run (s)")
+    ap.add_argument("--ipopt-cap", type=float, default=3600.0,
+                    help="time cap of each theta of the `ipopt` section (s)")
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="override the N list")
     ap.add_argument("--only", choices=["maps", "memory", "design", "robust", "ipopt"],
                     help="run one section only")
