@@ -290,26 +290,34 @@ def _nonlinear_baseline_section(args) -> None:
     """The successive QP against Ipopt on the same nonlinear-limit problem (reference study,
     N = 300), at the nominal and at the preliminary theta_hat."""
     print()
-    print(f"== successive QP vs Ipopt on the nonlinear output limits (reference study, "
-          f"multistart as `oed design`; cap {args.ipopt_cap:g} s per theta) ==")
+    print(f"== successive QP vs Ipopt on the nonlinear output limits (reference study at "
+          f"N = {args.ipopt_n}, multistart as `oed design`; cap {args.ipopt_cap:g} s per "
+          f"theta) ==")
     print(f"{'theta':>9} {'method':>6} {'wall(s)':>8} {'ratio':>7} {'iters per start':>16} "
           f"{'VS viol':>8}  status")
     theta_hat = ROOT / "results" / "priess2015" / "prelim" / "theta_hat.json"
-    for label, source in (("nominal", "nominal"), ("theta_hat", str(theta_hat))):
-        r = run_sub(["nonlinear_baseline", str(STUDY), source], args.ipopt_cap)
-        if "error" in r:
-            print(f"{label:>9} {r['error']}")
-            continue
-        for name in ("scp", "ipopt"):
-            q = r[name]
-            its = "/".join(str(i) for i in q["iterations"])
-            print(f"{label:>9} {name:>6} {q['wall']:8.1f} {q['ratio']:7.3f} {its:>16} "
-                  f"{max(q['max_violation']):8.2g}  {', '.join(sorted(set(q['status'])))}")
-        nl = r["ipopt"]["nonlinear"] or {}
-        print(f"{'':>9} ipopt rows {nl.get('rows')}, {nl.get('solves')} solve(s) of the best "
-              f"start, back-off {nl.get('backoff')}, fine-grid overshoot bound "
-              f"{nl.get('overshoot_bound')}")
-        sys.stdout.flush()
+    with tempfile.TemporaryDirectory() as tmp:
+        study = STUDY if args.ipopt_n == 300 else study_for(args.ipopt_n, Path(tmp))
+        for label, source in (("nominal", "nominal"), ("theta_hat", str(theta_hat))):
+            r = run_sub(["nonlinear_baseline", str(study), source], args.ipopt_cap)
+            _nonlinear_baseline_rows(label, r)
+
+
+def _nonlinear_baseline_rows(label: str, r: dict) -> None:
+    """The two rows (successive QP, Ipopt) of one theta of the `ipopt` section."""
+    if "error" in r:
+        print(f"{label:>9} {r['error']}")
+        return
+    for name in ("scp", "ipopt"):
+        q = r[name]
+        its = "/".join(str(i) for i in q["iterations"])
+        print(f"{label:>9} {name:>6} {q['wall']:8.1f} {q['ratio']:7.3f} {its:>16} "
+              f"{max(q['max_violation']):8.2g}  {', '.join(sorted(set(q['status'])))}")
+    nl = r["ipopt"]["nonlinear"] or {}
+    print(f"{'':>9} ipopt rows {nl.get('rows')}, {nl.get('solves')} solve(s) of the best "
+          f"start, back-off {nl.get('backoff')}, fine-grid overshoot bound "
+          f"{nl.get('overshoot_bound')}")
+    sys.stdout.flush()
 
 
 def main() -> None:
@@ -319,6 +327,8 @@ def main() -> None:
     ap.add_argument("--cap", type=float, default=300.0, help="time cap per run (s)")
     ap.add_argument("--ipopt-cap", type=float, default=3600.0,
                     help="time cap of each theta of the `ipopt` section (s)")
+    ap.add_argument("--ipopt-n", type=int, default=300,
+                    help="samples of the `ipopt` section (300: the reference study itself)")
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="override the N list")
     ap.add_argument("--only", choices=["maps", "memory", "design", "robust", "ipopt"],
                     help="run one section only")
