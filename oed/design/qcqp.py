@@ -178,6 +178,7 @@ def _nonlinear_nlp(problem: DesignProblem, traj: NonlinearTrajectory, Quu, J0, o
     g_band = ca.vertcat(*band) if band is not None else ca.MX(0, 1)
     nb = g_band.numel()
     vals, J_out = traj.casadi_jacobian(u)
+    J_out = ca.project(J_out, traj.sparsity)   # causal: a lower triangle per output block
     g = ca.vertcat(g_band, traj.casadi_values(u))
     p = ca.MX.sym("p", 0)
     jac_g = ca.Function("jac_g", [u, p], [ca.vertcat(g_band, vals),
