@@ -1,2 +1,2 @@
 """oed: time-domain optimal experiment design for human postural control."""
-__version__ = "0.2.0"
+__version__ = "0.3.0"

@@ -34,7 +34,7 @@ design:
   output_margin: {a1: 0.005, a2: 0.005}   # rad: room below the stops on the nonlinear subject
                               # for theta_hat's error (the design's theta is not the subject)
   max_iterations: 200
-  qcqp_baseline: true
+  qcqp_baseline: false        # Ipopt on the same problem stands beside it in `make bench`
 trials:
   prelim_trials: 10
   paper_trials: 10

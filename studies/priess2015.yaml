@@ -34,7 +34,7 @@ design:
   output_margin: {a1: 0.02, a2: 0.02}   # rad: room below the stops on the nonlinear subject
                               # for the motor noise (1 Nm: ~0.005 rad RMS on a1) and theta_hat's error
   max_iterations: 200
-  qcqp_baseline: true
+  qcqp_baseline: false        # Ipopt on the same problem stands beside it in `make bench`
 trials:
   prelim_trials: 10
   paper_trials: 10
@@ -97,7 +97,8 @@ lab_baselines:           # the labs' own perturbations, scored beside the PRBS a
     crest_iterations: 200
 estimator: nonlinear     # the fits predict with the model's nonlinear closed loop
 estimation:
-  compare: [linear]      # the trials also fit every trial with the linearized model
+  # `compare: [linear]` would also fit every trial with the linearized model (twice the
+  # fitting time of `make all`); studies/priess2015-nominal.yaml keeps that comparison.
   # One integrating-factor RK4 step per 0.1 s sample (the library default is 2): the
   # nonlinear fit costs 27 % less CPU (0.86 -> 0.63 s). Measured at this subject on the
   # four inputs: the predicted angles differ from a 4-substep reference by 0.6-1.6e-5 rad
