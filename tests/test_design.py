@@ -75,6 +75,7 @@ def test_backends_reproduce_qpoases_in_the_paper_setting(paper_runs, solver):
     assert np.max(np.abs(res.u - ref.u)) < (1e-3 if solver == "osqp" else 1e-5)
 
 
+@pytest.mark.slow
 def test_optimality_stop_and_adaptive_step_go_further(small, paper_runs):
     """The default (adaptive bound, optimality stop) ends at a stationary point past the paper's stop."""
     problem = _problem(small)
@@ -121,6 +122,7 @@ def test_linearization_majorizes_T_criterion(small):
     assert J + g @ d - problem.objective(u + d) > 0
 
 
+@pytest.mark.slow
 def test_qcqp_baseline_is_feasible_and_improves(small):
     problem = _problem(small, nonlinear=False)   # the nonlinear rows: test_qcqp_nonlinear.py
     q = solve_qcqp(problem)
@@ -142,6 +144,7 @@ def test_scaled_baseline(small):
                                           rel=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("crit", ["D", "A"])
 def test_other_criteria_decrease_true_criterion(small, crit):
     problem = _problem(small, crit)
@@ -182,6 +185,7 @@ COMPLIANT = np.array([-488.408, -506.501, -116.908, -120.400, 4.10886, 1.55562, 
                       0.219289, 0.250665, 0.0627942, 0.127793])
 
 
+@pytest.mark.slow
 def test_band_second_order_correction_keeps_the_step(small):
     """On the band edge the QP's linear rows let a step leave the true band by O(d^2); the
     second-order correction keeps the step radius from collapsing (before it: 67 shrinks

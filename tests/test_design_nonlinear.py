@@ -44,6 +44,7 @@ def _peak(subject, u, name):
         else top
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,limit", [("u_h", 24.0), ("a2", 0.14)])
 def test_linear_design_violates_nonlinear_safe_design_does_not(small, name, limit):
     """With a limit that binds, the linear-only design passes it on the nonlinear subject."""
@@ -66,6 +67,7 @@ def test_linear_design_violates_nonlinear_safe_design_does_not(small, name, limi
     assert safe.nonlinear["evaluations"] >= safe.iterations
 
 
+@pytest.mark.slow
 def test_margin_is_respected_on_the_nonlinear_subject(small):
     subject = small[3]
     margin = {"a1": 0.01, "a2": 0.0, "delta": 0.0, "u_h": 0.0}
@@ -80,6 +82,7 @@ def test_margin_is_respected_on_the_nonlinear_subject(small):
     assert res.outputs["a1"]["nonlinear_peak"] == pytest.approx(peak)
 
 
+@pytest.mark.slow
 def test_multistart_with_the_nonlinear_check(small):
     study, exp, at, subject = small
     limits = {**LIMITS, "u_h": 24.0}

@@ -97,6 +97,7 @@ def test_epigraph_qp_matches_an_independent_solver(solver):
     assert np.all(np.abs(d) <= 0.5 + 1e-12) and np.all(A @ d <= hi + 1e-7)
 
 
+@pytest.mark.slow
 def test_expected_over_one_sample_is_the_local_design(setup):
     study, exp, thetas, local = setup
     opt = SCPOptions.from_config(study.design, "dual")
@@ -106,6 +107,7 @@ def test_expected_over_one_sample_is_the_local_design(setup):
     np.testing.assert_array_equal(r_rob.u, r_loc.u)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["expected", "worst_case"])
 def test_robust_design_is_safe_for_every_sample_and_improves_its_criterion(setup, mode):
     study, exp, _, _ = setup
@@ -136,6 +138,7 @@ def test_robust_design_is_safe_for_every_sample_and_improves_its_criterion(setup
     assert s["a1"]["nonlinear_peak"] <= 0.26
 
 
+@pytest.mark.slow
 def test_worst_case_beats_expected_on_the_worst_sample(setup):
     study, exp, thetas, local = setup
     opt = SCPOptions.from_config(study.design, "dual")
@@ -213,6 +216,7 @@ def test_prior_file_csv_and_json(tmp_path):
         prior_samples(st2)
 
 
+@pytest.mark.slow
 def test_design_stage_writes_the_robust_block(tmp_path):
     from oed.app.cli import main
 

@@ -133,6 +133,7 @@ def test_a_runaway_sample_only_marks_its_own_outputs():
     assert so.violations(st) == {"a1[0]": 0.0, "a1[1]": np.inf, "a1[2]": 0.0}
 
 
+@pytest.mark.slow
 def test_expected_design_leaves_its_start_despite_a_near_unstable_sample():
     """The reference study's prior holds samples whose nonlinear loop runs away under
     a step the linear rows allow (slowest pole -0.06 1/s); the expected design used to
@@ -161,6 +162,7 @@ def _study(tmp_path, prior, name="s.yaml"):
     return p
 
 
+@pytest.mark.slow
 def test_safety_section_defaults_and_draws(tmp_path, small):
     st = load_study(_study(tmp_path, {"cv": 0.2, "seed": 4, "samples": 2,
                                       "safety": {"samples": 5, "level": 0.9}}))
@@ -225,6 +227,7 @@ def test_population_seed_must_differ_from_the_safety_seed(tmp_path):
         check_population_args(st, 3, 1, 1, seed=5)
 
 
+@pytest.mark.slow
 def test_design_stage_writes_the_safety_cover(tmp_path):
     from oed.app.cli import main
 

@@ -148,6 +148,7 @@ def test_expm_balanced_closed_loop(model, expm_mx, random_points, corner_points,
     assert err.max() < 1e-12
 
 
+@pytest.mark.slow
 def test_expm_unbalanced_closed_loop(model, expm_mx, random_points, corner_points):
     """expm of the raw (unbalanced) closed-loop augmented matrix [[A, B], [0, 0]] T at the
     nominal point, 50 random points and all 2^11 corners, against scipy: 1e-12 relative
@@ -171,6 +172,7 @@ def test_expm_unbalanced_closed_loop(model, expm_mx, random_points, corner_point
 
 
 # --------------------------------------------------------------------------- zoh
+@pytest.mark.slow
 def test_zoh_function_matches_scipy(model, zoh_fun, random_points, corner_points):
     pts = np.vstack([random_points, corner_points])
     A, B = batch_ss(model, pts)

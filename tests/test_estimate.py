@@ -101,6 +101,7 @@ def test_both_optimizers_agree_on_a_noisy_optimum(maps80, model_cfg, theta_true)
     assert 0.5 * (320 - 11) * 0.7 < a.cost < 0.5 * (320 - 11) * 1.3
 
 
+@pytest.mark.slow
 def test_multi_trial_fit_is_deterministic(maps80, model_cfg, theta_true):
     U = np.stack([prbs(80, 6.0, 5, 6, s) for s in (1, 5, 9)])
     rng = np.random.default_rng(5)
@@ -138,6 +139,7 @@ def test_start_points_are_deterministic_and_inside_the_box(maps80):
 
 
 # --------------------------------------------------------------------------- Cramer-Rao
+@pytest.mark.slow
 def test_covariance_is_the_inverse_raw_fim(model, model_cfg, theta_true):
     U = np.stack([prbs(60, 6.0, 3, 6, 1), prbs(60, 6.0, 3, 6, 1), prbs(60, 6.0, 5, 6, 3)])
     rel = ExperimentMaps(model, 60, 0.1, SIGMA, "relative")

@@ -20,6 +20,9 @@ from oed.experiment.maps import ExperimentMaps
 from oed.experiment.signals import prbs
 from oed.model.closed_loop import build_model
 
+# end-to-end runs of whole commands: `make test-slow` (CI runs them)
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -20,6 +20,9 @@ from oed.studies.population import DESIGNS
 from oed.population.prior import prior_samples
 from oed.experiment.subject import VirtualSubject
 
+# end-to-end runs of whole commands: `make test-slow` (CI runs them)
+pytestmark = pytest.mark.slow
+
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv", "per_subject.csv", "trials.csv")
 

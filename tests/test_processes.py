@@ -37,6 +37,9 @@ from oed.files.formats import DataError, write_input_csv
 from oed.files.outputs import MANIFEST, OutputSet, lock_path, state_path, verify_set
 from oed.parallel import WorkerError, fork_map, run_pool
 
+# end-to-end runs of whole commands: `make test-slow` (CI runs them)
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "tests" / "data" / "small.yaml"
 PYTHON = sys.executable

@@ -27,6 +27,9 @@ from oed.model.closed_loop import UnstableModelError, build_model
 from oed.files.outputs import MANIFEST, OutputSet, recover, verify_set
 from oed.experiment.signals import prbs
 
+# end-to-end runs of whole commands: `make test-slow` (CI runs them)
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "seated_balance.yaml"
 SMALL = REPO / "tests" / "data" / "small.yaml"

@@ -16,6 +16,9 @@ from oed.design import build_problem
 from oed.experiment.setup import Experiment
 from oed.design.sequential import informed_problem
 
+# end-to-end runs of whole commands: `make test-slow` (CI runs them)
+pytestmark = pytest.mark.slow
+
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 
 

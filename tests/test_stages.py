@@ -30,6 +30,9 @@ from oed.experiment.predictor import NonlinearPredictor
 from oed.experiment.signals import prbs
 from oed.app.stages import run_design, run_prelim, run_table, run_trials_stage
 
+# end-to-end runs of whole commands: `make test-slow` (CI runs them)
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "tests" / "data" / "small.yaml"
 MODEL = REPO / "models" / "seated_balance.yaml"
