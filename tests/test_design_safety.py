@@ -53,6 +53,7 @@ def _peak_ratio(study, theta, u, limits):
     return r
 
 
+@pytest.mark.slow
 def test_cover_keeps_every_safety_sample_inside_its_limits(small):
     study, exp, local, limits = small
     thetas = draw_subjects(study.model, 0.2, 2, 3)          # the criterion's samples

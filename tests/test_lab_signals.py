@@ -170,6 +170,7 @@ def test_lab_baselines_fields_are_validated(tmp_path, section, needle):
 
 
 # ------------------------------------------------------------------ figures
+@pytest.mark.slow
 def test_baselines_figure_and_figure5_with_the_lab_baselines(tmp_path):
     from oed.report.figures import baselines_figure, figure5
     from oed.experiment.signals import autocorr

@@ -102,6 +102,7 @@ def _lag_pade(tau, T_w, order, s):
 
 
 # --------------------------------------------------------------------------- a new model, no Python
+@pytest.mark.slow
 def test_a_model_written_in_the_test_runs_fim_design_and_fit(pendulum, tmp_path, capsys):
     study = load_study(pendulum)
     assert study.model.names == ["L", "K", "D", "tau", "Tm"]

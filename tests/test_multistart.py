@@ -39,6 +39,7 @@ def test_starts_are_feasible_distinct_and_deterministic(setup):
     assert len(prbs_starts(problem, study.prbs, 30)) < 30
 
 
+@pytest.mark.slow
 def test_multistart_is_independent_of_the_worker_count(setup):
     study, problem = setup
     starts = prbs_starts(problem, study.prbs, 3)
@@ -58,6 +59,7 @@ def test_multistart_is_independent_of_the_worker_count(setup):
     assert max(one.max_violation.values()) == 0.0
 
 
+@pytest.mark.slow
 def test_qcqp_gets_the_same_starts(setup):
     study, problem = setup
     starts = prbs_starts(problem, study.prbs, 2)

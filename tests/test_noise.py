@@ -164,6 +164,7 @@ def test_bounds_closed_forms():
         sandwich(S, s, white)
 
 
+@pytest.mark.slow
 def test_sandwich_predicts_the_monte_carlo_variance_of_linear_fits():
     """Linear Pade-model data with motor noise (the motor part by scipy's dlsim), fitted by the
     linear output-error estimator: the sample variance matches the sandwich, not the

@@ -132,6 +132,7 @@ def test_agrees_with_the_virtual_subject(seated, u_big):
     assert np.abs(fine.outputs(theta, u_big)[:, idx] - y[:, idx]).max() <= 2e-6
 
 
+@pytest.mark.slow
 def test_compiled_equals_the_virtual_machine_and_is_cached(tmp_path, monkeypatch):
     """Generated C gives the VM's numbers; a second build loads the cached library."""
     monkeypatch.setenv("OED_CACHE", str(tmp_path / "cache"))
@@ -171,6 +172,7 @@ def test_compile_failure_falls_back_to_the_vm(tmp_path, monkeypatch, caplog):
                                   vm.outputs(model.config.nominal, u))
 
 
+@pytest.mark.slow
 def test_nonlinear_fit_recovers_the_subject(seated):
     """Data from the nonlinear exact-delay subject: the nonlinear fit lands within a few
     Cramer-Rao std of the truth; the linearized fit's residual cost is larger."""
@@ -205,6 +207,7 @@ def test_estimator_rejects_a_mismatched_predictor(seated):
         Estimator(maps, predictor=P)
 
 
+@pytest.mark.slow
 def test_fim_cli_computes_either_estimator(capsys, tmp_path):
     study_path = REPO / "tests" / "data" / "small.yaml"
     study = load_study(study_path)

@@ -77,6 +77,7 @@ def reference_steps(subproblems):
             for sp in subproblems]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", CG_BACKENDS)
 def test_cg_backends_match_qpoases(subproblems, reference_steps, solver):
     for sp, ref in zip(subproblems, reference_steps):

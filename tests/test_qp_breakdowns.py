@@ -198,6 +198,7 @@ def _same_iterates(runs, iterations):
     assert [r["J"] for r in q.history] == pytest.approx([r["J"] for r in d.history], rel=1e-8)
 
 
+@pytest.mark.slow
 def test_qpoases_in_the_papers_setting_on_the_reference_study(tmp_path):
     """SCPOptions.paper(solver="qpoases") at N = 150: six iterations, as the dual's."""
     runs = _runs(_problem(_reference_at(tmp_path, 150)),
@@ -238,6 +239,7 @@ def experiments():
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("criterion", ["T", "D", "A"])
 @pytest.mark.parametrize("name", list(SWEEP))
 def test_no_backend_takes_a_non_finite_step(experiments, name, criterion, monkeypatch):

@@ -96,6 +96,7 @@ def fit(capsys, study_path, data, out):
     return rc, err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("r, units", [(1, ("N.m", "rad", "rad")), (4, ("N.mm", "deg", "deg"))])
 def test_c3d_fit_equals_csv_twin(capsys, tmp_path, trial, r, units):
     study, u, y = trial
@@ -211,6 +212,7 @@ def test_not_a_c3d_file_exits_2(capsys, tmp_path):
     assert rc == 2 and str(bad) in err
 
 
+@pytest.mark.slow
 def test_several_c3d_files_are_fitted_together_like_one_csv_of_their_trials(capsys, tmp_path,
                                                                              trial):
     study, u, y = trial

@@ -122,6 +122,7 @@ def test_variance_figure_writes_png(tmp_path, var_args):
     _assert_png(out)
 
 
+@pytest.mark.slow
 def test_variance_figure_without_crb_with_nans_and_one_input(tmp_path, var_args):
     est = var_args["estimates"].copy()
     est.loc[est["input"] == "optimal", "K1"] = np.nan     # all optimal K1 fits failed
