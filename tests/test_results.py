@@ -20,7 +20,8 @@ from oed.files.outputs import MANIFEST, OutputSet, check_sources, source_entry
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "results"
 SETS = sorted(p.parent for p in RESULTS.rglob(MANIFEST))
-SINGLE = sorted(p for p in RESULTS.glob("*/*.json"))
+# (the hidden .NAME.state.json beside a set is its stage state, not a result)
+SINGLE = sorted(p for p in RESULTS.glob("*/*.json") if not p.name.startswith("."))
 
 
 def test_there_are_committed_results():
