@@ -580,9 +580,10 @@ class _Run:
     def secant_rows(self, v, sv) -> None:
         """Broyden's rank-one update of the near-active rows along the rejected step
         d = v - u: each row then reproduces the nonlinear outputs sv at v exactly,
-        ``y(u) + J d = y_nl(v)``.  Between the samples (outputs with stops) the extreme
-        moves with the rows' end-sample Jacobian only to first order; the update takes
-        up what the candidate showed, at this iterate only (the next one recomputes J)."""
+        ``y(u) + J d = y_nl(v)``.  The rows' Jacobian is the design model's (Pade delay;
+        for outputs with stops the interval extreme interpolated between its end
+        samples); the update takes up what the candidate showed, and is kept in
+        ``corr`` for that row at later iterates, whose fresh Jacobian it is added to."""
         x = self.x
         d = v - x.u
         dd = float(d @ d)
