@@ -32,8 +32,16 @@ def base_model():
 
 
 def base_study():
+    """The reference study as a dict, its noise in the ``noise`` section (motor noise as a
+    spectral density, the pem estimator, the full-noise information)."""
     d = yaml.safe_load(STUDY_FILE.read_text())
     d["model"] = str(MODEL_FILE)
+    if "noise" not in d:
+        q = d["trials"].pop("motor_noise", 0.0)
+        d["noise"] = {"sensor": d["experiment"].pop("sigma"),
+                      "motor": {"psd": 2 * d["experiment"]["T"] * q * q, "unit": "Nm^2/Hz"}}
+        d["estimator"] = "pem"
+        d["information"]["noise"] = "total"
     return d
 
 
@@ -77,6 +85,8 @@ def test_study_file_loads():
     assert (s.prbs.amplitude, s.prbs.clock_period, s.prbs.register_bits, s.prbs.seed) == (6.0, 5, 6, 1)
     d = s.design
     assert d.criterion == "T" and d.solver == "dual" and d.input_limit == 8.0
+    assert s.motor.psd == pytest.approx(0.2) and s.motor.time_constant == 0.0
+    assert s.motor.std(s.T) == pytest.approx(1.0)
     assert d.output_limits == {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0}
     assert (d.beta, d.gamma, d.max_lag) == (0.1, 0.01, 150)
     assert (d.step_bound, d.stop_tolerance) == (0.5, 1e-3)
@@ -366,6 +376,28 @@ BAD_STUDIES = [
     ("paper trials one", lambda d: d["trials"].update(paper_trials=1), ["trials.paper_trials"]),
     ("misspelt top level", lambda d: d.update(trails=d.pop("trials")), ["'trails'"]),
     ("section not a mapping", lambda d: d.update(design=[1, 2]), ["'design'", "mapping"]),
+    ("motor psd negative", lambda d: d["noise"]["motor"].update(psd=-0.1), ["noise.motor.psd"]),
+    ("motor psd not finite", lambda d: d["noise"]["motor"].update(psd=float("nan")),
+     ["noise.motor.psd"]),
+    ("motor psd without unit", lambda d: d["noise"]["motor"].pop("unit"),
+     ["noise.motor.unit", "missing", "Nm^2/Hz"]),
+    ("motor psd in another unit", lambda d: d["noise"]["motor"].update(unit="Nm/Hz"),
+     ["noise.motor.unit", "Nm^2/Hz"]),
+    ("motor time constant negative", lambda d: d["noise"]["motor"].update(time_constant=-1.0),
+     ["noise.motor.time_constant"]),
+    ("motor time constant below T/50", lambda d: d["noise"]["motor"].update(time_constant=1e-4),
+     ["noise.motor.time_constant", "T/50"]),
+    ("sensor noise twice", lambda d: d["experiment"].update(sigma=0.003),
+     ["noise.sensor", "twice", "experiment.sigma"]),
+    ("sensor noise negative", lambda d: d["noise"].update(sensor=-0.003), ["noise.sensor"]),
+    ("motor noise twice", lambda d: d["trials"].update(motor_noise=1.0),
+     ["trials.motor_noise", "twice"]),
+    ("pem without motor noise", lambda d: d["noise"].pop("motor"), ["'estimator'", "pem"]),
+    ("total information without motor noise",
+     lambda d: (d["noise"].pop("motor"), d.update(estimator="nonlinear")),
+     ["information.noise", "total"]),
+    ("information noise unknown", lambda d: d["information"].update(noise="all"),
+     ["information.noise"]),
 ]
 
 
@@ -422,12 +454,34 @@ def test_motor_noise_needs_a_signal(tmp_path):
 
 def test_sigma_per_output_and_from_the_model(tmp_path):
     d = base_study()
+    d["noise"].pop("sensor")
     d["experiment"]["sigma"] = {"a1": 0.002}
     s = load_study(write(tmp_path, d, "s.yaml"))
     assert s.sigma == (0.002, 0.003) and s.noise == {"a1": 0.002, "a2": 0.003}
     np.testing.assert_array_equal(s.Sigma, np.diag([0.002**2, 0.003**2]))
     d["experiment"].pop("sigma")
     assert load_study(write(tmp_path, d, "s2.yaml")).sigma == (0.003, 0.003)
+    d["noise"]["sensor"] = {"a2": 0.004}
+    assert load_study(write(tmp_path, d, "s3.yaml")).sigma == (0.003, 0.004)
+
+
+def test_motor_noise_as_a_density_or_a_per_sample_std(tmp_path):
+    """noise.motor {psd, unit, time_constant} and the older trials.motor_noise (white,
+    held, psd = 2 T std^2) give the same MotorNoise; the defaults follow it."""
+    d = base_study()
+    d["noise"]["motor"] = {"psd": 0.1, "unit": "Nm^2/Hz", "time_constant": 0.3}
+    s = load_study(write(tmp_path, d, "a.yaml"))
+    assert (s.motor.psd, s.motor.time_constant) == (0.1, 0.3)
+    d["noise"].pop("motor")
+    d["trials"]["motor_noise"] = 1.5
+    d.pop("estimator")
+    d["information"].pop("noise")
+    s = load_study(write(tmp_path, d, "b.yaml"))
+    assert s.motor.psd == pytest.approx(2 * 0.1 * 1.5 ** 2) and s.motor.time_constant == 0.0
+    assert s.estimator == "pem" and s.information_noise == "total"
+    d["trials"]["motor_noise"] = 0.0
+    s = load_study(write(tmp_path, d, "c.yaml"))
+    assert s.motor is None and s.estimator == "nonlinear" and s.information_noise == "sensor"
 
 
 # --------------------------------------------------------------------------- trials.truth

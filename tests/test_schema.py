@@ -273,5 +273,6 @@ def test_the_reader_refuses_an_undeclared_field():
 
 def test_study_table_lists_every_top_level_section():
     assert STUDY.names() == (
-        "name", "model", "estimate", "held", "experiment", "information", "baseline", "design",
+        "name", "model", "estimate", "held", "experiment", "information", "noise", "baseline",
+            "design",
         "trials", "lab_baselines", "robot", "recordings", "estimator", "estimation", "prior")

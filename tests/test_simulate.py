@@ -225,7 +225,7 @@ def test_from_study():
     study = load_study(STUDY)
     vs = VirtualSubject.from_study(study)
     assert tuple(vs.sigma) == study.sigma and vs.T == study.T
-    assert vs.motor_noise == study.trials.motor_noise
+    assert vs.motor == study.motor and vs.motor_noise == pytest.approx(1.0)
     assert vs.stop_outputs == ("a1",) and vs.stops.tolist() == [0.26]
 
 

@@ -24,8 +24,10 @@ from oed.app.recordings import UNITS, recorded_signals, unit_factor
 from oed.design.qp.subproblem import QP_BACKENDS
 from oed.design.robust import ROBUST_MODES
 from oed.experiment.information import CRITERIA
+from oed.experiment.noise import MotorNoise
 from oed.experiment.signals import SIGNALS
 from oed.identification.estimator import ESTIMATORS
+import oed.identification.pem  # noqa: F401  (registers the 'pem' estimator)
 from oed.model.closed_loop import build_model
 from oed.model.file import ModelConfig, OutputSpec, ParamSpec, load_model
 from oed.population.draws import MAX_CV, PopulationError, cv_vector, draw_subjects
@@ -291,6 +293,18 @@ class StudyConfig:
     substeps: int = 2
     #: the prior a robust design averages or guards over (``prior:``); None: no prior
     prior: PriorConfig | None = None
+    #: the subject's motor noise (``noise.motor``, or ``trials.motor_noise`` as white held
+    #: noise); None: none
+    motor: MotorNoise | None = None
+    #: the noise the design's information and the Cramer-Rao bounds use: 'total' (sensor
+    #: and motor noise, ``F = S^T Sigma_tot^-1 S``) or 'sensor'
+    information_noise: str = "sensor"
+
+    @property
+    def design_motor(self):
+        """The motor noise the experiment maps whiten with (None under ``information.noise:
+        sensor`` or without motor noise)."""
+        return self.motor if self.information_noise == "total" else None
 
     @property
     def estimators(self) -> tuple:
@@ -444,6 +458,27 @@ STUDY = Section("study", "oed study file", (
                 "relative: dy/dln(theta); none: dy/dtheta", default="relative"),
         _choice("criterion", "design criterion", CRITERIA.names(),
                 "; ".join(f"{n}: {CRITERIA.summary(n)}" for n in CRITERIA), default="T"),
+        _choice("noise", "noise of the information", ("total", "sensor"),
+                "total: F = S^T Sigma_tot^-1 S with the sensor and the motor noise's output "
+                "covariance; sensor: the sensor noise only (default: total with the pem "
+                "estimator, else sensor)", default=OPTIONAL),
+    ), default={}),
+    Section("noise", "the noise model", (
+        Field("sensor", "any_of", "sensor noise std",
+              doc="one std for every measured output, or {output: std} (instead of "
+                  "experiment.sigma)", default=OPTIONAL,
+              variants=(_num("all", "one std for every measured output", "the output's unit",
+                             lo=0.0, lo_open=True),
+                        Field("per_output", "map", "a std per measured output",
+                              of=_num("std", "std", "the output's unit", lo=0.0,
+                                      lo_open=True)))),
+        Section("motor", "human motor noise at the model's motor_noise.signal", (
+            _num("psd", "one-sided power spectral density at 0 Hz", "unit^2/Hz", lo=0.0),
+            Field("unit", "string", "unit of psd", doc="the motor-noise signal's unit "
+                  "squared per Hz, e.g. Nm^2/Hz"),
+            _num("time_constant", "first-order low-pass time constant (0: white)", "s",
+                 default=0.0, lo=0.0, hi=100.0),
+        ), default=OPTIONAL),
     ), default={}),
     Section("baseline", "the baseline signal (a maximum-length PRBS)", (
         _choice("type", "signal", BASELINE_SIGNALS, default="prbs"),
@@ -501,8 +536,8 @@ STUDY = Section("study", "oed study file", (
         _int("paper_trials", "trials per input", default=10, lo=2, hi=10000),
         _int("monte_carlo", "Monte-Carlo trials", default=200, lo=0, hi=100000),
         _int("seed", "seed of the trials", default=2015, lo=0, hi=2**32 - 1),
-        _num("motor_noise", "motor noise std", "the motor noise signal's unit", default=0.0,
-             lo=0.0),
+        _num("motor_noise", "motor noise std per sample (white, held; or noise.motor)",
+             "the motor noise signal's unit", default=0.0, lo=0.0),
         _int("multistarts", "starts of each fit", default=3, lo=1, hi=100),
         Section("published", "variances a publication reports", (
             Field("source", "string", "the publication"),
@@ -533,8 +568,8 @@ STUDY = Section("study", "oed study file", (
         ), default=OPTIONAL),
     ), default={}),
     _choice("estimator", "estimator", ESTIMATORS.names(),
-            "; ".join(f"{n}: {ESTIMATORS.summary(n)}" for n in ESTIMATORS),
-            default="nonlinear"),
+            "; ".join(f"{n}: {ESTIMATORS.summary(n)}" for n in ESTIMATORS)
+            + " (default: pem with motor noise, else nonlinear)", default=OPTIONAL),
     Section("estimation", "estimation options", (
         Field("compare", "names", "further estimators of the trials",
               choices=ESTIMATORS.names(), default=[]),
@@ -561,16 +596,24 @@ def load_study(path) -> StudyConfig:
     info = r.sub("information")
     scaling = info.choice("scaling")
     criterion = info.choice("criterion")
-    info.done()
+    nz = r.sub("noise")
+    sigma = _noise_sensor(nz, r.sub("experiment"), model, sigma)
     b = r.sub("baseline")
     prbs = _baseline(b, N)
     d = r.sub("design")
     design = _design(d, N, criterion, b, prbs.amplitude, model)
     trials = _trials(r.sub("trials"), model, full)
+    motor = _motor(nz, r.sub("trials"), model, trials, T)
+    nz.done()
     lab = _lab_baselines(r.sub("lab_baselines"), N, T)
     robot_rate = _robot(r.sub("robot"), T)
     recordings = _recordings(r.sub("recordings"), model, T)
-    estimator, compare, substeps = _estimation(r)
+    estimator, compare, substeps = _estimation(r, motor is not None)
+    info_noise = info.choice("noise", default="total" if estimator == "pem" else "sensor")
+    if info_noise == "total" and motor is None:
+        info.fail("'total' needs motor noise (noise.motor or trials.motor_noise > 0); use "
+                  "'sensor'", "noise")
+    info.done()
     prior = _prior(r, model, path) if r.has("prior") else None
     if design.robust is not None and prior is None:
         d.fail("a robust design needs the study's 'prior' section (cv and seed, or a file of "
@@ -580,7 +623,7 @@ def load_study(path) -> StudyConfig:
                        design=design, trials=trials, source=str(path), full_model=full,
                        lab_baselines=lab, robot_rate=robot_rate, recordings=recordings,
                        estimator=estimator, compare_estimators=compare, substeps=substeps,
-                       prior=prior)
+                       prior=prior, motor=motor, information_noise=info_noise)
 
 
 def _study_model(r: Reader, path: Path) -> tuple:
@@ -693,9 +736,13 @@ def _trials(t: Reader, model: ModelConfig, full: ModelConfig) -> TrialsConfig:
     return trials
 
 
-def _estimation(r: Reader) -> tuple:
-    """``estimator`` and ``estimation``: (estimator, compared estimators, substeps)."""
-    estimator = r.choice("estimator")
+def _estimation(r: Reader, has_motor: bool) -> tuple:
+    """``estimator`` and ``estimation``: (estimator, compared estimators, substeps); the
+    estimator defaults to 'pem' when the subject has motor noise, else 'nonlinear'."""
+    estimator = r.choice("estimator", default="pem" if has_motor else "nonlinear")
+    if estimator == "pem" and not has_motor:
+        r.fail("'pem' needs the subject's motor noise (noise.motor or trials.motor_noise > 0): "
+               "without it use 'nonlinear'", "estimator")
     es = r.sub("estimation")
     compare = tuple(es.names("compare"))
     allowed = list(ESTIMATORS.names())
@@ -708,23 +755,63 @@ def _estimation(r: Reader) -> tuple:
     return estimator, compare, substeps
 
 
-def _sigma(ex: Reader, model: ModelConfig) -> tuple:
+def _noise_sensor(nz: Reader, ex: Reader, model: ModelConfig, sigma: tuple) -> tuple:
+    """``noise.sensor`` (instead of ``experiment.sigma``): the sensor std per measured
+    output."""
+    if not nz.has("sensor"):
+        return sigma
+    if ex.has("sigma"):
+        nz.fail("is given twice: give the sensor noise either here or in experiment.sigma",
+                "sensor")
+    return _sigma(nz, model, key="sensor")
+
+
+def _motor(nz: Reader, t: Reader, model: ModelConfig, trials: TrialsConfig,
+           T: float) -> MotorNoise | None:
+    """``noise.motor`` {psd, unit, time_constant}, or ``trials.motor_noise`` (a per-sample
+    std of white held noise, psd = 2 T std^2); None without motor noise."""
+    if not nz.has("motor"):
+        return MotorNoise.from_std(trials.motor_noise, T) if trials.motor_noise > 0 else None
+    mr = nz.sub("motor")
+    if trials.motor_noise > 0:
+        t.fail("is given twice: give the motor noise either here (a per-sample std) or as "
+               "noise.motor (a spectral density)", "motor_noise")
+    if model.motor_noise_signal is None:
+        mr.fail(f"model {model.name!r} ({model.source}) names no motor_noise signal; motor "
+                "noise needs one", "psd")
+    psd = mr.number("psd")
+    want = f"{model.motor_noise_unit}^2/Hz" if model.motor_noise_unit else None
+    unit = mr.string("unit") if mr.has("unit") else None
+    if unit is None:
+        mr.fail(f"is missing: psd needs its unit ({want or 'the signal unit^2/Hz'})", "unit")
+    if want is not None and unit.replace(" ", "") != want.replace(" ", ""):
+        mr.fail(f"{unit!r} is not the unit of a spectral density of the model's motor noise "
+                f"signal ({model.motor_noise_unit}): use {want!r}", "unit")
+    tc = mr.number("time_constant")
+    if tc > 0 and not tc >= T / 50:
+        mr.fail(f"value {tc:g} s is outside the allowed range: 0 (white) or at least T/50 = "
+                f"{T / 50:g} s", "time_constant")
+    mr.done()
+    return MotorNoise(psd, tc) if psd > 0 else None
+
+
+def _sigma(ex: Reader, model: ModelConfig, key: str = "sigma") -> tuple:
     """Sensor noise per measured output: the study's ``experiment.sigma`` (a number for
     every channel, or a mapping per channel), else the model's ``noise``."""
     measured = [model.output(m) for m in model.measured]
-    if ex.has("sigma") and isinstance(ex.data["sigma"], dict):
-        sr = ex.sub("sigma")
+    if ex.has(key) and isinstance(ex.data[key], dict):
+        sr = ex.sub(key)
         vals = tuple(sr.number(o.name) if sr.has(o.name) or o.noise is None
                      else o.noise for o in measured)
         sr.done()
         return vals
-    if ex.has("sigma"):
-        s = ex.number("sigma")
+    if ex.has(key):
+        s = ex.number(key)
         return tuple(s for _ in measured)
     missing = [o.name for o in measured if o.noise is None]
     if missing:
         ex.fail(f"is missing: the model gives no noise for the measured output {missing[0]!r}",
-                "sigma")
+                key)
     return tuple(o.noise for o in measured)
 
 

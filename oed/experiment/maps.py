@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 
 from oed.experiment.discretize import zoh_function
+from oed.experiment.noise import _noise_whitener, total_whitener
 from oed.fastcall import FastCall
 from oed.model.closed_loop import ClosedLoopModel
 
@@ -41,20 +41,6 @@ def output_groups(model: ClosedLoopModel) -> dict:
     groups = {"measured": tuple(model.measured_index), "all": tuple(range(model.n_outputs))}
     groups.update({name: (i,) for i, name in enumerate(model.outputs)})
     return groups
-
-
-def _noise_whitener(sigma, ny: int) -> np.ndarray:
-    """Return W with W^T W = Sigma^-1 for Sigma = sigma^2 I (float), diag(sigma^2) (a
-    vector of ny standard deviations) or a (ny, ny) matrix."""
-    s = np.asarray(sigma, dtype=float)
-    if s.ndim == 0 or s.shape == (ny,) and ny > 1:
-        if not np.all(np.isfinite(s) & (s > 0)):
-            raise ValueError(f"sigma must be positive numbers, got {sigma!r}")
-        return np.eye(ny) / s
-    if s.shape != (ny, ny) or not np.allclose(s, s.T):
-        raise ValueError(f"Sigma must be a symmetric ({ny}, {ny}) matrix")
-    L = np.linalg.cholesky(s)            # Sigma = L L^T
-    return sla.solve_triangular(L, np.eye(ny), lower=True)   # W = L^-1
 
 
 def _lower_toeplitz(col: np.ndarray) -> np.ndarray:
@@ -117,6 +103,12 @@ class ExperimentMaps:
         outputs' units squared).
     scaling : {'relative', 'none'}
         ``relative``: sensitivities with respect to ln(theta) (columns times theta_i).
+    motor : oed.experiment.noise.MotorNoise, optional
+        Human motor noise inside the loop.  Given (with a spectral density > 0), the
+        whitened sensitivities, F and its gradient use the full output covariance
+        ``Sigma_tot(theta)`` of the sensor and the motor noise
+        (:class:`oed.experiment.noise.TotalWhitener` at each theta), so that
+        ``F = S^T Sigma_tot^-1 S``; otherwise the sensor noise alone.
 
     Notes
     -----
@@ -125,7 +117,7 @@ class ExperimentMaps:
     """
 
     def __init__(self, model: ClosedLoopModel, N: int, T: float, sigma=1.0,
-                 scaling: str = "relative"):
+                 scaling: str = "relative", motor=None):
         if scaling not in SCALINGS:
             raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
         if int(N) != N or N < 1:
@@ -134,6 +126,9 @@ class ExperimentMaps:
         self.sigma = sigma
         self.groups = output_groups(model)
         self.whitener = _noise_whitener(sigma, len(self.groups["measured"]))
+        self.motor = motor if motor is not None and motor.psd > 0 else None
+        if self.motor is not None and model.config.motor_noise_signal is None:
+            raise ValueError(f"model {model.config.name!r} names no motor_noise signal")
         self.n = model.n_states
         self.p = model.n_params
         self.ny = model.n_outputs
@@ -221,6 +216,18 @@ class MapsAt:
     O: np.ndarray
     dh: np.ndarray | None
     dO: np.ndarray | None
+    _white: object = None
+
+    @property
+    def total(self):
+        """The :class:`oed.experiment.noise.TotalWhitener` at theta (None: sensor noise
+        only); built on first use."""
+        if self.maps.motor is None:
+            return None
+        if self._white is None:
+            m = self.maps
+            self._white = total_whitener(m.model, self.theta, m.T, m.N, m.sigma, m.motor)
+        return self._white
 
     # ------------------------------------------------------------------ helpers
     def _x0(self, x0):
@@ -300,6 +307,8 @@ class MapsAt:
         """
         u = self._u(u)
         with_x0 = x0 is not None and np.any(x0)
+        if whiten and self.total is not None:
+            return self.total.apply(self.sensitivity(u, x0, whiten=False))
         if whiten:
             dh, dO = self._whitened(initial_state=with_x0)
         else:
@@ -328,13 +337,28 @@ class MapsAt:
         W = 0.5 * (W + W.T)
         S = self.sensitivity(u, x0, whiten=True)            # (N, 2, p)
         R = S @ W                                           # (N, 2, p): sum_i W_ij S_i
-        dh, _ = self._whitened(initial_state=False)
+        if self.total is not None:
+            # F = S^T L^-T L^-1 S: the adjoint goes back through L^-T to the raw kernels
+            R = self.total.adjoint(R)
+            self._need_derivatives()
+            dh = self.dh[:, list(self.maps.groups["measured"]), :]
+        else:
+            dh, _ = self._whitened(initial_state=False)
         N = dh.shape[0]
         return 2.0 * _correlate_adjoint(dh.reshape(N, -1), R.reshape(N, -1))
 
     def Q(self) -> np.ndarray:
-        """Q = sum_i H_i^T Sigma^-1 H_i, (n + N, n + N), so that trace F = U^T Q U."""
+        """Q = sum_i H_i^T Sigma^-1 H_i, (n + N, n + N), so that trace F = U^T Q U.
+
+        With the motor noise (``maps.motor``) Sigma is the full output covariance and
+        Q is formed from the explicit ``L^-1 H_i`` (O(p (c N)^2 N) work)."""
         self._need_initial_state()
+        if self.total is not None:
+            Q = 0.0
+            for i in range(self.maps.p):
+                X = self.total.apply(self.H(i))
+                Q = Q + X.T @ X
+            return 0.5 * (Q + Q.T)
         dh, dO = self._whitened()
         N, m, p = dh.shape
         n = dO.shape[2]

@@ -43,24 +43,130 @@ diagonal), as :func:`oed.experiment.information.cramer_rao` does.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 import scipy.linalg as sla
+import scipy.signal as sps
 
-from oed.experiment.maps import _noise_whitener
 from oed.model.closed_loop import ClosedLoopModel, build_model
 
-__all__ = ["motor_impulse_response", "motor_output_covariance", "sensor_covariance",
-           "total_output_covariance", "fisher_total", "sandwich", "raw_covariance",
-           "NoiseBounds", "noise_bounds", "stack_sensitivity"]
+__all__ = ["MotorNoise", "motor_impulse_response", "motor_factor", "motor_output_covariance",
+           "sensor_covariance", "total_output_covariance", "TotalWhitener", "total_whitener",
+           "fisher_total", "sandwich", "raw_covariance", "NoiseBounds", "noise_bounds",
+           "stack_sensitivity", "MAX_TOTAL_ROWS"]
+
+#: Most stacked output rows (c N) of a full output covariance: Sigma_tot is a dense
+#: (c N, c N) matrix factored by Cholesky (128 MB and a few seconds at 4000 rows).
+MAX_TOTAL_ROWS = 4000
 
 log = logging.getLogger(__name__)
 
 
+def _noise_whitener(sigma, ny: int) -> np.ndarray:
+    """Return W with W^T W = Sigma^-1 for Sigma = sigma^2 I (float), diag(sigma^2) (a
+    vector of ny standard deviations) or a (ny, ny) matrix."""
+    s = np.asarray(sigma, dtype=float)
+    if s.ndim == 0 or s.shape == (ny,) and ny > 1:
+        if not np.all(np.isfinite(s) & (s > 0)):
+            raise ValueError(f"sigma must be positive numbers, got {sigma!r}")
+        return np.eye(ny) / s
+    if s.shape != (ny, ny) or not np.allclose(s, s.T):
+        raise ValueError(f"Sigma must be a symmetric ({ny}, {ny}) matrix")
+    L = np.linalg.cholesky(s)            # Sigma = L L^T
+    return sla.solve_triangular(L, np.eye(ny), lower=True)   # W = L^-1
+
+
 def _model(model) -> ClosedLoopModel:
     return model if isinstance(model, ClosedLoopModel) else build_model(model)
+
+
+@dataclass(frozen=True)
+class MotorNoise:
+    """Human motor noise as a spectral density, so that a subject's noise is the same at
+    any sample rate.
+
+    The motor noise is a zero-mean Gaussian process added to the model's
+    ``motor_noise.signal``, with one-sided power spectral density ``psd`` (the
+    signal's unit squared per Hz) at low frequency, white or shaped by a first-order
+    low-pass of time constant ``time_constant`` (s).  On the sample grid of ``T`` it
+    is held over each sample, ``w(t) = w_k`` on ``[kT, (k+1)T)``, with
+
+        w_k = a w_(k-1) + sqrt(1 - a^2) s xi_k,   a = exp(-T / time_constant)
+        (a = 0: white),   s^2 = psd (1 - a) / (2 T (1 + a)),
+
+    started stationary (``w_0 = s xi_0``), ``xi_k`` i.i.d. standard normal.  The held
+    sequence's spectral density at 0 Hz, ``2 T s^2 (1 + a) / (1 - a)``, is ``psd``
+    at every ``T``; without the low-pass ``s = sqrt(psd / (2 T))`` (1 Nm per 0.1 s
+    sample is 0.2 Nm^2/Hz).
+
+    Parameters
+    ----------
+    psd : float
+        One-sided power spectral density at 0 Hz, ``>= 0`` ((signal unit)^2/Hz).
+    time_constant : float
+        Low-pass time constant (s), ``>= 0``; 0: white.
+
+    Examples
+    --------
+    >>> m = MotorNoise(0.2)
+    >>> round(m.std(0.1), 12), m.pole(0.1)
+    (1.0, 0.0)
+    >>> round(MotorNoise.from_std(1.0, 0.1).psd, 12)
+    0.2
+    """
+
+    psd: float
+    time_constant: float = 0.0
+
+    def __post_init__(self):
+        for name in ("psd", "time_constant"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"motor noise {name} must be a finite number >= 0, got {v!r}")
+
+    @classmethod
+    def from_std(cls, std: float, T: float) -> "MotorNoise":
+        """White motor noise of per-sample standard deviation ``std`` held over ``T``."""
+        std = float(std)
+        if not (np.isfinite(std) and std >= 0):
+            raise ValueError(f"motor noise std must be a finite number >= 0, got {std!r}")
+        return cls(2.0 * float(T) * std * std)
+
+    def pole(self, T: float) -> float:
+        """The per-sample AR(1) coefficient ``a = exp(-T / time_constant)`` (0: white)."""
+        return math.exp(-float(T) / self.time_constant) if self.time_constant > 0 else 0.0
+
+    def std(self, T: float) -> float:
+        """Marginal standard deviation ``s`` of the held ``w_k`` at sample time ``T``."""
+        a = self.pole(T)
+        return math.sqrt(self.psd * (1.0 - a) / (2.0 * float(T) * (1.0 + a)))
+
+    def scaled(self, factor: float) -> "MotorNoise":
+        """The same shape with ``factor`` times the spectral density."""
+        return MotorNoise(self.psd * float(factor), self.time_constant)
+
+    def sequence(self, xi: np.ndarray, T: float) -> np.ndarray:
+        """The held sequence ``w`` (N,) from standard normal draws ``xi`` (N,).
+
+        White: ``s xi`` (bit for bit); shaped: the stationary AR(1) recursion, by
+        ``scipy.signal.lfilter`` (no loop over samples).
+        """
+        s, a = self.std(T), self.pole(T)
+        xi = np.asarray(xi, dtype=float)
+        if a == 0.0:
+            return s * xi
+        c = math.sqrt(1.0 - a * a)
+        x = xi.copy()
+        x[0] = x[0] / c                       # w_0 = s xi_0: the stationary start
+        return s * sps.lfilter([c], [1.0, -a], x)
+
+    def describe(self, unit: str = "") -> str:
+        u = f" {unit}^2/Hz" if unit else ""
+        shape = f", low-pass {self.time_constant:g} s" if self.time_constant > 0 else ", white"
+        return f"{self.psd:.4g}{u}{shape}"
 
 
 def _zoh_column(A: np.ndarray, b: np.ndarray, T: float):
@@ -121,7 +227,45 @@ def _block_toeplitz(g: np.ndarray) -> np.ndarray:
     return Tw.reshape(N * c, N)
 
 
-def motor_output_covariance(model, theta, T: float, N: int, motor_noise: float) -> np.ndarray:
+def _shaped_factor(g: np.ndarray, motor: "MotorNoise", T: float) -> np.ndarray:
+    """``G`` (c N, N) with ``Sigma_w = G G^T``: the outputs per standard-normal draw xi_j."""
+    N = g.shape[0]
+    s, a = motor.std(T), motor.pole(T)
+    if a == 0.0:
+        return s * _block_toeplitz(g)
+    c = math.sqrt(1.0 - a * a)
+    # w = s M xi with M[k, 0] = a^k and M[k, j] = c a^(k - j) (1 <= j <= k): the outputs
+    # per xi_j are g convolved with the AR impulse c a^m, and per xi_0 the same over c
+    h = c * a ** np.arange(N)
+    gs = np.stack([np.convolve(g[:, i], h)[:N] for i in range(g.shape[1])], axis=1)
+    G = _block_toeplitz(gs)
+    G[:, 0] /= c
+    return s * G
+
+
+def motor_factor(model, theta, T: float, N: int, motor) -> np.ndarray:
+    """A factor ``G`` of the motor noise's output covariance, ``Sigma_w = G G^T``.
+
+    Parameters
+    ----------
+    model : ClosedLoopModel or ModelConfig (with a ``motor_noise.signal``)
+    theta : array_like (p,)
+    T : float, sample time (s)
+    N : int, samples
+    motor : MotorNoise, or a float: the per-sample std of white held noise
+
+    Returns
+    -------
+    ndarray (c N, N)
+        Column j: the measured outputs (rows sample-major) per unit of the j-th
+        standard-normal draw of :meth:`MotorNoise.sequence`.
+    """
+    if not isinstance(motor, MotorNoise):
+        motor = MotorNoise.from_std(motor, T)
+    return _shaped_factor(motor_impulse_response(model, theta, T, N), motor, float(T))
+
+
+def motor_output_covariance(model, theta, T: float, N: int, motor_noise) -> np.ndarray:
     """Covariance of the measured outputs over a trial caused by the motor noise.
 
     Parameters
@@ -130,21 +274,102 @@ def motor_output_covariance(model, theta, T: float, N: int, motor_noise: float) 
     theta : array_like (p,)
     T : float, sample time (s)
     N : int, samples
-    motor_noise : float
-        Standard deviation ``q`` of the held motor noise ``w_k`` (the unit of the
-        model's motor-noise signal, Nm for seated balance).
+    motor_noise : float or MotorNoise
+        A float is the standard deviation ``q`` of white held motor noise ``w_k``
+        (the unit of the model's motor-noise signal, Nm for seated balance); a
+        :class:`MotorNoise` gives its spectral density and shape.
 
     Returns
     -------
     ndarray (c N, c N)
-        ``q^2 T_w T_w^T`` in the outputs' units squared, rows sample-major (the
-        layout of ``sensitivity(...).reshape(N * c, p)``).
+        ``G G^T`` (:func:`motor_factor`; ``q^2 T_w T_w^T`` for white noise) in the
+        outputs' units squared, rows sample-major (the layout of
+        ``sensitivity(...).reshape(N * c, p)``).
     """
-    q = float(motor_noise)
-    if not (np.isfinite(q) and q >= 0):
-        raise ValueError(f"motor_noise must be a finite number >= 0, got {motor_noise!r}")
-    Tw = _block_toeplitz(motor_impulse_response(model, theta, T, N))
-    return (q * q) * (Tw @ Tw.T)
+    if not isinstance(motor_noise, MotorNoise):
+        q = float(motor_noise)
+        if not (np.isfinite(q) and q >= 0):
+            raise ValueError(f"motor_noise must be a finite number >= 0, got {motor_noise!r}")
+        Tw = _block_toeplitz(motor_impulse_response(model, theta, T, N))
+        return (q * q) * (Tw @ Tw.T)
+    G = motor_factor(model, theta, T, N, motor_noise)
+    return G @ G.T
+
+
+class TotalWhitener:
+    """Whitening by the full output covariance: ``L^-1`` with ``Sigma_tot = L L^T``.
+
+    Applied to stacked outputs (rows sample-major, c per sample), ``L^-1 (y - yhat)``
+    are the normalized innovations of the linear Gaussian output model: what a
+    time-varying Kalman predictor from rest produces, scaled to unit variance.
+
+    Parameters
+    ----------
+    Sigma_tot : (c N, c N) positive definite
+    c : int, measured outputs per sample
+
+    Attributes
+    ----------
+    L : (c N, c N) lower Cholesky factor; N, c
+    logdet : log det Sigma_tot
+    """
+
+    def __init__(self, Sigma_tot: np.ndarray, c: int):
+        cN = Sigma_tot.shape[0]
+        if cN % int(c) or Sigma_tot.shape != (cN, cN):
+            raise ValueError(f"Sigma_tot {Sigma_tot.shape} does not fit {c} outputs per sample")
+        self.c, self.N = int(c), cN // int(c)
+        self.L = sla.cholesky(Sigma_tot, lower=True, check_finite=True)
+        self.logdet = 2.0 * float(np.sum(np.log(np.diag(self.L))))
+
+    def _solve(self, X, trans: int) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        shape = X.shape
+        if shape[0] == self.N and (X.ndim == 2 and shape[1] == self.c or
+                                   X.ndim >= 3 and shape[1] == self.c):
+            X2 = X.reshape(self.N * self.c, -1)           # (N, c, ...) -> (c N, k)
+        elif shape[0] == self.N * self.c:
+            X2 = X.reshape(shape[0], -1)
+        else:
+            raise ValueError(f"cannot whiten an array of shape {shape}: expected (N, c, ...) or "
+                             f"(c N, ...) with N = {self.N}, c = {self.c}")
+        out = sla.solve_triangular(self.L, X2, lower=True, trans=trans, check_finite=False)
+        return out.reshape(shape)
+
+    def apply(self, X) -> np.ndarray:
+        """``L^-1 X`` for X (N, c, ...) or (c N, ...); the same shape."""
+        return self._solve(X, 0)
+
+    def adjoint(self, X) -> np.ndarray:
+        """``L^-T X`` (the adjoint of :meth:`apply`); the same shape."""
+        return self._solve(X, 1)
+
+
+def total_whitener(model, theta, T: float, N: int, sensor, motor) -> TotalWhitener:
+    """The :class:`TotalWhitener` of the sensor noise and the motor noise at theta.
+
+    Parameters
+    ----------
+    model : ClosedLoopModel or ModelConfig
+    theta : (p,) the linearization the motor noise is propagated through
+    T, N : sample time (s) and samples
+    sensor : float, (c,) or (c, c): the sensor noise (``study.Sigma``)
+    motor : MotorNoise or per-sample std (float)
+
+    Raises
+    ------
+    ValueError
+        If ``c N`` exceeds :data:`MAX_TOTAL_ROWS` (the dense covariance would not fit).
+    """
+    model = _model(model)
+    c = len(model.measured_index)
+    if c * int(N) > MAX_TOTAL_ROWS:
+        raise ValueError(f"the full output covariance has {c * int(N)} rows, more than "
+                         f"{MAX_TOTAL_ROWS}: use at most N = {MAX_TOTAL_ROWS // c} samples with "
+                         f"the motor noise's information (information.noise: total) or "
+                         f"information.noise: sensor")
+    G = motor_factor(model, theta, T, N, motor)
+    return TotalWhitener(total_output_covariance(sensor, int(N), G @ G.T, c), c)
 
 
 def sensor_covariance(sensor, c: int) -> np.ndarray:

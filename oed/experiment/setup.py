@@ -32,15 +32,26 @@ class Experiment:
     maps: ExperimentMaps
     build_seconds: float = field(default=0.0)
     _predictor: object = field(default=None, repr=False)
+    #: the motor noise the estimators and the design assume (an
+    #: :class:`oed.experiment.noise.MotorNoise`, or None)
+    motor: object = None
 
     @classmethod
-    def from_study(cls, study) -> "Experiment":
+    def from_study(cls, study, motor=None) -> "Experiment":
+        """The experiment of a loaded study.
+
+        ``motor``: the motor noise to assume (e.g. the preliminary fits' estimate);
+        default the study's own (``study.motor``).  The maps whiten with it under
+        ``information.noise: total``.
+        """
         t0 = time.perf_counter()
+        motor = study.motor if motor is None else motor
         model = build_model(study.model)
-        maps = ExperimentMaps(model, study.N, study.T, sigma=study.Sigma, scaling=study.scaling)
+        maps = ExperimentMaps(model, study.N, study.T, sigma=study.Sigma, scaling=study.scaling,
+                              motor=motor if study.information_noise == "total" else None)
         dt = time.perf_counter() - t0
         log.info("built model and maps for N = %d, T = %g s in %.2f s", study.N, study.T, dt)
-        return cls(study, model, maps, dt)
+        return cls(study, model, maps, dt, motor=motor)
 
     def predictor(self, compile: bool | None = None):
         """The study's :class:`oed.experiment.predictor.NonlinearPredictor` (built on first use, kept).
@@ -55,6 +66,16 @@ class Experiment:
                 compile=compile_default() if compile is None else compile)
         return self._predictor
 
+    def total_fim(self, theta, u) -> np.ndarray:
+        """``F_tot = S^T Sigma_tot^-1 S`` (p, p) of the nonlinear closed loop's sensitivities
+        at theta with the full output covariance of :attr:`motor` (linearized at theta), in
+        the study's scaling."""
+        from oed.experiment.noise import total_whitener
+        st = self.study
+        white = total_whitener(self.model, theta, st.T, st.N, st.Sigma, self.motor)
+        S = white.apply(self.predictor().sensitivity(theta, u)).reshape(-1, self.model.n_params)
+        return 0.5 * (S.T @ S + (S.T @ S).T)
+
     @property
     def times(self) -> np.ndarray:
         """Input sample times t_k = k T, k = 0..N-1 (s)."""
@@ -68,16 +89,26 @@ class Experiment:
     def fim_report(self, u, theta, estimator: str = "linear") -> dict:
         """F(u) at theta with the study's scaling and Sigma, its criteria and Cramer-Rao std.
 
-        ``estimator``: 'linear' (the linearized model's F, the design's) or 'nonlinear'
-        (F from the sensitivities of the nonlinear closed loop along its trajectory).
+        ``estimator``: 'linear' (the linearized model's F, the design's: with the motor
+        noise under ``information.noise: total``), 'nonlinear' (F from the sensitivities
+        of the nonlinear closed loop along its trajectory, sensor noise) or 'pem' (those
+        sensitivities with the full output covariance of :attr:`motor`, ``S^T Sigma_tot^-1
+        S``: the prediction-error estimator's bound).
         """
         theta = self.study.model.check_theta(theta)
         names = self.study.model.names
-        if estimator not in ("linear", "nonlinear"):
-            raise ValueError(f"estimator must be 'linear' or 'nonlinear', got {estimator!r}")
+        if estimator not in ("linear", "nonlinear", "pem"):
+            raise ValueError(f"estimator must be 'linear', 'nonlinear' or 'pem', got "
+                             f"{estimator!r}")
+        if estimator == "pem" and self.motor is None:
+            raise ValueError("the pem estimator's information needs motor noise")
         with np.errstate(over="ignore", invalid="ignore"):
-            F = self.maps.at(theta).fim(u) if estimator == "linear" else \
-                self.predictor().fim(theta, u)
+            if estimator == "linear":
+                F = self.maps.at(theta).fim(u)
+            elif estimator == "nonlinear":
+                F = self.predictor().fim(theta, u)
+            else:
+                F = self.total_fim(theta, u)
         if not np.all(np.isfinite(F)):
             raise FloatingPointError("the Fisher information is not finite (an overflow)")
         w = np.linalg.eigvalsh(0.5 * (F + F.T))
@@ -99,6 +130,11 @@ class Experiment:
             "theta": theta,
             "scaling": self.study.scaling,
             "sigma": self.study.noise,
+            "information_noise": "total" if estimator == "pem" or
+            (estimator == "linear" and self.maps.motor is not None) else "sensor",
+            "motor_noise": None if self.motor is None else
+            {"psd": self.motor.psd, "time_constant": self.motor.time_constant,
+             "per_sample_std": self.motor.std(self.study.T)},
             "N": self.study.N,
             "T": self.study.T,
             "fim": F,

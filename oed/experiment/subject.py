@@ -49,9 +49,11 @@ folded in as constants); a trial of ``N`` samples is that function iterated
 by ``mapaccum`` (a compiled loop), built once per ``N`` and reused across
 trials.
 
-Motor noise, when on, is ``w(t) = w_k`` on ``[kT, (k+1)T)``,
-``w_k ~ N(0, motor_noise^2)`` i.i.d. (in the unit of the model's
-motor-noise signal), added to that signal.  It is off by default.
+Motor noise, when on, is ``w(t) = w_k`` on ``[kT, (k+1)T)`` (in the unit of the
+model's motor-noise signal), added to that signal: ``w_k ~ N(0, motor_noise^2)``
+i.i.d. for a number, or the white or low-passed sequence of a
+:class:`oed.experiment.noise.MotorNoise` (its spectral density fixes the
+per-sample level at any T).  It is off by default.
 
 Random numbers: ``numpy.random.default_rng(seed)``; the sensor noise (N, m)
 is drawn first, then the motor noise (N,) if ``motor_noise > 0``, so the
@@ -68,6 +70,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from oed.experiment.noise import MotorNoise
 from oed.model.closed_loop import ClosedLoopModel, build_model
 
 __all__ = ["VirtualSubject", "Trial", "choose_substeps"]
@@ -198,8 +201,9 @@ class VirtualSubject:
         Sample time (s).
     sigma : float or array_like (m,)
         Sensor-noise standard deviation of each measured output; 0 gives clean y.
-    motor_noise : float
-        Standard deviation of the human motor noise w_k; 0 (off) by default.
+    motor_noise : float or MotorNoise
+        Standard deviation of white held motor noise w_k, or its spectral model;
+        0 (off) by default.
     substeps : int, optional
         RK4 steps per sample; default :func:`choose_substeps` (T, taus, max_step).
     max_step : float
@@ -230,8 +234,10 @@ class VirtualSubject:
             raise ValueError(f"T must be > 0 (s), got {T!r}")
         self.measured_index = model.measured_index
         self.sigma = self._sigma(sigma)
-        self.motor_noise = self._nonneg("motor_noise", motor_noise)
-        if self.motor_noise > 0 and self.config.motor_noise_signal is None:
+        self.motor = self._motor(motor_noise)
+        #: the per-sample standard deviation of the held motor noise (0: off)
+        self.motor_noise = 0.0 if self.motor is None else self.motor.std(self.T)
+        if self.motor is not None and self.config.motor_noise_signal is None:
             raise ValueError(f"model {self.config.name!r} names no motor_noise signal")
         self.stop_outputs = tuple(self.config.stops)
         self.stops = np.array(list(self.config.stops.values()))
@@ -269,9 +275,17 @@ class VirtualSubject:
     @classmethod
     def from_study(cls, study, theta=None, **kwargs) -> "VirtualSubject":
         """The virtual subject of a study: its model, T, sigma and motor noise."""
-        opts = dict(sigma=study.sigma, motor_noise=study.trials.motor_noise)
+        opts = dict(sigma=study.sigma, motor_noise=study.motor or 0.0)
         opts.update(kwargs)
         return cls(study.model, theta, study.T, **opts)
+
+    def _motor(self, value) -> "MotorNoise | None":
+        """A MotorNoise (or None: off) from a MotorNoise, None or a per-sample std."""
+        if value is None:
+            return None
+        m = value if isinstance(value, MotorNoise) else \
+            MotorNoise.from_std(self._nonneg("motor_noise", value), self.T)
+        return m if m.psd > 0 else None
 
     @staticmethod
     def _nonneg(name, value) -> float:
@@ -436,7 +450,8 @@ class VirtualSubject:
             Source of the noise (``numpy.random.default_rng(seed)``); a fixed
             seed reproduces the trial bit for bit.
         sigma, motor_noise : optional
-            Override the subject's sensor and motor noise levels for this trial.
+            Override the subject's sensor and motor noise for this trial (a per-sample
+            std or a :class:`oed.experiment.noise.MotorNoise`).
 
         Returns
         -------
@@ -444,13 +459,12 @@ class VirtualSubject:
         """
         t0 = time.perf_counter()
         sigma = self.sigma if sigma is None else self._sigma(sigma)
-        motor_noise = self.motor_noise if motor_noise is None else self._nonneg("motor_noise",
-                                                                                motor_noise)
+        motor = self.motor if motor_noise is None else self._motor(motor_noise)
         u = np.asarray(u, dtype=float).reshape(-1)
         N = u.size
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         e = sigma * rng.standard_normal((N, sigma.size))
-        w = motor_noise * rng.standard_normal(N) if motor_noise > 0 else np.zeros(N)
+        w = motor.sequence(rng.standard_normal(N), self.T) if motor is not None else np.zeros(N)
         clean, peak = self.simulate_clean(u, w)
         finite = bool(np.all(np.isfinite(clean)))
         over = peak > self.stops

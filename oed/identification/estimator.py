@@ -167,9 +167,12 @@ class OutputErrorProblem:
     """
 
     def __init__(self, maps: ExperimentMaps, inputs, outputs, lower, upper, theta_ref,
-                 predictor=None):
+                 predictor=None, whitener=None):
         self.maps = maps
         self.predictor = predictor
+        #: None: per-sample whitening by ``maps.whitener`` (white sensor noise); else a
+        #: :class:`oed.experiment.noise.TotalWhitener` (the full output covariance, held fixed)
+        self.whitener = whitener
         self.inputs, self.outputs = check_data(maps.N, inputs, outputs, maps.model.measured)
         self.m = self.inputs.shape[0]
         self.p = maps.p
@@ -181,6 +184,11 @@ class OutputErrorProblem:
         self.z_lower, self.z_upper = np.minimum(a, b), np.maximum(a, b)
         self.W = np.asarray(maps.whitener, dtype=float)
         self._yw = np.einsum("ij,mkj->mki", self.W, self.outputs)     # whitened data (m, N, 2)
+        if whitener is not None:
+            if whitener.N != maps.N or whitener.c != self.outputs.shape[2]:
+                raise ValueError(f"the whitener (N = {whitener.N}, c = {whitener.c}) does not "
+                                 f"fit the data (N = {maps.N}, c = {self.outputs.shape[2]})")
+            self._yw = self._whiten_trials(self.outputs)
         # distinct inputs: trials repeating an input share yhat and the sensitivities
         self.unique_inputs, self.trial_input = np.unique(self.inputs, axis=0, return_inverse=True)
         self.trial_input = self.trial_input.reshape(-1)
@@ -190,6 +198,11 @@ class OutputErrorProblem:
         self._nl = None
         self.n_residual_evals = 0
         self.n_jacobian_evals = 0
+
+    def _whiten_trials(self, X) -> np.ndarray:
+        """``L^-1`` of each trial's (N, c[, p]) block of X (m, N, c[, p]), by one solve."""
+        X = np.moveaxis(np.asarray(X, dtype=float), 0, 2)           # (N, c, m[, p])
+        return np.moveaxis(self.whitener.apply(X), 2, 0)
 
     # -- coordinates
     def to_theta(self, z) -> np.ndarray:
@@ -220,10 +233,13 @@ class OutputErrorProblem:
         idx = list(self.maps.groups["measured"])
         P = self.predictor
         if derivatives:
-            pairs = [P.outputs_and_sensitivity(theta, u, whiten=True)
+            white = self.whitener is None
+            pairs = [P.outputs_and_sensitivity(theta, u, whiten=white)
                      for u in self.unique_inputs]
             Y = np.stack([y[:, idx] for y, _ in pairs])
             S = np.stack([s for _, s in pairs])
+            if not white:
+                S = self._whiten_trials(S)
             if P.scaling != "relative":
                 S = S * theta                    # d/dln(theta) = theta d/dtheta
         else:
@@ -248,6 +264,10 @@ class OutputErrorProblem:
         self.n_residual_evals += 1
         yhat = self.predict(self.to_theta(z))
         with np.errstate(all="ignore"):
+            if self.whitener is not None:
+                if not np.all(np.isfinite(yhat)):
+                    return np.full(self.n_residuals, np.nan)
+                return (self._whiten_trials(yhat) - self._yw).reshape(-1)
             r = np.einsum("ij,mkj->mki", self.W, yhat) - self._yw
         return r.reshape(-1)
 
@@ -259,7 +279,15 @@ class OutputErrorProblem:
             S = self._nonlinear(theta, derivatives=True)[1]
             return S.reshape(S.shape[0], -1, self.p)
         at = self._at(theta, derivatives=True)
-        S = np.stack([at.sensitivity(u, whiten=True) for u in self.unique_inputs])
+        if self.whitener is not None:
+            S = self._whiten_trials(np.stack([at.sensitivity(u) for u in self.unique_inputs]))
+        elif self.maps.motor is not None:
+            # maps that whiten with the motor noise at theta: this problem's residuals are
+            # whitened per sample, so its sensitivities are too
+            S = np.einsum("ij,mkjp->mkip", self.W,
+                          np.stack([at.sensitivity(u) for u in self.unique_inputs]))
+        else:
+            S = np.stack([at.sensitivity(u, whiten=True) for u in self.unique_inputs])
         if self.maps.scaling != "relative":
             S = S * theta                        # d/dln(theta) = theta d/dtheta
         return S.reshape(S.shape[0], -1, self.p)
@@ -595,8 +623,9 @@ class Estimator:
         self.spread = float(spread)
 
     # ------------------------------------------------------------------ helpers
-    def problem(self, inputs, outputs) -> OutputErrorProblem:
-        """The least-squares problem of these data (validated)."""
+    def problem(self, inputs, outputs, theta0=None) -> OutputErrorProblem:
+        """The least-squares problem of these data (validated); ``theta0``: the fit's first
+        start (unused here; an estimator whose noise model is linearized uses it)."""
         return OutputErrorProblem(self.maps, inputs, outputs, self.lower, self.upper,
                                   self.theta_ref, self.predictor)
 
@@ -664,8 +693,8 @@ class Estimator:
         t0 = time.perf_counter()
         if isinstance(multistarts, bool) or int(multistarts) != multistarts or multistarts < 1:
             raise ValueError(f"multistarts must be an integer >= 1, got {multistarts!r}")
-        prob = self.problem(inputs, outputs)
         theta0 = self.theta_ref.copy() if theta0 is None else self.check_theta(theta0)
+        prob = self.problem(inputs, outputs, theta0)
         z0 = np.clip(prob.to_z(theta0), prob.z_lower, prob.z_upper)
         Z = start_points(z0, prob.z_lower, prob.z_upper, int(multistarts), seed, self.spread)
         for i in range(1, Z.shape[0]):

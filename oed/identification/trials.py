@@ -55,17 +55,19 @@ _CTX: dict = {}
 
 
 def _make_context(study, theta_true, theta0, inputs: dict, multistarts: int,
-                  keep_data: bool, estimators=None) -> dict:
+                  keep_data: bool, estimators=None, motor=None) -> dict:
     """What a worker needs to run trials: the subject, the estimators and the inputs.
 
     ``study`` is the loaded study (a :class:`oed.app.config.StudyConfig`): a worker
     needs no access to the study's files.
     ``estimators``: kinds ('nonlinear', 'linear') each trial is fitted with, the
     first being the study's; default ``(study.estimator,)``.
+    ``motor``: the motor noise the estimators assume (default the study's); the subject
+    always has the study's.
     """
     # per-trial warnings (stops reached) are summarized once by the parent
     logging.getLogger("oed.experiment.subject").setLevel(logging.ERROR)
-    exp = Experiment.from_study(study)
+    exp = Experiment.from_study(study, motor=motor)
     kinds = (study.estimator,) if estimators is None else tuple(estimators)
     return dict(
         study=study,
@@ -136,7 +138,7 @@ def _run_dask(init_args: tuple, tasks: list, scheduler: str, workers: int, bar) 
 def run_trials(study, tasks, inputs: dict, theta_true, theta0, multistarts: int,
                workers: int | None = None, keep_data: bool = False, progress: bool = True,
                desc: str = "trials", scheduler: str | None = None,
-               estimators=None) -> list:
+               estimators=None, motor=None) -> list:
     """Simulate and fit every task; returns the results in task order.
 
     Parameters
@@ -151,6 +153,8 @@ def run_trials(study, tasks, inputs: dict, theta_true, theta0, multistarts: int,
     keep_data : also return the simulated noisy angles ``y`` (N, 2)
     estimators : kinds each trial is fitted with (default: the study's estimator);
         every fit of a trial sees the same simulated data
+    motor : MotorNoise the estimators assume (the preliminary fits' estimate; default the
+        study's own); the simulated subject always has the study's
     scheduler : None (default: $OED_SCHEDULER, else the local process pool), ``'local'``
         (a Dask LocalCluster of ``workers`` processes) or the address of a Dask
         scheduler (``tcp://host:port``); the results are the same in every case
@@ -162,14 +166,14 @@ def run_trials(study, tasks, inputs: dict, theta_true, theta0, multistarts: int,
     """
     tasks = list(tasks)
     estimators = (study.estimator,) if estimators is None else tuple(estimators)
-    if "nonlinear" in estimators:
+    if "nonlinear" in estimators or "pem" in estimators:
         # compile (or load from the cache) once here, before the workers would all do it
         Experiment.from_study(study).predictor()
     workers = default_workers() if workers is None else parse_workers(workers)
     workers = max(1, min(workers, len(tasks)))
     init_args = (study, np.asarray(theta_true).tolist(), np.asarray(theta0).tolist(),
                  {k: np.asarray(v).tolist() for k, v in inputs.items()}, int(multistarts),
-                 keep_data, estimators)
+                 keep_data, estimators, motor)
     bar = tqdm(total=len(tasks), desc=desc, unit="fit", disable=not progress, leave=False)
     results: list = [None] * len(tasks)
     scheduler = default_scheduler() if scheduler is None else scheduler

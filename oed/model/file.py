@@ -125,6 +125,8 @@ class ModelConfig:
     blocks: tuple
     outputs: tuple
     motor_noise_signal: str | None = None
+    #: the unit of the motor-noise signal (``motor_noise.unit``), or None
+    motor_noise_unit: str | None = None
     description: str = ""
     source: str = "<memory>"
     estimable: tuple = field(default=())
@@ -447,7 +449,7 @@ def load_model(path) -> ModelConfig:
     blocks = [_block(b, out, par_syms, signal_syms, corners, used)
               for b, out in zip(blocks_r, outs)]
     outputs = _outputs(r, {**par_syms, **signal_syms}, used)
-    motor = _motor_noise(r.sub("motor_noise"), outs)
+    motor, motor_unit = _motor_noise(r.sub("motor_noise"), outs)
     _check_used(r, params, fixed, used)
     r.done()
     return ModelConfig(name=name, params=tuple(params), fixed=fixed, all_units=units,
@@ -455,7 +457,8 @@ def load_model(path) -> ModelConfig:
                        kinetic=str(r.data["mechanics"]["kinetic"]),
                        potential=str(r.data["mechanics"]["potential"]),
                        definitions=tuple(defs), forces=tuple(forces), blocks=tuple(blocks),
-                       outputs=tuple(outputs), motor_noise_signal=motor, description=description,
+                       outputs=tuple(outputs), motor_noise_signal=motor,
+                       motor_noise_unit=motor_unit, description=description,
                        source=str(path), estimable=tuple(params))
 
 
@@ -626,15 +629,15 @@ def _outputs(r: Reader, out_syms: dict, used: set) -> list:
     return outputs
 
 
-def _motor_noise(mn: Reader, outs: list) -> str | None:
-    """``motor_noise.signal``: the block output motor noise enters, or None."""
+def _motor_noise(mn: Reader, outs: list) -> tuple:
+    """``motor_noise``: (the block output motor noise enters, or None; its unit or None)."""
     motor = None
     if mn.has("signal"):
         motor = mn.string("signal")
         if motor not in outs:
             mn.fail(f"unknown signal {motor!r}; motor noise enters a block's output, one of "
                     f"{outs}", "signal")
-    mn.string("unit")
+    unit = mn.string("unit") if mn.has("unit") else None
     mn.string("description")
     mn.done()
-    return motor
+    return motor, unit

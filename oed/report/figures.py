@@ -780,7 +780,7 @@ def estimator_figure(estimates, theta_true, names, out_path, units=None,
         if c not in estimates.columns:
             raise ValueError(f"estimates lacks the column {c!r}")
     theta_true = _vector("theta_true", theta_true, p)
-    kinds = [k for k in ("linear", "nonlinear") if (estimates["estimator"] == k).any()]
+    kinds = [k for k in ("linear", "nonlinear", "pem") if (estimates["estimator"] == k).any()]
     shown = [k for k in inputs if (estimates["input"] == k).any()]
     if not kinds or not shown:
         raise ValueError("estimates has no rows of the shown inputs and estimators")

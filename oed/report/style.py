@@ -58,7 +58,8 @@ LEGEND_OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxe
 #: estimator styles (hatching is the second cue in grey print)
 ESTIMATOR_STYLE = {"linear": {"hatch": "////", "alpha": 0.25,
                               "label": "linear (Padé, linearized)"},
-                   "nonlinear": {"hatch": "", "alpha": 0.55, "label": "nonlinear closed loop"}}
+                   "nonlinear": {"hatch": "", "alpha": 0.55, "label": "nonlinear output error"},
+                   "pem": {"hatch": "..", "alpha": 0.7, "label": "prediction error (pem)"}}
 
 #: the population comparison's designs (oed.studies.population.DESIGNS): labels, colours
 DESIGN_LABELS = {"prbs": "PRBS", "local_nominal": "local @ nominal",

@@ -323,7 +323,7 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     names = study.model.names
     theta_true = np.asarray(theta_true, dtype=float)
     t0 = time.perf_counter()
-    subject = VirtualSubject.from_study(study, theta_true, motor_noise=study.trials.motor_noise)
+    subject = VirtualSubject.from_study(study, theta_true)
     u_prbs = inputs["prbs"]
     # the prelim session: PRBS trials, one joint fit from the nominal
     ys = [subject.simulate(u_prbs, seed=np.random.SeedSequence([seed, index, 0, k])).y
@@ -496,7 +496,9 @@ def population_summary(study, study_path, settings: dict, info: dict, summ: dict
                      "seed": st["seed"], "cv": sorted(set(map(float, study.prior.cv))),
                      "prior_seed": study.prior.seed, "prior_samples": study.prior.samples,
                      "criterion": study.design.criterion, "estimator": study.estimator,
-                     "motor_noise": study.trials.motor_noise, "workers": st["workers"],
+                     "motor_noise": None if study.motor is None else
+                     {"psd": study.motor.psd, "time_constant": study.motor.time_constant,
+                      "per_sample_std": study.motor.std(study.T)}, "workers": st["workers"],
                      "fit_start": "the subject's theta_hat (its prelim joint fit)",
                      "wall_seconds": st["wall_seconds"],
                      "shared_design_seconds": st["shared_design_seconds"],

@@ -78,8 +78,7 @@ def run_sequential(exp, theta_true, rounds: int = 3, seed: int = 0, criterion_na
     """
     study = exp.study
     crit = make_criterion(criterion_name or study.design.criterion)
-    subject = VirtualSubject.from_study(study, theta_true,
-                                        motor_noise=study.trials.motor_noise)
+    subject = VirtualSubject.from_study(study, theta_true)
     est = estimator_for(exp)
     at_true = exp.maps.at(theta_true)
     u_prbs = exp.baseline()

@@ -17,7 +17,8 @@ import pandas as pd
 from scipy import stats
 from oed.design.baselines import LABELS as label
 from oed.experiment.information import cramer_rao
-from oed.experiment.noise import motor_output_covariance, noise_bounds, total_output_covariance
+from oed.experiment.noise import (TotalWhitener, motor_output_covariance, noise_bounds,
+                                  total_output_covariance)
 
 __all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line",
            "crb_variances", "EstimatorTable", "estimator_tables", "TRIAL_SETS"]
@@ -304,24 +305,40 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
 
     Returns ``(crb, bounds)``: ``crb = {input: (p,)}`` the Cramer-Rao variances from
     the Fisher information of the estimator's model (the linearized maps, or the
-    nonlinear closed loop along its trajectory), sensor noise only; ``bounds`` =
+    nonlinear closed loop along its trajectory), sensor noise only -- for ``kind =
+    'pem'`` with the subject's full output covariance (``F_tot``, the bound of that
+    estimator; ``bounds`` is then empty); ``bounds`` =
     ``{'crb_total': {...}, 'sandwich': {...}}`` when the study simulates motor noise:
     the Cramer-Rao variances with the output covariance the motor noise adds
     (:func:`oed.experiment.noise.fisher_total`) and the estimator's asymptotic variance under
     it (:func:`oed.experiment.noise.sandwich`), from the same sensitivities.
     """
     study = exp.study
-    pred = exp.predictor() if kind == "nonlinear" else None
-    q = study.trials.motor_noise
+    pred = exp.predictor() if kind in ("nonlinear", "pem") else None
     tot = None
-    if q > 0:
-        motor = motor_output_covariance(exp.model, theta, study.T, study.N, q)
+    if study.motor is not None:
+        motor = motor_output_covariance(exp.model, theta, study.T, study.N, study.motor)
         tot = total_output_covariance(study.Sigma, study.N, motor,
                                       len(exp.model.measured))
-    crb, bounds = {}, {"crb_total": {}, "sandwich": {}} if q > 0 else {}
+    if kind == "pem":
+        # the prediction-error estimator's bound: F_tot of the subject's own noise
+        white = TotalWhitener(tot, len(exp.model.measured))
+        crb = {}
+        for name, u in inputs.items():
+            S = white.apply(pred.sensitivity(theta, u)).reshape(-1, exp.model.n_params)
+            crb[name] = np.diag(cramer_rao(S.T @ S, theta, study.scaling).covariance)
+        return crb, {}
+    crb, bounds = {}, {"crb_total": {}, "sandwich": {}} if tot is not None else {}
+    # the output-error estimators whiten by the sensor noise alone
     at = exp.maps.at(theta) if pred is None else None
     for name, u in inputs.items():
-        F = at.fim(u) if pred is None else pred.fim(theta, u)
+        if pred is not None:
+            F = pred.fim(theta, u)
+        elif exp.maps.motor is None:
+            F = at.fim(u)
+        else:
+            Sw = np.einsum("ij,kjp->kip", exp.maps.whitener, at.sensitivity(u))
+            F = Sw.reshape(-1, Sw.shape[-1]).T @ Sw.reshape(-1, Sw.shape[-1])
         crb[name] = np.diag(cramer_rao(F, theta, study.scaling).covariance)
         if tot is not None:
             S = at.sensitivity(u) if pred is None else pred.sensitivity(theta, u)

@@ -12,10 +12,12 @@ import numpy as np
 import pandas as pd
 
 from oed.app.config import ESTIMATORS, load_theta
+from oed.experiment.noise import MotorNoise
 from oed.files.formats import DataError, read_input_csv, read_numeric_csv
 from oed.files.outputs import verify_set
+from oed.reader import read_json
 
-__all__ = ["results_dir", "design_theta", "design_files", "trial_columns", "trials_frame",
+__all__ = ["results_dir", "design_theta", "assumed_motor", "design_files", "trial_columns", "trials_frame",
            "read_trials_csv", "read_estimates_csv", "estimates_frame", "stage_inputs",
            "theta_json", "finite_or_fail", "output_dir", "MAX_DESIGN_N", "DESIGN_FILES",
            "PRELIM_FILES", "ROBOT_FILES", "TRIALS_FILES", "TABLE_FILES", "FIT_FILES"]
@@ -71,6 +73,29 @@ def design_theta(study, study_path, spec=None, root="results"):
         return study.model.nominal.copy(), "nominal"
     log.info("design theta: %s", spec)
     return load_theta(spec, study.model), str(spec)
+
+
+def assumed_motor(study, study_path, root="results"):
+    """The motor noise the design and the estimators assume, and where it came from.
+
+    The preliminary fits' estimate (``motor_noise`` of results/STUDY/prelim/theta_hat.json)
+    when it exists, else the study's own (``noise.motor``); ``(None, 'none')`` for a study
+    without motor noise.
+    """
+    if study.motor is None:
+        return None, "none"
+    hat = results_dir(study_path, root) / "prelim" / "theta_hat.json"
+    if hat.exists():
+        verify_set(hat.parent, ("theta_hat.json",), "oed prelim", study_path)
+        mn = read_json(hat, "preliminary estimate", DataError).get("motor_noise")
+        if isinstance(mn, dict):
+            try:
+                m = MotorNoise(float(mn["psd"]), float(mn.get("time_constant", 0.0)))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DataError(f"{hat}: field 'motor_noise.psd': missing or not a number >= 0 "
+                                f"({exc}); rerun `oed prelim {study.source}`") from None
+            return m, f"{hat} (motor_noise)"
+    return study.motor, f"{study.source} (noise.motor)"
 
 
 def output_dir(out_dir, study_path, root, name: str) -> Path:

@@ -5,7 +5,8 @@ import logging
 
 from oed.app.config import ConfigError, load_study
 from oed.app.export import write_robot_input
-from oed.app.stages.common import MAX_DESIGN_N, design_files, design_theta, output_dir
+from oed.app.stages.common import (MAX_DESIGN_N, assumed_motor, design_files, design_theta,
+                                   output_dir)
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_input_csv, write_json
 from oed.files.outputs import OutputSet, study_sources
@@ -48,11 +49,16 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
     out = output_dir(out_dir, study_path, root, "design")
     files = design_files(study)
     outset = OutputSet(out, files, "oed design", sources=study_sources(study)).reserve()
-    exp = Experiment.from_study(study)
+    motor, motor_source = assumed_motor(study, study_path, root)
+    exp = Experiment.from_study(study, motor=motor)
     exp.model.check_stable(theta, source, "the design (the output limits of an unstable "
                                           "model)")
     run = design_study(study, exp, theta, source, study_path, solver, qcqp)
     res, summary, name = run.result, run.summary, study.model.input_name
+    summary["information_noise"] = {
+        "noise": study.information_noise,
+        "motor_noise": None if motor is None or study.information_noise != "total" else
+        {"psd": motor.psd, "time_constant": motor.time_constant, "source": motor_source}}
     with outset as s:
         write_input_csv(s.path("input.csv"), res.u, study.T, name)
         write_input_csv(s.path("baseline.csv"), run.u_prbs, study.T, name)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from oed.app.config import load_study, load_theta
-from oed.app.stages.common import finite_or_fail
+from oed.app.stages.common import assumed_motor, finite_or_fail
 from oed.experiment.setup import Experiment
 from oed.files.formats import read_input_csv
 from oed.files.outputs import source_entry, study_sources
@@ -12,7 +12,8 @@ from oed.files.outputs import source_entry, study_sources
 __all__ = ["fim_report"]
 
 
-def fim_report(study_path, input_csv=None, theta_spec=None, estimator=None) -> dict:
+def fim_report(study_path, input_csv=None, theta_spec=None, estimator=None,
+               root="results") -> dict:
     """The Fisher information of an input (default: the study's baseline PRBS), of the
     ``estimator``'s model ('linear' or 'nonlinear'; default: the study's estimator).
 
@@ -30,7 +31,7 @@ def fim_report(study_path, input_csv=None, theta_spec=None, estimator=None) -> d
     if input_csv:
         u = read_input_csv(input_csv, study.N, study.T, study.model.input_name)
         source = str(input_csv)
-    exp = Experiment.from_study(study)
+    exp = Experiment.from_study(study, motor=assumed_motor(study, study_path, root)[0])
     exp.model.check_stable(theta, str(theta_spec or "nominal"),
                            "the Fisher information (of an output that grows without bound)")
     if not input_csv:

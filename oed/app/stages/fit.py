@@ -7,12 +7,13 @@ import numpy as np
 import pandas as pd
 
 from oed.app.config import load_study
-from oed.app.stages.common import (FIT_FILES, design_theta, finite_or_fail, read_trials_csv,
-                                   results_dir, theta_json)
+from oed.app.stages.common import (FIT_FILES, assumed_motor, design_theta, finite_or_fail,
+                                   read_trials_csv, results_dir, theta_json)
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_json
 from oed.files.outputs import OutputSet, study_sources
 from oed.identification.estimator import estimator_for
+from oed.identification.pem import motor_noise_ml
 
 __all__ = ["run_fit", "read_recorded"]
 
@@ -44,6 +45,15 @@ def _fit_rows(est, U, Y, ids, files, paths, theta0, study) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _motor_estimate(est, joint, U, Y, study) -> dict:
+    """``{'motor_noise': ...}``: the recorded trials' motor noise by maximum likelihood at the
+    joint fit (pem only; ``{}`` otherwise)."""
+    if est.kind != "pem" or not np.all(np.isfinite(joint.theta)):
+        return {}
+    m = motor_noise_ml(est, joint.theta, U, Y, est.motor.time_constant)
+    return {"motor_noise": m.to_dict(study.model.motor_noise_unit or "")}
+
+
 def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results") -> dict:
     """Fit recorded trials with the study's estimator (``estimator:``, default the nonlinear
     one): estimates.csv and theta.json.
@@ -63,7 +73,7 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
     out = Path(out_dir) if out_dir else results_dir(study_path, root) / "fit" / stem
     outset = OutputSet(out, FIT_FILES, "oed fit", sources=study_sources(study)).reserve()
     theta0, source = design_theta(study, study_path, theta_spec, root)
-    exp = Experiment.from_study(study)
+    exp = Experiment.from_study(study, motor=assumed_motor(study, study_path, root)[0])
     exp.model.check_stable(theta0, source, "fits started there")
     est = estimator_for(exp)
     df = _fit_rows(est, U, Y, ids, files, paths, theta0, study)
@@ -75,7 +85,8 @@ def run_fit(study_path, data_path, out_dir=None, theta_spec=None, root="results"
                          mean_of_trials=dict(zip(names, ok[names].mean().tolist())) if len(ok)
                          else None,
                          n_trials=len(ids), n_converged=int(len(ok)), start=source,
-                         data=str(paths[0]) if len(paths) == 1 else [str(p) for p in paths])
+                         data=str(paths[0]) if len(paths) == 1 else [str(p) for p in paths],
+                         **_motor_estimate(est, joint, U, Y, study))
     with outset as s:
         write_csv(s.path("estimates.csv"), df)
         write_json(s.path("theta.json"), summary)

@@ -7,7 +7,7 @@ import numpy as np
 
 from oed.app.config import load_study
 from oed.app.export import write_robot_input
-from oed.app.stages.common import design_theta, output_dir, read_trials_csv
+from oed.app.stages.common import assumed_motor, design_theta, output_dir, read_trials_csv
 from oed.design.sequential import design_next
 from oed.experiment.setup import Experiment
 from oed.files.formats import DataError, write_input_csv, write_json
@@ -47,7 +47,7 @@ def run_next(study_path, data_path, criterion=None, out_dir=None, theta_spec=Non
     if not ids:
         raise DataError(f"{data_path}: no trial")
     theta0, source = design_theta(study, study_path, theta_spec, root)
-    exp = Experiment.from_study(study)
+    exp = Experiment.from_study(study, motor=assumed_motor(study, study_path, root)[0])
     exp.model.check_stable(theta0, source, "fits started there")
     fit = estimator_for(exp).fit(U, Y, theta0=theta0, multistarts=study.trials.multistarts, seed=0)
     if not np.all(np.isfinite(fit.theta)) or not exp.model.is_stable(fit.theta):

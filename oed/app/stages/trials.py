@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from oed.app.config import load_study
-from oed.app.stages.common import (TRIALS_FILES, design_theta, estimates_frame, results_dir,
+from oed.app.stages.common import (TRIALS_FILES, assumed_motor, design_theta, estimates_frame, results_dir,
                                    stage_inputs)
 from oed.app.stages.prelim import check_subject
 from oed.experiment.setup import Experiment
@@ -48,7 +48,8 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
     root = results_dir(study_path, root)
     out = Path(out_dir) if out_dir else root / "trials"
     outset = OutputSet(out, TRIALS_FILES, "oed trials", sources=study_sources(study)).reserve()
-    exp = Experiment.from_study(study)
+    motor, motor_source = assumed_motor(study, study_path, root.parent)
+    exp = Experiment.from_study(study, motor=motor)
     theta0, source = design_theta(study, study_path, None, root.parent)
     theta_true = study.theta_true
     check_subject(exp, study, study_path)
@@ -60,9 +61,12 @@ def run_trials_stage(study_path, out_dir=None, workers=None, progress=True,
              for k in inputs for i in range(n)]
     res = run_trials(study, tasks, inputs, theta_true, theta0, tr.multistarts,
                      workers, progress=progress, desc="trials", scheduler=scheduler,
-                     estimators=study.estimators)
+                     estimators=study.estimators, motor=motor)
     est = estimates_frame(res, study.model)
     fits = fit_times(res, study)
+    if motor is not None:
+        fits["motor_noise_assumed"] = {"psd": motor.psd, "time_constant": motor.time_constant,
+                                       "source": motor_source}
     for k, v in fits["estimators"].items():
         log.info("trials: %s estimator: %d fits, %d converged, %.3f s per fit (median; "
                  "max %.3f s)", k, v["fits"], v["converged"], v["median_seconds"],
