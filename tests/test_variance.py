@@ -1,11 +1,15 @@
 """The variance table's statistics on synthetic estimates with known answers."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pandas as pd
+import pytest
 from scipy import stats
 
-from oed.studies.variance import findings, summary_line, to_markdown, variance_table
+from oed.studies.variance import (at_bound, design_bounds, estimator_tables, findings,
+                                  summary_line, to_markdown, variance_table)
 
 NAMES, UNITS = ["a", "b", "c"], ["m", "s", ""]
 TRUE = np.array([1.0, -2.0, 5.0])
@@ -83,3 +87,158 @@ def test_robust_statistics_ignore_a_tail():
     f = findings(t)
     assert f["bias_not_significant_prbs"] <= 2           # the mean of a is pulled off
     assert f["median_bias_not_significant_prbs"] >= 2    # its median hardly moves
+
+
+# ------------------------------------------------------------------ fits at a bound of the box
+LOWER, UPPER = np.array([0.5, -4.0, 1.0]), np.array([2.0, -1.0, 10.0])
+
+
+def _row(inp, values=None, converged=True, seed=0):
+    """One fit near the truth (1 % noise, far inside the box), ``values`` overriding."""
+    x = TRUE * (1.0 + 0.01 * np.random.default_rng(seed).standard_normal(3))
+    row = {"input": inp, "converged": converged, **dict(zip(NAMES, x))}
+    row.update(values or {})
+    return row
+
+
+def _bound_estimates():
+    """Fits whose counts at a bound are known by construction (all fits count, the
+    unconverged too): PRBS a 2, b 1, c 2, any 4 of 8; u* b 1, c 1, any 2 of 6; PRTS none."""
+    rows = [_row("prbs", {"a": 2.0}),                              # a at its upper bound
+            _row("prbs", {"b": -4.0, "c": 1.0}),                   # b and c at a bound
+            _row("prbs", {"c": 10.0 * (1 - 1e-8)}),                # c, within the tolerance
+            _row("prbs", {"a": 2.0 * (1 - 1e-4)}),                 # near, not at the bound
+            _row("prbs", {"a": 0.5}, converged=False),             # a, an unconverged fit
+            *[_row("prbs", seed=s) for s in range(1, 4)],
+            _row("optimal", {"b": -1.0}),                          # b at |upper| = 1
+            _row("optimal", {"c": 11.0}),                          # c past the box
+            *[_row("optimal", seed=s) for s in range(10, 14)],
+            _row("prts", {"a": np.nan}, converged=False),          # a failed fit: no bound
+            *[_row("prts", seed=s) for s in range(20, 24)]]
+    return pd.DataFrame(rows)
+
+
+def test_at_bound_tolerance_is_relative_to_the_log_width():
+    w = np.log(4.0)                                     # the box of a: [0.5, 2], ln 4 wide
+    a = np.array([2.0 * np.exp(-0.9e-6 * w), 2.0 * np.exp(-1.1e-6 * w),
+                  0.5 * np.exp(0.9e-6 * w), 0.5 * np.exp(1.1e-6 * w), 2.5, 0.4, np.nan, 1.0])
+    hit = at_bound(np.column_stack([a, np.full(a.size, -2.0)]), LOWER[:2], UPPER[:2])
+    assert hit[:, 0].tolist() == [True, False, True, False, True, True, False, False]
+    assert not hit[:, 1].any()                          # b = -2 inside [-4, -1]
+    assert at_bound([-4.0 * (1 - 1e-9)], [-4.0], [-1.0]).all()   # negative: ln|theta|
+
+
+def test_fits_at_a_bound_per_input_and_parameter():
+    est = _bound_estimates()
+    crb = {k: np.full(3, 1e-4) for k in ("prbs", "optimal", "prts")}
+    t = variance_table(est, NAMES, UNITS, TRUE, crb, box=(LOWER, UPPER))
+    assert t["at_bound_prbs"].tolist() == [2, 1, 2]
+    assert t["at_bound_optimal"].tolist() == [0, 1, 1]
+    assert t["at_bound_prts"].tolist() == [0, 0, 0]
+    assert (t["fits_prbs"] == 8).all() and (t["n_prbs"] == 7).all()   # all fits vs converged
+    assert (t["fits_at_bound_prbs"] == 4).all() and (t["fits_at_bound_optimal"] == 2).all()
+    f = findings(t)
+    assert f["inputs"] == {
+        "prbs": {"fits": 8, "fits_at_bound": 4, "fits_at_bound_fraction": 0.5},
+        "optimal": {"fits": 6, "fits_at_bound": 2, "fits_at_bound_fraction": 2 / 6},
+        "prts": {"fits": 5, "fits_at_bound": 0, "fits_at_bound_fraction": 0.0}}
+    md = to_markdown(t, "bounds")
+    assert "at bound PRBS | at bound PRTS | at bound u*" in md
+    assert "| a | " in md and "with any parameter at a bound: PRBS 4 of 8, PRTS 0 of 5, u* 2 of 6" in md
+    # without a box (the callers before it): no such columns, no such findings
+    t0 = variance_table(est, NAMES, UNITS, TRUE, crb)
+    assert not [c for c in t0.columns if "bound" in c or c.startswith("fits_")]
+    assert "inputs" not in findings(t0) and "at bound" not in to_markdown(t0, "no box")
+
+
+def test_the_box_must_match_the_parameters():
+    with pytest.raises(ValueError, match="box"):
+        variance_table(_bound_estimates(), NAMES, UNITS, TRUE,
+                       {k: np.ones(3) for k in ("prbs", "optimal")}, box=(LOWER[:2], UPPER))
+
+
+# ------------------------------------------------------------------ u* against every input
+def _four_inputs(n=400, seed=7):
+    """sd per parameter a, b, c: PRBS 0.1; PRTS 0.02, 0.2, 0.2; multisine 0.2, 0.2, 0.04;
+    u* 0.05: u* is the lowest of all for b only, below the PRBS for all three."""
+    rng = np.random.default_rng(seed)
+    sds = {"prbs": [0.1] * 3, "prts": [0.02, 0.2, 0.2], "multisine": [0.2, 0.2, 0.04],
+           "optimal": [0.05] * 3}
+    rows = [{"input": k, "converged": True, **dict(zip(NAMES, r))}
+            for k, sd in sds.items() for r in TRUE + np.array(sd) * rng.standard_normal((n, 3))]
+    return pd.DataFrame(rows)
+
+
+def test_optimal_lower_than_all_other_inputs():
+    crb = {k: np.ones(3) for k in ("prbs", "optimal", "prts", "multisine")}
+    f = findings(variance_table(_four_inputs(), NAMES, UNITS, TRUE, crb))
+    assert f["lower_variance"] == 3
+    assert f["lab_baselines"]["prts"]["optimal_lower_variance"] == 2
+    assert f["lab_baselines"]["multisine"]["optimal_lower_variance"] == 2
+    assert f["optimal_lower_variance_than_all"] == 1
+    # with only the PRBS to beat it is the count of lower variances
+    two = _four_inputs()
+    two = two[two["input"].isin(["prbs", "optimal"])]
+    f2 = findings(variance_table(two, NAMES, UNITS, TRUE, {"prbs": crb["prbs"],
+                                                           "optimal": crb["optimal"]}))
+    assert f2["optimal_lower_variance_than_all"] == f2["lower_variance"] == 3
+
+
+# ------------------------------------------------------------------ the design's own bound
+class _At:
+    def __init__(self, F):
+        self.F = F
+
+    def fim(self, u):
+        return self.F[u]
+
+
+def _fake_experiment(F: dict, scaling: str, seen: list):
+    """The pieces of an Experiment design_bounds reads: maps.at(theta).fim(u), study.scaling."""
+    maps = SimpleNamespace(at=lambda theta: seen.append(np.array(theta)) or _At(F))
+    return SimpleNamespace(maps=maps, study=SimpleNamespace(scaling=scaling))
+
+
+def test_design_bounds_are_the_cramer_rao_variances_at_the_design_theta():
+    rng = np.random.default_rng(2)
+    A = rng.standard_normal((3, 3))
+    F = {"prbs": A @ A.T + 3 * np.eye(3), "optimal": np.diag([4.0, 9.0, 16.0])}
+    hat = np.array([1.5, -3.0, 4.0])
+    seen = []
+    d = design_bounds(_fake_experiment(F, "relative", seen), hat, {k: k for k in F})
+    np.testing.assert_array_equal(seen[0], hat)            # at the design's theta
+    # relative scaling: F is of ln theta, Cov(theta) = diag(theta) F^-1 diag(theta)
+    np.testing.assert_allclose(d["optimal"], hat ** 2 / np.array([4.0, 9.0, 16.0]), rtol=1e-12)
+    np.testing.assert_allclose(d["prbs"], np.diag(np.linalg.inv(F["prbs"])) * hat ** 2,
+                               rtol=1e-10)
+    raw = design_bounds(_fake_experiment(F, "none", []), hat, {"optimal": "optimal"})
+    np.testing.assert_allclose(raw["optimal"], 1 / np.array([4.0, 9.0, 16.0]), rtol=1e-12)
+
+
+def test_design_bound_and_box_reach_every_estimator_table():
+    est = pd.concat([_bound_estimates().assign(estimator=k) for k in ("linear", "nonlinear")])
+    est["set"] = "montecarlo"
+    est = est[est["input"].isin(["prbs", "optimal"])]
+    model = SimpleNamespace(names=NAMES, units=UNITS)
+    trials = SimpleNamespace(paper_trials=10, monte_carlo=200, published={})
+    crb = {k: {"prbs": np.full(3, 1e-4), "optimal": np.full(3, 1e-4)}
+           for k in ("linear", "nonlinear")}
+    design = {"prbs": np.array([1.0, 2.0, 3.0]), "optimal": np.array([0.5, 1.0, 1.5])}
+    tabs = estimator_tables(est, ["linear", "nonlinear"], model, TRUE, crb,
+                            {"linear": {}, "nonlinear": {}}, trials, box=(LOWER, UPPER),
+                            design_bound=design)
+    assert [(t.estimator, t.set_name) for t in tabs] == [("linear", "montecarlo"),
+                                                         ("nonlinear", "montecarlo")]
+    for t in tabs:
+        np.testing.assert_array_equal(t.table["design_bound_var_prbs"], design["prbs"])
+        np.testing.assert_array_equal(t.table["design_bound_var_optimal"], design["optimal"])
+        assert t.table["at_bound_prbs"].tolist() == [2, 1, 2]
+        assert "design_bound_inside_ci_prbs" in t.findings
+        md = to_markdown(t.table, "design")
+        assert "design CRB var PRBS | design CRB var u*" in md
+        assert "robust var PRBS | robust var u*" in md
+        assert "Cramer-Rao variance the design predicted" in summary_line(t.findings)
+    # the robust variance in the Markdown is robust_sd squared
+    r = tabs[0].table.iloc[0]
+    assert f"| a | {r['robust_sd_prbs'] ** 2:.4g} | {r['robust_sd_optimal'] ** 2:.4g} | 2 | 0 " \
+           f"| 1 | 0.5 |" in to_markdown(tabs[0].table, "design")

@@ -20,11 +20,41 @@ from oed.experiment.information import cramer_rao
 from oed.experiment.noise import motor_output_covariance, noise_bounds, total_output_covariance
 
 __all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line",
-           "crb_variances", "EstimatorTable", "estimator_tables", "TRIAL_SETS"]
+           "crb_variances", "design_bounds", "at_bound", "EstimatorTable", "estimator_tables",
+           "TRIAL_SETS", "AT_BOUND_RTOL"]
 
 #: Bootstrap resamples of the MSE-ratio interval, and their seed.
 BOOTSTRAP = 2000
 _BOOTSTRAP_SEED = 0
+#: An estimate is at its box bound within this fraction of the box's width in ln|theta|.
+AT_BOUND_RTOL = 1e-6
+
+
+def at_bound(values, lower, upper, rtol: float = AT_BOUND_RTOL) -> np.ndarray:
+    """Which estimates lie at a bound of their box.
+
+    The estimator works in ``z = ln(theta / theta_ref)`` and clips into the box, so a fit
+    the box stopped ends with ``ln|theta|`` at ``ln|lower|`` or ``ln|upper|`` to rounding.
+    An estimate counts as at a bound when ``ln|theta|`` lies within ``rtol`` times the
+    box's width ``|ln|upper| - ln|lower||`` of either end (or beyond it).
+
+    Parameters
+    ----------
+    values : (n, p) or (p,) estimates
+    lower, upper : (p,) the box (one sign per parameter, ``lower < upper``)
+    rtol : the tolerance, a fraction of the box's log width
+
+    Returns
+    -------
+    bool array of the shape of ``values``; False for NaN estimates.
+    """
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.log(np.abs(np.asarray(values, dtype=float)))
+        a, b = np.log(np.abs(lower)), np.log(np.abs(upper))
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    tol = rtol * (hi - lo)
+    return (x <= lo + tol) | (x >= hi - tol)
 
 
 def _var_ci(s2, n, level):
@@ -59,7 +89,8 @@ def _ratio_ci(r, n_num, n_den, level):
 
 def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: dict,
                    level: float = 0.95, published: dict | None = None,
-                   bounds: dict | None = None) -> pd.DataFrame:
+                   bounds: dict | None = None, box: tuple | None = None,
+                   design_bound: dict | None = None) -> pd.DataFrame:
     """Per parameter: true value, mean and variance under each input, ratios and intervals.
 
     Parameters
@@ -76,6 +107,19 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
     published : {name: (variance under the PRBS, variance under u*)}, optional
         Variances a publication reports (the reference study: the paper's Table 1,
         given in the study file); their ratio is the ``paper_ratio`` column
+    bounds : {bound: {input: (p,)}}, optional
+        Further predicted variances of one trial (``crb_total``, ``sandwich``): the
+        columns ``{bound}_var_{input}``
+    box : (lower (p,), upper (p,)), optional
+        The estimator's box (the model file's ``lower``, ``upper``). Adds, per input k,
+        ``fits_{k}`` (all its fits, converged or not), ``at_bound_{k}`` (those of them with
+        THIS parameter at a bound, :func:`at_bound`) and ``fits_at_bound_{k}`` (those with
+        any parameter at a bound; the same in every row). All fits count, not only the
+        converged ones: a fit that ends on the box is one a lab must repeat or question,
+        whether or not the optimizer called it converged. None: no such columns.
+    design_bound : {input: (p,)}, optional
+        The Cramer-Rao variances the design's own information predicts at the design's
+        theta (:func:`design_bounds`): the columns ``design_bound_var_{input}``
 
     Returns
     -------
@@ -85,11 +129,15 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
     groups = {k: est[est["input"] == k] for k in ("prbs", "optimal")}
     # further inputs (the labs' baselines): those with a CRB, in its order
     extra = {k: est[est["input"] == k] for k in crb_var if k not in groups}
+    if design_bound is not None:
+        bounds = {**(bounds or {}), "design_bound": design_bound}
+    hits = _bound_hits(estimates, [*groups, *extra], names, box)
     rows = []
     for i, (name, unit) in enumerate(zip(names, units)):
         row = {"parameter": name, "unit": unit, "true": float(theta_true[i])}
         for k, g in groups.items():
             _input_columns(row, g, k, name, i, crb_var, level, bounds)
+            _bound_columns(row, hits, k, i)
         r = row["var_optimal"] / row["var_prbs"]
         row["ratio"] = r
         row["ratio_ci_low"], row["ratio_ci_high"] = (
@@ -104,6 +152,7 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
         row["paper_ratio"] = pv[1] / pv[0] if pv else np.nan
         for k in extra:
             _input_columns(row, extra[k], k, name, i, crb_var, level, bounds)
+            _bound_columns(row, hits, k, i)
             r = row["var_optimal"] / row[f"var_{k}"]
             row[f"ratio_optimal_vs_{k}"] = r
             row[f"ratio_optimal_vs_{k}_ci_low"], row[f"ratio_optimal_vs_{k}_ci_high"] = (
@@ -113,6 +162,30 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
             row[f"crb_ratio_optimal_vs_{k}"] = row["crb_var_optimal"] / row[f"crb_var_{k}"]
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _bound_hits(estimates: pd.DataFrame, inputs: list, names, box) -> dict:
+    """``{input: (fits, p) bool}``: which estimates of each input's fits (converged or not)
+    lie at a bound of ``box`` (:func:`at_bound`); {} without a box."""
+    if box is None:
+        return {}
+    lower, upper = (np.asarray(b, dtype=float).reshape(-1) for b in box)
+    p = len(names)
+    if lower.shape != (p,) or upper.shape != (p,):
+        raise ValueError(f"box: lower and upper must have {p} entries (one per parameter), "
+                         f"got {lower.size} and {upper.size}")
+    return {k: at_bound(estimates.loc[estimates["input"] == k, list(names)]
+                        .to_numpy(dtype=float), lower, upper) for k in inputs}
+
+
+def _bound_columns(row: dict, hits: dict, k: str, i: int) -> None:
+    """The fits of input ``k`` and those at a bound (parameter ``i``, any), into ``row``."""
+    if k not in hits:
+        return
+    h = hits[k]
+    row[f"fits_{k}"] = int(h.shape[0])
+    row[f"at_bound_{k}"] = int(h[:, i].sum())
+    row[f"fits_at_bound_{k}"] = int(h.any(axis=1).sum())
 
 
 def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_var: dict,
@@ -147,9 +220,37 @@ def baseline_names(table: pd.DataFrame) -> list:
             if c.startswith("ratio_optimal_vs_") and not c.endswith(("_ci_low", "_ci_high"))]
 
 
+def _inputs_of(table: pd.DataFrame) -> list:
+    """The inputs of a variance table: the PRBS, the labs' baselines, u*."""
+    return ["prbs", *baseline_names(table), "optimal"]
+
+
+def _bound_findings(table: pd.DataFrame) -> dict:
+    """``{'inputs': {input: {'fits', 'fits_at_bound', 'fits_at_bound_fraction'}}}`` of a
+    table with the box's columns (:func:`variance_table` ``box``), else {}: the fits of each
+    input, converged or not, and how many of them (and which fraction; None without fits)
+    end with any parameter at a bound of the box."""
+    out = {}
+    for k in _inputs_of(table):
+        if f"fits_{k}" not in table.columns:
+            continue
+        n, m = int(table[f"fits_{k}"].iloc[0]), int(table[f"fits_at_bound_{k}"].iloc[0])
+        out[k] = {"fits": n, "fits_at_bound": m,
+                  "fits_at_bound_fraction": m / n if n else None}
+    return {"inputs": out} if out else {}
+
+
 def findings(table: pd.DataFrame) -> dict:
-    """Counts a reader needs to judge the claim: where u* lowers the variance, and by how much."""
+    """Counts a reader needs to judge the claim: where u* lowers the variance, and by how much.
+
+    ``optimal_lower_variance_than_all``: the parameters whose variance under u* is lower than
+    under every other input of the table (the PRBS and each lab baseline). With the box's
+    columns, ``inputs`` gives per input its fits (converged or not) and those that end with
+    any parameter at a bound (``fits_at_bound``, ``fits_at_bound_fraction`` of all fits).
+    """
     lower = table["ratio"] < 1
+    others = [k for k in _inputs_of(table) if k != "optimal"]
+    lowest = np.logical_and.reduce([table["var_optimal"] < table[f"var_{k}"] for k in others])
     sig = table["ratio_ci_high"] < 1
     crb_lower = table["crb_ratio"] < 1
     within = (table["var_prbs_ci_low"] <= table["crb_var_prbs"]) & \
@@ -180,6 +281,7 @@ def findings(table: pd.DataFrame) -> dict:
         "median_bias_not_significant_optimal": median_ok["optimal"],
         "larger_bias": int((table["bias_optimal"].abs() > table["bias_prbs"].abs()).sum()),
         "lower_variance": int(lower.sum()),
+        "optimal_lower_variance_than_all": int(lowest.sum()),
         "significantly_lower": int(sig.sum()),
         "crb_predicts_lower": int(crb_lower.sum()),
         "median_ratio": float(np.median(table["ratio"])),
@@ -196,6 +298,7 @@ def findings(table: pd.DataFrame) -> dict:
             "lower_variance_than_prbs": int((table[f"ratio_{k}_vs_prbs"] < 1).sum()),
             "median_ratio_vs_prbs": float(np.median(table[f"ratio_{k}_vs_prbs"])),
         } for k in baseline_names(table)}} if baseline_names(table) else {}),
+        **_bound_findings(table),
     }
 
 
@@ -218,7 +321,8 @@ def summary_line(f: dict) -> str:
 
 #: How the summary line names the further bounds of :func:`variance_table`.
 _BOUND_WORDS = {"crb_total": "Cramer-Rao variance with the motor noise's output covariance",
-                "sandwich": "estimator's predicted (sandwich) variance"}
+                "sandwich": "estimator's predicted (sandwich) variance",
+                "design_bound": "Cramer-Rao variance the design predicted at its theta_hat"}
 
 
 def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> str:
@@ -270,6 +374,8 @@ def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> 
     extra = baseline_names(table)
     if extra:
         lines += ["", _baselines_markdown(table, extra)]
+    else:
+        lines += ["", _spread_markdown(table, ["prbs", "optimal"])]
     return "\n".join(lines) + "\n"
 
 
@@ -290,8 +396,45 @@ def _baselines_markdown(table: pd.DataFrame, extra: list) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     counts = ", ".join(f"{int(table[f'n_{k}'].iloc[0])} {label.get(k, k)}" for k in extra)
     lines += ["", f"{counts} fits (converged only); u*/X = variance under u* / variance under "
-              "X (< 1: u* is better); CRB u*/X = the Cramer-Rao prediction of that ratio."]
+              "X (< 1: u* is better); CRB u*/X = the Cramer-Rao prediction of that ratio.",
+              "", _spread_markdown(table, ["prbs", *extra, "optimal"])]
     return "\n".join(lines)
+
+
+def _spread_markdown(table: pd.DataFrame, inputs: list) -> str:
+    """Per input the robust spread, the fits at a bound of the box and the variance the
+    design predicted (the last two when the table has their columns)."""
+    at = all(f"at_bound_{k}" in table.columns for k in inputs)
+    design = all(f"design_bound_var_{k}" in table.columns for k in inputs)
+    def num(v) -> str:
+        return f"{v:.4g}" if np.isfinite(v) else "–"
+
+    groups = [("robust var", lambda r, k: num(r[f"robust_sd_{k}"] ** 2))]
+    if at:
+        groups.append(("at bound", lambda r, k: f"{int(r[f'at_bound_{k}'])}"))
+    if design:
+        groups.append(("design CRB var", lambda r, k: num(r[f"design_bound_var_{k}"])))
+    heads = ["param", *[f"{g} {label.get(k, k)}" for g, _ in groups for k in inputs]]
+    lines = ["Spread per input" + (", fits at a bound of the box" if at else "")
+             + (" and the design's own prediction" if design else "") + ":", "",
+             "| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads) + "|"]
+    for _, r in table.iterrows():
+        lines.append("| " + " | ".join([r["parameter"], *[cell(r, k) for _, cell in groups
+                                                           for k in inputs]]) + " |")
+    notes = ["robust var = (1.4826 x the median absolute deviation)^2, the variance of a "
+             "normal law of that spread: a tail of far-off fits inflates var, hardly this"]
+    if at:
+        fits = ", ".join(f"{label.get(k, k)} {int(table[f'fits_at_bound_{k}'].iloc[0])} of "
+                         f"{int(table[f'fits_{k}'].iloc[0])}" for k in inputs)
+        notes.append(f"at bound = the fits (all, converged or not) with this parameter at a "
+                     f"bound of the box (ln|theta| closer to an end than {AT_BOUND_RTOL:g} of "
+                     f"the box's width in ln|theta|, or past it); with any parameter at a "
+                     f"bound: {fits}")
+    if design:
+        notes.append("design CRB var = the Cramer-Rao variance of one trial that the "
+                     "design's own information predicts at the theta the design used "
+                     "(theta_hat; linearized maps, sensor noise only)")
+    return "\n".join(lines + ["", "; ".join(notes) + "."])
 
 
 # ------------------------------------------------------------------ the tables of `oed table`
@@ -331,6 +474,26 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
     return crb, bounds
 
 
+def design_bounds(exp, theta, inputs: dict) -> dict:
+    """The Cramer-Rao variances of one trial per input that the design's own information
+    predicts at the design's theta (its linearized maps, sensor noise only).
+
+    Parameters
+    ----------
+    exp : oed.experiment.setup.Experiment of the study
+    theta : (p,) the design's theta (theta_hat)
+    inputs : {input: (N,) signal}
+
+    Returns
+    -------
+    {input: (p,) variances}: ``diag(cramer_rao(F(u), theta, scaling).covariance)`` with
+    ``F(u) = exp.maps.at(theta).fim(u)``.
+    """
+    at = exp.maps.at(theta)
+    return {k: np.diag(cramer_rao(at.fim(u), theta, exp.study.scaling).covariance)
+            for k, u in inputs.items()}
+
+
 @dataclass
 class EstimatorTable:
     """The variance table of one estimator and trial set, and what it finds.
@@ -352,7 +515,8 @@ class EstimatorTable:
 
 
 def estimator_tables(est: pd.DataFrame, kinds: list, model, truth, crbs: dict, bounds: dict,
-                     trials) -> list:
+                     trials, box: tuple | None = None,
+                     design_bound: dict | None = None) -> list:
     """The variance tables of each estimator ``kinds`` and trial set of ``est``.
 
     Parameters
@@ -363,6 +527,10 @@ def estimator_tables(est: pd.DataFrame, kinds: list, model, truth, crbs: dict, b
     truth : (p,) the virtual subject
     crbs, bounds : per estimator, :func:`crb_variances` at the truth
     trials : the study's trials section (set sizes, published variances)
+    box : (lower, upper) of the estimator (the model file's), optional: the at-bound
+        columns of :func:`variance_table`
+    design_bound : {input: (p,)}, optional: :func:`design_bounds` at the design's theta
+        (the same for every estimator)
 
     Returns
     -------
@@ -379,7 +547,8 @@ def estimator_tables(est: pd.DataFrame, kinds: list, model, truth, crbs: dict, b
             if sub.empty:
                 continue
             t = variance_table(sub, model.names, model.units, truth, crbs[kind],
-                               published=trials.published, bounds=bounds[kind])
+                               published=trials.published, bounds=bounds[kind], box=box,
+                               design_bound=design_bound)
             t.insert(0, "estimator", kind)
             t.insert(0, "table", set_name)
             out.append(EstimatorTable(kind, set_name, titles[set_name], t, findings(t)))
