@@ -303,3 +303,90 @@ def test_draw_writes_every_job_and_raises_a_failing_one(tmp_path, fig4_args, fig
     with pytest.raises(ValueError):
         draw([(figure5, (), dict(fig5_args, beta=0.0, out_path=tmp_path / "x.png")),
               (figure4, (), dict(fig4_args, out_path=tmp_path / "y.png"))])
+
+
+# --------------------------------------------------------------------------- inputs figure
+LOWER = np.array([-1000.0, -1500.0, -400.0, -500.0, 0.5, 0.5, 0.02, 0.1, 0.1, 0.02, 0.02])
+UPPER = np.array([-50.0, -50.0, -5.0, -5.0, 8.0, 8.0, 0.3, 0.5, 0.6, 0.2, 0.4])
+FOUR = ("prbs", "prts", "multisine", "optimal")
+
+
+@pytest.fixture
+def inputs_args():
+    """Ten fits per input; known fits at a bound: PRBS J2 (2 fits, one unconverged) and
+    T_w (1, the same fit as one J2), multisine tau (1); the rest inside the box."""
+    rng = np.random.default_rng(4)
+    rows = [{"input": k, "converged": True,
+             **dict(zip(NAMES, THETA * (1 + 0.1 * rng.standard_normal(THETA.size))))}
+            for k in FOUR for _ in range(10)]
+    est = pd.DataFrame(rows)
+    prbs = est.index[est["input"] == "prbs"]
+    est.loc[prbs[:2], "J2"] = 0.5
+    est.loc[prbs[1], "converged"] = False
+    est.loc[prbs[0], "T_w"] = 0.4
+    est.loc[est.index[est["input"] == "multisine"][0], "tau"] = 0.02
+    sd = 0.1 * np.abs(THETA)
+    return dict(estimates=est, theta_true=THETA, names=NAMES, box=(LOWER, UPPER),
+                crb_var={k: sd ** 2 for k in FOUR})
+
+
+def _drawn(monkeypatch):
+    """Keep the figures ``_save`` writes (a list to read after the call)."""
+    figs, save = [], report._save
+    monkeypatch.setattr(report, "_save", lambda fig, out: figs.append(fig) or save(fig, out))
+    return figs
+
+
+def test_inputs_figure_panels_boxes_and_fits_at_a_bound(tmp_path, inputs_args, monkeypatch):
+    figs = _drawn(monkeypatch)
+    out = tmp_path / "inputs.png"
+    units = ["Nm/rad"] * 2 + ["Nms/rad"] * 2 + ["kg m^2"] * 2 + ["m"] * 3 + ["s"] * 2
+    assert report.inputs_figure(out_path=out, units=units, **inputs_args) == out
+    _assert_png(out)
+    axes = [ax for ax in figs[0].axes if ax.axison]
+    assert len(axes) == len(NAMES)                       # one panel per parameter
+    assert [ax.get_title(loc="left") for ax in axes] == \
+        [f"{n} ({report.unit_text(u)})" for n, u in zip(NAMES, units)]
+    ticks = [t.get_text() for t in axes[0].get_xticklabels()]
+    assert ticks == ["PRBS", "PRTS", "multisine", r"$u^\star$"]   # u* last
+    counts = {n: [t.get_text() for t in ax.texts] for n, ax in zip(NAMES, axes)}
+    assert counts["J2"] == ["2×"] and counts["T_w"] == ["1×"] and counts["tau"] == ["1×"]
+    assert all(not v for n, v in counts.items() if n not in ("J2", "T_w", "tau"))
+    legend = [t.get_text() for ax in figs[0].axes for lg in [ax.get_legend()] if lg
+              for t in lg.get_texts()]
+    assert "PRBS: 10 fits, 2 at a bound" in legend
+    assert "multisine: 10 fits, 1 at a bound" in legend
+    assert any(t.startswith("PRTS: 10 fits, 0") for t in legend)
+    assert "not converged (not in the boxes)" in legend
+    assert "±1σ predicted (Cramér-Rao)" in legend
+
+
+def test_inputs_figure_shows_only_the_inputs_present(tmp_path, inputs_args, monkeypatch):
+    figs = _drawn(monkeypatch)
+    est = inputs_args["estimates"]
+    est = est[est["input"].isin(["optimal", "prbs"])].drop(columns="converged")
+    out = tmp_path / "inputs.png"
+    report.inputs_figure(est, THETA[:3], NAMES[:3], out, crb_var={"prbs": np.ones(3)})
+    _assert_png(out, min_bytes=10_000, min_height=300)
+    axes = [ax for ax in figs[0].axes if ax.axison]
+    assert len(axes) == 3
+    assert [t.get_text() for t in axes[0].get_xticklabels()] == ["PRBS", r"$u^\star$"]
+    legend = [t.get_text() for t in figs[0].axes[3].get_legend().get_texts()]
+    assert "PRBS: 10 fits" in legend and not any("bound" in t for t in legend)
+
+
+@pytest.mark.parametrize("case", ["zero truth", "unknown crb input", "box length",
+                                  "no shown input"])
+def test_inputs_figure_bad_inputs(tmp_path, inputs_args, case):
+    a = dict(inputs_args)
+    if case == "zero truth":
+        a["theta_true"] = np.where(np.arange(THETA.size) == 0, 0.0, THETA)
+    elif case == "unknown crb input":
+        a["crb_var"] = {"chirp": np.ones(THETA.size)}
+    elif case == "box length":
+        a["box"] = (LOWER[:3], UPPER)
+    else:
+        a["inputs"] = ("chirp",)
+    with pytest.raises(ValueError):
+        report.inputs_figure(out_path=tmp_path / "f.png", **a)
+    assert list(tmp_path.iterdir()) == []

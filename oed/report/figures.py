@@ -8,6 +8,9 @@
 * :func:`variance_figure` -- the spread of the parameter estimates under the
   PRBS and the optimal input, one panel per parameter (the data behind the
   paper's Table 1), with the Cramer-Rao interval when it is known.
+* :func:`inputs_figure` -- the relative errors of the estimates under the PRBS,
+  the labs' baselines and u* side by side, with the predicted +-1 sigma and the
+  fits that end at a bound of the box.
 
 The functions take plain numpy / pandas inputs and write one PNG each.  They
 build a :class:`matplotlib.figure.Figure` directly (no ``pyplot``, no global
@@ -38,10 +41,10 @@ from oed.report.style import (COLORS, DPI, ESTIMATOR_STYLE, INPUT_LABELS,
                               INPUT_ORDER, LEGEND_OUTSIDE, RC_STYLE, SERIES, SHORT_LABELS,
                               input_color, math_label, unit_text)
 from oed.experiment.signals import autocorr
+from oed.studies.variance import at_bound
 
-__all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "estimator_figure", "draw",
-           "design_jobs",
-           "COLORS"]
+__all__ = ["figure4", "figure5", "variance_figure", "baselines_figure", "estimator_figure",
+           "inputs_figure", "draw", "design_jobs", "COLORS"]
 
 log = logging.getLogger(__name__)
 
@@ -822,6 +825,163 @@ def estimator_figure(estimates, theta_true, names, out_path, units=None,
         axes[p].legend(handles=handles, loc="center", frameon=False, fontsize=9)
         fig.suptitle("Estimates of each estimator against the virtual subject "
                      "(relative error, %)", fontsize=12)
+        return _save(fig, out_path)
+
+
+# --------------------------------------------------------------------------- the inputs
+#: the order of the inputs figure: the PRBS, the labs' baselines, u*
+INPUTS_FIGURE_ORDER = ("prbs", "prts", "multisine", "optimal")
+#: the inputs figure's tick labels
+_TICKS = {**SHORT_LABELS, "optimal": r"$u^\star$"}
+
+
+def _inputs_panel(ax, err: dict, conv: dict, hit: dict, sd: dict, shown: list,
+                  title: str, rng) -> None:
+    """One parameter of the inputs figure: per input the relative errors ``err`` (%) as a
+    box of the converged fits (``conv`` masks) with every fit overlaid (hollow: not
+    converged; a cross: at a bound, ``hit`` masks), the predicted +-1 sigma band ``sd`` (%)."""
+    for x, k in enumerate(shown):
+        c = COLORS.get(k, COLORS["optimal"])
+        s = sd.get(k)
+        if s is not None and np.isfinite(s):
+            ax.fill_between([x - 0.4, x + 0.4], -s, s, color=c, alpha=0.13, lw=0.8, ec=c,
+                            ls="--", zorder=0)
+        e, ok, at = err[k], conv[k] & np.isfinite(err[k]), hit[k]
+        if ok.any():
+            bp = ax.boxplot([e[ok]], positions=[x], widths=0.5, patch_artist=True,
+                            showfliers=False, manage_ticks=False,
+                            medianprops={"color": "black", "lw": 1.2},
+                            whiskerprops={"lw": 0.9}, capprops={"lw": 0.9})
+            for patch in bp["boxes"]:
+                patch.set(facecolor=c, alpha=0.35, edgecolor=c)
+        xj = x + rng.uniform(-0.14, 0.14, e.size)
+        plain = ~at
+        ax.plot(xj[plain & ok], e[plain & ok], "o", ms=2.4, color=c, alpha=0.75, mew=0,
+                zorder=3)
+        ax.plot(xj[plain & ~ok], e[plain & ~ok], "o", ms=3.0, mfc="none", mec=c, mew=0.8,
+                zorder=3)
+        ax.plot(xj[at], e[at], "x", ms=4.0, color=COLORS["bound"], mew=1.0, zorder=4)
+        if at.any():
+            ax.annotate(f"{int(at.sum())}×", (x, 1.0), xycoords=("data", "axes fraction"),
+                        ha="center", va="top", fontsize=7.5, color=COLORS["bound"])
+    ax.axhline(0.0, color=COLORS["true"], lw=1.1, zorder=2)
+    if any(hit[k].any() for k in shown):             # head room for the counts
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(lo, hi + 0.1 * (hi - lo))
+    ax.set_xticks(range(len(shown)), [_TICKS.get(k, k) for k in shown],
+                  **({"rotation": 30, "ha": "right", "rotation_mode": "anchor"}
+                     if len(shown) > 3 else {}))
+    ax.set_xlim(-0.6, len(shown) - 0.4)
+    ax.grid(axis="x", visible=False)
+    ax.set_title(title, fontsize=10.5, loc="left")
+
+
+def _inputs_legend(ax, shown: list, fits: dict, any_hit: dict, has: dict) -> None:
+    """The inputs figure's shared legend, in its spare panel ``ax``."""
+    handles = [Patch(fc=COLORS.get(k, COLORS["optimal"]), ec=COLORS.get(k, COLORS["optimal"]),
+                     alpha=0.5, label=f"{INPUT_LABELS.get(k, k)}: {fits[k]} fits"
+                     + (f", {any_hit[k]} at a bound" if has["box"] else ""))
+               for k in shown]
+    handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
+    if has["sd"]:
+        handles.append(Patch(fc="0.6", ec="0.3", alpha=0.2, ls="--",
+                             label=f"±1σ predicted ({has['band']})"))
+    if has["box"]:
+        handles.append(Line2D([], [], ls="none", marker="x", color=COLORS["bound"], mew=1.0,
+                              label="fit with this parameter at a\nbound of the box "
+                                    "(n×: how many)"))
+    if has["unconverged"]:
+        handles.append(Line2D([], [], ls="none", marker="o", mfc="none", mec="0.3",
+                              label="not converged (not in the boxes)"))
+    ax.legend(handles=handles, loc="center", frameon=False, fontsize=8.5,
+              title="relative error = estimate / true - 1", title_fontsize=8.5)
+
+
+def inputs_figure(estimates, theta_true, names, out_path, units=None, crb_var=None,
+                  inputs=INPUTS_FIGURE_ORDER, box=None, band_label="Cramér-Rao") -> Path:
+    """The estimates under each input side by side: the PRBS, the labs' baselines and u*.
+
+    One panel per parameter (four columns; a spare panel holds the shared legend): the
+    relative error ``estimate / true - 1`` in percent, a box per input of its converged
+    fits with every fit overlaid as a jittered dot (hollow: not converged), the
+    predicted ``+-1`` sigma band around zero per input (``crb_var``) and, with a ``box``,
+    the fits whose parameter ends at a bound of the box as red crosses, their number
+    under the input's name and, in the legend, the fits with any parameter at a bound.
+
+    Parameters
+    ----------
+    estimates : pandas.DataFrame
+        One row per fit: ``input``, one column per name and optionally ``converged``
+        (without it every fit counts as converged). NaN estimates are left out.
+    theta_true : array_like, shape (p,)
+        The virtual subject's parameters, in the order of ``names`` (none zero).
+    names : sequence of str, length p
+    out_path : str or os.PathLike
+        Target PNG file.
+    units : sequence of str, length p, optional
+        Units in the panel titles.
+    crb_var : dict, optional
+        ``{input: (p,) predicted variances of one trial}``; keys must be inputs of
+        ``estimates`` (those not shown are ignored); NaN: unknown.
+    inputs : sequence of str
+        The inputs to show, in order (those present in ``estimates``).
+    box : (lower (p,), upper (p,)), optional
+        The estimator's box (:func:`oed.studies.variance.at_bound`).
+    band_label : str
+        What the predicted variances are (the legend's words for the band).
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        Missing columns, no rows of the shown inputs, a zero true value, arrays of the
+        wrong length, negative variances or ``crb_var`` naming an unknown input.
+    """
+    names, theta_true, units, values, labels = _estimates_checked(estimates, theta_true,
+                                                                    names, units)
+    p = len(names)
+    if np.any(theta_true == 0.0):
+        raise ValueError("theta_true has a zero entry: the relative error is undefined")
+    present = list(dict.fromkeys(labels))
+    shown = [k for k in inputs if k in present]
+    if not shown:
+        raise ValueError(f"estimates has no rows of the inputs {list(inputs)}")
+    crb_sd = _crb_sd({k: v for k, v in (crb_var or {}).items()
+                      if k in shown or k not in present}, shown, p)
+    if box is not None:
+        box = tuple(_vector(f"box[{j}]", b, p) for j, b in enumerate(box))
+    conv_all = (estimates["converged"].astype(bool).to_numpy() if "converged" in estimates
+                else np.ones(len(estimates), dtype=bool))
+    err = 100.0 * (values / theta_true - 1.0)
+    hits = at_bound(values, *box) if box is not None else np.zeros(values.shape, dtype=bool)
+    sel = {k: labels == k for k in shown}
+    ncols = 4
+    nrows = math.ceil((p + 1) / ncols)
+    rng = np.random.default_rng(0)       # jitter of the overlaid points (cosmetic only)
+    with matplotlib.rc_context(RC_STYLE):
+        fig = Figure(figsize=(10.5, 2.6 * nrows + 0.6), layout="constrained")
+        axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+        for i, name in enumerate(names):
+            title = name if units is None or not units[i] else f"{name} ({unit_text(units[i])})"
+            _inputs_panel(axes[i], {k: err[m, i] for k, m in sel.items()},
+                          {k: conv_all[m] for k, m in sel.items()},
+                          {k: hits[m, i] for k, m in sel.items()},
+                          {k: 100.0 * v[i] / abs(theta_true[i]) for k, v in crb_sd.items()},
+                          shown, title, rng)
+            axes[i].set_ylabel("error (%)" if i % ncols == 0 else "")
+        for ax in axes[p:]:
+            ax.set_axis_off()
+        _inputs_legend(axes[p], shown, {k: int(m.sum()) for k, m in sel.items()},
+                       {k: int(hits[m].any(axis=1).sum()) for k, m in sel.items()},
+                       {"box": box is not None, "sd": bool(crb_sd), "band": band_label,
+                        "unconverged": bool((~conv_all[np.isin(labels, shown)]).any())})
+        fig.suptitle("Estimates under each input: "
+                     + ", ".join(INPUT_LABELS.get(k, k) for k in shown)
+                     + " (relative error against the virtual subject, %)", fontsize=12)
         return _save(fig, out_path)
 
 
