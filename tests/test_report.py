@@ -358,7 +358,7 @@ def test_inputs_figure_panels_boxes_and_fits_at_a_bound(tmp_path, inputs_args, m
     assert "multisine: 10 fits, 1 at a bound" in legend
     assert any(t.startswith("PRTS: 10 fits, 0") for t in legend)
     assert "not converged (not in the boxes)" in legend
-    assert "±1σ predicted (Cramér-Rao)" in legend
+    assert "±1σ predicted\n(Cramér-Rao)" in legend
 
 
 def test_inputs_figure_shows_only_the_inputs_present(tmp_path, inputs_args, monkeypatch):

@@ -727,6 +727,38 @@ def test_lab_baselines_in_trials_and_table(chain, study, maps):
     assert not set.intersection(*seeds.tolist())
 
 
+def test_table_counts_fits_at_a_bound_and_the_design_bound(chain, study, maps, u_prbs):
+    """at_bound_K / fits_at_bound_K recounted from estimates.csv in ln|theta| against the
+    model's box; design_bound_var_K = diag(diag(theta_hat) F^-1 diag(theta_hat)) of the
+    independent maps at the design's theta (prelim/theta_hat.json)."""
+    v = pd.read_csv(chain.table_dir / "variance.csv")
+    est = pd.read_csv(chain.trials_dir / "estimates.csv")
+    hat = theta_vec(read_json(chain.prelim_dir / "theta_hat.json")["theta"])
+    lo, hi = np.log(np.abs(study.model.lower)), np.log(np.abs(study.model.upper))
+    width = np.abs(hi - lo)
+    signals = {"prbs": u_prbs, **{k: pd.read_csv(chain.design_dir / f)["u"].to_numpy()
+                                  for k, f in (("optimal", "input.csv"), ("prts", "prts.csv"),
+                                               ("multisine", "multisine.csv"))}}
+    for k, u in signals.items():
+        design = np.diag(np.diag(hat) @ np.linalg.inv(maps.at(hat).fim(u)) @ np.diag(hat))
+        for (kind, set_name), t in v.groupby(["estimator", "table"]):
+            np.testing.assert_allclose(t[f"design_bound_var_{k}"], design, rtol=1e-8)
+            g = est[(est["estimator"] == kind) & (est["set"] == set_name) & (est["input"] == k)]
+            x = np.log(np.abs(g[NAMES].to_numpy()))
+            hit = (np.abs(x - lo) <= 1e-6 * width) | (np.abs(x - hi) <= 1e-6 * width)
+            assert t[f"at_bound_{k}"].tolist() == hit.sum(axis=0).tolist()
+            assert (t[f"fits_{k}"] == len(g)).all()
+            f = chain.facts[kind][set_name]["inputs"][k]
+            assert f["fits_at_bound"] == int(hit.any(axis=1).sum())
+            assert f["fits_at_bound_fraction"] == pytest.approx(f["fits_at_bound"] / len(g))
+    for kind, sets in chain.facts.items():
+        for set_name, f in sets.items():
+            t = v[(v["table"] == set_name) & (v["estimator"] == kind)]
+            lowest = np.all([t["var_optimal"] < t[f"var_{k}"] for k in ("prbs", *LAB)], axis=0)
+            assert f["optimal_lower_variance_than_all"] == int(lowest.sum())
+    assert_png(chain.table_dir / "inputs.png")
+
+
 # ------------------------------------------------------------------ the robot's input file
 def test_robot_input_is_the_zero_order_hold_of_u_star(chain, study):
     import hashlib

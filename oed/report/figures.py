@@ -885,7 +885,7 @@ def _inputs_legend(ax, shown: list, fits: dict, any_hit: dict, has: dict) -> Non
     handles.append(Line2D([], [], color=COLORS["true"], lw=1.1, label="true value"))
     if has["sd"]:
         handles.append(Patch(fc="0.6", ec="0.3", alpha=0.2, ls="--",
-                             label=f"±1σ predicted ({has['band']})"))
+                             label=f"±1σ predicted\n({has['band']})"))
     if has["box"]:
         handles.append(Line2D([], [], ls="none", marker="x", color=COLORS["bound"], mew=1.0,
                               label="fit with this parameter at a\nbound of the box "
@@ -895,6 +895,24 @@ def _inputs_legend(ax, shown: list, fits: dict, any_hit: dict, has: dict) -> Non
                               label="not converged (not in the boxes)"))
     ax.legend(handles=handles, loc="center", frameon=False, fontsize=8.5,
               title="relative error = estimate / true - 1", title_fontsize=8.5)
+
+
+def _inputs_checked(values, labels, theta_true, inputs, crb_var, box) -> tuple:
+    """The inputs figure's shown inputs, its Cramer-Rao standard deviations
+    ``{input: (p,)}`` and which estimates (trials, p) lie at a bound of ``box``, checked."""
+    p = theta_true.size
+    if np.any(theta_true == 0.0):
+        raise ValueError("theta_true has a zero entry: the relative error is undefined")
+    present = list(dict.fromkeys(labels))
+    shown = [k for k in inputs if k in present]
+    if not shown:
+        raise ValueError(f"estimates has no rows of the inputs {list(inputs)}")
+    crb_sd = _crb_sd({k: v for k, v in (crb_var or {}).items()
+                      if k in shown or k not in present}, shown, p)
+    if box is None:
+        return shown, crb_sd, np.zeros(values.shape, dtype=bool)
+    lower, upper = (_vector(f"box[{j}]", b, p) for j, b in enumerate(box))
+    return shown, crb_sd, at_bound(values, lower, upper)
 
 
 def inputs_figure(estimates, theta_true, names, out_path, units=None, crb_var=None,
@@ -944,20 +962,10 @@ def inputs_figure(estimates, theta_true, names, out_path, units=None, crb_var=No
     names, theta_true, units, values, labels = _estimates_checked(estimates, theta_true,
                                                                     names, units)
     p = len(names)
-    if np.any(theta_true == 0.0):
-        raise ValueError("theta_true has a zero entry: the relative error is undefined")
-    present = list(dict.fromkeys(labels))
-    shown = [k for k in inputs if k in present]
-    if not shown:
-        raise ValueError(f"estimates has no rows of the inputs {list(inputs)}")
-    crb_sd = _crb_sd({k: v for k, v in (crb_var or {}).items()
-                      if k in shown or k not in present}, shown, p)
-    if box is not None:
-        box = tuple(_vector(f"box[{j}]", b, p) for j, b in enumerate(box))
+    shown, crb_sd, hits = _inputs_checked(values, labels, theta_true, inputs, crb_var, box)
     conv_all = (estimates["converged"].astype(bool).to_numpy() if "converged" in estimates
                 else np.ones(len(estimates), dtype=bool))
     err = 100.0 * (values / theta_true - 1.0)
-    hits = at_bound(values, *box) if box is not None else np.zeros(values.shape, dtype=bool)
     sel = {k: labels == k for k in shown}
     ncols = 4
     nrows = math.ceil((p + 1) / ncols)

@@ -132,6 +132,17 @@ def _findings_lines(kind: str, set_name: str, f: dict) -> list:
                      f"has a lower variance than the PRBS for "
                      f"{b['lower_variance_than_prbs']} (median ratio "
                      f"{b['median_ratio_vs_prbs']:.3g}).\n")
+    if f.get("lab_baselines"):
+        lines.append(f"u* has a lower variance than every other input for "
+                     f"{f['optimal_lower_variance_than_all']} of {f['n_parameters']} "
+                     "parameters.\n")
+    if f.get("inputs"):
+        lines.append("Fits that end with a parameter at a bound of the box (of all fits, "
+                     "converged or not): " + ", ".join(
+                         f"{LABELS.get(k, k)} {v['fits_at_bound']} of {v['fits']}"
+                         + (f" ({100 * v['fits_at_bound_fraction']:.3g} %)"
+                            if v["fits_at_bound_fraction"] is not None else "")
+                         for k, v in f["inputs"].items()) + ".\n")
     return lines
 
 
@@ -205,5 +216,6 @@ def results_readme(study, variance_md: str, design_summary: dict | None = None) 
         lines += design_lines(design_summary)
     lines += ["## Identification", "", "![estimates](table/variance.png)", "",
               "![the estimators against the truth](table/estimators.png)", "",
+              "![the estimates under each input](table/inputs.png)", "",
               variance_md.replace("# Variance of the estimates", "## Variance of the estimates")]
     return "\n".join(lines) + "\n"

@@ -29,7 +29,7 @@ PRELIM_FILES = ("trials.csv", "estimates.csv", "theta_hat.json")
 ROBOT_FILES = ("robot_input.csv", "robot_input.json")
 TRIALS_FILES = ("estimates.csv", "fits.json")
 TABLE_FILES = ("variance.csv", "variance.md", "variance.png", "findings.json",
-               "estimators.png")
+               "estimators.png", "inputs.png")
 FIT_FILES = ("estimates.csv", "theta.json")
 #: The largest N the design runs: its QP data is dense (an (N, N) Toeplitz block per output
 #: limit; N = 2400 takes 87 s with the default dual backend), see README "Performance".

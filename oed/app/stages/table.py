@@ -15,7 +15,7 @@ from oed.files.outputs import OutputSet, check_output_file, study_sources, \
 from oed.reader import read_json
 from oed.report import figures as report
 from oed.report.text import results_readme, variance_markdown
-from oed.studies.variance import crb_variances, estimator_tables
+from oed.studies.variance import crb_variances, design_bounds, estimator_tables
 
 __all__ = ["run_table"]
 
@@ -42,10 +42,23 @@ def _predictions(exp, study, kinds, truth, inputs) -> tuple[dict, dict]:
     return crbs, bounds
 
 
+def _inputs_figure(path, est, set_name: str, kind: str, truth, cfg, crb: dict,
+                   bound: dict) -> None:
+    """table/inputs.png: every fit of the ``kind`` estimator in the set ``set_name`` per
+    input, with the predicted +-1 sigma (the sandwich variance when the study simulates
+    motor noise, else the Cramer-Rao variance) and the fits at a bound of the box."""
+    fits = est[(est["set"] == set_name) & (est["estimator"] == kind)]
+    band, label = ((bound["sandwich"], "sandwich, with the motor noise") if bound.get("sandwich")
+                   else (crb, "Cramér-Rao"))
+    report.inputs_figure(fits, truth, cfg.names, path, units=cfg.units, crb_var=band,
+                         box=(cfg.lower, cfg.upper), band_label=label)
+
+
 def run_table(study_path, out_dir=None, root="results") -> dict:
-    """table/variance.csv, variance.md, variance.png, estimators.png and findings.json from
-    trials/estimates.csv: one table per estimator and trial set (findings.json:
-    ``{estimator: {set: findings}}``)."""
+    """table/variance.csv, variance.md, variance.png, estimators.png, inputs.png and
+    findings.json from trials/estimates.csv: one table per estimator and trial set
+    (findings.json: ``{estimator: {set: findings}}``), with the fits at a bound of the
+    model's box and the variances the design's own information predicts at theta_hat."""
     study = load_study(study_path)
     cfg = study.model
     root = results_dir(study_path, root)
@@ -64,7 +77,9 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     kinds = [k for k in (*study.estimators, *ESTIMATORS) if (est["estimator"] == k).any()]
     kinds = list(dict.fromkeys(kinds))
     crbs, bounds = _predictions(exp, study, kinds, truth, inputs)
-    tables = estimator_tables(est, kinds, cfg, truth, crbs, bounds, study.trials)
+    box = (cfg.lower, cfg.upper)
+    tables = estimator_tables(est, kinds, cfg, truth, crbs, bounds, study.trials, box=box,
+                              design_bound=design_bounds(exp, theta_hat, inputs))
     if not tables:
         raise DataError(f"{est_path}: has no rows of the sets 'paper' or 'montecarlo' "
                         "(column 'set'); rerun `oed trials`")
@@ -84,6 +99,8 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
                                s.path("variance.png"), crb_var=crbs[primary], units=cfg.units)
         report.estimator_figure(big, truth, cfg.names, s.path("estimators.png"),
                                 units=cfg.units)
+        _inputs_figure(s.path("inputs.png"), est, big_set, primary, truth, cfg,
+                       crbs[primary], bounds[primary])
         write_json(s.path("findings.json"), facts)
     write_text(root / "README.md", readme)
     return facts
