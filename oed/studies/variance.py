@@ -322,7 +322,7 @@ def summary_line(f: dict) -> str:
 #: How the summary line names the further bounds of :func:`variance_table`.
 _BOUND_WORDS = {"crb_total": "Cramer-Rao variance with the motor noise's output covariance",
                 "sandwich": "estimator's predicted (sandwich) variance",
-                "design_bound": "Cramer-Rao variance the design predicted at its theta_hat"}
+                "design_bound": "Cramer-Rao variance the design predicted at its own theta"}
 
 
 def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> str:
@@ -433,7 +433,7 @@ def _spread_markdown(table: pd.DataFrame, inputs: list) -> str:
     if design:
         notes.append("design CRB var = the Cramer-Rao variance of one trial that the "
                      "design's own information predicts at the theta the design used "
-                     "(theta_hat; linearized maps, sensor noise only)")
+                     "(its linearized maps, sensor noise only)")
     return "\n".join(lines + ["", "; ".join(notes) + "."])
 
 
