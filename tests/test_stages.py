@@ -267,8 +267,11 @@ def test_table_files_follow_the_contract(chain):
         assert c in v.columns, c
     assert [c for c in v.columns if "ci" in c], "no confidence intervals in variance.csv"
     md = (d / "variance.md").read_text()
-    # both estimators and sets, every row; each has the PRBS/u* and lab-baselines tables
-    assert md.count("| K1") == 8 and md.count("| T_w") == 8
+    # both estimators and sets, every row; each has the PRBS/u*, the lab-baselines and the
+    # per-input spread tables
+    assert md.count("| K1") == 12 and md.count("| T_w") == 12
+    assert md.count("Spread per input, fits at a bound of the box and the design's own "
+                    "prediction:") == 4
     assert "Monte-Carlo" in md
 
 
