@@ -363,9 +363,12 @@ def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> 
                 cells.append(f"{r[key]:.4g}")
         lines.append("| " + " | ".join(cells) + " |")
     n = int(table["n_prbs"].iloc[0]), int(table["n_optimal"].iloc[0])
+    pem = "estimator" in table.columns and (table["estimator"] == "pem").all()
+    noise = ("with the sensor and the motor noise's output covariance: the prediction-error "
+             "estimator's bound" if pem else "sensor noise only")
     lines += ["", f"{n[0]} PRBS and {n[1]} optimal-input fits (converged only). ratio = variance "
               "under u* / variance under the PRBS (< 1: u* is better); CRB = Cramer-Rao variance "
-              "of one trial predicted by F at the virtual subject (sensor noise only); CRB+motor = the same with "
+              f"of one trial predicted by F at the virtual subject ({noise}); CRB+motor = the same with "
               "the output covariance the motor noise adds (through the linearized loop); "
               "sandwich = the output-error estimator's predicted variance under that noise; bias = mean - true value, bold where its "
               "95 % interval excludes 0; MSE ratio = mean squared error about the "
@@ -434,7 +437,7 @@ def _spread_markdown(table: pd.DataFrame, inputs: list) -> str:
     if design:
         notes.append("design CRB var = the Cramer-Rao variance of one trial that the "
                      "design's own information predicts at the theta the design used "
-                     "(its linearized maps, sensor noise only)")
+                     "(its linearized maps, with the noise of its information.noise)")
     return "\n".join(lines + ["", "; ".join(notes) + "."])
 
 
@@ -493,7 +496,8 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
 
 def design_bounds(exp, theta, inputs: dict) -> dict:
     """The Cramer-Rao variances of one trial per input that the design's own information
-    predicts at the design's theta (its linearized maps, sensor noise only).
+    predicts at the design's theta (its linearized maps, whitened as the study's
+    ``information.noise`` says: with the assumed motor noise under 'total').
 
     Parameters
     ----------

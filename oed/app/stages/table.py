@@ -6,8 +6,8 @@ from pathlib import Path
 import pandas as pd
 
 from oed.app.config import ESTIMATORS, load_study
-from oed.app.stages.common import (TABLE_FILES, design_theta, read_estimates_csv, results_dir,
-                                   stage_inputs)
+from oed.app.stages.common import (TABLE_FILES, assumed_motor, design_theta, read_estimates_csv,
+                                   results_dir, stage_inputs)
 from oed.experiment.setup import Experiment
 from oed.files.formats import DataError, write_csv, write_json, write_text
 from oed.files.outputs import OutputSet, check_output_file, study_sources, \
@@ -49,7 +49,8 @@ def _inputs_figure(path, est, set_name: str, kind: str, truth, cfg, crb: dict,
     motor noise, else the Cramer-Rao variance) and the fits at a bound of the box."""
     fits = est[(est["set"] == set_name) & (est["estimator"] == kind)]
     band, label = ((bound["sandwich"], "sandwich, with the motor noise") if bound.get("sandwich")
-                   else (crb, "Cramér-Rao"))
+                   else (crb, "Cramér-Rao, with the motor noise" if kind == "pem"
+                         else "Cramér-Rao"))
     report.inputs_figure(fits, truth, cfg.names, path, units=cfg.units, crb_var=band,
                          box=(cfg.lower, cfg.upper), band_label=label)
 
@@ -69,7 +70,8 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     verify_set(est_path.parent, ("estimates.csv",), "oed trials", study_path)
     est = read_estimates_csv(est_path, cfg.names)
     theta_hat, source = design_theta(study, study_path, None, root.parent)
-    exp = Experiment.from_study(study)
+    # the design's own prediction: its theta_hat and the motor noise it assumed
+    exp = Experiment.from_study(study, motor=assumed_motor(study, study_path, root.parent)[0])
     exp.model.check_stable(theta_hat, source, "its Cramer-Rao bounds")
     inputs = stage_inputs(exp, study, study_path, root)
     truth = study.theta_true
