@@ -1,7 +1,7 @@
 # yaml-language-server: $schema=../schemas/study.schema.json
 # The reference study: the case study of Priess et al. 2015 (J. Dyn. Sys., Meas., Control),
 # with the numbers its supplement holds pinned in shared/spec/study-priess2015.md, on a
-# virtual subject who is not the prior and carries motor noise (trials.truth, motor_noise).
+# virtual subject who is not the prior and carries motor noise (trials.truth, noise.motor).
 # studies/priess2015-nominal.yaml is the paper's reproduction (nominal subject, no motor noise).
 name: priess2015
 model: ../models/seated_balance.yaml
@@ -9,10 +9,19 @@ experiment:
   N: 300          # samples (30 s trial)
   T: 0.1          # sample time, s
   x0: zero        # subject at rest, upright
-  sigma: 0.003    # sensor noise std on both angles, rad
 information:
-  criterion: T    # T-optimal: maximize trace F (the paper's case)
-  scaling: relative   # dy/dln(theta); `none` is the paper-literal raw scaling
+  criterion: A    # A-optimal: minimize the sum of the relative Cramer-Rao variances
+  scaling: relative   # dy/dln(theta): trace F^-1 = sum of squared coefficients of variation
+  noise: total    # F = S^T Sigma_tot^-1 S: the sensor and the motor noise (the pem estimator's)
+noise:
+  sensor: 0.003   # sensor noise std on both angles, rad
+  # Human motor noise inside the loop, added to the muscle input (the delayed command, the
+  # model's motor_noise.signal), white: 0.2 Nm^2/Hz is 1 Nm RMS per 0.1 s sample held over
+  # the sample.  An assumed order of magnitude for the torque-command noise of balance
+  # control (the default of a published balance model, 10 Nm at 1 kHz, is the same
+  # density), not a value measured on a subject.  At this subject it moves the angles by
+  # about 0.005 rad (a1) and 0.006 rad (a2) RMS, about twice the 0.003 rad sensor noise.
+  motor: {psd: 0.2, unit: Nm^2/Hz}
 baseline:
   type: prbs
   amplitude: 6.0      # Nm
@@ -52,13 +61,6 @@ trials:
   # 0.202 rad (a2 0.167 rad) in 100 trials with it. The fits start at the nominal (the
   # lab's literature prior), never at this truth.
   truth: {draw: {cv: 0.2, seed: 4}}
-  # Human motor noise inside the loop, which the estimator does not model: w_k ~ N(0, 1 Nm^2)
-  # i.i.d. per sample, held over the sample, added to the muscle input (the delayed command,
-  # the model's motor_noise.signal). 1 Nm RMS is an assumed order of magnitude for the
-  # torque-command noise of balance control, not a value taken from a publication. At this
-  # subject it moves the angles by about 0.005 rad (a1) and 0.006 rad (a2) RMS, about twice
-  # the 0.003 rad sensor noise (oed/noise.py).
-  motor_noise: 1.0
   multistarts: 1      # one start per fit, at theta_hat (the fits are cheap to start well)
   published:          # compared in the variance table (its "paper ratio" column)
     source: the paper's Table 1 (measured on a real subject, 10 trials each)
@@ -95,7 +97,8 @@ lab_baselines:           # the labs' own perturbations, scored beside the PRBS a
   multisine:             # equal-amplitude lines, Schroeder phases + crest-factor iterations
     band: [0.03, 2.0]    # Hz: lines 1..60 of 1/(N T) = 1/30 Hz
     crest_iterations: 200
-estimator: nonlinear     # the fits predict with the model's nonlinear closed loop
+estimator: pem           # the nonlinear closed loop's trajectory, corrected by the Kalman filter
+                         # of the sensor and motor noise (the prelim estimates the motor noise)
 estimation:
   # `compare: [linear]` would also fit every trial with the linearized model (twice the
   # fitting time of `make all`); studies/priess2015-nominal.yaml keeps that comparison.

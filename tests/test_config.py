@@ -84,7 +84,8 @@ def test_study_file_loads():
     assert s.model.names == list(PARAMETER_ORDER)
     assert (s.prbs.amplitude, s.prbs.clock_period, s.prbs.register_bits, s.prbs.seed) == (6.0, 5, 6, 1)
     d = s.design
-    assert d.criterion == "T" and d.solver == "dual" and d.input_limit == 8.0
+    assert d.criterion == "A" and d.solver == "dual" and d.input_limit == 8.0
+    assert s.estimator == "pem" and s.information_noise == "total"
     assert s.motor.psd == pytest.approx(0.2) and s.motor.time_constant == 0.0
     assert s.motor.std(s.T) == pytest.approx(1.0)
     assert d.output_limits == {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0}

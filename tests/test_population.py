@@ -126,7 +126,7 @@ def test_reference_study_subject_as_documented():
     stated = [-450.85, -457.83, -94.044, -93.001, 3.9057, 1.3686, 0.12438, 0.23419, 0.25199,
               0.07025, 0.08754]
     np.testing.assert_allclose(s.theta_true, stated, rtol=1e-4)
-    assert s.trials.truth.cv == (0.2,) * 11 and s.trials.motor_noise == 1.0
+    assert s.trials.truth.cv == (0.2,) * 11 and s.motor.std(s.T) == pytest.approx(1.0)
     exp = Experiment.from_study(s)
     assert exp.model.is_stable(s.theta_true)
     clean, peak = VirtualSubject(exp.model, s.theta_true, s.T).simulate_clean(exp.baseline())
@@ -134,10 +134,13 @@ def test_reference_study_subject_as_documented():
     n = load_study(studies / "priess2015-nominal.yaml")
     np.testing.assert_array_equal(n.theta_true, n.model.nominal)
     assert n.trials.motor_noise == 0.0 and n.trials.truth.kind == "nominal"
-    # the same experiment and design but the margin below the stops: the reference's covers
-    # its motor noise (0.02 rad), the nominal's only theta_hat's error (0.005 rad)
+    # the same experiment and design but the margin below the stops (the reference's covers
+    # its motor noise, 0.02 rad, the nominal's only theta_hat's error, 0.005 rad) and the
+    # criterion (the paper's T there, A of the full-noise information here)
     from dataclasses import replace
 
     assert (n.N, n.T, n.sigma, n.prbs) == (s.N, s.T, s.sigma, s.prbs)
-    assert replace(n.design, output_margin=s.design.output_margin) == s.design
+    assert n.design.criterion == "T" and s.design.criterion == "A"
+    assert replace(n.design, output_margin=s.design.output_margin, criterion="A") == s.design
+    assert n.motor is None and n.information_noise == "sensor" and n.estimator == "nonlinear"
     assert s.design.output_margin["a1"] == 0.02 and n.design.output_margin["a1"] == 0.005

@@ -48,6 +48,9 @@ def design_text(s: dict) -> str:
     """`oed design`: the design's status, its ratios and violations (design/summary.json)."""
     lines = [f"design ({s['solver']}): {s['status']} after {s['iterations']} iterations, "
              f"{s['seconds']:.2f} s",
+             *([f"criterion {s['criterion']} (minimized): {s['J0']:.4g} at the PRBS, "
+                f"{s['J_opt']:.4g} at u*{_noise_words(s)}"] if s.get("criterion", "T") != "T"
+               else []),
              f"trace F ratio vs PRBS {s['ratio']:.4g}; vs the largest feasible PRBS scaling "
              f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
              f"{s['ratio_vs_scaled_prbs']:.4g}",
@@ -186,6 +189,9 @@ def design_lines(s: dict) -> list:
              "- max violation: " + ", ".join(f"{k} {v:.2g}"
                                              for k, v in s["max_violation"].items()),
              "- active samples: " + ", ".join(f"{k} {v}" for k, v in s["active"].items())]
+    if s.get("criterion", "T") != "T":
+        lines.insert(3, f"- criterion {s['criterion']} (minimized): {s['J0']:.4g} at the PRBS, "
+                        f"**{s['J_opt']:.4g}** at u*" + _noise_words(s))
     if s.get("qcqp"):
         q = s["qcqp"]
         lines.append(f"- Ipopt QCQP baseline: ratio {q['ratio']:.3f} (vs scaled PRBS "
@@ -201,6 +207,16 @@ def design_lines(s: dict) -> list:
     if s.get("lab_baselines"):
         lines += ["![the compared inputs](design/baselines.png)", ""]
     return lines
+
+
+def _noise_words(s: dict) -> str:
+    """How the design's information treated the noise (design/summary.json)."""
+    info = s.get("information_noise") or {}
+    m = info.get("motor_noise")
+    if info.get("noise") != "total" or not m:
+        return ""
+    return (f", of the information with the sensor and the motor noise (its spectral "
+            f"density {m['psd']:.4g}, from {m['source']})")
 
 
 def results_readme(study, variance_md: str, design_summary: dict | None = None) -> str:
