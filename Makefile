@@ -12,7 +12,7 @@ MODEL_FIELD := $(shell sed -nE "s/^model:[[:space:]]*[\"']?([^\"'[:space:]\#]+).
 MODEL  := $(if $(filter /%,$(MODEL_FIELD)),$(MODEL_FIELD),$(dir $(STUDY))$(MODEL_FIELD))
 SRC    := $(shell find oed -name '*.py')
 
-.PHONY: all test test-slow docs bench bench-robust sequential population population-bound clean model fim prelim design trials table
+.PHONY: all test test-slow docs bench bench-robust noise-sweep sequential population population-bound clean model fim prelim design trials table
 
 # the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
 all: model fim table
@@ -42,6 +42,12 @@ docs: $(STAMP) $(DOCS_STAMP)
 bench: $(STAMP)
 	MPLBACKEND=Agg $(PY) benchmarks/run.py
 	$(PY) benchmarks/nonlinear_fit.py
+
+# the four inputs across motor-noise levels (0.3x, 1x, 3x the study's density and the one of
+# a 10 % remnant under the PRBS), NOISE_MC Monte-Carlo trials each: results/NAME/noise_sweep/
+NOISE_MC ?= 50
+noise-sweep: $(STAMP)
+	MPLBACKEND=Agg $(PY) benchmarks/noise_sweep.py --study $(STUDY) --monte-carlo $(NOISE_MC)
 
 # cost of a robust design against the number of prior samples K (benchmarks/robust.py)
 bench-robust: $(STAMP)

@@ -289,3 +289,45 @@ def test_virtual_subject_draws_the_shaped_noise(study):
     rng.standard_normal((40, 2))
     assert np.array_equal(tr.motor_noise, m.sequence(rng.standard_normal(40), T))
     assert vs.motor_noise == pytest.approx(m.std(T))
+
+
+# --------------------------------------------------------------------------- the noise sweep
+def test_remnant_fraction_and_its_density(loop, study, tmp_path):
+    """The remnant of a density, by hand from the variances; the density of a remnant is
+    its inverse; ranks and the summed relative MSE of small hand-made frames; the figure."""
+    import pandas as pd
+    from oed.report.noise import noise_sweep_figure
+    from oed.studies import noise_sweep as ns
+    subject = VirtualSubject(study.model, study.theta_true, T, sigma=study.sigma)
+    u = prbs(300, 6.0, 5, 6, 1)
+    V_u, V_w1, s2 = var = ns.output_variances(subject, loop, study.theta_true, u, T, study.sigma)
+    clean, _ = subject.simulate_clean(u)
+    np.testing.assert_allclose(V_u, clean[:, :2].var(axis=0))
+    S = motor_output_covariance(loop, study.theta_true, T, 300, MotorNoise(1.0))
+    np.testing.assert_allclose(V_w1, [np.diag(S)[0::2].mean(), np.diag(S)[1::2].mean()])
+    r = ns.remnant_fraction(var, 0.2)
+    assert r == pytest.approx(0.2 * V_w1.sum() / (V_u.sum() + 0.2 * V_w1.sum() + s2.sum()))
+    assert ns.remnant_fraction(var, ns.density_for_remnant(var, 0.1)) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="remnant"):
+        ns.density_for_remnant(var, 1.0)
+    table = pd.DataFrame({"parameter": ["a", "b"], "var_prbs": [4.0, 1.0],
+                          "var_prts": [3.0, 2.0], "var_multisine": [2.0, 3.0],
+                          "var_optimal": [1.0, 4.0]})
+    ranks = ns.parameter_ranks(table)
+    assert ranks.loc["a"].tolist() == [4, 3, 2, 1] and ranks.loc["b"].tolist() == [1, 2, 3, 4]
+    est = pd.DataFrame({"input": ["prbs", "prbs", "optimal"], "a": [1.0, 3.0, 2.0],
+                        "b": [10.0, 10.0, 12.0]})
+    got = ns.summed_relative_mse(est, ["a", "b"], [2.0, 10.0])
+    assert got == pytest.approx({"prbs": 0.25, "optimal": 0.04})
+    levels = [{"label": f"{f}x", "psd": f, "remnant": f / 10, "ranks": ranks,
+               "rmse": {"prbs": f, "prts": f, "multisine": f, "optimal": f / 2}}
+              for f in (0.3, 1.0)]
+    path = noise_sweep_figure(levels, tmp_path / "sweep.png")
+    assert path.stat().st_size > 10_000
+
+
+def test_docstring_examples_run():
+    import doctest
+    import oed.experiment.noise as mod
+    res = doctest.testmod(mod, optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert res.attempted >= 2 and res.failed == 0
