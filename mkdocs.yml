@@ -60,6 +60,7 @@ nav:
       - Lab use: lab.md
   - Method:
       - The algorithm: algorithm.md
+      - Noise and the prediction-error estimator: noise.md
       - Robust, sequential and population designs: robust-sequential-population.md
   - Performance: performance.md
   - Results: results.md

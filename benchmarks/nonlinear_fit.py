@@ -4,7 +4,9 @@ For the reference study (N = 300): the predictor's build with an empty compile
 cache (C generation + gcc) and with a warm one; one trajectory and one
 trajectory + Jacobian, compiled and in CasADi's virtual machine; and the wall
 time of one fit (one start, 10 % from the subject, as from a theta_hat) of the
-nonlinear and the linear estimator on trials of the study's virtual subject.
+nonlinear and the linear estimator, and of the prediction-error estimator when the study
+has motor noise (its noise model, one Cholesky factor, built once before the fits as in
+the trials), on trials of the study's virtual subject.
 
     python benchmarks/nonlinear_fit.py [--trials 10] [--study studies/priess2015.yaml]
 """
@@ -72,19 +74,25 @@ def main() -> None:
         rng = np.random.default_rng(0)
         start = np.clip(th * np.exp(0.1 * rng.standard_normal(th.size)), study.model.lower,
                         study.model.upper)
-        times = {"nonlinear": [], "linear": []}
-        cpu = {"nonlinear": [], "linear": []}
-        its = {"nonlinear": [], "linear": []}
+        kinds = ("nonlinear", "linear") + (("pem",) if exp.motor is not None else ())
+        ests = {k: estimator_for(exp, k) for k in kinds}
+        if "pem" in ests:
+            ests["pem"].whitener(start)                   # the noise model, as in the trials
+        times = {k: [] for k in kinds}
+        cpu = {k: [] for k in kinds}
+        its = {k: [] for k in kinds}
         for i in range(args.trials):
             y = subject.simulate(u, seed=i).y
             for kind in times:
                 c0 = time.process_time()
-                r = estimator_for(exp, kind).fit(u, y, theta0=start, multistarts=1)
+                r = ests[kind].fit(u, y, theta0=start, multistarts=1)
                 cpu[kind].append(time.process_time() - c0)
                 times[kind].append(r.seconds)
                 its[kind].append(r.n_iterations)
+        motor = "none" if exp.motor is None else exp.motor.describe(
+            study.model.motor_noise_unit or "")
         print(f"== one fit, one start (PRBS trials of the study's subject, motor noise "
-              f"{study.trials.motor_noise:g}) ==")
+              f"{motor}) ==")
         for kind in times:
             t = times[kind]
             print(f"{kind:>10}: median {statistics.median(t):.3f} s wall "

@@ -11,9 +11,10 @@ The data flow of ``oed fit --data TRIAL.c3d`` written out in Python:
 4. read it back with :func:`oed.app.recordings.read_c3d_trial` (unit conversion and
    decimation to the study's sample time) and fit it with the study's estimator
    (:func:`oed.identification.estimator.estimator_for`), started at the nominal;
-5. print the estimate against the truth with the Cramer-Rao standard deviation
-   (sensor noise only) and the estimator's standard deviation under sensor plus
-   motor noise (the sandwich), and save ``fit_c3d.png``.
+5. print the estimate against the truth with the Cramer-Rao standard deviation of the
+   estimator's model (for the reference study's ``pem`` estimator with the sensor and
+   the motor noise; for an output-error estimator also its standard deviation under
+   both, the sandwich), and save ``fit_c3d.png``.
 
 Run from the repository root::
 
@@ -83,7 +84,9 @@ def simulate_recording(study, theta, u, rate: float, seed: int):
                          f"{1 / study.T:g} Hz")
     fine = VirtualSubject(study.model, theta, study.T / r)          # noise added here
     rng = np.random.default_rng(seed)
-    w = study.trials.motor_noise * rng.standard_normal(u.size)     # one draw per sample
+    # the study's motor noise, held over each sample T (its density fixes the level)
+    w = study.motor.sequence(rng.standard_normal(u.size), study.T) if study.motor is not None \
+        else np.zeros(u.size)
     clean, peak = fine.simulate_clean(np.repeat(u, r), motor=np.repeat(w, r))
     if not np.all(np.isfinite(clean)) or np.any(peak > fine.stops):
         raise SystemExit("the virtual subject passed the seat's stops in this trial; "
@@ -155,9 +158,11 @@ class Fit:
     ----------
     estimator : the study's estimator (:func:`oed.identification.estimator.estimator_for`)
     result : its fit (``theta``, ``cost``, ``converged``, ``n_iterations``, ``seconds``)
-    crb_std : (p,) Cramer-Rao standard deviation at the estimate (sensor noise only)
-    sandwich_std : (p,) standard deviation under sensor plus motor noise (the sandwich), or
-        None without motor noise or without a nonlinear predictor
+    crb_std : (p,) Cramer-Rao standard deviation at the estimate of the estimator's model
+        (for ``pem`` with the sensor and the motor noise, else sensor noise only)
+    sandwich_std : (p,) the output-error estimator's standard deviation under sensor plus
+        motor noise (the sandwich), or None (no motor noise, the ``pem`` estimator, or no
+        nonlinear predictor)
     """
 
     estimator: object
@@ -207,9 +212,8 @@ def fit_recording(study, exp, rec: Recording) -> Fit:
     theta = fit.theta
     crb_std = np.sqrt(np.diag(est.covariance(theta, rec.u)))
     sw_std = None
-    q = study.trials.motor_noise
-    if q > 0 and est.predictor is not None:
-        motor = motor_output_covariance(exp.model, theta, study.T, study.N, q)
+    if study.motor is not None and est.kind == "nonlinear":
+        motor = motor_output_covariance(exp.model, theta, study.T, study.N, study.motor)
         tot = total_output_covariance(study.Sigma, study.N, motor, len(model.measured))
         S = est.predictor.sensitivity(theta, rec.u)
         sw_std = noise_bounds(S, theta, study.Sigma, tot, study.scaling).std()["sandwich"]

@@ -1,9 +1,10 @@
 """Output covariance of the motor noise, and the bounds of an estimator under it.
 
 The virtual subject (:mod:`oed.experiment.subject`) can carry human motor noise ``w``
-inside the loop: ``w(t) = w_k`` on ``[kT, (k+1)T)``, ``w_k ~ N(0, q^2)``
-i.i.d. (``q = trials.motor_noise``, in the unit of the model's
-``motor_noise.signal``), added to that signal.  Through the *linearized*
+inside the loop: ``w(t) = w_k`` on ``[kT, (k+1)T)``, added to the model's
+``motor_noise.signal``, with ``w_k ~ N(0, q^2)`` i.i.d. for white noise (a study's
+``noise.motor`` gives its spectral density, :class:`MotorNoise`; ``q = sqrt(psd / (2 T))``)
+or a stationary first-order process (:meth:`MotorNoise.sequence`).  Through the *linearized*
 closed loop (exact ZOH of the motor-noise column ``Bw``, ``Dw`` of
 :class:`oed.model.closed_loop.ClosedLoopModel`) it adds to the measured outputs
 ``y_k`` (t = kT, k = 1..N, from rest; the indexing of :mod:`oed.experiment.maps`)
@@ -15,7 +16,13 @@ Toeplitz matrix of the impulse response ``g`` (c measured outputs, rows
 sample-major: row ``(k-1) c + i`` is output ``i`` at sample ``k``), and
 
     Sigma_w = q^2 T_w T_w^T                       (c N x c N),
-    Sigma_tot = I_N (x) Sigma_sensor + Sigma_w.
+    Sigma_tot = I_N (x) Sigma_sensor + Sigma_w
+
+(for shaped noise ``Sigma_w = G G^T``, ``G`` = ``T_w`` times the process's filter
+matrix, :func:`motor_factor`).  :class:`TotalWhitener` holds the Cholesky factor of
+``Sigma_tot``: the experiment maps whiten with it under ``information.noise: total``
+and the prediction-error estimator (:mod:`oed.identification.pem`) takes its
+innovations with it.
 
 ``Sigma_w`` is not itself Toeplitz: the trial starts at rest, so the motor
 noise's output variance grows over the first second or so before it is
