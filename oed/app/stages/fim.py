@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from oed.app.config import load_study, load_theta
-from oed.app.stages.common import assumed_motor, finite_or_fail
+from oed.app.stages.common import finite_or_fail
 from oed.experiment.setup import Experiment
 from oed.files.formats import read_input_csv
 from oed.files.outputs import source_entry, study_sources
@@ -12,10 +12,11 @@ from oed.files.outputs import source_entry, study_sources
 __all__ = ["fim_report"]
 
 
-def fim_report(study_path, input_csv=None, theta_spec=None, estimator=None,
-               root="results") -> dict:
+def fim_report(study_path, input_csv=None, theta_spec=None, estimator=None) -> dict:
     """The Fisher information of an input (default: the study's baseline PRBS), of the
-    ``estimator``'s model ('linear' or 'nonlinear'; default: the study's estimator).
+    ``estimator``'s model ('linear', 'nonlinear' or 'pem'; default: the study's
+    estimator), with the study's own noise (``noise``; 'pem' and 'linear' under
+    ``information.noise: total`` include the motor noise).
 
     Returns
     -------
@@ -31,7 +32,7 @@ def fim_report(study_path, input_csv=None, theta_spec=None, estimator=None,
     if input_csv:
         u = read_input_csv(input_csv, study.N, study.T, study.model.input_name)
         source = str(input_csv)
-    exp = Experiment.from_study(study, motor=assumed_motor(study, study_path, root)[0])
+    exp = Experiment.from_study(study)          # the study's own noise (no prelim needed)
     exp.model.check_stable(theta, str(theta_spec or "nominal"),
                            "the Fisher information (of an output that grows without bound)")
     if not input_csv:
