@@ -5,7 +5,8 @@ it, in a temporary directory) at 0.3x, 1x and 3x the study's motor-noise density
 the density that makes the remnant under the PRBS 10 % of the output variance
 (:mod:`oed.studies.noise_sweep`), with fewer Monte-Carlo trials.  Writes
 results/STUDY/noise_sweep/: sweep.csv (per level and input: density, remnant, summed
-relative MSE, the variance's rank per parameter), sweep.md and sweep.png.
+relative MSE, the trials past the stops, the fraction of converged fits, the variance's
+rank per parameter), sweep.md and sweep.png.
 
     python benchmarks/noise_sweep.py [--study studies/priess2015.yaml] [--monte-carlo 50]
 """
@@ -63,14 +64,16 @@ def _markdown(rows: pd.DataFrame, levels: list, mc: int, seconds: float) -> str:
     names = list(levels[0]["ranks"].index)
     lines = ["# Inputs across motor-noise levels", "",
              f"{mc} Monte-Carlo trials per input and level, the study's default estimator; "
-             f"rank = the input's Monte-Carlo variance among the four (1 = lowest). "
+             f"rank = the input's Monte-Carlo variance among the four (1 = lowest); past stops = "
+             f"the trials that took the subject past the seat's stops (fitted all the same). "
              f"{seconds / 60:.1f} min.", "",
-             "| level | density | remnant | input | summed rel. MSE | "
-             + " | ".join(names) + " |", "|" + "---|" * (5 + len(names))]
+             "| level | density | remnant | input | summed rel. MSE | past stops | "
+             + " | ".join(names) + " |", "|" + "---|" * (6 + len(names))]
     for d in levels:
         for k in d["ranks"].columns:
             lines.append(f"| {d['label']} | {d['psd']:.3g} | {100 * d['remnant']:.2g} % | "
                          f"{LABELS.get(k, k)} | {d['rmse'][k]:.3g} | "
+                         f"{d['past_stops'].get(k, 0)} | "
                          + " | ".join(str(v) for v in d["ranks"][k]) + " |")
     best = [f"{d['label']}: {int((d['ranks']['optimal'] == 1).sum())} of {len(names)}"
             for d in levels]
@@ -117,9 +120,14 @@ def main() -> None:
              "rmse": ns.summed_relative_mse(est, study.model.names, study.theta_true),
              "ranks": ns.parameter_ranks(mc)}
         levels.append(d)
+        by = est.groupby("input")
+        d["past_stops"] = by["hit_stops"].sum().astype(int).to_dict()
+        d["converged"] = by["converged"].mean().to_dict()
         for k in d["ranks"].columns:
             rows.append({"level": label, "psd": psd, "remnant": d["remnant"], "input": k,
                          "summed_relative_mse": d["rmse"][k],
+                         "trials_past_stops": d["past_stops"].get(k, 0),
+                         "converged_fraction": d["converged"].get(k, float("nan")),
                          **{f"rank_{p}": int(v) for p, v in d["ranks"][k].items()}})
         print(f"   remnant {100 * d['remnant']:.2g} %, summed relative MSE "
               + ", ".join(f"{k} {v:.3g}" for k, v in d["rmse"].items()), flush=True)
