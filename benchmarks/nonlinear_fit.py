@@ -6,7 +6,8 @@ trajectory + Jacobian, compiled and in CasADi's virtual machine; and the wall
 time of one fit (one start, 10 % from the subject, as from a theta_hat) of the
 nonlinear and the linear estimator, and of the prediction-error estimator when the study
 has motor noise (its noise model, one Cholesky factor, built once before the fits as in
-the trials), on trials of the study's virtual subject.
+the trials), on trials of the study's virtual subject, with one BLAS thread as in the trial
+workers.
 
     python benchmarks/nonlinear_fit.py [--trials 10] [--study studies/priess2015.yaml]
 """
@@ -44,6 +45,7 @@ def main() -> None:
     from oed.experiment.setup import Experiment
     from oed.experiment.predictor import NonlinearPredictor
     from oed.experiment.subject import VirtualSubject
+    from oed.parallel import single_threaded_blas
 
     study = load_study(args.study)
     exp = Experiment.from_study(study)
@@ -85,7 +87,8 @@ def main() -> None:
             y = subject.simulate(u, seed=i).y
             for kind in times:
                 c0 = time.process_time()
-                r = ests[kind].fit(u, y, theta0=start, multistarts=1)
+                with single_threaded_blas():          # as in the trial workers
+                    r = ests[kind].fit(u, y, theta0=start, multistarts=1)
                 cpu[kind].append(time.process_time() - c0)
                 times[kind].append(r.seconds)
                 its[kind].append(r.n_iterations)

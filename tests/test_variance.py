@@ -242,3 +242,19 @@ def test_design_bound_and_box_reach_every_estimator_table():
     r = tabs[0].table.iloc[0]
     assert f"| a | {r['robust_sd_prbs'] ** 2:.4g} | {r['robust_sd_optimal'] ** 2:.4g} | 2 | 0 " \
            f"| 1 | 0.5 |" in to_markdown(tabs[0].table, "design")
+
+
+def test_a_set_with_one_converged_fit_gives_json_findings_and_prose():
+    """A lab baseline with a single converged fit has no variance: its ratios are None in
+    findings.json (never NaN) and 'n/a' in the prose."""
+    from oed.files.formats import json_text
+    from oed.report.text import _findings_lines
+    est = _four_inputs(n=6)
+    prts = est.index[est["input"] == "prts"]
+    est.loc[prts[1:], "converged"] = False
+    crb = {k: np.ones(3) for k in ("prbs", "optimal", "prts", "multisine")}
+    f = findings(variance_table(est, NAMES, UNITS, TRUE, crb))
+    assert f["lab_baselines"]["prts"]["median_ratio_optimal_vs"] is None
+    assert "NaN" not in json_text({"f": f}, "findings.json")
+    text = "".join(_findings_lines("pem", "paper", f))
+    assert "median ratio n/a" in text

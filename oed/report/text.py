@@ -118,23 +118,28 @@ def population_text(s: dict) -> str:
 
 
 # ------------------------------------------------------------------ the variance table
+def _g(x) -> str:
+    """A ratio of the findings, or 'n/a' where it is None (fewer than two converged fits)."""
+    return "n/a" if x is None else f"{x:.3g}"
+
+
 def _findings_lines(kind: str, set_name: str, f: dict) -> list:
     """The prose of one table's findings (``f``: :func:`oed.studies.variance.findings`)."""
     lines = [f"**Summary ({kind} estimator, {set_name}):** " + summary_line(f) + "\n",
              f"u* lowers the variance of {f['lower_variance']} of {f['n_parameters']} "
              f"parameters ({f['significantly_lower']} with the 95 % interval of the "
              f"ratio below 1); the Cramer-Rao bound predicts "
-             f"{f['crb_predicts_lower']}; median ratio {f['median_ratio']:.3g}; the "
+             f"{f['crb_predicts_lower']}; median ratio {_g(f['median_ratio'])}; the "
              f"bias is larger under u* for {f['larger_bias']}.\n"]
     for k, b in f.get("lab_baselines", {}).items():
         lines.append(f"Against the {LABELS.get(k, k)}: u* lowers the variance of "
                      f"{b['optimal_lower_variance']} of {f['n_parameters']} parameters "
                      f"({b['optimal_significantly_lower']} significantly; the Cramer-Rao "
                      f"bound predicts {b['crb_predicts_optimal_lower']}), median ratio "
-                     f"{b['median_ratio_optimal_vs']:.3g}; the {LABELS.get(k, k)} itself "
+                     f"{_g(b['median_ratio_optimal_vs'])}; the {LABELS.get(k, k)} itself "
                      f"has a lower variance than the PRBS for "
                      f"{b['lower_variance_than_prbs']} (median ratio "
-                     f"{b['median_ratio_vs_prbs']:.3g}).\n")
+                     f"{_g(b['median_ratio_vs_prbs'])}).\n")
     if f.get("lab_baselines"):
         lines.append(f"u* has a lower variance than every other input for "
                      f"{f['optimal_lower_variance_than_all']} of {f['n_parameters']} "

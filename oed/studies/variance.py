@@ -241,6 +241,16 @@ def _bound_findings(table: pd.DataFrame) -> dict:
     return {"inputs": out} if out else {}
 
 
+def _finite_or_none(x):
+    """x with every non-finite float (a statistic of a set with fewer than two converged
+    fits) replaced by None, recursively: findings.json holds no NaN."""
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
 def findings(table: pd.DataFrame) -> dict:
     """Counts a reader needs to judge the claim: where u* lowers the variance, and by how much.
 
@@ -271,7 +281,7 @@ def findings(table: pd.DataFrame) -> dict:
                          / np.sqrt(table[f"n_{k}"])).sum()) for k in ("prbs", "optimal")}
     unbiased = {k: int(((table[f"bias_{k}_ci_low"] <= 0) & (table[f"bias_{k}_ci_high"] >= 0))
                        .sum()) for k in ("prbs", "optimal")}
-    return {
+    return _finite_or_none({
         "n_parameters": int(len(table)),
         "lower_mse": int((table["mse_ratio"] < 1).sum()),
         "significantly_lower_mse": int((table["mse_ratio_ci_high"] < 1).sum()),
@@ -300,7 +310,7 @@ def findings(table: pd.DataFrame) -> dict:
             "median_ratio_vs_prbs": float(np.median(table[f"ratio_{k}_vs_prbs"])),
         } for k in baseline_names(table)}} if baseline_names(table) else {}),
         **_bound_findings(table),
-    }
+    })
 
 
 def summary_line(f: dict) -> str:
