@@ -154,7 +154,8 @@ def _findings_lines(kind: str, set_name: str, f: dict) -> list:
     return lines
 
 
-def variance_markdown(study, source: str, kinds: list, tables: list) -> str:
+def variance_markdown(study, source: str, kinds: list, tables: list,
+                      remnant: dict | None = None) -> str:
     """table/variance.md: per estimator and trial set its table and findings.
 
     Parameters
@@ -163,6 +164,8 @@ def variance_markdown(study, source: str, kinds: list, tables: list) -> str:
     source : where the fits' start theta_hat came from
     kinds : the estimators with estimates, in order (a heading each when more than one)
     tables : list of :class:`oed.studies.variance.EstimatorTable`
+    remnant : {input: fraction}, optional: the motor noise's share of the output variance
+        under each input (:func:`oed.studies.noise_sweep.remnant_fraction`)
     """
     tr = study.trials
     md = [f"# Variance of the estimates: {study.name}", "",
@@ -171,6 +174,13 @@ def variance_markdown(study, source: str, kinds: list, tables: list) -> str:
           f"theta_hat ({source}). The predicted variances (Cramer-Rao, and "
           f"with motor noise the sandwich) are at the truth, from the "
           f"sensitivities of each estimator's model.", ""]
+    if study.motor is not None:
+        unit = study.model.motor_noise_unit
+        md += [f"Motor noise of the subject: {study.motor.describe(unit or '')} "
+               f"({study.motor.std(study.T):.3g} {unit or ''} per sample held over T)"
+               + ("; its remnant, the share of the output variance it causes: "
+                  + ", ".join(f"{LABELS.get(k, k)} {100 * v:.2g} %" for k, v in remnant.items())
+                  if remnant else "") + ".", ""]
     for kind in kinds:
         if len(kinds) > 1:
             md += [f"## The {kind} estimator", ""]

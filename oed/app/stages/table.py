@@ -9,12 +9,14 @@ from oed.app.config import ESTIMATORS, load_study
 from oed.app.stages.common import (TABLE_FILES, assumed_motor, design_theta, read_estimates_csv,
                                    results_dir, stage_inputs)
 from oed.experiment.setup import Experiment
+from oed.experiment.subject import VirtualSubject
 from oed.files.formats import DataError, write_csv, write_json, write_text
 from oed.files.outputs import OutputSet, check_output_file, study_sources, \
     verify_set
 from oed.reader import read_json
 from oed.report import figures as report
 from oed.report.text import results_readme, variance_markdown
+from oed.studies.noise_sweep import output_variances, remnant_fraction
 from oed.studies.variance import crb_variances, design_bounds, estimator_tables
 
 __all__ = ["run_table"]
@@ -55,6 +57,17 @@ def _inputs_figure(path, est, set_name: str, kind: str, truth, cfg, crb: dict,
                          box=(cfg.lower, cfg.upper), band_label=label)
 
 
+def _remnants(exp, study, inputs: dict) -> dict | None:
+    """{input: the motor noise's share of the output variance under it} at the truth (None
+    without motor noise)."""
+    if study.motor is None:
+        return None
+    subject = VirtualSubject.from_study(study, study.theta_true)
+    return {k: remnant_fraction(output_variances(subject, exp.model, study.theta_true, u,
+                                                 study.T, study.sigma), study.motor.psd)
+            for k, u in inputs.items()}
+
+
 def run_table(study_path, out_dir=None, root="results") -> dict:
     """table/variance.csv, variance.md, variance.png, estimators.png, inputs.png and
     findings.json from trials/estimates.csv: one table per estimator and trial set
@@ -88,7 +101,7 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     facts = {k: {} for k in kinds}
     for t in tables:
         facts[t.estimator][t.set_name] = t.findings
-    md = variance_markdown(study, source, kinds, tables)
+    md = variance_markdown(study, source, kinds, tables, _remnants(exp, study, inputs))
     big_set = "montecarlo" if (est["set"] == "montecarlo").any() else "paper"
     big = est[(est["set"] == big_set) & est["converged"].astype(bool)]
     primary = kinds[0]
