@@ -52,9 +52,10 @@ def search(pattern: str, text: str) -> tuple:
 
 
 def maps_of(study, N: int) -> ExperimentMaps:
-    """The study's experiment maps for N samples, built here, not through the examples."""
+    """The study's experiment maps for N samples (with the motor noise under
+    ``information.noise: total``), built here, not through the examples."""
     return ExperimentMaps(build_model(study.model), N, study.T, sigma=study.Sigma,
-                          scaling=study.scaling)
+                          scaling=study.scaling, motor=study.design_motor)
 
 
 def read_input(path: Path, T: float) -> np.ndarray:
@@ -141,12 +142,19 @@ def test_fit_c3d(tmp_path):
     assert np.asarray(c["data"]["analogs"]).shape[-1] == frames
     seat = np.asarray(c["data"]["analogs"])[0, labels.index(ch["a1"].label)]
     assert 0.5 < np.max(np.abs(seat)) < np.degrees(study.model.stops["a1"])   # deg, moving
-    # estimate vs truth with the Cramer-Rao and sandwich std, one row per parameter
-    rows = re.findall(rf"^\s*(\w+)\s+({NUM})\s+({NUM})\s+({NUM})\s+({NUM})\s+({NUM})$", out,
-                      re.MULTILINE)
+    # estimate vs truth with the std of the estimator's model (the pem estimator's bound
+    # includes the motor noise; an output-error estimator adds the sandwich std)
+    sandwich = study.estimator != "pem"
+    cols = 5 if sandwich else 4
+    rows = re.findall(rf"^\s*(\w+)" + rf"\s+({NUM})" * cols + "$", out, re.MULTILINE)
     assert [row[0] for row in rows] == study.model.names
     vals = np.array([[float(x) for x in row[1:]] for row in rows])
-    truth, est, crb, sw, z = vals.T
+    if sandwich:
+        truth, est, crb, sw, z = vals.T
+    else:
+        truth, est, crb, z = vals.T
+        sw = crb
+        assert "sandwich" not in out
     np.testing.assert_allclose(truth, study.theta_true, rtol=1e-4)     # printed to 5 digits
     assert np.all(np.isfinite(est)) and np.all(crb > 0) and np.all(sw > 0)
     lo, hi = study.model.lower, study.model.upper

@@ -1,10 +1,13 @@
 """Every QP backend's step on captured subproblems, against qpOASES on the full QP.
 
-The subproblems are captured from real runs (the small study and the
-reference study at N = 300) at several iterates; the reference is today's
+The subproblems are captured from real runs (the small study and the reference study at
+N = 300 with the paper's T criterion and sensor-only information, at several iterates; and
+the reference study's own A-criterion design of the full-noise information); the reference
+is today's
 qpOASES path (every row in one dense active-set QP, no constraint
 generation), which shares no code with the constraint-generation backends.
 """
+import dataclasses
 from pathlib import Path
 
 import casadi as ca
@@ -24,9 +27,14 @@ REFERENCE = ROOT / "studies" / "priess2015.yaml"
 CG_BACKENDS = ["dual", "highs", "daqp"]
 
 
-def _capture(study_path, iterations, radius=0.5):
-    """QP data (A_fixed, g, rho, lbd, ubd, fixed, var) at the given accepted iterates."""
+def _capture(study_path, iterations, radius=0.5, paper=False):
+    """QP data (A_fixed, g, rho, lbd, ubd, fixed, var) at the given accepted iterates;
+    ``paper``: with the paper's T criterion and sensor-only information (whose steps are
+    unique vertices)."""
     study = load_study(study_path)
+    if paper:
+        study = dataclasses.replace(study, information_noise="sensor",
+                                    design=dataclasses.replace(study.design, criterion="T"))
     exp = Experiment.from_study(study)
     at = exp.maps.at(study.model.nominal)
     problem = build_problem(at, study.design, exp.baseline())
@@ -54,7 +62,7 @@ def _capture(study_path, iterations, radius=0.5):
 
 @pytest.fixture(scope="module")
 def subproblems():
-    return _capture(SMALL, [1, 4, 8]) + _capture(REFERENCE, [6, 20])
+    return _capture(SMALL, [1, 4, 8]) + _capture(REFERENCE, [6, 20], paper=True)
 
 
 def _objective(args, d):
@@ -89,6 +97,26 @@ def test_cg_backends_match_qpoases(subproblems, reference_steps, solver):
         assert _violation(sp, d) <= 1e-10, sp["name"]
         # the active rows really are few: constraint generation is not solving the full QP
         assert qp.stats["max_rows"] < sp["A_fixed"].shape[0] + sp["m_var"]
+
+
+@pytest.mark.slow
+def test_cg_backends_on_the_reference_a_criterion_subproblem():
+    """The reference study's A criterion (iterate 6): its linearized objective is nearly
+    flat along some directions (only the proximal term, rho = 2e-3 after normalizing g,
+    curves them), so a solver's optimality tolerance moves its step by about tol / rho.
+    Every backend reaches qpOASES's objective to 1e-8 and is feasible; the active-set
+    backends (dual, DAQP) also its step to 1e-8, HiGHS's interior tolerance (1e-7) to
+    1e-7 / rho."""
+    (sp,) = _capture(REFERENCE, [6])
+    ref = SubproblemSolver(sp["N"], sp["A_fixed"], sp["m_var"], "qpoases").solve(*sp["args"])
+    rho = sp["args"][1]
+    for solver in CG_BACKENDS:
+        d = SubproblemSolver(sp["N"], sp["A_fixed"], sp["m_var"], solver).solve(*sp["args"])
+        assert _objective(sp["args"], d) == pytest.approx(_objective(sp["args"], ref),
+                                                          rel=1e-8), solver
+        assert _violation(sp, d) <= 1e-10, solver
+        step_tol = 1e-7 / rho if solver == "highs" else 1e-8
+        assert np.max(np.abs(d - ref)) < step_tol, solver
 
 
 def test_osqp_matches_qpoases(subproblems, reference_steps):
