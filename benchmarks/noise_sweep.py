@@ -59,7 +59,31 @@ def _run_level(study_path: Path, psd: float, mc: int, workers) -> tuple:
     return table, est
 
 
-def _markdown(rows: pd.DataFrame, levels: list, mc: int, seconds: float) -> str:
+def _level(study, label: str, psd: float, remnant: float, table, est) -> dict:
+    """One level's summary from its variance table and estimates (the Monte-Carlo set of
+    the study's estimator)."""
+    from oed.studies import noise_sweep as ns
+    mc = table[(table["table"] == "montecarlo") & (table["estimator"] == study.estimator)]
+    est = est[(est["set"] == "montecarlo") & (est["estimator"] == study.estimator)]
+    by = est.groupby("input")
+    return {"label": label, "psd": psd, "remnant": remnant,
+            "rmse": ns.summed_relative_mse(est, study.model.names, study.theta_true),
+            "ranks": ns.parameter_ranks(mc),
+            "past_stops": by["hit_stops"].sum().astype(int).to_dict(),
+            "converged": by["converged"].mean().to_dict()}
+
+
+def _rows(d: dict) -> list:
+    """sweep.csv's rows of one level, one per input."""
+    return [{"level": d["label"], "psd": d["psd"], "remnant": d["remnant"], "input": k,
+             "summed_relative_mse": d["rmse"][k],
+             "trials_past_stops": d["past_stops"].get(k, 0),
+             "converged_fraction": d["converged"].get(k, float("nan")),
+             **{f"rank_{p}": int(v) for p, v in d["ranks"][k].items()}}
+            for k in d["ranks"].columns]
+
+
+def _markdown(levels: list, failed: list, mc: int, seconds: float) -> str:
     from oed.design.baselines import LABELS
     names = list(levels[0]["ranks"].index)
     lines = ["# Inputs across motor-noise levels", "",
@@ -78,6 +102,9 @@ def _markdown(rows: pd.DataFrame, levels: list, mc: int, seconds: float) -> str:
     best = [f"{d['label']}: {int((d['ranks']['optimal'] == 1).sum())} of {len(names)}"
             for d in levels]
     lines += ["", "u* has the lowest variance of the four for " + "; ".join(best) + "."]
+    for f in failed:
+        lines += ["", f"At {f['label']} ({f['psd']:.3g}, remnant {100 * f['remnant']:.2g} %) "
+                  f"the pipeline stopped: {f['reason']}"]
     return "\n".join(lines) + "\n"
 
 
@@ -91,7 +118,9 @@ def main() -> None:
     from oed.app.config import load_study
     from oed.experiment.setup import Experiment
     from oed.experiment.subject import VirtualSubject
-    from oed.files.formats import write_csv, write_text
+    from oed.app.config import ConfigError
+    from oed.files.formats import DataError, write_csv, write_text
+    from oed.model.closed_loop import UnstableModelError
     from oed.files.outputs import OutputSet, study_sources
     from oed.report.noise import noise_sweep_figure
     from oed.studies import noise_sweep as ns
@@ -110,31 +139,29 @@ def main() -> None:
     base = study.motor.psd
     plan = [(f"{f:g}x", f * base) for f in FACTORS]
     plan.append((f"{100 * REMNANT:g} % remnant", ns.density_for_remnant(var, REMNANT)))
-    levels, rows = [], []
+    levels, rows, failed = [], [], []
     for label, psd in sorted(plan, key=lambda x: x[1]):
         print(f"== {label}: {psd:.4g} {study.model.motor_noise_unit}^2/Hz ==", flush=True)
-        table, est = _run_level(study_path, psd, args.monte_carlo, args.workers)
-        mc = table[(table["table"] == "montecarlo") & (table["estimator"] == study.estimator)]
-        est = est[(est["set"] == "montecarlo") & (est["estimator"] == study.estimator)]
-        d = {"label": label, "psd": psd, "remnant": ns.remnant_fraction(var, psd),
-             "rmse": ns.summed_relative_mse(est, study.model.names, study.theta_true),
-             "ranks": ns.parameter_ranks(mc)}
+        try:
+            table, est = _run_level(study_path, psd, args.monte_carlo, args.workers)
+        except (DataError, ConfigError, UnstableModelError, ValueError) as exc:
+            # the pipeline a lab would run stops at this level: recorded, not hidden
+            reason = str(exc).split(": ", 1)[-1]
+            failed.append({"label": label, "psd": psd,
+                           "remnant": ns.remnant_fraction(var, psd), "reason": reason})
+            print(f"   the pipeline stopped: {reason}", flush=True)
+            continue
+        d = _level(study, label, psd, ns.remnant_fraction(var, psd), table, est)
         levels.append(d)
-        by = est.groupby("input")
-        d["past_stops"] = by["hit_stops"].sum().astype(int).to_dict()
-        d["converged"] = by["converged"].mean().to_dict()
-        for k in d["ranks"].columns:
-            rows.append({"level": label, "psd": psd, "remnant": d["remnant"], "input": k,
-                         "summed_relative_mse": d["rmse"][k],
-                         "trials_past_stops": d["past_stops"].get(k, 0),
-                         "converged_fraction": d["converged"].get(k, float("nan")),
-                         **{f"rank_{p}": int(v) for p, v in d["ranks"][k].items()}})
+        rows += _rows(d)
         print(f"   remnant {100 * d['remnant']:.2g} %, summed relative MSE "
               + ", ".join(f"{k} {v:.3g}" for k, v in d["rmse"].items()), flush=True)
+    if not levels:
+        raise SystemExit("the pipeline stopped at every level")
     with outset as s:
         write_csv(s.path("sweep.csv"), pd.DataFrame(rows))
-        write_text(s.path("sweep.md"), _markdown(pd.DataFrame(rows), levels,
-                                                 args.monte_carlo, time.perf_counter() - t0))
+        write_text(s.path("sweep.md"), _markdown(levels, failed, args.monte_carlo,
+                                                 time.perf_counter() - t0))
         noise_sweep_figure(levels, s.path("sweep.png"))
     print(f"wrote {out} in {(time.perf_counter() - t0) / 60:.1f} min")
 
