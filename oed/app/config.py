@@ -428,6 +428,16 @@ _PRIOR_DRAW = Section("draw", "samples drawn from a log-normal population", (
     ), default=OPTIONAL),
 ))
 
+def _sensor_noise(name: str, doc: str) -> Field:
+    """A sensor-noise field: one std for every measured output, or one per output."""
+    return Field(name, "any_of", "sensor noise std", doc=doc, default=OPTIONAL,
+                 variants=(_num("all", "one std for every measured output",
+                                "the output's unit", lo=0.0, lo_open=True),
+                           Field("per_output", "map", "a std per measured output",
+                                 of=_num("std", "std", "the output's unit", lo=0.0,
+                                         lo_open=True))))
+
+
 #: Every field of a study file: what :func:`load_study` reads and the JSON Schema shows
 STUDY = Section("study", "oed study file", (
     Field("name", "string", "name of the study", doc="default: the file's name",
@@ -442,14 +452,8 @@ STUDY = Section("study", "oed study file", (
     Section("experiment", "the experiment", (
         _int("N", "samples of a trial", lo=8, hi=20000),
         _num("T", "sample time", "s", lo=0.0, hi=10.0, lo_open=True),
-        Field("sigma", "any_of", "sensor noise std",
-              doc="one std for every measured output, or {output: std} (default: the "
-                  "model's noise of each measured output)", default=OPTIONAL,
-              variants=(_num("all", "one std for every measured output", "the output's unit",
-                             lo=0.0, lo_open=True),
-                        Field("per_output", "map", "a std per measured output",
-                              of=_num("std", "std", "the output's unit", lo=0.0,
-                                      lo_open=True)))),
+        _sensor_noise("sigma", "one std for every measured output, or {output: std} "
+                      "(default: the model's noise of each measured output)"),
         _choice("x0", "initial state", ("zero",), "the subject at rest, upright",
                 default="zero"),
     )),
@@ -464,14 +468,8 @@ STUDY = Section("study", "oed study file", (
                 "estimator, else sensor)", default=OPTIONAL),
     ), default={}),
     Section("noise", "the noise model", (
-        Field("sensor", "any_of", "sensor noise std",
-              doc="one std for every measured output, or {output: std} (instead of "
-                  "experiment.sigma)", default=OPTIONAL,
-              variants=(_num("all", "one std for every measured output", "the output's unit",
-                             lo=0.0, lo_open=True),
-                        Field("per_output", "map", "a std per measured output",
-                              of=_num("std", "std", "the output's unit", lo=0.0,
-                                      lo_open=True)))),
+        _sensor_noise("sensor", "one std for every measured output, or {output: std} "
+                      "(instead of experiment.sigma)"),
         Section("motor", "human motor noise at the model's motor_noise.signal", (
             _num("psd", "one-sided power spectral density at 0 Hz", "unit^2/Hz", lo=0.0),
             Field("unit", "string", "unit of psd", doc="the motor-noise signal's unit "
