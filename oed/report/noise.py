@@ -7,6 +7,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter
 
 from oed.report.style import COLORS, DPI, INPUT_LABELS, RC_STYLE
 
@@ -44,6 +45,9 @@ def noise_sweep_figure(levels, out_path) -> Path:
                     lw=2.2 if k == "optimal" else 1.4, label=INPUT_LABELS.get(k, k))
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(r, [f"{v:.2g}" for v in r])          # the levels, not decades
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("remnant under the PRBS (% of the output variance)")
         ax.set_ylabel(r"summed relative MSE  $\sum_i \mathrm{MSE}_i / \theta_i^2$")
         ax.set_title("error of the estimates per input")
