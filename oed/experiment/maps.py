@@ -299,15 +299,18 @@ class MapsAt:
         # Tu @ h with Tu[k, j] = u[k - j] (FFT for large N)
         return _causal_convolve(u, self.h) + np.einsum("kjs,s->kj", self.O, self._x0(x0))
 
-    def sensitivity(self, u, x0=None, whiten: bool = False) -> np.ndarray:
+    def sensitivity(self, u, x0=None, whiten: bool = False,
+                    sensor_only: bool = False) -> np.ndarray:
         """Measured-output sensitivities dy_k/dtheta (scaled): (N, m, p).
 
         With ``whiten=True`` they are premultiplied by Sigma^-1/2, so that
-        F = S^T S.
+        F = S^T S: the full output covariance's factor when the maps carry motor
+        noise, unless ``sensor_only`` (the per-sample sensor noise, what the
+        output-error estimators assume).
         """
         u = self._u(u)
         with_x0 = x0 is not None and np.any(x0)
-        if whiten and self.total is not None:
+        if whiten and not sensor_only and self.total is not None:
             return self.total.apply(self.sensitivity(u, x0, whiten=False))
         if whiten:
             dh, dO = self._whitened(initial_state=with_x0)
@@ -321,9 +324,10 @@ class MapsAt:
         return S + self._x0_term(dO, x0)
 
     # ------------------------------------------------------------------ information
-    def fim(self, u, x0=None) -> np.ndarray:
-        """Fisher information F(u) = sum_k S_k^T Sigma^-1 S_k: (p, p)."""
-        S = self.sensitivity(u, x0, whiten=True)
+    def fim(self, u, x0=None, sensor_only: bool = False) -> np.ndarray:
+        """Fisher information F(u) = sum_k S_k^T Sigma^-1 S_k: (p, p) (``sensor_only``: with
+        the sensor noise alone, see :meth:`sensitivity`)."""
+        S = self.sensitivity(u, x0, whiten=True, sensor_only=sensor_only)
         S2 = S.reshape(-1, S.shape[-1])
         return S2.T @ S2
 

@@ -351,6 +351,13 @@ class TotalWhitener:
         """``L^-T X`` (the adjoint of :meth:`apply`); the same shape."""
         return self._solve(X, 1)
 
+    def fisher(self, S) -> np.ndarray:
+        """``S^T Sigma_tot^-1 S`` (p, p), symmetric, for unwhitened sensitivities S
+        ((N, c, p) or (c N, p))."""
+        X = self.apply(S).reshape(self.N * self.c, -1)
+        F = X.T @ X
+        return 0.5 * (F + F.T)
+
 
 def total_whitener(model, theta, T: float, N: int, sensor, motor) -> TotalWhitener:
     """The :class:`TotalWhitener` of the sensor noise and the motor noise at theta.

@@ -73,8 +73,7 @@ class Experiment:
         from oed.experiment.noise import total_whitener
         st = self.study
         white = total_whitener(self.model, theta, st.T, st.N, st.Sigma, self.motor)
-        S = white.apply(self.predictor().sensitivity(theta, u)).reshape(-1, self.model.n_params)
-        return 0.5 * (S.T @ S + (S.T @ S).T)
+        return white.fisher(self.predictor().sensitivity(theta, u))
 
     @property
     def times(self) -> np.ndarray:

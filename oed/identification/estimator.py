@@ -281,13 +281,9 @@ class OutputErrorProblem:
         at = self._at(theta, derivatives=True)
         if self.whitener is not None:
             S = self._whiten_trials(np.stack([at.sensitivity(u) for u in self.unique_inputs]))
-        elif self.maps.motor is not None:
-            # maps that whiten with the motor noise at theta: this problem's residuals are
-            # whitened per sample, so its sensitivities are too
-            S = np.einsum("ij,mkjp->mkip", self.W,
-                          np.stack([at.sensitivity(u) for u in self.unique_inputs]))
-        else:
-            S = np.stack([at.sensitivity(u, whiten=True) for u in self.unique_inputs])
+        else:       # the residuals are whitened per sample, so are these
+            S = np.stack([at.sensitivity(u, whiten=True, sensor_only=True)
+                          for u in self.unique_inputs])
         if self.maps.scaling != "relative":
             S = S * theta                        # d/dln(theta) = theta d/dtheta
         return S.reshape(S.shape[0], -1, self.p)

@@ -51,6 +51,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.optimize import minimize_scalar
 
+from oed.experiment.information import cramer_rao
 from oed.experiment.noise import MotorNoise, motor_factor, total_whitener
 from oed.identification.estimator import ESTIMATORS, Estimator, OutputErrorProblem, _inputs
 
@@ -124,10 +125,8 @@ class PEMEstimator(Estimator):
         u = _inputs(self.maps, inputs)
         uniq, counts = np.unique(u, axis=0, return_counts=True)
         white = self.whitener(theta)
-        F = 0.0
-        for uj, c in zip(uniq, counts):
-            S = white.apply(self.predictor.sensitivity(theta, uj)).reshape(-1, self.p)
-            F = F + c * (S.T @ S)
+        F = sum(c * white.fisher(self.predictor.sensitivity(theta, uj))
+                for uj, c in zip(uniq, counts))
         if self.predictor.scaling != scaling:
             d = theta if scaling == "relative" else 1.0 / theta
             F = F * np.outer(d, d)
@@ -135,7 +134,6 @@ class PEMEstimator(Estimator):
 
     def covariance(self, theta, inputs) -> np.ndarray:
         """``F_tot^-1`` of the raw parameters (p, p), inverted in the relative scaling."""
-        from oed.experiment.information import cramer_rao
         theta = np.asarray(theta, dtype=float).reshape(-1)
         return cramer_rao(self.fisher(theta, inputs, "relative"), theta, "relative").covariance
 

@@ -479,22 +479,14 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
     if kind == "pem":
         # the prediction-error estimator's bound: F_tot of the subject's own noise
         white = TotalWhitener(tot, len(exp.model.measured))
-        crb = {}
-        for name, u in inputs.items():
-            S = white.apply(pred.sensitivity(theta, u)).reshape(-1, exp.model.n_params)
-            crb[name] = np.diag(cramer_rao(S.T @ S, theta, study.scaling).covariance)
-        return crb, {}
+        return {name: np.diag(cramer_rao(white.fisher(pred.sensitivity(theta, u)), theta,
+                                         study.scaling).covariance)
+                for name, u in inputs.items()}, {}
     crb, bounds = {}, {"crb_total": {}, "sandwich": {}} if tot is not None else {}
     # the output-error estimators whiten by the sensor noise alone
     at = exp.maps.at(theta) if pred is None else None
     for name, u in inputs.items():
-        if pred is not None:
-            F = pred.fim(theta, u)
-        elif exp.maps.motor is None:
-            F = at.fim(u)
-        else:
-            Sw = np.einsum("ij,kjp->kip", exp.maps.whitener, at.sensitivity(u))
-            F = Sw.reshape(-1, Sw.shape[-1]).T @ Sw.reshape(-1, Sw.shape[-1])
+        F = pred.fim(theta, u) if pred is not None else at.fim(u, sensor_only=True)
         crb[name] = np.diag(cramer_rao(F, theta, study.scaling).covariance)
         if tot is not None:
             S = at.sensitivity(u) if pred is None else pred.sensitivity(theta, u)

@@ -17,8 +17,9 @@ from oed.files.formats import DataError, read_input_csv, read_numeric_csv
 from oed.files.outputs import verify_set
 from oed.reader import read_json
 
-__all__ = ["results_dir", "design_theta", "assumed_motor", "design_files", "trial_columns", "trials_frame",
-           "read_trials_csv", "read_estimates_csv", "estimates_frame", "stage_inputs",
+__all__ = ["results_dir", "design_theta", "assumed_motor", "design_files", "trial_columns",
+           "trials_frame", "read_trials_csv", "read_estimates_csv", "estimates_frame",
+           "stage_inputs",
            "theta_json", "finite_or_fail", "output_dir", "MAX_DESIGN_N", "DESIGN_FILES",
            "PRELIM_FILES", "ROBOT_FILES", "TRIALS_FILES", "TABLE_FILES", "FIT_FILES"]
 

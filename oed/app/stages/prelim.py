@@ -56,9 +56,10 @@ def run_prelim(study_path, out_dir=None, workers=None, progress=True, root="resu
     """10 (prelim_trials) PRBS trials on the virtual subject, one fit each; theta_hat = mean.
 
     With the pem estimator the trials are fitted twice: by output error (no noise model
-    yet), then -- after the motor noise's maximum-likelihood estimate at that mean -- by
-    pem; theta_hat.json then also holds ``motor_noise`` (the estimate at theta_hat, its
-    95 % interval, and the subject's true density for comparison).
+    yet), then -- after the motor noise's maximum-likelihood estimate from each trial's
+    residuals at its own fit -- by pem, started at the mean of the first fits;
+    theta_hat.json then also holds ``motor_noise`` (the estimate at the pem fits, its 95 %
+    interval, the first pass's, and the subject's true density for comparison).
 
     Writes prelim/trials.csv, prelim/estimates.csv, prelim/theta_hat.json.
     """

@@ -8,8 +8,8 @@ import numpy as np
 import pandas as pd
 
 from oed.app.config import load_study
-from oed.app.stages.common import (TRIALS_FILES, assumed_motor, design_theta, estimates_frame, results_dir,
-                                   stage_inputs)
+from oed.app.stages.common import (TRIALS_FILES, assumed_motor, design_theta, estimates_frame,
+                                   results_dir, stage_inputs)
 from oed.app.stages.prelim import check_subject
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_json
