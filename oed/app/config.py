@@ -31,6 +31,7 @@ import oed.identification.pem  # noqa: F401  (registers the 'pem' estimator)
 from oed.model.closed_loop import build_model
 from oed.model.file import ModelConfig, OutputSpec, ParamSpec, load_model
 from oed.population.draws import MAX_CV, PopulationError, cv_vector, draw_subjects
+from oed.population.gaussian import GaussianPrior
 from oed.reader import OPTIONAL, ConfigError, Field, Reader, Section, read_json, read_yaml
 
 __all__ = [
@@ -293,6 +294,10 @@ class StudyConfig:
     substeps: int = 2
     #: the prior a robust design averages or guards over (``prior:``); None: no prior
     prior: PriorConfig | None = None
+    #: what the lab knows of the subject before the experiment (``lab_prior:``): a Gaussian
+    #: prior on some parameters' logs; the estimators are then MAP and the design's
+    #: information is F_prior + F(u).  None: no such prior
+    lab_prior: GaussianPrior | None = None
     #: the subject's motor noise (``noise.motor``, or ``trials.motor_noise`` as white held
     #: noise); None: none
     motor: MotorNoise | None = None
