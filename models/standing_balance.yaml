@@ -47,3 +47,29 @@ outputs:
   ankle: {expression: BS - tilt, unit: rad, description: body-to-foot (ankle) angle}
   u_h:   {expression: u_h, unit: Nm, description: active ankle torque}
 motor_noise: {signal: v_delayed, unit: Nm, description: efferent torque-command noise after the delay}
+# The subjects a lab meets (the population of oed.population), the mass m weighed (fixed):
+#  - stature H: median 1.75 m, CV 5 %; centre of mass above the ankle 0.514 H (Winter's
+#    tables put the whole-body centre of mass at about 0.55 H above the floor, the ankle
+#    axis at about 0.04 H), 3 % residual; inertia about the ankle m (0.555 H)^2, 5 % residual;
+#  - Kp and Kd as multiples of the gravitational stiffness m g h, centred on the nominal
+#    ratios (Kp / (m g h) = 1.38 at the nominal, within the 1.33-1.55 of Pasma et al. 2017,
+#    Front Comput Neurosci 11:99 and JNER 14:97), through a stiffness factor P and a damping
+#    factor D (CV 12 % each, correlated 0.5; assumed), each gain a further 3 % of its own;
+#  - proprioceptive weight CV 10 %, delay CV 8 %, muscle lag CV 15 % (assumed);
+#  - a draw slower than -0.2 1/s is redrawn.
+population:
+  description: adults of 1.75 m median stature, the body mass weighed
+  quantities:
+    H: {median: 1.75, cv: 0.05, unit: m, description: stature}
+    P: {median: 1.0, cv: 0.12, description: stiffness factor (of Kp / (m g h))}
+    D: {median: 1.0, cv: 0.12, description: damping factor (of Kd / (m g h))}
+  correlation: {P: {D: 0.5}}
+  parameters:
+    h:   {value: 0.5143*H, cv: 0.03}
+    J:   {value: m*(0.55486*H)^2, cv: 0.05}
+    Kp:  {scale: P*m*g*h, cv: 0.03}
+    Kd:  {scale: D*m*g*h, cv: 0.03}
+    W:   {scale: 1, cv: 0.10}
+    tau: {scale: 1, cv: 0.08}
+    T_w: {scale: 1, cv: 0.15}
+  stability_margin: 0.2

@@ -549,7 +549,6 @@ BAD_TRUTHS = [
     ("draw and values", _truth({"draw": {"cv": 0.2, "seed": 1}, "K1": -330.0}),
      ["trials.truth.K1", "unknown field"]),
     ("draw without a seed", _truth({"draw": {"cv": 0.2}}), ["trials.truth.draw.seed", "missing"]),
-    ("draw without a cv", _truth({"draw": {"seed": 1}}), ["trials.truth.draw.cv", "missing"]),
     ("negative cv", _truth({"draw": {"cv": -0.1, "seed": 1}}),
      ["trials.truth.draw.cv", "outside the allowed range [0, 2]"]),
     ("cv too large", _truth({"draw": {"cv": {"K1": 5.0}, "seed": 1}}),

@@ -275,4 +275,5 @@ def test_study_table_lists_every_top_level_section():
     assert STUDY.names() == (
         "name", "model", "estimate", "held", "experiment", "information", "noise", "baseline",
             "design",
-        "trials", "lab_baselines", "robot", "recordings", "estimator", "estimation", "prior")
+        "trials", "lab_baselines", "robot", "recordings", "estimator", "estimation", "prior",
+        "lab_prior")

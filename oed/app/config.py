@@ -30,8 +30,10 @@ from oed.identification.estimator import ESTIMATORS
 import oed.identification.pem  # noqa: F401  (registers the 'pem' estimator)
 from oed.model.closed_loop import build_model
 from oed.model.file import ModelConfig, OutputSpec, ParamSpec, load_model
-from oed.population.draws import MAX_CV, PopulationError, cv_vector, draw_subjects
+from oed.population.draws import (MAX_CV, PopulationError, cv_vector, draw_population,
+                                  draw_subjects)
 from oed.population.gaussian import GaussianPrior
+from oed.population.lab import lab_prior
 from oed.reader import OPTIONAL, ConfigError, Field, Reader, Section, read_json, read_yaml
 
 __all__ = [
@@ -172,8 +174,9 @@ class TruthConfig:
     """Who the virtual subject is (``trials.truth``), resolved.
 
     ``kind``: ``nominal`` (the model's nominal values), ``values`` (given in the
-    study file) or ``draw`` (one subject of :func:`oed.population.draws.draw_subjects`
-    with per-parameter ``cv`` and ``seed``).  ``theta``: the resolved values of
+    study file), ``population`` (one subject of the model's population,
+    :func:`oed.population.draws.draw_population`, with ``seed``) or ``draw`` (one subject
+    of :func:`oed.population.draws.draw_subjects` with per-parameter ``cv`` and ``seed``).  ``theta``: the resolved values of
     the estimated parameters, in the model's order (empty for ``nominal``).
     """
 
@@ -181,9 +184,14 @@ class TruthConfig:
     theta: tuple = ()
     cv: tuple = ()
     seed: int | None = None
+    #: ``population``: the subject's drawn quantities, ((name, value, unit), ...)
+    quantities: tuple = ()
 
     def describe(self, names=()) -> str:
         """One line for reports: where the truth comes from."""
+        if self.kind == "population":
+            q = ", ".join(f"{n} {v:.4g}{' ' + u if u else ''}" for n, v, u in self.quantities)
+            return f"drawn from the model's population (seed {self.seed}; {q})"
         if self.kind == "draw":
             cvs = sorted(set(self.cv))
             cv = f"{cvs[0]:g}" if len(cvs) == 1 else ", ".join(
@@ -363,11 +371,13 @@ def _bool(name, title, doc="", default=...):
 
 
 def _cv(title):
-    """A coefficient of variation for every estimated parameter, or one per parameter."""
+    """A coefficient of variation for every estimated parameter, or one per parameter;
+    absent: the model's own population (its ``population:`` section)."""
     one = _num("one", "one CV for every estimated parameter", lo=0.0, hi=MAX_CV)
-    return Field("cv", "any_of", title, doc="the coefficient of variation of the log-normal "
-                 "population: one number, or {parameter: cv} (0 for one not given)",
-                 variants=(one, Field("per_parameter", "map", "a CV per parameter",
+    return Field("cv", "any_of", title, doc="the coefficient of variation of a log-normal "
+                 "population around the nominal: one number, or {parameter: cv} (0 for one "
+                 "not given); absent: the model's own population (its 'population' section)",
+                 default=OPTIONAL, variants=(one, Field("per_parameter", "map", "a CV per parameter",
                                       of=_num("cv", "CV", lo=0.0, hi=MAX_CV))))
 
 
@@ -375,7 +385,8 @@ _SEED63 = dict(lo=0, hi=2**63 - 1)
 _TRUTH = Field(
     "truth", "any_of", "the virtual subject",
     doc="'nominal' (the model's nominal values), {parameter: value} for every estimated "
-        "parameter, or {draw: {cv, seed}} (one subject of the log-normal population)",
+        "parameter, {draw: {seed}} (one subject of the model's population) or {draw: {cv, "
+        "seed}} (one subject of a log-normal population around the nominal)",
     default="nominal",
     variants=(
         _choice("nominal", "the model's nominal values", ("nominal",)),
@@ -432,6 +443,30 @@ _PRIOR_DRAW = Section("draw", "samples drawn from a log-normal population", (
              lo=0.5, hi=1.0),
     ), default=OPTIONAL),
 ))
+
+_LAB_PRIOR = Section("lab_prior", "what the lab knows of the subject before the experiment", (
+    Field("measured", "map", "measured quantities of the model's population",
+          doc="{quantity: {value, std}}, e.g. stature; the parameters they determine (segment "
+          "lengths, inertias) get the population's regression and its residual as a prior. "
+          "value absent: the virtual subject's own (trials.truth drawn from the population)",
+          default={}, of=Section("measurement", "a measured quantity", (
+              _num("value", "the measured value", "the quantity's unit", default=OPTIONAL,
+                   lo=0.0, lo_open=True),
+              _num("std", "the measurement's standard deviation", "the quantity's unit",
+                   lo=0.0, lo_open=True),
+          ))),
+    Field("parameters", "names", "the parameters the measurements inform",
+          doc="default: every estimated parameter whose population expression uses a "
+          "measured quantity and no other", default=OPTIONAL),
+    Field("values", "map", "direct priors", doc="{parameter: {value, cv}}: a log-normal of "
+          "median value and coefficient of variation cv", default={},
+          of=Section("value", "a direct prior", (
+              _num("value", "prior median", "the parameter's unit"),
+              _num("cv", "coefficient of variation", lo=0.0, lo_open=True, hi=MAX_CV),
+          ))),
+), doc="the estimators are then maximum a posteriori and the design's information is "
+       "F_prior + F(u)", default=OPTIONAL)
+
 
 def _sensor_noise(name: str, doc: str) -> Field:
     """A sensor-noise field: one std for every measured output, or one per output."""
@@ -582,6 +617,7 @@ STUDY = Section("study", "oed study file", (
     Field("prior", "any_of", "the prior of a robust design",
           doc="{cv, seed, samples} (a drawn population) or {file, samples}",
           default=OPTIONAL, variants=(_PRIOR_DRAW, _PRIOR_FILE)),
+    _LAB_PRIOR,
 ))
 
 
@@ -618,6 +654,8 @@ def load_study(path) -> StudyConfig:
                   "'sensor'", "noise")
     info.done()
     prior = _prior(r, model, path) if r.has("prior") else None
+    lab_prior = _lab_prior(r.sub("lab_prior"), model, trials.truth) if r.has("lab_prior") \
+        else None
     if design.robust is not None and prior is None:
         d.fail("a robust design needs the study's 'prior' section (cv and seed, or a file of "
                "parameter samples)", "robust")
@@ -626,7 +664,8 @@ def load_study(path) -> StudyConfig:
                        design=design, trials=trials, source=str(path), full_model=full,
                        lab_baselines=lab, robot_rate=robot_rate, recordings=recordings,
                        estimator=estimator, compare_estimators=compare, substeps=substeps,
-                       prior=prior, motor=motor, information_noise=info_noise)
+                       prior=prior, motor=motor, information_noise=info_noise,
+                       lab_prior=lab_prior)
 
 
 def _study_model(r: Reader, path: Path) -> tuple:
@@ -881,6 +920,8 @@ def _truth(t: Reader, model: ModelConfig) -> TruthConfig:
         tr.only(("draw",))
         d = tr.variant("draw").sub("draw")
         seed = d.integer("seed")
+        if not d.has("cv"):
+            return _population_truth(d, model, seed)
         cv = _cv_of(d, model)
         d.done()
         try:
@@ -907,6 +948,22 @@ def _truth(t: Reader, model: ModelConfig) -> TruthConfig:
     return TruthConfig("values", tuple(values))
 
 
+def _population_truth(d: Reader, model: ModelConfig, seed: int) -> TruthConfig:
+    """``trials.truth: {draw: {seed}}``: the first subject of the model's population."""
+    if model.population is None:
+        d.fail(f"model {model.name!r} ({model.source}) has no 'population' section: give "
+               "cv (a log-normal population around the nominal)", "cv")
+    d.done()
+    try:
+        dr = draw_population(model, 1, seed)
+    except PopulationError as exc:
+        d.fail(str(exc))
+    pop = model.population
+    qs = tuple((q.name, float(v), q.unit)
+               for q, v in zip(pop.quantities, np.exp(dr.log_quantities[0])))
+    return TruthConfig("population", tuple(map(float, dr.theta[0])), (), seed, qs)
+
+
 def _robust(d: Reader) -> RobustConfig:
     """``design.robust``: ``{mode: expected | worst_case, include_design_theta: bool}``."""
     rb = d.sub("robust")
@@ -931,11 +988,62 @@ def _prior(r: Reader, model: ModelConfig, path: Path) -> PriorConfig:
         p.done()
         return out
     p = p.variant("draw")
-    cv = _cv_of(p, model, missing=0.0)
+    if p.has("cv"):
+        cv = _cv_of(p, model, missing=0.0)
+    elif model.population is None:
+        p.fail(f"model {model.name!r} ({model.source}) has no 'population' section: give "
+               "cv (a log-normal population around the nominal)", "cv")
+    else:
+        cv = ()
     seed = p.integer("seed")
     out = PriorConfig("draw", p.integer("samples"), cv, seed, safety=_safety(p, seed))
     p.done()
     return out
+
+
+def _lab_prior(lp: Reader, model: ModelConfig, truth: TruthConfig) -> GaussianPrior:
+    """``lab_prior``: the Gaussian prior of the measured quantities and the direct values."""
+    pop = model.population
+    measured = {}
+    own = {n: v for n, v, _ in truth.quantities}
+    ms = lp.sub("measured")
+    for qname, e in lp.items("measured"):
+        if pop is None:
+            lp.fail(f"model {model.name!r} ({model.source}) has no 'population' section, so "
+                    "no quantity to measure; give direct 'values'", "measured")
+        if qname not in pop.quantity_names:
+            ms.fail(f"unknown quantity; the population's quantities: {pop.quantity_names}",
+                    qname)
+        if e.has("value"):
+            value = e.number("value")
+        elif qname in own:
+            value = own[qname]
+        else:
+            e.fail("is missing: give the measured value (it may be left out only when "
+                   "trials.truth is drawn from the model's population: the subject's own)",
+                   "value")
+        measured[qname] = (value, e.number("std"))
+        e.done()
+    values = {}
+    vs = lp.sub("values")
+    for n, e in lp.items("values"):
+        if n not in model.names:
+            vs.fail(f"not an estimated parameter; estimated: {model.names}", n)
+        p = model.params[model.names.index(n)]
+        values[n] = (e.number("value", lo=p.lower, hi=p.upper), e.number("cv"))
+        e.done()
+    params = lp.names("parameters") if lp.has("parameters") else None
+    for n in params or ():
+        if n not in model.names:
+            lp.fail(f"{n!r} is not an estimated parameter; estimated: {model.names}",
+                    "parameters")
+    lp.done()
+    src = "; ".join([*(f"measured {q} {v:.4g} +- {sd:.2g}" for q, (v, sd) in measured.items()),
+                     *(f"{n} {v:.4g} (CV {c:g})" for n, (v, c) in values.items())])
+    try:
+        return lab_prior(pop, model.names, measured, params, values, source=src)
+    except ValueError as exc:
+        lp.fail(str(exc))
 
 
 def _safety(p: Reader, prior_seed: int | None) -> "SafetyConfig | None":

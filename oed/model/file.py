@@ -36,6 +36,7 @@ import numpy as np
 
 from oed.model.blocks import BLOCK_TYPES
 from oed.model.expressions import ExpressionError, parse
+from oed.model.population import POPULATION, Population, read_population
 from oed.reader import OPTIONAL, ConfigError, Field, Reader, Section, read_yaml
 
 __all__ = ["ParamSpec", "OutputSpec", "BlockSpec", "ModelConfig", "load_model", "BLOCK_FIELDS",
@@ -133,6 +134,9 @@ class ModelConfig:
     #: the values a study holds (its ``held``: {name: value}) and that study file
     held: dict = field(default_factory=dict)
     held_source: str = ""
+    #: the model's population of subjects (``population:``), over every estimable
+    #: parameter of the file (:attr:`estimable`); None: the model has none
+    population: Population | None = None
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -412,6 +416,7 @@ MODEL = Section("model", "oed model file", (
         _text("unit", "its unit"),
         _text("description", "description"),
     ), default={}),
+    POPULATION,
 ))
 
 
@@ -451,6 +456,9 @@ def load_model(path) -> ModelConfig:
     outputs = _outputs(r, {**par_syms, **signal_syms}, used)
     motor, motor_unit = _motor_noise(r.sub("motor_noise"), outs)
     _check_used(r, params, fixed, used)
+    population = (read_population(r.sub("population"), [p.name for p in params],
+                                  [p.nominal for p in params], fixed, taken)
+                  if r.has("population") else None)
     r.done()
     return ModelConfig(name=name, params=tuple(params), fixed=fixed, all_units=units,
                        coordinates=tuple(coords), input_name=input_name, input_unit=input_unit,
@@ -459,7 +467,7 @@ def load_model(path) -> ModelConfig:
                        definitions=tuple(defs), forces=tuple(forces), blocks=tuple(blocks),
                        outputs=tuple(outputs), motor_noise_signal=motor,
                        motor_noise_unit=motor_unit, description=description,
-                       source=str(path), estimable=tuple(params))
+                       source=str(path), estimable=tuple(params), population=population)
 
 
 def _check_used(r: Reader, params, fixed: dict, used: set) -> None:

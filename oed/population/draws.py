@@ -28,20 +28,30 @@ normals (also for parameters with ``c_i = 0``), so
 
 Used by the study field ``trials.truth: {draw: {cv, seed}}`` (one subject)
 and by populations of virtual subjects.
+
+A model with a ``population:`` section (:mod:`oed.model.population`) has a
+population of its own: :func:`draw_population` draws its quantities (stature,
+gain factors, correlated in their logs) and residuals, and keeps a subject
+only if it lies in the box and its slowest closed-loop pole is at most
+``-stability_margin``; :func:`draw` takes that population when no CV is given.
+Its attempts consume ``q + P`` standard normals each (q quantities, P estimable
+parameters of the model file), in the same one-generator order, so the same
+three properties hold.
 """
 from __future__ import annotations
 
 import logging
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
 from oed.model.closed_loop import ClosedLoopModel, build_model
 from oed.model.file import ModelConfig
 
-__all__ = ["draw_subjects", "cv_vector", "log_std", "PopulationError", "MAX_CV",
-           "MAX_ATTEMPTS"]
+__all__ = ["draw_subjects", "draw_population", "draw", "PopulationDraw", "cv_vector",
+           "log_std", "PopulationError", "MAX_CV", "MAX_ATTEMPTS"]
 
 log = logging.getLogger(__name__)
 
@@ -173,3 +183,134 @@ def draw_subjects(model_cfg, cv, n: int, seed, *, max_attempts: int | None = Non
     log.info("drew %d subject(s) of model %r (cv %s), %d unstable draw(s) rejected", n,
              cfg.name, np.unique(c).tolist(), rejected)
     return out
+
+
+@dataclass(frozen=True)
+class PopulationDraw:
+    """Subjects drawn from a model's population (:func:`draw_population`).
+
+    Attributes
+    ----------
+    theta : ndarray (n, p)
+        The subjects' estimated parameters, in the study model's order.
+    log_quantities : ndarray (n, q)
+        Their drawn quantities' logs (e.g. ln stature), in the population's order.
+    attempts : int
+        Draws made; ``attempts - n`` were rejected.
+    unstable : int
+        Rejected: a closed loop slower than the stability margin (or unstable).
+    outside_box : int
+        Rejected: a parameter outside the model's box.
+    """
+
+    theta: np.ndarray
+    log_quantities: np.ndarray
+    attempts: int
+    unstable: int
+    outside_box: int
+
+    @property
+    def rejection_rate(self) -> float:
+        """The fraction of draws rejected."""
+        return (self.unstable + self.outside_box) / self.attempts if self.attempts else 0.0
+
+
+#: Attempts evaluated together (the draws are the same for any block size).
+_BLOCK = 64
+
+
+def draw_population(model_cfg, n: int, seed, *, max_attempts: int | None = None
+                    ) -> PopulationDraw:
+    """Draw ``n`` subjects from the model's ``population:`` section.
+
+    Parameters
+    ----------
+    model_cfg : ModelConfig or ClosedLoopModel
+        The (study's) model; its ``population`` gives every estimable parameter of
+        the model file, of which the study's estimated ones are returned (the held ones
+        keep their held values in the subject's closed loop).
+    n : int
+        Number of subjects (>= 1).
+    seed : int, SeedSequence or Generator
+    max_attempts : int, optional
+        Draws tried per subject before :class:`PopulationError` (default
+        :data:`MAX_ATTEMPTS`).
+
+    Returns
+    -------
+    PopulationDraw
+
+    Raises
+    ------
+    PopulationError
+        The model has no population, a bad ``n``, or ``max_attempts`` rejected draws in a
+        row (naming the model file and its ``population`` section).
+
+    Examples
+    --------
+    >>> from oed.model.file import load_model
+    >>> m = load_model("models/seated_balance.yaml")
+    >>> d = draw_population(m, 3, seed=1)
+    >>> d.theta.shape, d.log_quantities.shape
+    ((3, 11), (3, 3))
+    """
+    model = model_cfg if isinstance(model_cfg, ClosedLoopModel) else build_model(model_cfg)
+    cfg = model.config
+    pop = cfg.population
+    if pop is None:
+        raise PopulationError(f"model {cfg.name!r} ({cfg.source}) has no 'population' section; "
+                              "give a cv (a log-normal population around the nominal)")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise PopulationError(f"n: expected a number of subjects >= 1, got {n!r}")
+    max_attempts = MAX_ATTEMPTS if max_attempts is None else int(max_attempts)
+    if max_attempts < 1:
+        raise PopulationError(f"max_attempts must be >= 1, got {max_attempts!r}")
+    cols = [list(pop.names).index(nm) for nm in cfg.names]
+    lo, hi = cfg.lower, cfg.upper
+    q, P = len(pop.quantities), len(pop.names)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    theta, logq = np.empty((int(n), len(cols))), np.empty((int(n), q))
+    got = attempts = unstable = outside = run = 0
+    while got < n:
+        Z = rng.standard_normal((_BLOCK, q + P))
+        lq = pop.log_quantities(Z[:, :q])
+        th = pop.theta(lq, Z[:, q:])[:, cols]
+        for k in range(_BLOCK):
+            attempts += 1
+            if not np.all((th[k] >= lo) & (th[k] <= hi)):
+                outside += 1
+                run += 1
+            elif not _stable_with_margin(model, th[k], pop.stability_margin):
+                unstable += 1
+                run += 1
+            else:
+                theta[got], logq[got] = th[k], lq[k]
+                got, run = got + 1, 0
+                if got == n:
+                    break
+            if run >= max_attempts:
+                raise PopulationError(
+                    f"{pop.source}: field 'population': subject {got + 1} of {n}: no draw in "
+                    f"the box with a closed loop faster than -{pop.stability_margin:g} 1/s in "
+                    f"{max_attempts} draws ({outside} outside the box, {unstable} too slow or "
+                    "unstable so far); widen the box, lower the spreads or the "
+                    "stability_margin")
+    log.info("drew %d subject(s) of the population of model %r: %d of %d draws rejected "
+             "(%.1f %%: %d too slow or unstable, %d outside the box)", n, cfg.name,
+             attempts - n, attempts, 100.0 * (attempts - n) / attempts, unstable, outside)
+    return PopulationDraw(theta, logq, attempts, unstable, outside)
+
+
+def _stable_with_margin(model: ClosedLoopModel, theta, margin: float) -> bool:
+    with np.errstate(all="ignore"):
+        ev = model.poles(theta)
+    return bool(np.all(np.isfinite(ev)) and np.max(ev.real) <= -margin
+                and (margin > 0 or np.max(ev.real) < 0))
+
+
+def draw(model_cfg, n: int, seed, cv=None) -> np.ndarray:
+    """``n`` subjects, (n, p): of the model's population when ``cv`` is None (or empty),
+    else of the log-normal population around the nominal with that ``cv``."""
+    if cv is None or (np.ndim(cv) == 1 and len(cv) == 0):
+        return draw_population(model_cfg, n, seed).theta
+    return draw_subjects(model_cfg, cv, n, seed)

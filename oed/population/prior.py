@@ -1,9 +1,10 @@
 """The samples of a study's prior (``prior:``), for the robust designs.
 
-A prior is either drawn -- ``samples`` subjects of :func:`oed.population.draws.draw_subjects`
-around the model's nominal (median = nominal) with the study's per-parameter CV
-and seed, so that the same study gives the same samples bit for bit -- or read
-from a file of parameter samples:
+A prior is either drawn -- ``samples`` subjects of the model's population
+(:func:`oed.population.draws.draw_population`, when the prior gives no CV) or of
+:func:`oed.population.draws.draw_subjects` around the model's nominal (median =
+nominal) with the study's per-parameter CV, with the study's seed, so that the same
+study gives the same samples bit for bit -- or read from a file of parameter samples:
 
 * CSV with one column per estimated parameter (other columns are ignored;
   with a ``converged`` column only the converged rows count), e.g. a
@@ -24,9 +25,9 @@ import pandas as pd
 
 from oed.errors import ConfigError, DataError
 from oed.model.closed_loop import build_model
-from oed.population.draws import draw_subjects
+from oed.population.draws import draw
 
-__all__ = ["prior_samples", "read_prior_file", "safety_samples"]
+__all__ = ["prior_samples", "read_prior_file", "safety_samples", "population_name"]
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +82,16 @@ def read_prior_file(path, model_cfg) -> np.ndarray:
     return values
 
 
+def population_name(prior) -> str:
+    """What a drawn prior draws from, in a few words: "the model's population" or "a
+    log-normal population around the nominal (CV 0.2)"."""
+    if not prior.cv:
+        return "the model's population"
+    cvs = sorted(set(prior.cv))
+    cv = f"CV {cvs[0]:g}" if len(cvs) == 1 else "CV per parameter"
+    return f"a log-normal population around the nominal ({cv})"
+
+
 def prior_samples(study, theta_design=None) -> tuple[np.ndarray, str]:
     """The robust design's samples of ``study.prior``, (K, p), and a one-line description.
 
@@ -103,11 +114,8 @@ def prior_samples(study, theta_design=None) -> tuple[np.ndarray, str]:
     if prior is None:
         raise ConfigError(f"{study.source}: field 'prior': is missing (a robust design needs it)")
     if prior.kind == "draw":
-        thetas = draw_subjects(study.model, np.asarray(prior.cv), prior.samples, prior.seed)
-        cvs = sorted(set(prior.cv))
-        desc = (f"{prior.samples} draws around the nominal (CV {cvs[0]:g}" if len(cvs) == 1 else
-                f"{prior.samples} draws around the nominal (CV per parameter") + \
-            f", seed {prior.seed})"
+        thetas = draw(study.model, prior.samples, prior.seed, prior.cv or None)
+        desc = f"{prior.samples} draws of {population_name(prior)}, seed {prior.seed}"
     else:
         if not Path(prior.file).is_file():
             raise ConfigError(f"{study.source}: field 'prior.file': {prior.file!r} does not exist "
@@ -146,7 +154,7 @@ def safety_samples(study) -> tuple[np.ndarray, str] | None:
         return None
     sc = prior.safety
     if prior.kind == "draw":
-        thetas = draw_subjects(study.model, np.asarray(prior.cv), sc.samples, sc.seed)
+        thetas = draw(study.model, sc.samples, sc.seed, prior.cv or None)
         desc = f"{sc.samples} safety draws (seed {sc.seed}), level {sc.level:g}"
     else:
         rows = read_prior_file(prior.file, study.model)

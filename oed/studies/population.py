@@ -1,8 +1,9 @@
 """The population comparison: which input serves a subject the lab has not met yet?
 
 On ``n`` virtual subjects drawn from the study's prior population
-(:func:`oed.population.draws.draw_subjects` with the prior's CV and a seed of their
-own, distinct from the prior samples' seed), five inputs are compared:
+(the model's population, or :func:`oed.population.draws.draw_subjects` with the prior's
+CV, with a seed of their own, distinct from the prior samples' seed), five inputs are
+compared:
 
 * ``prbs``              -- the study's baseline PRBS;
 * ``local_nominal``     -- the local design at the model's nominal (one u* for everyone);
@@ -45,11 +46,11 @@ from oed.design.problem import InfeasibleStartError
 from oed.design.robust import feasible_start
 from oed.errors import ConfigError
 from oed.experiment.information import criterion as make_criterion
-from oed.population.draws import draw_subjects
+from oed.population.draws import draw
 from oed.experiment.setup import Experiment
 from oed.experiment.subject import VirtualSubject
 from oed.parallel import default_workers, digest, parse_workers, run_tasks
-from oed.population.prior import prior_samples
+from oed.population.prior import population_name, prior_samples
 from oed.design.safety import prior_safety_cover, robust_design
 
 __all__ = ["DESIGNS", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
@@ -114,7 +115,7 @@ def check_population_args(study, subjects: int, trials: int, prelim_trials: int,
 
 def population_subjects(study, n: int, seed: int) -> np.ndarray:
     """The ``n`` virtual subjects (n, p): draws of the prior's population with ``seed``."""
-    return draw_subjects(study.model, np.asarray(study.prior.cv), n, seed)
+    return draw(study.model, n, seed, study.prior.cv or None)
 
 
 def slowest_pole(model, theta) -> float:
@@ -494,6 +495,7 @@ def population_summary(study, study_path, settings: dict, info: dict, summ: dict
         "settings": {"study": str(study_path), "subjects": st["subjects"],
                      "trials": st["trials"], "prelim_trials": st["prelim_trials"],
                      "seed": st["seed"], "cv": sorted(set(map(float, study.prior.cv))),
+                     "population": population_name(study.prior),
                      "prior_seed": study.prior.seed, "prior_samples": study.prior.samples,
                      "criterion": study.design.criterion, "estimator": study.estimator,
                      "motor_noise": None if study.motor is None else
