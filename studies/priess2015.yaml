@@ -49,18 +49,17 @@ trials:
   paper_trials: 10
   monte_carlo: 200
   seed: 2015
-  # The virtual subject is not the prior: one subject drawn from a log-normal population
-  # around the model's nominal (median = nominal, CV 20 % on every parameter, clipped into
-  # the box, redrawn until the closed loop is stable; oed/population.py). Seed 4 draws
-  #   K1 -450.85  K2 -457.83  K3 -94.044  K4 -93.001  (Nm/rad, Nms/rad)
-  #   J1 3.9057  J2 1.3686 (kg m^2)  l1 0.12438  l12 0.23419  l2 0.25199 (m)
-  #   tau 0.07025  T_w 0.08754 (s)
-  # (slowest closed-loop pole -0.91 1/s). Seeds 1-3 (and 8) were passed over: the 6 Nm PRBS
-  # takes those subjects' seat past its 0.26 rad stops (a1 peaks 0.43-0.55 rad). Under the
-  # PRBS this subject's a1 peaks at 0.186 rad (a2 0.148 rad) without motor noise, at most
-  # 0.202 rad (a2 0.167 rad) in 100 trials with it. The fits start at the nominal (the
-  # lab's literature prior), never at this truth.
-  truth: {draw: {cv: 0.2, seed: 4}}
+  # The virtual subject is not the prior: the first subject (seed 1) of the model's
+  # population (models/seated_balance.yaml, section population: stature drawn, segments
+  # from regression fractions of it, gains as multiples of the gravitational stiffness,
+  # redrawn if slower than -0.2 1/s), taken as drawn, not picked:
+  #   stature H 1.7805 m, position-gain factor P 1.103, rate-gain factor D 1.087
+  #   K1 -365.37  K2 -502.33  K3 -96.021  K4 -139.78  (Nm/rad, Nms/rad)
+  #   J1 2.7424  J2 2.1471 (kg m^2)  l1 0.10294  l12 0.25465  l2 0.31197 (m)
+  #   tau 0.07543  T_w 0.09807 (s)
+  # (slowest closed-loop pole -1.29 1/s; under the PRBS a1 peaks at 0.218 rad without motor
+  # noise).  The fits start at the nominal (the lab's literature prior), never at this truth.
+  truth: {draw: {seed: 1}}
   multistarts: 1      # one start per fit, at theta_hat (the fits are cheap to start well)
   published:          # compared in the variance table (its "paper ratio" column)
     source: the paper's Table 1 (measured on a real subject, 10 trials each)
@@ -76,19 +75,23 @@ trials:
       l2: [0.004951, 0.0009266]
       tau: [0.0004225, 0.000375]
       T_w: [0.005771, 0.0004575]
-# The prior the robust designs (design.robust, oed population) serve: 10 draws of the same
-# log-normal population as the truth (CV 20 %, median = nominal), seed 7 (the truth is seed
-# 4, `oed population` draws its subjects with trials.seed 2015).  The study's own design
-# stays local (no design.robust).
-# safety: the robust designs also keep 200 further draws of the prior (seed 8) inside the
-# limits, by constraint generation (oed/design/safety.py), up to 4 of them (level 0.98):
-# 73 % of the draws at CV 20 % are unstable and rejected, and 2-3 % of the stable ones
-# run away under any input of useful size (slowest poles up to -0.002 1/s).
+# The prior the robust designs (design.robust, oed population) serve: 10 draws of the model's
+# population (seed 7; the truth is its seed 1, `oed population` draws its subjects with
+# trials.seed 2015).  The study's own design stays local (no design.robust).
+# safety: the robust designs also keep 200 further draws of the population (seed 8) inside
+# the limits, by constraint generation (oed/design/safety.py), up to 4 of them (level 0.98).
 prior:
-  cv: 0.2
   seed: 7
   samples: 10
   safety: {samples: 200, seed: 8, level: 0.98}
+# What the lab knows before the experiment: it measured the subject's stature (to 1 cm; the
+# value left out is the virtual subject's own).  Through the population's regressions the
+# segment lengths and inertias get a Gaussian prior (their residual scatter: 4 % on the
+# lengths, 10 % on the inertias); the estimators are maximum a posteriori and the design's
+# information is F_prior + F(u).
+lab_prior:
+  measured:
+    H: {std: 0.01}
 lab_baselines:           # the labs' own perturbations, scored beside the PRBS and u*
   prts:                  # Peterka-style pseudo-random ternary sequence, levels {-a, 0, +a}
     clock_period: 4      # samples per state (0.4 s)
