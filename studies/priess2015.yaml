@@ -84,14 +84,14 @@ prior:
   seed: 7
   samples: 10
   safety: {samples: 200, seed: 8, level: 0.98}
-# What the lab knows before the experiment: it measured the subject's stature (to 1 cm; the
-# value left out is the virtual subject's own).  Through the population's regressions the
+# What the lab knows before the experiment: it measured the subject's stature, 1.78 m to 1 cm
+# (the virtual subject's is 1.7805 m).  Through the population's regressions the
 # segment lengths and inertias get a Gaussian prior (their residual scatter: 4 % on the
 # lengths, 10 % on the inertias); the estimators are maximum a posteriori and the design's
 # information is F_prior + F(u).
 lab_prior:
   measured:
-    H: {std: 0.01}
+    H: {value: 1.78, std: 0.01}   # m
 lab_baselines:           # the labs' own perturbations, scored beside the PRBS and u*
   prts:                  # Peterka-style pseudo-random ternary sequence, levels {-a, 0, +a}
     clock_period: 4      # samples per state (0.4 s)

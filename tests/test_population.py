@@ -123,14 +123,16 @@ def test_reference_study_subject_as_documented():
 
     studies = Path(__file__).resolve().parents[1] / "studies"
     s = load_study(studies / "priess2015.yaml")
-    stated = [-450.85, -457.83, -94.044, -93.001, 3.9057, 1.3686, 0.12438, 0.23419, 0.25199,
-              0.07025, 0.08754]
+    stated = [-365.37, -502.33, -96.021, -139.78, 2.7424, 2.1471, 0.10294, 0.25465, 0.31197,
+              0.07543, 0.09807]
     np.testing.assert_allclose(s.theta_true, stated, rtol=1e-4)
-    assert s.trials.truth.cv == (0.2,) * 11 and s.motor.std(s.T) == pytest.approx(1.0)
+    assert s.trials.truth.kind == "population" and s.trials.truth.seed == 1
+    assert [round(v, 4) for _, v, _ in s.trials.truth.quantities] == [1.7805, 1.1032, 1.0869]
+    assert s.motor.std(s.T) == pytest.approx(1.0)
     exp = Experiment.from_study(s)
     assert exp.model.is_stable(s.theta_true)
     clean, peak = VirtualSubject(exp.model, s.theta_true, s.T).simulate_clean(exp.baseline())
-    assert peak[0] < 0.2 and np.abs(clean[:, :2]).max() < 0.2
+    assert 0.21 < peak[0] < 0.22 and np.abs(clean[:, :2]).max() < 0.22
     n = load_study(studies / "priess2015-nominal.yaml")
     np.testing.assert_array_equal(n.theta_true, n.model.nominal)
     assert n.trials.motor_noise == 0.0 and n.trials.truth.kind == "nominal"

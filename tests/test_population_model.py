@@ -192,6 +192,8 @@ def test_lab_prior_direct_values_and_errors():
         lab_prior(pop, pop.names, measured={"H": (1.7, 0.01)}, values={"l2": (0.3, 0.1)})
     with pytest.raises(ValueError, match="no estimated parameter"):
         lab_prior(pop, pop.names)
+    # a study of the gains only: stature informs none of them, the prior is None
+    assert lab_prior(pop, ["K1", "K2"], measured={"H": (1.7, 0.01)}) is None
 
 
 def _study_with(tmp_path, edit):
@@ -283,7 +285,10 @@ def test_study_errors_of_the_population_fields(tmp_path):
     p.write_text(yaml.safe_dump(s, sort_keys=False))
     _expect(p, "trials.truth.draw.cv", "no 'population' section", loader=load_study)
     # measured value left out without a population truth
-    p = _study_with(tmp_path, lambda d: d.update(lab_prior={"measured": {"H": {"std": 0.01}}}))
+    def nominal_truth(d):
+        d["trials"]["truth"] = "nominal"
+        d["lab_prior"] = {"measured": {"H": {"std": 0.01}}}
+    p = _study_with(tmp_path, nominal_truth)
     _expect(p, "lab_prior.measured.H.value", "is missing", loader=load_study)
     p = _study_with(tmp_path, lambda d: d.update(
         lab_prior={"measured": {"Z": {"value": 1.0, "std": 0.01}}}))

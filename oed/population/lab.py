@@ -21,12 +21,16 @@ uncertainty.  :func:`lab_prior` turns both into one
 """
 from __future__ import annotations
 
+import logging
+
 import casadi as ca
 import numpy as np
 
 from oed.population.gaussian import GaussianPrior
 
 __all__ = ["lab_prior", "determined_parameters"]
+
+log = logging.getLogger(__name__)
 
 
 def determined_parameters(population, measured) -> list[str]:
@@ -88,8 +92,9 @@ def _measured_block(population, names, measured: dict, parameters) -> tuple:
     if bad:
         raise ValueError(f"parameter {bad[0]!r} is not estimated; estimated: {names}")
     if not chosen:
-        raise ValueError(f"the measured quantities {list(measured)} determine no estimated "
-                         "parameter; name the 'parameters' they inform")
+        log.warning("the measured quantities %s determine none of the estimated parameters "
+                    "%s: they add no prior", list(measured), names)
+        return None
     mean_q, cov_q = _conditional(population, measured)
     P = len(population.names)
     lnq, z = ca.SX.sym("lnq", mean_q.size), ca.SX.sym("z", P)
@@ -126,7 +131,9 @@ def lab_prior(population, names, measured: dict | None = None, parameters=None,
 
     Returns
     -------
-    GaussianPrior
+    GaussianPrior, or None
+        None when the measurements determine none of ``names`` and no value is given
+        (logged as a warning: such a study's prior adds nothing).
 
     Raises
     ------
@@ -146,11 +153,11 @@ def lab_prior(population, names, measured: dict | None = None, parameters=None,
     names = list(names)
     measured, values = dict(measured or {}), dict(values or {})
     blocks_names, means, covs = [], [], []
-    if measured:
-        chosen, m0, cov = _measured_block(population, names, measured, parameters)
-        blocks_names += chosen
-        means.append(m0)
-        covs.append(cov)
+    block = _measured_block(population, names, measured, parameters) if measured else None
+    if block is not None:
+        blocks_names += block[0]
+        means.append(block[1])
+        covs.append(block[2])
     for n, (v, cv) in values.items():
         if n not in names:
             raise ValueError(f"parameter {n!r} is not estimated; estimated: {names}")
@@ -160,7 +167,10 @@ def lab_prior(population, names, measured: dict | None = None, parameters=None,
         means.append(np.array([np.log(abs(float(v)))]))
         covs.append(np.array([[np.log1p(float(cv) ** 2)]]))
     if not blocks_names:
-        raise ValueError("the prior speaks of no estimated parameter")
+        if not (measured or values):
+            raise ValueError("the prior speaks of no estimated parameter: give measured "
+                             "quantities or values")
+        return None
     k = len(blocks_names)
     mean = np.concatenate(means)
     cov = np.zeros((k, k))
