@@ -61,6 +61,7 @@ nav:
   - Method:
       - The algorithm: algorithm.md
       - Noise and the prediction-error estimator: noise.md
+      - Populations and lab priors: population.md
       - Robust, sequential and population designs: robust-sequential-population.md
   - Performance: performance.md
   - Results: results.md
