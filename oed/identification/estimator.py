@@ -56,6 +56,15 @@ Method
   start index). Everything is deterministic: the same call gives bit-identical
   results.
 
+Maximum a posteriori: with a lab's prior (``prior``, a
+:class:`oed.population.gaussian.GaussianPrior` on ``ln|theta_P|`` of k parameters) the
+objective is ``cost(theta) + 0.5 |L^-1 (ln|theta_P| - mean)|^2``: the k whitened prior
+residuals are appended to the data's and their Jacobian rows ``L^-1 E`` to the data's
+(constant: ``ln|theta| = z + ln|theta_ref|``, so ``d/dz = d/dln|theta|``). The box, the
+multistart, the stable starts, the stops and the final check are those of the ML fit;
+the ``cost`` of a MAP fit is the whole objective (``prior_cost`` its prior share). Without
+a prior nothing changes, to the bit.
+
 Cramer-Rao: :func:`covariance` returns the raw-parameter covariance ``F^-1``,
 inverted in the relative scaling for conditioning,
 ``Cov_raw = diag(theta) F_rel^-1 diag(theta)``.
@@ -164,11 +173,21 @@ class OutputErrorProblem:
     derivative ``(2 m N, p)``; ``normal_equations(z, r)``: ``(J^T J, J^T r)``
     from the same sensitivities, accumulated per distinct input (what the LM
     optimizer uses). ``cost = 0.5 r.r``.
+
+    With a ``prior`` (:class:`oed.population.gaussian.GaussianPrior`) the k whitened
+    prior residuals ``L^-1 (ln|theta_P| - mean)`` follow the data's (``(2 m N + k,)``),
+    their constant rows ``L^-1 E`` the data Jacobian's, and the normal equations hold
+    both: the problem of the maximum-a-posteriori estimate.
     """
 
     def __init__(self, maps: ExperimentMaps, inputs, outputs, lower, upper, theta_ref,
-                 predictor=None, whitener=None):
+                 predictor=None, whitener=None, prior=None):
         self.maps = maps
+        #: None, or the lab's GaussianPrior (its rows follow the data's)
+        self.prior = prior
+        if prior is not None:
+            prior.check_names(maps.model.config.names)
+            self._prior_rows = prior.jacobian_log()       # d r_prior / dz, (k, p)
         self.predictor = predictor
         #: None: per-sample whitening by ``maps.whitener`` (white sensor noise); else a
         #: :class:`oed.experiment.noise.TotalWhitener` (the full output covariance, held fixed)
@@ -213,7 +232,19 @@ class OutputErrorProblem:
 
     @property
     def n_residuals(self) -> int:
+        """The data's scalar residuals (c m N); the prior's k rows are :attr:`n_prior`."""
         return len(self.maps.groups["measured"]) * self.m * self.maps.N
+
+    @property
+    def n_prior(self) -> int:
+        """The prior's rows (0 without a prior)."""
+        return 0 if self.prior is None else self.prior.k
+
+    def prior_residual(self, z) -> np.ndarray:
+        """The whitened prior residuals at z, (k,) (empty without a prior)."""
+        if self.prior is None:
+            return np.zeros(0)
+        return self.prior.residual(self.to_theta(z))
 
     # -- model evaluations
     def _at(self, theta, derivatives):
@@ -260,7 +291,14 @@ class OutputErrorProblem:
         return yu[self.trial_input]
 
     def residual(self, z) -> np.ndarray:
-        """Whitened residuals ``W (yhat - y)`` at z: (2 m N,) (may be non-finite far out)."""
+        """Whitened residuals ``W (yhat - y)`` at z: (2 m N,) (may be non-finite far out),
+        followed by the prior's k rows when there is a prior."""
+        r = self._data_residual(z)
+        if self.prior is None:
+            return r
+        return np.concatenate([r, self.prior_residual(z)])
+
+    def _data_residual(self, z) -> np.ndarray:
         self.n_residual_evals += 1
         yhat = self.predict(self.to_theta(z))
         with np.errstate(all="ignore"):
@@ -289,18 +327,25 @@ class OutputErrorProblem:
         return S.reshape(S.shape[0], -1, self.p)
 
     def jacobian(self, z) -> np.ndarray:
-        """Exact d residual / d z: (2 m N, p)."""
-        return self._sensitivities(z)[self.trial_input].reshape(-1, self.p)
+        """Exact d residual / d z: (2 m N, p) (and the prior's (k, p) rows below)."""
+        J = self._sensitivities(z)[self.trial_input].reshape(-1, self.p)
+        return J if self.prior is None else np.vstack([J, self._prior_rows])
 
     def normal_equations(self, z, r) -> tuple[np.ndarray, np.ndarray]:
         """``(H, g) = (J^T J, J^T r)`` at z for residuals r, without stacking J."""
         S = self._sensitivities(z)
+        if self.prior is not None:
+            r, rp = r[:self.n_residuals], r[self.n_residuals:]
         R = r.reshape(self.m, -1)
         counts = np.bincount(self.trial_input, minlength=S.shape[0]).astype(float)
         Rsum = np.zeros((S.shape[0], R.shape[1]))
         np.add.at(Rsum, self.trial_input, R)
         H = np.einsum("c,cki,ckj->ij", counts, S, S)
         g = np.einsum("cki,ck->i", S, Rsum)
+        if self.prior is not None:
+            Jp = self._prior_rows
+            H = H + Jp.T @ Jp
+            g = g + Jp.T @ rp
         return 0.5 * (H + H.T), g
 
     def cost(self, z) -> float:
@@ -488,8 +533,10 @@ class FitResult:
     at_bounds : names of the parameters whose bound is active
     start_costs, start_converged : (n_starts,) per start (cost inf if it failed)
     best_start : index of the winner (0 = theta0)
-    n_residuals : number of scalar residuals (2 m N)
+    n_residuals : number of scalar residuals (2 m N; the data's, without the prior's rows)
     seconds : wall time of the whole fit
+    prior_cost : the prior's share ``0.5 |L^-1 (ln|theta_P| - mean)|^2`` of ``cost`` at
+        theta (a MAP fit); None: no prior (``cost`` is the data's alone)
     """
 
     names: tuple
@@ -511,6 +558,7 @@ class FitResult:
     method: str
     seconds: float
     starts: list = field(default_factory=list, repr=False)
+    prior_cost: float | None = None
 
     def to_dict(self) -> dict:
         """One CSV/JSON row: ``{name: value for each parameter, 'cost', 'converged'}``."""
@@ -529,6 +577,7 @@ class FitResult:
             "start_converged": [bool(c) for c in self.start_converged],
             "best_start": self.best_start, "message": self.message,
             "n_residuals": self.n_residuals, "seconds": self.seconds,
+            **({} if self.prior_cost is None else {"prior_cost": self.prior_cost}),
         }
 
 
@@ -565,6 +614,10 @@ class Estimator:
     predictor : None or :class:`oed.experiment.predictor.NonlinearPredictor`
         None: the linear estimator (predictions from the maps' linearized model);
         a predictor built for the same model, N, T and Sigma: the nonlinear one.
+    prior : None or :class:`oed.population.gaussian.GaussianPrior`
+        The lab's prior on some parameters' ``ln|theta|``: the fit is then the
+        maximum-a-posteriori estimate (module docstring) and :meth:`fisher` /
+        :meth:`covariance` give the posterior information ``F_data + F_prior``.
 
     Attributes
     ----------
@@ -574,7 +627,8 @@ class Estimator:
     def __init__(self, maps: ExperimentMaps, lower=None, upper=None, theta_ref=None,
                  method: str = "lm", ftol: float = 1e-14, xtol: float = 1e-12,
                  gtol: float = 1e-12, max_iterations: int = 200, max_nfev: int | None = None,
-                 step_tol: float = 1e-6, spread: float = DEFAULT_SPREAD, predictor=None):
+                 step_tol: float = 1e-6, spread: float = DEFAULT_SPREAD, predictor=None,
+                 prior=None):
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if predictor is not None:
@@ -617,13 +671,17 @@ class Estimator:
         self.max_nfev = 100 * self.p + 100 if max_nfev is None else int(max_nfev)
         self.step_tol = float(step_tol)
         self.spread = float(spread)
+        if prior is not None:
+            prior.check_names(self.names, "the estimator's prior")
+        #: None, or the lab's GaussianPrior (the fits are then MAP)
+        self.prior = prior
 
     # ------------------------------------------------------------------ helpers
     def problem(self, inputs, outputs, theta0=None) -> OutputErrorProblem:
         """The least-squares problem of these data (validated); ``theta0``: the fit's first
         start (unused here; an estimator whose noise model is linearized uses it)."""
         return OutputErrorProblem(self.maps, inputs, outputs, self.lower, self.upper,
-                                  self.theta_ref, self.predictor)
+                                  self.theta_ref, self.predictor, prior=self.prior)
 
     def check_theta(self, theta, where="theta0") -> np.ndarray:
         theta = np.asarray(theta, dtype=float).reshape(-1)
@@ -705,19 +763,33 @@ class Estimator:
             at_bounds=tuple(n for n, a in zip(self.names, best.active) if a),
             start_costs=costs, start_converged=np.array([s.converged for s in starts]),
             best_start=best.index, message=best.message, n_residuals=prob.n_residuals,
-            method=self.method, seconds=time.perf_counter() - t0, starts=starts)
+            method=self.method, seconds=time.perf_counter() - t0, starts=starts,
+            prior_cost=None if self.prior is None else self.prior.neg_log_density(best.theta))
         log.debug("fit: cost %.6g converged %s start %d/%d nfev %d (%.3f s)", result.cost,
                   result.converged, result.best_start, len(starts), result.nfev_total,
                   result.seconds)
         return result
 
-    def fisher(self, theta, inputs, scaling: str = "none") -> np.ndarray:
-        """Fisher information of this estimator's model (see :func:`fisher`)."""
-        return fisher(self.maps, theta, inputs, scaling, self.predictor)
+    def fisher(self, theta, inputs, scaling: str = "none", posterior: bool = True) -> np.ndarray:
+        """Fisher information of this estimator's model (see :func:`fisher`); with a prior
+        and ``posterior`` the posterior information ``F_data + F_prior`` (in ``scaling``)."""
+        F = fisher(self.maps, theta, inputs, scaling, self.predictor)
+        return self.with_prior(F, theta, scaling) if posterior else F
 
-    def covariance(self, theta, inputs) -> np.ndarray:
-        """Cramer-Rao covariance of this estimator's model (see :func:`covariance`)."""
-        return covariance(self.maps, theta, inputs, self.predictor)
+    def with_prior(self, F, theta, scaling: str) -> np.ndarray:
+        """``F + F_prior`` in ``scaling`` at theta (F itself without a prior)."""
+        if self.prior is None:
+            return F
+        return F + self.prior.information(np.asarray(theta, dtype=float).reshape(-1), scaling)
+
+    def covariance(self, theta, inputs, posterior: bool = True) -> np.ndarray:
+        """Cramer-Rao covariance of this estimator's model (see :func:`covariance`); with a
+        prior and ``posterior`` the posterior bound ``(F_data + F_prior)^-1``."""
+        if self.prior is None or not posterior:
+            return covariance(self.maps, theta, inputs, self.predictor)
+        theta = np.asarray(theta, dtype=float).reshape(-1)
+        F = self.fisher(theta, inputs, "relative")
+        return cramer_rao(F, theta, "relative").covariance
 
 
 #: the estimators a study may name in ``estimation.estimator``: name -> (exp, **options) -> Estimator
@@ -744,7 +816,8 @@ def estimator_for(exp, kind: str | None = None, **options) -> Estimator:
     exp : oed.experiment.setup.Experiment
     kind : 'nonlinear' (the nonlinear closed loop's predictor, :meth:`Experiment.predictor`)
         or 'linear' (the experiment maps); default: the study's ``estimation.estimator``
-    options : passed to :class:`Estimator`
+    options : passed to :class:`Estimator`; ``prior`` defaults to the study's
+        ``lab_prior`` (the fits are then maximum a posteriori)
 
     Raises
     ------
@@ -752,6 +825,7 @@ def estimator_for(exp, kind: str | None = None, **options) -> Estimator:
         An unknown kind.
     """
     kind = exp.study.estimator if kind is None else kind
+    options.setdefault("prior", getattr(exp.study, "lab_prior", None))
     try:
         make = ESTIMATORS[kind]
     except KeyError as exc:

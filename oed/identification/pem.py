@@ -113,12 +113,14 @@ class PEMEstimator(Estimator):
         th = self.noise_theta if self.noise_theta is not None else \
             (self.theta_ref if theta0 is None else np.asarray(theta0, dtype=float))
         return OutputErrorProblem(self.maps, inputs, outputs, self.lower, self.upper,
-                                  self.theta_ref, self.predictor, whitener=self.whitener(th))
+                                  self.theta_ref, self.predictor, whitener=self.whitener(th),
+                                  prior=self.prior)
 
-    def fisher(self, theta, inputs, scaling: str = "none") -> np.ndarray:
+    def fisher(self, theta, inputs, scaling: str = "none", posterior: bool = True) -> np.ndarray:
         """``F_tot = sum_j S_j^T Sigma_tot^-1 S_j`` at theta (the noise model at theta and
         this estimator's motor noise): the inverse of this estimator's asymptotic
-        covariance when the noise model is the subject's."""
+        covariance when the noise model is the subject's; with a prior and ``posterior``
+        the posterior information ``F_tot + F_prior``."""
         if scaling not in ("none", "relative"):
             raise ValueError(f"scaling must be 'none' or 'relative', got {scaling!r}")
         theta = np.asarray(theta, dtype=float).reshape(-1)
@@ -130,12 +132,15 @@ class PEMEstimator(Estimator):
         if self.predictor.scaling != scaling:
             d = theta if scaling == "relative" else 1.0 / theta
             F = F * np.outer(d, d)
-        return 0.5 * (F + F.T)
+        F = 0.5 * (F + F.T)
+        return self.with_prior(F, theta, scaling) if posterior else F
 
-    def covariance(self, theta, inputs) -> np.ndarray:
-        """``F_tot^-1`` of the raw parameters (p, p), inverted in the relative scaling."""
+    def covariance(self, theta, inputs, posterior: bool = True) -> np.ndarray:
+        """``F_tot^-1`` of the raw parameters (p, p), inverted in the relative scaling (with
+        a prior and ``posterior``: ``(F_tot + F_prior)^-1``)."""
         theta = np.asarray(theta, dtype=float).reshape(-1)
-        return cramer_rao(self.fisher(theta, inputs, "relative"), theta, "relative").covariance
+        return cramer_rao(self.fisher(theta, inputs, "relative", posterior), theta,
+                          "relative").covariance
 
 
 @ESTIMATORS.register("pem", "prediction error: the nonlinear closed loop's trajectory "

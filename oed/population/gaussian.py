@@ -153,3 +153,27 @@ class GaussianPrior:
         """``0.5 |residual|^2`` (up to a constant): the prior's share of a MAP objective."""
         r = self.residual(theta)
         return 0.5 * float(r @ r)
+
+    def information(self, theta, scaling: str) -> np.ndarray:
+        """``F_prior`` (p, p) in a study's ``scaling``: :meth:`fisher` for 'relative'
+        (information on ``ln|theta|``), :meth:`fisher_absolute` at ``theta`` for 'none'
+        (information on theta itself).
+
+        Raises
+        ------
+        ValueError
+            ``scaling`` is neither 'relative' nor 'none'.
+        """
+        if scaling == "relative":
+            return self.fisher()
+        if scaling == "none":
+            return self.fisher_absolute(theta)
+        raise ValueError(f"scaling must be 'relative' or 'none', got {scaling!r}")
+
+    def check_names(self, names, where: str = "the prior") -> None:
+        """Raise ValueError unless this prior was built for the estimated parameters
+        ``names`` (in theta's order)."""
+        names = tuple(names)
+        if self.p != len(names) or any(names[i] != n for n, i in zip(self.names, self.index)):
+            raise ValueError(f"{where}: the prior on {list(self.names)} (of {self.p} "
+                             f"parameters) does not fit the estimated parameters {list(names)}")
