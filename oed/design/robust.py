@@ -315,6 +315,9 @@ class RobustProblem(DesignProblem):
     samples_at : list of K MapsAt, built once (derivatives on)
     thetas : (K, p) the samples
     mode : RobustMode
+    F_priors : (K, p, p) or None
+        Information held before the trial at every sample (a lab's prior, in the maps'
+        scaling at theta_k): the samples' criteria act on ``F_priors[k] + F_k(u)``.
     """
 
     samples_at: list = field(default_factory=list)
@@ -322,6 +325,8 @@ class RobustProblem(DesignProblem):
     mode: RobustMode = field(default_factory=ExpectedMode)
     #: samples that bring only output limits (a safety cover), (M_c, p)
     constraint_thetas: np.ndarray | None = None
+    #: the prior information at every sample, (K, p, p), or None
+    F_priors: np.ndarray | None = None
 
     @property
     def limit_thetas(self) -> np.ndarray:
@@ -335,8 +340,9 @@ class RobustProblem(DesignProblem):
         return len(self.samples_at)
 
     def sample_fims(self, u) -> np.ndarray:
-        """F_k(u) of every sample, (K, p, p)."""
-        return np.array([at.fim(u) for at in self.samples_at])
+        """F_k(u) of every sample (plus its prior information), (K, p, p)."""
+        Fs = np.array([at.fim(u) for at in self.samples_at])
+        return Fs if self.F_priors is None else Fs + self.F_priors
 
     def sample_values(self, u) -> np.ndarray:
         """J_k(u) of every sample, (K,) (the study's criterion, to be minimized)."""
@@ -416,8 +422,8 @@ class RobustProblem(DesignProblem):
 
 
 def build_robust_problem(local: DesignProblem, maps, thetas, mode: str = "expected",
-                         nonlinear: bool | None = None, constraint_samples=()
-                         ) -> RobustProblem:
+                         nonlinear: bool | None = None, constraint_samples=(),
+                         prior=None) -> RobustProblem:
     """The robust problem over ``thetas`` with the constraints of ``local`` for every sample.
 
     Parameters
@@ -437,6 +443,10 @@ def build_robust_problem(local: DesignProblem, maps, thetas, mode: str = "expect
         :mod:`.safety`), not their criterion; their outputs are named after the
         K criterion samples' (``a1[K]``, ...).  The NonlinearOutputs, if given, is
         reused (it must hold the local problem's effective limits).
+    prior : GaussianPrior or None
+        A lab's prior (:class:`oed.population.gaussian.GaussianPrior`): every sample's
+        criterion acts on ``F_prior(theta_k) + F_k(u)``, ``F_prior`` in the maps' scaling
+        (:meth:`~oed.population.gaussian.GaussianPrior.information`).
 
     Returns
     -------
@@ -468,7 +478,9 @@ def build_robust_problem(local: DesignProblem, maps, thetas, mode: str = "expect
                          local.reference, nl, local.limits, local.margins,
                          samples_at=samples_at, thetas=thetas, mode=robust_mode(mode),
                          constraint_thetas=(np.array([th for th, _ in extra]) if extra
-                                            else None))
+                                            else None),
+                         F_priors=None if prior is None else
+                         np.array([prior.information(th, maps.scaling) for th in thetas]))
     log.info("robust (%s) problem over %d samples (and %d constraint-only) built in %.2f s",
              mode, len(thetas), len(extra), time.perf_counter() - t0)
     return feasible_start(prob)

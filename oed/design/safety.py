@@ -220,7 +220,7 @@ def covered_design(build, run, cover: SafetyCover, max_rounds: int = MAX_ROUNDS,
 
 
 def robust_design(local, maps, thetas, mode: str, options, starts, cover=None,
-                  workers: int | None = None) -> CoverResult:
+                  workers: int | None = None, prior=None) -> CoverResult:
     """A robust design over ``thetas``, kept safe for ``cover``'s samples if given.
 
     Parameters
@@ -235,6 +235,8 @@ def robust_design(local, maps, thetas, mode: str, options, starts, cover=None,
         rounds restart from the previous design alone
     cover : SafetyCover or None
     workers : processes of the multistart
+    prior : GaussianPrior or None, a lab's prior: every sample's criterion acts on
+        ``F_prior + F_k(u)`` (:func:`.robust.build_robust_problem`)
 
     Returns
     -------
@@ -243,7 +245,8 @@ def robust_design(local, maps, thetas, mode: str, options, starts, cover=None,
     def build(indices, start):
         base = local if start is None else local.with_start(start)
         extra = [(cover.thetas[i], cover.outputs[i]) for i in indices] if cover else ()
-        return build_robust_problem(base, maps, thetas, mode, constraint_samples=extra)
+        return build_robust_problem(base, maps, thetas, mode, constraint_samples=extra,
+                                    prior=prior)
 
     def run(problem, first):
         st = starts(problem) if first else [("previous design, scaled", problem.u0.copy())]

@@ -17,6 +17,7 @@ from oed.design import (QCQPOptions, SCPOptions, build_problem, prbs_starts, run
 from oed.design.baselines import lab_signals, score_lab_baselines
 from oed.errors import DataError
 from oed.design.safety import prior_safety_cover, robust_design
+from oed.design.sequential import informed_problem, lab_information, lab_prior_summary
 from oed.population.prior import prior_samples
 
 __all__ = ["DesignRun", "design_study", "check_start_information", "HISTORY_COLUMNS"]
@@ -101,7 +102,8 @@ def _robust(study, exp, problem, theta, solver):
     cover, cover_desc = prior_safety_cover(study, problem)
     cres = robust_design(problem, exp.maps, thetas, d.robust.mode,
                          SCPOptions.from_config(d, solver),
-                         lambda p: prbs_starts(p, study.prbs, d.multistart), cover)
+                         lambda p: prbs_starts(p, study.prbs, d.multistart), cover,
+                         prior=study.lab_prior)
     res, problem = cres.result, cres.problem
     cover_summary = None if cover is None else {**cres.summary(), "cover": cover_desc}
     return res, problem, {**problem.summary(res.u), "prior": prior_desc,
@@ -132,6 +134,12 @@ def _summary(run: DesignRun, study, study_path, theta, source, scaled, robust) -
 def design_study(study, exp, theta, source, study_path, solver=None, qcqp=None) -> DesignRun:
     """Design the input of a study at ``theta`` and compare it with its baselines.
 
+    With the study's ``lab_prior`` the criterion acts on ``F_prior + F(u)`` (the local
+    problem is :func:`oed.design.sequential.informed_problem`, every robust sample adds
+    its prior information), every J and trace F of the summary includes ``F_prior``, and
+    the summary's ``lab_prior`` block says how much it brought
+    (:func:`oed.design.sequential.lab_prior_summary`).
+
     Parameters
     ----------
     study : oed.app.config.StudyConfig
@@ -151,6 +159,9 @@ def design_study(study, exp, theta, source, study_path, solver=None, qcqp=None) 
     u_prbs = exp.baseline()
     check_start_information(at, u_prbs, study, study_path)
     problem = build_problem(at, study.design, u_prbs, source=str(study_path))
+    F_lab = lab_information(study, theta)
+    if F_lab is not None:
+        problem = informed_problem(problem, F_lab)
     d = study.design
     robust = None
     starts = None
@@ -163,6 +174,9 @@ def design_study(study, exp, theta, source, study_path, solver=None, qcqp=None) 
     lab_u, lab_summary = score_lab_baselines(problem, lab_signals(study), res.u, u_prbs)
     run = DesignRun(exp, at, problem, res, u_prbs, lab_u, lab_summary)
     run.summary = _summary(run, study, study_path, theta, source, scaled, robust)
+    if F_lab is not None:
+        run.summary["lab_prior"] = lab_prior_summary(study.lab_prior, theta, study.scaling,
+                                                     at.fim(res.u), at.fim(u_prbs))
     run_qcqp = d.qcqp_baseline if qcqp is None else qcqp
     if run_qcqp and problem.criterion.name == "T" and d.robust is None:
         q = run_multistart(problem, solve_qcqp, QCQPOptions(), starts)   # the same starts
