@@ -214,3 +214,31 @@ def test_pem_estimator_is_map_with_a_prior(model_cfg):
     F = est.fisher(th, u, "relative")
     np.testing.assert_allclose(F - est.fisher(th, u, "relative", posterior=False),
                                prior.fisher(), rtol=1e-9, atol=1e-9 * np.abs(F).max())
+
+
+def test_monte_carlo_trials_of_a_study_with_a_prior_are_map_fits(model_cfg):
+    """run_trials (the prelim and trials stages) fits each simulated trial with the
+    study's prior: every row is the MAP fit of that trial's data."""
+    from pathlib import Path
+
+    from oed.app.config import load_study
+    from oed.experiment.setup import Experiment
+    from oed.identification.trials import TrialTask, run_trials
+
+    study = load_study(Path(__file__).parent / "data" / "small.yaml")
+    prior = _prior(study.model, 0.05, shift=1.05)
+    st = dataclasses.replace(study, lab_prior=prior)
+    exp = Experiment.from_study(st)
+    u = exp.baseline()
+    tasks = [TrialTask("prbs", "prelim", i, 100 + i) for i in range(2)]
+    res = run_trials(st, tasks, {"prbs": u}, st.theta_true, st.model.nominal, 1, workers=1,
+                     keep_data=True, progress=False, estimators=("linear",))
+    est = Estimator(exp.maps, prior=prior)
+    bare = Estimator(exp.maps)
+    for r, t in zip(res, tasks):
+        fit = est.fit(u, r["y"], theta0=st.model.nominal, multistarts=1, seed=t.index)
+        got = np.array([r["row"][n] for n in st.model.names])
+        np.testing.assert_array_equal(got, fit.theta)
+        assert r["row"]["cost"] == fit.cost
+        ml = bare.fit(u, r["y"], theta0=st.model.nominal, multistarts=1, seed=t.index)
+        assert not np.array_equal(got, ml.theta)

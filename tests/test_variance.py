@@ -258,3 +258,116 @@ def test_a_set_with_one_converged_fit_gives_json_findings_and_prose():
     assert "NaN" not in json_text({"f": f}, "findings.json")
     text = "".join(_findings_lines("pem", "paper", f))
     assert "median ratio n/a" in text
+
+
+# ------------------------------------------------------------------ a lab's prior
+def _lab_prior():
+    """A prior on a (CV 0.2) and b (CV 0.01), none on c."""
+    from oed.population.gaussian import GaussianPrior
+    return GaussianPrior.independent(NAMES, {"a": (1.1, 0.2), "b": (-2.0, 0.01)}, "test")
+
+
+def test_prior_columns_beside_the_monte_carlo_and_posterior_spread():
+    """prior_relative_std = sqrt(ln(1 + cv^2)) (empty for c); the Monte-Carlo and posterior
+    relative std are sd / |true|; 'experiment' where the posterior std is below half the
+    prior's (a under u*: 0.08 / 0.198), 'prior' where not (a under the PRBS: 0.15 / 0.198;
+    b: 0.0095 / 0.01), 'no prior' for c."""
+    est = _estimates()
+    # posterior CRB variances: a rel std 0.08 (u*) / 0.15 (PRBS), b 0.0095, c 0.01
+    crb = {"prbs": np.array([0.15 ** 2, (0.0095 * 2) ** 2, (0.01 * 5) ** 2]),
+           "optimal": np.array([0.08 ** 2, (0.0095 * 2) ** 2, (0.01 * 5) ** 2])}
+    prior = _lab_prior()
+    t = variance_table(est, NAMES, UNITS, TRUE, crb, prior=prior)
+    sd = np.sqrt(np.log1p(np.array([0.2, 0.01]) ** 2))
+    np.testing.assert_allclose(t["prior_relative_std"][:2], sd, rtol=1e-12)
+    assert np.isnan(t["prior_relative_std"][2])
+    for k in ("prbs", "optimal"):
+        x = est[est["input"] == k][NAMES].to_numpy()
+        np.testing.assert_allclose(t[f"relative_std_{k}"], x.std(axis=0, ddof=1) / np.abs(TRUE),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(t[f"crb_relative_std_{k}"], np.sqrt(crb[k]) / np.abs(TRUE),
+                                   rtol=1e-12)
+    assert t["informed_by_optimal"].tolist() == ["experiment", "prior", "no prior"]
+    assert t["informed_by_prbs"].tolist() == ["prior", "prior", "no prior"]
+    np.testing.assert_allclose(t["posterior_to_prior_optimal"][:2], [0.08 / sd[0], 0.0095 / sd[1]],
+                               rtol=1e-12)
+    f = findings(t)["lab_prior"]
+    assert f["parameters"] == ["a", "b"] and f["informed_ratio"] == 0.5
+    assert f["informed_by_experiment"] == {"prbs": [], "optimal": ["a"]}
+    assert f["informed_by_prior"] == {"prbs": ["a", "b"], "optimal": ["b"]}
+    assert "of the 2 parameters with a lab prior u* informs 1 (the PRBS 0)" in \
+        summary_line(findings(t))
+    md = to_markdown(t, "prior")
+    assert "| param | prior rel std | MC rel std PRBS | posterior rel std PRBS |" in md
+    row_c = next(line for line in md.splitlines() if line.startswith("| c |  | "))
+    assert row_c.endswith("|  |")                       # c: no prior, no flag
+    row_a = next(line for line in md.splitlines() if line.startswith("| a | 0.198 | "))
+    cells = [c.strip() for c in row_a.strip("|").split("|")]
+    assert cells[3:5] == ["0.15", "prior"] and cells[6:8] == ["0.08", "experiment"]
+    # without a prior: none of these columns, findings or lines (the table as before)
+    t0 = variance_table(est, NAMES, UNITS, TRUE, crb)
+    assert not [c for c in t0.columns if "prior" in c or c.startswith("relative_std")]
+    assert "lab_prior" not in findings(t0) and "lab's prior" not in to_markdown(t0, "x")
+    assert "lab prior" not in summary_line(findings(t0))
+
+
+def _fake_linear_experiment(F: dict, scaling: str, prior):
+    """An Experiment as crb_variances reads it for the linear estimator, sensor noise only."""
+    class At(_At):
+        def fim(self, u, sensor_only=False):
+            return self.F[u]
+    maps = SimpleNamespace(at=lambda theta, **kw: At(F))
+    return SimpleNamespace(maps=maps, study=SimpleNamespace(scaling=scaling, lab_prior=prior,
+                                                            motor=None))
+
+
+@pytest.mark.parametrize("scaling", ["relative", "none"])
+def test_cramer_rao_bounds_become_posterior_bounds(scaling):
+    """With a lab prior crb_variances and design_bounds are diag((F + F_prior)^-1) (raw),
+    F_prior = diag(1/std^2) on ln|theta| (absolute: divided by theta_i theta_j)."""
+    from oed.studies.variance import crb_variances
+    rng = np.random.default_rng(4)
+    A = rng.standard_normal((3, 3))
+    F = {"prbs": A @ A.T + 2 * np.eye(3), "optimal": np.diag([40.0, 90.0, 160.0])}
+    prior = _lab_prior()
+    th = np.array([1.2, -2.5, 4.0])
+    Fp = np.diag(np.append(1.0 / prior.std ** 2, 0.0))
+    if scaling == "none":
+        Fp = Fp / np.outer(th, th)
+    exp = _fake_linear_experiment(F, scaling, prior)
+    crb, bounds = crb_variances(exp, "linear", th, {k: k for k in F})
+    d = design_bounds(exp, th, {k: k for k in F})
+    assert bounds == {}
+    for k in F:
+        cov = np.linalg.inv(F[k] + Fp)
+        if scaling == "relative":
+            cov = cov * np.outer(th, th)
+        np.testing.assert_allclose(crb[k], np.diag(cov), rtol=1e-10)
+        np.testing.assert_allclose(d[k], np.diag(cov), rtol=1e-10)
+    plain, _ = crb_variances(_fake_linear_experiment(F, scaling, None), "linear", th,
+                             {"optimal": "optimal"})
+    assert np.all(crb["optimal"][:2] < plain["optimal"][:2])
+    assert crb["optimal"][2] == pytest.approx(plain["optimal"][2], rel=1e-12)  # no prior on c
+
+
+def test_map_sandwich_and_total_bound_under_motor_noise():
+    """Under motor noise the MAP estimator's bounds: (S^T Sigma_tot^-1 S + F_p)^-1 and the
+    sandwich A^-1 S^T W Sigma_tot W S A^-1, A = S^T W S + F_p, W = I / sigma^2 (dense)."""
+    from oed.experiment.noise import noise_bounds
+    from oed.studies.variance import _posterior_noise
+    rng = np.random.default_rng(8)
+    n, sigma = 40, 0.05
+    S = rng.standard_normal((n, 3)) * np.array([1.0, 3.0, 0.2])
+    G = rng.standard_normal((n, n)) * 0.02
+    tot = sigma ** 2 * np.eye(n) + G @ G.T
+    th = np.array([1.2, -2.5, 4.0])
+    prior = _lab_prior()
+    nb = noise_bounds(S, th, sigma, tot, "none", channels=1)
+    total, sand = _posterior_noise(nb, th, SimpleNamespace(lab_prior=prior))
+    Fp = np.diag(np.append(1.0 / prior.std ** 2, 0.0)) / np.outer(th, th)
+    Ai = np.linalg.inv(S.T @ S / sigma ** 2 + Fp)
+    np.testing.assert_allclose(sand, Ai @ (S.T @ tot @ S / sigma ** 4) @ Ai, rtol=1e-8)
+    np.testing.assert_allclose(total, np.linalg.inv(S.T @ np.linalg.solve(tot, S) + Fp),
+                               rtol=1e-8)
+    t0, s0 = _posterior_noise(nb, th, SimpleNamespace(lab_prior=None))
+    assert t0 is nb.total and s0 is nb.sandwich

@@ -7,6 +7,11 @@ normally distributed estimates, which the Cramer-Rao regime implies); on a
 bias (mean - truth) Student's t; on the ratio of two mean squared errors a
 percentile bootstrap (:data:`BOOTSTRAP` resamples of each input's trials,
 fixed seed, so the table is reproducible to the bit).
+
+With a lab's prior (the study's ``lab_prior``) the predicted variances are posterior
+bounds, ``(F_prior + F)^-1``, and the table holds per parameter the prior's relative
+std beside each input's Monte-Carlo and posterior relative std, and which parameters
+the experiment informs (posterior std below :data:`INFORMED_RATIO` times the prior's).
 """
 from __future__ import annotations
 
@@ -22,13 +27,16 @@ from oed.experiment.noise import (TotalWhitener, motor_output_covariance, noise_
 
 __all__ = ["variance_table", "to_markdown", "findings", "baseline_names", "summary_line",
            "crb_variances", "design_bounds", "at_bound", "EstimatorTable", "estimator_tables",
-           "TRIAL_SETS", "AT_BOUND_RTOL"]
+           "TRIAL_SETS", "AT_BOUND_RTOL", "INFORMED_RATIO"]
 
 #: Bootstrap resamples of the MSE-ratio interval, and their seed.
 BOOTSTRAP = 2000
 _BOOTSTRAP_SEED = 0
 #: An estimate is at its box bound within this fraction of the box's width in ln|theta|.
 AT_BOUND_RTOL = 1e-6
+#: The experiment informs a parameter with a prior when its posterior relative std is
+#: below this fraction of the prior's (else the prior alone does, nearly).
+INFORMED_RATIO = 0.5
 
 
 def at_bound(values, lower, upper, rtol: float = AT_BOUND_RTOL) -> np.ndarray:
@@ -91,7 +99,7 @@ def _ratio_ci(r, n_num, n_den, level):
 def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: dict,
                    level: float = 0.95, published: dict | None = None,
                    bounds: dict | None = None, box: tuple | None = None,
-                   design_bound: dict | None = None) -> pd.DataFrame:
+                   design_bound: dict | None = None, prior=None) -> pd.DataFrame:
     """Per parameter: true value, mean and variance under each input, ratios and intervals.
 
     Parameters
@@ -121,6 +129,9 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
     design_bound : {input: (p,)}, optional
         The Cramer-Rao variances the design's own information predicts at the design's
         theta (:func:`design_bounds`): the columns ``design_bound_var_{input}``
+    prior : GaussianPrior, optional
+        The lab's prior; ``crb_var`` are then the posterior bounds ``(F_prior + F)^-1``
+        (:func:`crb_variances`). Adds the prior's columns (:func:`_prior_columns`).
 
     Returns
     -------
@@ -161,8 +172,32 @@ def variance_table(estimates: pd.DataFrame, names, units, theta_true, crb_var: d
                 if row["n_optimal"] > 1 and row[f"n_{k}"] > 1 else (np.nan, np.nan))
             row[f"ratio_{k}_vs_prbs"] = row[f"var_{k}"] / row["var_prbs"]
             row[f"crb_ratio_optimal_vs_{k}"] = row["crb_var_optimal"] / row[f"crb_var_{k}"]
+        if prior is not None:
+            _prior_columns(row, name, [*groups, *extra], prior)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _prior_columns(row: dict, name: str, inputs: list, prior) -> None:
+    """The prior's columns of :func:`variance_table`, into ``row``.
+
+    ``prior_relative_std``: the prior's std of ``ln|theta|`` (about its CV; NaN for a
+    parameter without a prior); per input k ``relative_std_{k}`` (the Monte-Carlo std /
+    |true|), ``crb_relative_std_{k}`` (the posterior bound's), ``posterior_to_prior_{k}``
+    (that over the prior's) and ``informed_by_{k}``: 'experiment' (ratio <
+    :data:`INFORMED_RATIO`), 'prior', or 'no prior'.
+    """
+    std = dict(zip(prior.names, map(float, prior.std))).get(name, np.nan)
+    row["prior_relative_std"] = std
+    scale = abs(row["true"])
+    for k in inputs:
+        row[f"relative_std_{k}"] = float(np.sqrt(row[f"var_{k}"])) / scale
+        post = float(np.sqrt(row[f"crb_var_{k}"])) / scale
+        row[f"crb_relative_std_{k}"] = post
+        ratio = post / std if np.isfinite(std) else np.nan
+        row[f"posterior_to_prior_{k}"] = ratio
+        row[f"informed_by_{k}"] = ("no prior" if not np.isfinite(std) else
+                                   "experiment" if ratio < INFORMED_RATIO else "prior")
 
 
 def _bound_hits(estimates: pd.DataFrame, inputs: list, names, box) -> dict:
@@ -310,7 +345,25 @@ def findings(table: pd.DataFrame) -> dict:
             "median_ratio_vs_prbs": float(np.median(table[f"ratio_{k}_vs_prbs"])),
         } for k in baseline_names(table)}} if baseline_names(table) else {}),
         **_bound_findings(table),
+        **_prior_findings(table),
     })
+
+
+def _prior_findings(table: pd.DataFrame) -> dict:
+    """``{'lab_prior': ...}`` of a table with the prior's columns (:func:`variance_table`
+    ``prior``), else {}: per input the parameters with a prior that the experiment informs
+    (posterior relative std < :data:`INFORMED_RATIO` x the prior's) and those the prior
+    alone does."""
+    if "prior_relative_std" not in table.columns:
+        return {}
+    with_prior = table["prior_relative_std"].notna()
+    by = {w: {k: table.loc[table[f"informed_by_{k}"] == w, "parameter"].tolist()
+              for k in _inputs_of(table)} for w in ("experiment", "prior")}
+    return {"lab_prior": {
+        "parameters": table.loc[with_prior, "parameter"].tolist(),
+        "informed_ratio": INFORMED_RATIO,
+        "informed_by_experiment": by["experiment"], "informed_by_prior": by["prior"],
+        "bounds": "posterior: (F_prior + F)^-1 at the truth"}}
 
 
 def summary_line(f: dict) -> str:
@@ -327,7 +380,19 @@ def summary_line(f: dict) -> str:
             f"{f['crb_inside_ci_optimal']} (u*)"
             + "".join(f"; the {_BOUND_WORDS.get(b, b)} for {f[f'{b}_inside_ci_prbs']} (PRBS) "
                       f"and {f[f'{b}_inside_ci_optimal']} (u*)"
-                      for b in _BOUND_WORDS if f"{b}_inside_ci_prbs" in f) + ".")
+                      for b in _BOUND_WORDS if f"{b}_inside_ci_prbs" in f)
+            + _prior_clause(f) + ".")
+
+
+def _prior_clause(f: dict) -> str:
+    """The summary line's clause on a lab's prior ('' without one)."""
+    lp = f.get("lab_prior")
+    if not lp:
+        return ""
+    k = len(lp["parameters"])
+    return (f"; of the {k} parameters with a lab prior u* informs "
+            f"{len(lp['informed_by_experiment']['optimal'])} (the PRBS "
+            f"{len(lp['informed_by_experiment']['prbs'])}), the prior alone the rest")
 
 
 #: How the summary line names the further bounds of :func:`variance_table`.
@@ -390,7 +455,37 @@ def to_markdown(table: pd.DataFrame, title: str, published_source: str = "") -> 
         lines += ["", _baselines_markdown(table, extra)]
     else:
         lines += ["", _spread_markdown(table, ["prbs", "optimal"])]
+    if "prior_relative_std" in table.columns:
+        lines += ["", _prior_markdown(table, _inputs_of(table))]
     return "\n".join(lines) + "\n"
+
+
+def _prior_markdown(table: pd.DataFrame, inputs: list) -> str:
+    """Per parameter the lab prior's relative std beside each input's Monte-Carlo and
+    posterior relative std, and whether the experiment or only the prior informs it."""
+    def num(v) -> str:
+        return f"{v:.3g}" if np.isfinite(v) else ""
+
+    heads = ["param", "prior rel std",
+             *[f"{h} {label.get(k, k)}" for k in inputs
+               for h in ("MC rel std", "posterior rel std", "informed by")]]
+    lines = ["The lab's prior beside the spread of the MAP estimates:", "",
+             "| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads) + "|"]
+    for _, r in table.iterrows():
+        cells = [r["parameter"], num(r["prior_relative_std"])]
+        for k in inputs:
+            cells += [num(r[f"relative_std_{k}"]), num(r[f"crb_relative_std_{k}"]),
+                      "" if r[f"informed_by_{k}"] == "no prior" else r[f"informed_by_{k}"]]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines + ["", (
+        "prior rel std = the lab prior's std of ln|theta| (about its CV; empty: no prior); "
+        "MC rel std = the std of the estimates / |true value|; posterior rel std = the "
+        "Cramer-Rao bound with the prior's information, sqrt((F_prior + F)^-1) / |true| "
+        "(every CRB of this table is that posterior bound); informed by = 'experiment' "
+        f"where the posterior std is below {INFORMED_RATIO:g} x the prior's, else 'prior'. "
+        "At one fixed subject the MAP estimates spread less than the posterior bound "
+        "where the prior dominates: the prior's share of the posterior is no noise of "
+        "these trials, it shows as a bias towards the prior median instead.")])
 
 
 def _baselines_markdown(table: pd.DataFrame, extra: list) -> str:
@@ -470,6 +565,7 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
     it (:func:`oed.experiment.noise.sandwich`), from the same sensitivities.
     """
     study = exp.study
+    Fp = _prior_information(study, theta)
     pred = exp.predictor() if kind in ("nonlinear", "pem") else None
     tot = None
     if study.motor is not None:
@@ -479,7 +575,7 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
     if kind == "pem":
         # the prediction-error estimator's bound: F_tot of the subject's own noise
         white = TotalWhitener(tot, len(exp.model.measured))
-        return {name: np.diag(cramer_rao(white.fisher(pred.sensitivity(theta, u)), theta,
+        return {name: np.diag(cramer_rao(_plus(white.fisher(pred.sensitivity(theta, u)), Fp), theta,
                                          study.scaling).covariance)
                 for name, u in inputs.items()}, {}
     crb, bounds = {}, {"crb_total": {}, "sandwich": {}} if tot is not None else {}
@@ -487,13 +583,46 @@ def crb_variances(exp, kind: str, theta, inputs: dict) -> tuple:
     at = exp.maps.at(theta) if pred is None else None
     for name, u in inputs.items():
         F = pred.fim(theta, u) if pred is not None else at.fim(u, sensor_only=True)
-        crb[name] = np.diag(cramer_rao(F, theta, study.scaling).covariance)
+        crb[name] = np.diag(cramer_rao(_plus(F, Fp), theta, study.scaling).covariance)
         if tot is not None:
             S = at.sensitivity(u) if pred is None else pred.sensitivity(theta, u)
             nb = noise_bounds(S, theta, study.Sigma, tot, study.scaling)
-            bounds["crb_total"][name] = np.diag(nb.total)
-            bounds["sandwich"][name] = np.diag(nb.sandwich)
+            total, sand = _posterior_noise(nb, theta, study)
+            bounds["crb_total"][name] = np.diag(total)
+            bounds["sandwich"][name] = np.diag(sand)
     return crb, bounds
+
+
+def _prior_information(study, theta) -> np.ndarray | None:
+    """The study's lab prior's information at theta in its scaling, or None without one."""
+    prior = getattr(study, "lab_prior", None)
+    return None if prior is None else prior.information(np.asarray(theta, dtype=float),
+                                                        study.scaling)
+
+
+def _plus(F, Fp):
+    """F + Fp, or F itself when Fp is None (no prior: the bounds are F's, to the bit)."""
+    return F if Fp is None else F + Fp
+
+
+def _posterior_noise(nb, theta, study) -> tuple:
+    """(``crb_total``, ``sandwich``) covariances (raw) of the MAP estimator under the
+    study's lab prior: ``(F_tot + F_prior)^-1`` and ``A^-1 B A^-1`` with ``A = F_sensor +
+    F_prior`` and the output-error meat ``B = F_sensor Cov_sandwich F_sensor``; without a
+    prior ``nb.total`` and ``nb.sandwich``."""
+    prior = getattr(study, "lab_prior", None)
+    if prior is None:
+        return nb.total, nb.sandwich
+    theta = np.asarray(theta, dtype=float)
+
+    def inv(M):             # the equilibrated inverse of a raw (p, p) matrix
+        return cramer_rao(M, theta, "none").covariance
+
+    Fp = prior.fisher_absolute(theta)
+    Fs = inv(nb.sensor)
+    Ai = inv(Fs + Fp)
+    sand = Ai @ Fs @ nb.sandwich @ Fs @ Ai
+    return inv(inv(nb.total) + Fp), 0.5 * (sand + sand.T)
 
 
 def design_bounds(exp, theta, inputs: dict) -> dict:
@@ -510,10 +639,12 @@ def design_bounds(exp, theta, inputs: dict) -> dict:
     Returns
     -------
     {input: (p,) variances}: ``diag(cramer_rao(F(u), theta, scaling).covariance)`` with
-    ``F(u) = exp.maps.at(theta).fim(u)``.
+    ``F(u) = exp.maps.at(theta).fim(u)``, plus the study's lab prior's information when it
+    has one (the posterior bound, as the design's criterion).
     """
     at = exp.maps.at(theta)
-    return {k: np.diag(cramer_rao(at.fim(u), theta, exp.study.scaling).covariance)
+    Fp = _prior_information(exp.study, theta)
+    return {k: np.diag(cramer_rao(_plus(at.fim(u), Fp), theta, exp.study.scaling).covariance)
             for k, u in inputs.items()}
 
 
@@ -539,7 +670,7 @@ class EstimatorTable:
 
 def estimator_tables(est: pd.DataFrame, kinds: list, model, truth, crbs: dict, bounds: dict,
                      trials, box: tuple | None = None,
-                     design_bound: dict | None = None) -> list:
+                     design_bound: dict | None = None, prior=None) -> list:
     """The variance tables of each estimator ``kinds`` and trial set of ``est``.
 
     Parameters
@@ -554,6 +685,8 @@ def estimator_tables(est: pd.DataFrame, kinds: list, model, truth, crbs: dict, b
         columns of :func:`variance_table`
     design_bound : {input: (p,)}, optional: :func:`design_bounds` at the design's theta
         (the same for every estimator)
+    prior : GaussianPrior, optional: the lab's prior (the prior columns of
+        :func:`variance_table`)
 
     Returns
     -------
@@ -571,7 +704,7 @@ def estimator_tables(est: pd.DataFrame, kinds: list, model, truth, crbs: dict, b
                 continue
             t = variance_table(sub, model.names, model.units, truth, crbs[kind],
                                published=trials.published, bounds=bounds[kind], box=box,
-                               design_bound=design_bound)
+                               design_bound=design_bound, prior=prior)
             t.insert(0, "estimator", kind)
             t.insert(0, "table", set_name)
             out.append(EstimatorTable(kind, set_name, titles[set_name], t, findings(t)))

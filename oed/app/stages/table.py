@@ -72,7 +72,9 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     """table/variance.csv, variance.md, variance.png, estimators.png, inputs.png and
     findings.json from trials/estimates.csv: one table per estimator and trial set
     (findings.json: ``{estimator: {set: findings}}``), with the fits at a bound of the
-    model's box and the variances the design's own information predicts at theta_hat."""
+    model's box and the variances the design's own information predicts at theta_hat;
+    with the study's lab prior every bound is the posterior one and the tables hold the
+    prior's spread beside the estimates' (:func:`oed.studies.variance.variance_table`)."""
     study = load_study(study_path)
     cfg = study.model
     root = results_dir(study_path, root)
@@ -94,7 +96,8 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     crbs, bounds = _predictions(exp, study, kinds, truth, inputs)
     box = (cfg.lower, cfg.upper)
     tables = estimator_tables(est, kinds, cfg, truth, crbs, bounds, study.trials, box=box,
-                              design_bound=design_bounds(exp, theta_hat, inputs))
+                              design_bound=design_bounds(exp, theta_hat, inputs),
+                              prior=study.lab_prior)
     if not tables:
         raise DataError(f"{est_path}: has no rows of the sets 'paper' or 'montecarlo' "
                         "(column 'set'); rerun `oed trials`")
