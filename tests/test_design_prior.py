@@ -140,10 +140,14 @@ def test_design_study_optimizes_the_posterior_and_says_so(setup):
                                                                  rel=1e-9)
     assert blk["trace_F_data_prbs"] == pytest.approx(np.trace(run.at.fim(run.u_prbs)),
                                                      rel=1e-12)
+    from oed.report.text import design_lines
+    line = next(x for x in design_lines(s) if "lab's prior" in x)
+    assert "on K1, J1, l12" in line and f"**{blk['trace_ratio_prior_to_data_opt']:.3g}**" in line
     plain = design_study(dataclasses.replace(st, lab_prior=None), ex, theta, "nominal",
                          "small.yaml")
     assert "lab_prior" not in plain.summary and not isinstance(plain.problem,
                                                                InformedProblem)
+    assert not [x for x in design_lines(plain.summary) if "prior" in x]
 
 
 def test_design_next_adds_the_lab_prior_to_the_trials_information(setup):
@@ -160,3 +164,23 @@ def test_design_next_adds_the_lab_prior_to_the_trials_information(setup):
     at = exp.maps.at(theta)
     F0 = _diag_prior(prior) + at.fim(past[0]) + at.fim(exp.baseline())
     assert res.J0 == pytest.approx(np.trace(np.linalg.inv(F0)), rel=1e-9)
+
+
+def test_robust_design_passes_the_prior_to_every_sample(setup):
+    """robust_design (the robust branch of `oed design`) builds its problem with the lab
+    prior: F_priors holds each sample's prior information."""
+    from oed.design import SCPOptions
+    from oed.design.safety import robust_design
+
+    study, exp, prior = setup
+    thetas = draw_subjects(study.model, 0.1, 2, 5)
+    d = dataclasses.replace(study.design, criterion="A", max_iterations=1,
+                            nonlinear_check=False)
+    local = build_problem(exp.maps.at(study.model.nominal), d, exp.baseline(), "A",
+                          nonlinear=False)
+    cres = robust_design(local, exp.maps, thetas, "expected", SCPOptions.from_config(d),
+                         lambda p: [("prbs", p.u0)], workers=1, prior=prior)
+    np.testing.assert_allclose(cres.problem.F_priors, np.broadcast_to(_diag_prior(prior),
+                                                                      (2, 11, 11)), rtol=1e-12)
+    assert robust_design(local, exp.maps, thetas, "expected", SCPOptions.from_config(d),
+                         lambda p: [("prbs", p.u0)], workers=1).problem.F_priors is None

@@ -207,6 +207,13 @@ def design_lines(s: dict) -> list:
     if s.get("criterion", "T") != "T":
         lines.insert(3, f"- criterion {s['criterion']} (minimized): {s['J0']:.4g} at the PRBS, "
                         f"**{s['J_opt']:.4g}** at u*" + _noise_words(s))
+    if s.get("lab_prior"):
+        lp = s["lab_prior"]
+        ratio = lp["trace_ratio_prior_to_data_opt"]
+        lines.insert(3, f"- the lab's prior on {', '.join(lp['parameters'])} is part of the "
+                        "design's information (F_prior + F(u); every J and trace F above "
+                        "includes it): trace F_prior / trace F(u*) = "
+                        + ("n/a" if ratio is None else f"**{ratio:.3g}**"))
     if s.get("qcqp"):
         q = s["qcqp"]
         lines.append(f"- Ipopt QCQP baseline: ratio {q['ratio']:.3f} (vs scaled PRBS "
