@@ -115,6 +115,8 @@ def test_summary_block_of_the_prior(setup):
         assert b["posterior_relative_std_opt"][n] == pytest.approx(post[i], rel=1e-8)
         assert b["data_relative_std_opt"][n] == pytest.approx(alone[i], rel=1e-8)
         assert b["posterior_relative_std_opt"][n] < min(b["prior_relative_std"][n], alone[i])
+        assert b["prior_share_of_information"][n] == pytest.approx(
+            Fp[i, i] / (Fp[i, i] + F[i, i]), rel=1e-12)
 
 
 def test_design_study_optimizes_the_posterior_and_says_so(setup):

@@ -92,8 +92,10 @@ def lab_prior_summary(prior, theta, scaling: str, F_data, F_data_ref=None) -> di
     -------
     dict (JSON-ready): ``trace_F_prior``, ``trace_F_data_opt``,
     ``trace_ratio_prior_to_data_opt`` = tr F_prior / tr F(u*), per parameter with a prior
-    its prior relative std, and the relative Cramer-Rao std of one trial of u* with and
-    without the prior (None where F(u*) alone is singular).
+    its prior relative std, the relative Cramer-Rao std of one trial of u* with and
+    without the prior (None where F(u*) alone is singular) and the prior's share of its
+    diagonal information, ``F_prior,ii / (F_prior,ii + F_ii(u*))`` (the trace ratio is
+    dominated by the best-informed parameters; the share is per parameter).
     """
     theta = np.asarray(theta, dtype=float).reshape(-1)
     Fp = prior.information(theta, scaling)
@@ -110,6 +112,8 @@ def lab_prior_summary(prior, theta, scaling: str, F_data, F_data_ref=None) -> di
         dict(zip(prior.names, [post[i] for i in pick])),
         "data_relative_std_opt": None if alone is None else
         dict(zip(prior.names, [alone[i] for i in pick])),
+        "prior_share_of_information": dict(zip(prior.names, [
+            float(Fp[i, i] / (Fp[i, i] + F_data[i, i])) for i in pick])),
         "note": "the design's criterion acts on F_prior + F(u): every J and trace F of this "
                 "summary includes the prior's information (F_prior, the lab's prior on "
                 "these parameters' logs); _data_: F(u) alone",
