@@ -186,3 +186,20 @@ def test_robust_design_passes_the_prior_to_every_sample(setup):
                                                                       (2, 11, 11)), rtol=1e-12)
     assert robust_design(local, exp.maps, thetas, "expected", SCPOptions.from_config(d),
                          lambda p: [("prbs", p.u0)], workers=1).problem.F_priors is None
+
+
+def test_next_summary_says_the_lab_prior_is_included(setup):
+    """`oed next`'s summary.json names the lab prior only when the study has one."""
+    from types import SimpleNamespace
+
+    from oed.app.stages.next import _summary
+
+    study, _, prior = setup
+    res = SimpleNamespace(J=1.0, J0=2.0, trace_F=3.0, trace_F0=4.0, status="converged",
+                          iterations=5, outputs={})
+    s = _summary(study, "s.yaml", "d.csv", [0], None, res)
+    assert s["lab_prior"]["parameters"] == ["K1", "J1", "l12"]
+    assert s["lab_prior"]["source"] == "test values"
+    plain = _summary(dataclasses.replace(study, lab_prior=None), "s.yaml", "d.csv", [0], None,
+                     res)
+    assert "lab_prior" not in plain and plain["J_total"] == 1.0

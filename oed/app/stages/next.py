@@ -20,16 +20,23 @@ NEXT_FILES = ("input.csv", "robot_input.csv", "robot_input.json", "theta.json", 
 
 
 def _summary(study, study_path, data_path, ids, criterion, res) -> dict:
-    """summary.json of `oed next`: the criterion with the next input and with the PRBS."""
-    return {"study": str(study_path), "data": str(data_path), "trials": len(ids),
-            "criterion": criterion or study.design.criterion,
-            "J_total": res.J, "J_total_prbs": res.J0,
-            "trace_F_total": res.trace_F, "trace_F_total_prbs": res.trace_F0,
-            "status": res.status, "iterations": res.iterations,
-            "output_limits": res.outputs,
-            "note": "J_total and trace_F_total: the criterion of the recorded trials' "
-                    "information plus the next input's, at the joint estimate; _prbs: with "
-                    "the PRBS as the next input"}
+    """summary.json of `oed next`: the criterion with the next input and with the PRBS
+    (with the study's lab prior also ``lab_prior``: its information is in J_total)."""
+    out = {"study": str(study_path), "data": str(data_path), "trials": len(ids),
+           "criterion": criterion or study.design.criterion,
+           "J_total": res.J, "J_total_prbs": res.J0,
+           "trace_F_total": res.trace_F, "trace_F_total_prbs": res.trace_F0,
+           "status": res.status, "iterations": res.iterations,
+           "output_limits": res.outputs,
+           "note": "J_total and trace_F_total: the criterion of the recorded trials' "
+                   "information plus the next input's, at the joint estimate; _prbs: with "
+                   "the PRBS as the next input"}
+    if study.lab_prior is not None:
+        out["lab_prior"] = {"included": True, "parameters": list(study.lab_prior.names),
+                            "source": study.lab_prior.source,
+                            "note": "J_total and trace_F_total include the lab prior's "
+                                    "information F_prior (and the fit is MAP)"}
+    return out
 
 
 def run_next(study_path, data_path, criterion=None, out_dir=None, theta_spec=None,
