@@ -62,6 +62,7 @@ nav:
       - The algorithm: algorithm.md
       - Noise and the prediction-error estimator: noise.md
       - Populations and lab priors: population.md
+      - Priors in estimation and design: priors.md
       - Robust, sequential and population designs: robust-sequential-population.md
   - Performance: performance.md
   - Results: results.md

@@ -42,7 +42,8 @@ design:
   multistart: 2               # the PRBS and a re-seeded PRBS, in parallel (best kept)
   output_margin: {a1: 0.02, a2: 0.02}   # rad: room below the stops on the nonlinear subject
                               # for the motor noise (1 Nm: ~0.005 rad RMS on a1) and theta_hat's error
-  max_iterations: 200
+  max_iterations: 60           # along the nonlinear a1 limit the design creeps: at this
+                              # subject J moved by 1e-4 (relative) from iteration 40 to 129
   qcqp_baseline: false        # Ipopt on the same problem stands beside it in `make bench`
 trials:
   prelim_trials: 10
