@@ -143,6 +143,7 @@ def test_reference_study_subject_as_documented():
 
     assert (n.N, n.T, n.sigma, n.prbs) == (s.N, s.T, s.sigma, s.prbs)
     assert n.design.criterion == "T" and s.design.criterion == "A"
-    assert replace(n.design, output_margin=s.design.output_margin, criterion="A") == s.design
+    assert replace(n.design, output_margin=s.design.output_margin, criterion="A",
+                   max_iterations=s.design.max_iterations) == s.design
     assert n.motor is None and n.information_noise == "sensor" and n.estimator == "nonlinear"
     assert s.design.output_margin["a1"] == 0.02 and n.design.output_margin["a1"] == 0.005
