@@ -302,3 +302,16 @@ def test_study_errors_of_the_population_fields(tmp_path):
     p = _study_with(tmp_path, lambda d: d.update(
         lab_prior={"values": {"tau": {"value": 0.9, "cv": 0.1}}}))
     _expect(p, "lab_prior.values.tau.value", "outside the allowed range", loader=load_study)
+
+
+def test_a_subject_of_the_population_gets_its_own_measured_prior(tmp_path):
+    """The study's lab_prior as written (its spec) gives another subject the prior of its
+    own stature: what `oed population` uses for each subject it meets."""
+    st = load_study(STUDY)
+    spec = st.lab_prior_spec
+    assert spec.measured == (("H", 1.78, 0.01),)
+    same = spec.prior(st.model, {"H": 1.6})
+    np.testing.assert_array_equal(same.mean, st.lab_prior.mean)        # the study's value
+    own = spec.prior(st.model, {"H": 1.6}, own=True)
+    assert own.median[own.names.index("l2")] == pytest.approx(0.17143 * 1.6)
+    np.testing.assert_allclose(own.std, st.lab_prior.std, rtol=1e-3)  # spreads: residuals

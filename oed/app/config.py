@@ -33,7 +33,7 @@ from oed.model.file import ModelConfig, OutputSpec, ParamSpec, load_model
 from oed.population.draws import (MAX_CV, PopulationError, cv_vector, draw_population,
                                   draw_subjects)
 from oed.population.gaussian import GaussianPrior
-from oed.population.lab import lab_prior
+from oed.population.lab import LabPriorSpec
 from oed.reader import OPTIONAL, ConfigError, Field, Reader, Section, read_json, read_yaml
 
 __all__ = [
@@ -306,6 +306,9 @@ class StudyConfig:
     #: prior on some parameters' logs; the estimators are then MAP and the design's
     #: information is F_prior + F(u).  None: no such prior
     lab_prior: GaussianPrior | None = None
+    #: the ``lab_prior`` section as written (what the lab measures of every subject), to
+    #: give another subject of the population its own prior; None: no section
+    lab_prior_spec: LabPriorSpec | None = None
     #: the subject's motor noise (``noise.motor``, or ``trials.motor_noise`` as white held
     #: noise); None: none
     motor: MotorNoise | None = None
@@ -654,8 +657,8 @@ def load_study(path) -> StudyConfig:
                   "'sensor'", "noise")
     info.done()
     prior = _prior(r, model, path) if r.has("prior") else None
-    lab_prior = _lab_prior(r.sub("lab_prior"), model, trials.truth) if r.has("lab_prior") \
-        else None
+    lab_spec, lab_prior = _lab_prior(r.sub("lab_prior"), model, trials.truth) \
+        if r.has("lab_prior") else (None, None)
     if design.robust is not None and prior is None:
         d.fail("a robust design needs the study's 'prior' section (cv and seed, or a file of "
                "parameter samples)", "robust")
@@ -665,7 +668,7 @@ def load_study(path) -> StudyConfig:
                        lab_baselines=lab, robot_rate=robot_rate, recordings=recordings,
                        estimator=estimator, compare_estimators=compare, substeps=substeps,
                        prior=prior, motor=motor, information_noise=info_noise,
-                       lab_prior=lab_prior)
+                       lab_prior=lab_prior, lab_prior_spec=lab_spec)
 
 
 def _study_model(r: Reader, path: Path) -> tuple:
@@ -1001,10 +1004,10 @@ def _prior(r: Reader, model: ModelConfig, path: Path) -> PriorConfig:
     return out
 
 
-def _lab_prior(lp: Reader, model: ModelConfig, truth: TruthConfig) -> GaussianPrior:
-    """``lab_prior``: the Gaussian prior of the measured quantities and the direct values."""
+def _lab_prior(lp: Reader, model: ModelConfig, truth: TruthConfig) -> tuple:
+    """``lab_prior``: (its spec, the Gaussian prior of the study's subject or None)."""
     pop = model.population
-    measured = {}
+    measured = []
     own = {n: v for n, v, _ in truth.quantities}
     ms = lp.sub("measured")
     for qname, e in lp.items("measured"):
@@ -1014,34 +1017,30 @@ def _lab_prior(lp: Reader, model: ModelConfig, truth: TruthConfig) -> GaussianPr
         if qname not in pop.quantity_names:
             ms.fail(f"unknown quantity; the population's quantities: {pop.quantity_names}",
                     qname)
-        if e.has("value"):
-            value = e.number("value")
-        elif qname in own:
-            value = own[qname]
-        else:
+        value = e.number("value") if e.has("value") else None
+        if value is None and qname not in own:
             e.fail("is missing: give the measured value (it may be left out only when "
                    "trials.truth is drawn from the model's population: the subject's own)",
                    "value")
-        measured[qname] = (value, e.number("std"))
+        measured.append((qname, value, e.number("std")))
         e.done()
-    values = {}
+    values = []
     vs = lp.sub("values")
     for n, e in lp.items("values"):
         if n not in model.names:
             vs.fail(f"not an estimated parameter; estimated: {model.names}", n)
         p = model.params[model.names.index(n)]
-        values[n] = (e.number("value", lo=p.lower, hi=p.upper), e.number("cv"))
+        values.append((n, e.number("value", lo=p.lower, hi=p.upper), e.number("cv")))
         e.done()
-    params = lp.names("parameters") if lp.has("parameters") else None
+    params = tuple(lp.names("parameters")) if lp.has("parameters") else None
     for n in params or ():
         if n not in model.names:
             lp.fail(f"{n!r} is not an estimated parameter; estimated: {model.names}",
                     "parameters")
     lp.done()
-    src = "; ".join([*(f"measured {q} {v:.4g} +- {sd:.2g}" for q, (v, sd) in measured.items()),
-                     *(f"{n} {v:.4g} (CV {c:g})" for n, (v, c) in values.items())])
+    spec = LabPriorSpec(tuple(measured), params, tuple(values))
     try:
-        return lab_prior(pop, model.names, measured, params, values, source=src)
+        return spec, spec.prior(model, own)
     except ValueError as exc:
         lp.fail(str(exc))
 

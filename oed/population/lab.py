@@ -22,13 +22,14 @@ uncertainty.  :func:`lab_prior` turns both into one
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
 from oed.population.gaussian import GaussianPrior
 
-__all__ = ["lab_prior", "determined_parameters"]
+__all__ = ["lab_prior", "determined_parameters", "LabPriorSpec"]
 
 log = logging.getLogger(__name__)
 
@@ -182,3 +183,51 @@ def lab_prior(population, names, measured: dict | None = None, parameters=None,
     return GaussianPrior(tuple(blocks_names[j] for j in order),
                          tuple(names.index(blocks_names[j]) for j in order), len(names),
                          mean[order], cov[np.ix_(order, order)], source)
+
+
+@dataclass(frozen=True)
+class LabPriorSpec:
+    """A study's ``lab_prior`` as written: what the lab measures and knows, to be turned
+    into a :class:`GaussianPrior` for one subject (:meth:`prior`).
+
+    Attributes
+    ----------
+    measured : tuple of (name, value or None, std)
+        Measured quantities of the model's population; value None: the subject's own.
+    parameters : tuple of str or None
+        The parameters the measurements inform (None: those they determine).
+    values : tuple of (name, value, cv)
+        Direct priors.
+    """
+
+    measured: tuple = ()
+    parameters: tuple | None = None
+    values: tuple = ()
+
+    def prior(self, model_cfg, quantities: dict | None = None, own: bool = False
+              ) -> GaussianPrior | None:
+        """The Gaussian prior for a subject whose drawn quantities are ``quantities``
+        ({name: value}): a measured value left out (or every one, with ``own`` -- a lab
+        measuring each subject of a population) is the subject's own.
+
+        Raises
+        ------
+        ValueError
+            A measured value that is neither given nor among ``quantities``, or what
+            :func:`lab_prior` refuses.
+        """
+        quantities = dict(quantities or {})
+        measured = {}
+        for name, value, std in self.measured:
+            if (own or value is None) and name in quantities:
+                value = float(quantities[name])
+            if value is None:
+                raise ValueError(f"the measured {name!r} has no value (and the subject none "
+                                 "of its own)")
+            measured[name] = (float(value), float(std))
+        values = {n: (v, c) for n, v, c in self.values}
+        src = "; ".join([*(f"measured {q} {v:.4g} +- {sd:.2g}" for q, (v, sd) in
+                           measured.items()),
+                         *(f"{n} {v:.4g} (CV {c:g})" for n, (v, c) in values.items())])
+        return lab_prior(model_cfg.population, model_cfg.names, measured, self.parameters,
+                         values, source=src)
