@@ -314,4 +314,6 @@ def test_a_subject_of_the_population_gets_its_own_measured_prior(tmp_path):
     np.testing.assert_array_equal(same.mean, st.lab_prior.mean)        # the study's value
     own = spec.prior(st.model, {"H": 1.6}, own=True)
     assert own.median[own.names.index("l2")] == pytest.approx(0.17143 * 1.6)
-    np.testing.assert_allclose(own.std, st.lab_prior.std, rtol=1e-3)  # spreads: residuals
+    # the spreads are the residuals' (1 cm is a little more of 1.6 m than of 1.78 m)
+    np.testing.assert_allclose(own.std, st.lab_prior.std, rtol=5e-3)
+    assert np.all(own.std > st.lab_prior.std)
