@@ -127,7 +127,8 @@ def cmd_population(a) -> None:
 
 
 def cmd_next(a) -> None:
-    _print_json(stages.run_next(a.study, a.data, a.criterion, a.out, a.theta, root=a.results))
+    _print_json(stages.run_next(a.study, a.data, a.criterion, a.out, a.theta, root=a.results,
+                                robust=a.robust))
 
 
 def cmd_schema(a) -> None:
@@ -231,6 +232,11 @@ def _add_fit_and_next(sub) -> None:
                    help="criterion of the design (default: the study's)")
     s.add_argument("--theta", default=None, help="start of the fit: " + _THETA_HELP +
                    " (default: prelim/theta_hat.json if present)")
+    s.add_argument("--robust", nargs="?", const="expected", default=None,
+                   choices=("expected", "worst_case"),
+                   help="design robustly over the joint fit's posterior (its K = prior.samples "
+                        "samples, kept inside the limits for prior.safety's posterior draws): "
+                        "expected (the default mode) or worst_case")
     s.add_argument("--out", default=None, help="default results/STUDY/next")
 
 

@@ -12,15 +12,19 @@ so the criterion and its gradient act on F_total (:class:`InformedProblem`).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from oed.design import SCPOptions, build_problem, prbs_starts, run_multistart, successive_qp
 from oed.design.problem import DesignProblem
-from oed.design.robust import feasible_start
+from oed.design.robust import build_robust_problem, feasible_start
+from oed.design.safety import CoverResult, SafetyCover, covered_design
+from oed.population.posterior import posterior_samples
 
-__all__ = ["InformedProblem", "informed_problem", "design_next"]
+__all__ = ["InformedProblem", "informed_problem", "design_next", "recorded_information",
+           "relative_information", "posterior_robust_design", "posterior_next"]
 
 log = logging.getLogger(__name__)
 
@@ -77,3 +81,153 @@ def design_next(exp, theta_hat, past_inputs, criterion_name=None, solver=None):
     res = run_multistart(prob, successive_qp, SCPOptions.from_config(study.design, solver),
                          starts, workers=1)
     return res.u, res
+
+
+# ------------------------------------------------------------------ posterior-robust
+class _PriorMapsAt:
+    """A sample's maps whose information carries a constant prior: ``F_prior + F(u)``
+    (the gradient of F in u is the sample's own)."""
+
+    def __init__(self, at, F_prior):
+        self._at, self.F_prior = at, np.asarray(F_prior, dtype=float)
+
+    def fim(self, u, *args, **kw):
+        return self._at.fim(u, *args, **kw) + self.F_prior
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name in ("_at", "F_prior"):
+            raise AttributeError(name)
+        return getattr(self._at, name)
+
+
+def recorded_information(exp, at, past_inputs) -> np.ndarray:
+    """The information already held at ``at``'s theta, in the study's scaling: the recorded
+    inputs' ``sum_i F(u_i)`` plus the study's ``lab_prior`` (if any)."""
+    p = len(at.theta)
+    F = sum((at.fim(u) for u in past_inputs), np.zeros((p, p)))
+    lab = exp.study.lab_prior
+    if lab is None:
+        return F
+    return F + (lab.fisher() if exp.study.scaling == "relative" else
+                lab.fisher_absolute(at.theta))
+
+
+def relative_information(exp, theta, F) -> np.ndarray:
+    """``F`` (the study's scaling, at ``theta``) in the relative scaling (d/d ln|theta|)."""
+    if exp.study.scaling == "relative":
+        return np.asarray(F, dtype=float)
+    d = np.asarray(theta, dtype=float)
+    return np.asarray(F, dtype=float) * np.outer(d, d)
+
+
+def posterior_robust_design(exp, theta_hat, past_inputs, samples, mode: str = "expected",
+                            cover=None, criterion_name=None, solver=None, start=None,
+                            max_iterations: int | None = None, cover_level: float = 1.0
+                            ) -> CoverResult:
+    """The next input, robust over ``samples`` of the fit's posterior; each sample's
+    criterion acts on its own total information ``F_prior,k + F_k(u)``
+    (:func:`recorded_information` at the sample).
+
+    Parameters
+    ----------
+    exp : oed.experiment.setup.Experiment
+    theta_hat : (p,) the fit's estimate (the design theta: its limits and margins)
+    past_inputs : list of (N,) the recorded inputs
+    samples : (K, p) the posterior's samples (:func:`oed.population.posterior.posterior_samples`)
+    mode : 'expected' | 'worst_case'
+    cover : SafetyCover, or (M, p) safety samples (their cover is built here with the
+        local problem's effective limits and ``cover_level``), or None; further samples
+        that bring their limits only
+    criterion_name, solver : overrides of the study's criterion and ``design.solver``
+    start : (N,) or None, the first run's single start (scaled into the limits); default
+        the study's PRBS multistart
+    max_iterations : override of ``design.max_iterations``
+
+    Returns
+    -------
+    oed.design.safety.CoverResult
+    """
+    study = exp.study
+    local = build_problem(exp.maps.at(theta_hat), study.design, exp.baseline(), criterion_name,
+                          study.source)
+    if start is not None:
+        local = local.with_start(start)
+    limits = {c.name: c.limit for c in local.constraints.outputs}
+    if cover is not None and not isinstance(cover, SafetyCover):
+        cover = SafetyCover(study.model, cover, study.T, limits, cover_level) if limits else None
+    options = SCPOptions.from_config(study.design, solver)
+    if max_iterations is not None:
+        options = replace(options, max_iterations=int(max_iterations))
+
+    def build(indices, u_start):
+        base = local if u_start is None else local.with_start(u_start)
+        extra = [(cover.thetas[i], cover.outputs[i]) for i in indices] if cover else ()
+        prob = build_robust_problem(base, exp.maps, samples, mode, constraint_samples=extra)
+        prob.samples_at = [_PriorMapsAt(at, recorded_information(exp, at, past_inputs))
+                           for at in prob.samples_at]
+        return prob
+
+    def run(problem, first):
+        if first and start is None:
+            st = prbs_starts(problem, study.prbs, study.design.multistart)
+        else:
+            st = [("previous design, scaled" if not first else "given start",
+                   problem.u0.copy())]
+        return run_multistart(problem, successive_qp, options, st, workers=1)
+
+    if cover is not None:
+        return covered_design(build, run, cover)
+    t0 = time.perf_counter()
+    prob = build([], None)
+    res = run(prob, True)
+    return CoverResult(res, prob, seconds=time.perf_counter() - t0, first_start=prob.u0.copy())
+
+
+def posterior_next(exp, theta_hat, past_inputs, mode: str = "expected", samples: int = 10,
+                   seed: int = 0, safety=None, criterion_name=None, solver=None,
+                   include_design_theta: bool = True, start=None,
+                   max_iterations: int | None = None) -> tuple:
+    """The next input robust over the posterior of the recorded trials' fit.
+
+    The posterior is ``N(ln|theta_hat|, F_post^-1)`` with ``F_post`` the information
+    already held at ``theta_hat`` (:func:`recorded_information`) in the relative scaling.
+
+    Parameters
+    ----------
+    exp, theta_hat, past_inputs, mode, criterion_name, solver, start, max_iterations :
+        as :func:`posterior_robust_design`
+    samples : K posterior samples for the criterion (``theta_hat`` is added first with
+        ``include_design_theta``); seed : their seed
+    safety : (M, seed, level) or None, the safety cover's posterior samples
+
+    Returns
+    -------
+    (u (N,), CoverResult, info dict: what the design was robust over)
+    """
+    at = exp.maps.at(theta_hat)
+    F_rel = relative_information(exp, theta_hat, recorded_information(exp, at, past_inputs))
+    post = posterior_samples(exp.study.model, theta_hat, F_rel, int(samples), seed)
+    thetas = np.vstack([np.asarray(theta_hat, float)[None, :], post.theta]) \
+        if include_design_theta else post.theta
+    names = exp.study.model.names
+    info = {"mode": mode, "posterior": post.describe(), "samples": int(samples),
+            "seed": seed, "include_design_theta": bool(include_design_theta),
+            "K": int(len(thetas)),
+            "log_std": dict(zip(names, map(float, post.log_std))),
+            "lab_prior": None if exp.study.lab_prior is None else exp.study.lab_prior.source,
+            "recorded_trials": len(past_inputs)}
+    cover, level = None, 1.0
+    if safety is not None:
+        M, cseed, level = safety
+        cdraw = posterior_samples(exp.study.model, theta_hat, F_rel, int(M), cseed)
+        cover = cdraw.theta
+        info["safety"] = {"samples": int(M), "seed": cseed, "level": float(level),
+                          "posterior": cdraw.describe()}
+    cres = posterior_robust_design(exp, theta_hat, past_inputs, thetas, mode, cover,
+                                   criterion_name, solver, start, max_iterations, level)
+    if safety is not None and cres.ratios is not None:
+        info["safety"].update(cres.summary())
+    rs = cres.problem.summary(cres.result.u)
+    info.update({k: rs[k] for k in ("J_mean", "J_worst", "J_prbs_mean", "J_prbs_worst")})
+    info["thetas"] = np.asarray(thetas).tolist()
+    return cres.result.u, cres, info
