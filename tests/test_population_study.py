@@ -16,7 +16,7 @@ from oed.app.config import load_study
 from oed.experiment.setup import Experiment
 from oed.population.draws import draw_subjects
 from oed.app.stages.population import POPULATION_FILES
-from oed.studies.population import DESIGNS
+from oed.studies.population import DESIGNS, PER_SUBJECT
 from oed.population.prior import prior_samples
 from oed.experiment.subject import VirtualSubject
 
@@ -24,7 +24,16 @@ from oed.experiment.subject import VirtualSubject
 pytestmark = pytest.mark.slow
 
 SMALL = Path(__file__).parent / "data" / "small.yaml"
-FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv", "per_subject.csv", "trials.csv")
+FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv", "inputs_prelim_robust.csv",
+         "per_subject.csv", "trials.csv")
+
+
+def _input(out, d, i):
+    """The input design ``d`` gave subject ``i`` (its own for the per-subject designs)."""
+    if d in PER_SUBJECT:
+        name = "inputs_theta_hat.csv" if d == "local_theta_hat" else f"inputs_{d}.csv"
+        return pd.read_csv(out / name)[f"subject_{i}"].to_numpy()
+    return pd.read_csv(out / "inputs.csv")[d].to_numpy()
 
 
 def _study(tmp_path, **prior):
@@ -34,7 +43,8 @@ def _study(tmp_path, **prior):
     d["design"]["max_iterations"] = 15           # a short design: this tests the plumbing
     d["trials"]["motor_noise"] = 0.5
     d["trials"]["multistarts"] = 1
-    d["prior"] = prior or {"cv": 0.15, "seed": 3, "samples": 2}
+    d["prior"] = prior or {"cv": 0.15, "seed": 3, "samples": 2,
+                           "safety": {"samples": 2, "seed": 5, "level": 1.0}}
     p = tmp_path / "pop.yaml"
     p.write_text(yaml.safe_dump(d))
     return p
@@ -86,13 +96,12 @@ def test_csv_contents_match_a_recomputation(runs):
     per = pd.read_csv(out[1] / "per_subject.csv")
     fits = pd.read_csv(out[1] / "trials.csv")
     inp = pd.read_csv(out[1] / "inputs.csv")
-    inp_hat = pd.read_csv(out[1] / "inputs_theta_hat.csv")
     np.testing.assert_array_equal(inp["prbs"].to_numpy(), exp.baseline())
     assert len(per) == 2 * len(DESIGNS) and len(fits) == 2 * len(DESIGNS)
     for _, row in per.iterrows():
         i, d = int(row["subject"]), row["design"]
         theta = sub.loc[sub["subject"] == i, names].to_numpy()[0]
-        u = (inp_hat[f"subject_{i}"] if d == "local_theta_hat" else inp[d]).to_numpy()
+        u = _input(out[1], d, i)
         F = exp.maps.at(theta).fim(u)
         assert row["trace_F_at_truth"] == pytest.approx(np.trace(F), rel=1e-9)
         assert row["criterion_at_truth"] == pytest.approx(-np.trace(F), rel=1e-9)   # T
@@ -130,7 +139,6 @@ def test_stop_counts_against_an_independent_simulation(runs):
     sub = pd.read_csv(out[1] / "subjects.csv")
     per = pd.read_csv(out[1] / "per_subject.csv")
     inp = pd.read_csv(out[1] / "inputs.csv")
-    inp_hat = pd.read_csv(out[1] / "inputs_theta_hat.csv")
     vs = VirtualSubject.from_study(study)
     stops = dict(zip(vs.stop_outputs, map(float, vs.stops)))     # the model file's stops
     assert stops == {"a1": 0.26}
@@ -139,7 +147,7 @@ def test_stop_counts_against_an_independent_simulation(runs):
     for _, row in per.iterrows():
         i, d = int(row["subject"]), row["design"]
         theta = sub.loc[sub["subject"] == i, names].to_numpy()[0]
-        u = (inp_hat[f"subject_{i}"] if d == "local_theta_hat" else inp[d]).to_numpy()
+        u = _input(out[1], d, i)
         y = pred.outputs(theta, u)
         past = False
         for n, lim in stops.items():
@@ -184,3 +192,51 @@ def test_a_study_without_a_drawn_prior_is_refused(tmp_path, capsys):
     study = _study(tmp_path, file=str(prior_file), samples=1)
     assert main(["population", str(study), "--out", str(tmp_path / "o")]) == 2
     assert "drawn prior" in capsys.readouterr().err
+
+
+def test_lab_baselines_are_their_signals_at_the_largest_feasible_amplitude(runs):
+    from oed.design import build_problem
+    from oed.design.baselines import lab_signals
+    study_path, out = runs
+    study = load_study(study_path)
+    exp = Experiment.from_study(study)
+    inp = pd.read_csv(out[1] / "inputs.csv")
+    local = build_problem(exp.maps.at(study.model.nominal), study.design, exp.baseline())
+    sigs = lab_signals(study)
+    assert set(sigs) == {"prts", "multisine"}
+    for name, sig in sigs.items():
+        u = inp[name].to_numpy()
+        alpha = u[np.argmax(np.abs(sig))] / sig[np.argmax(np.abs(sig))]
+        np.testing.assert_allclose(u, alpha * sig, rtol=1e-12, atol=1e-12)
+        # feasible, and one limit is active: the input box or a linear output peak
+        lim = [c.limit / float(np.max(np.abs(c.values(u)))) for c in local.constraints.outputs]
+        box = study.design.input_limit / float(np.max(np.abs(u)))
+        assert min(lim + [box]) == pytest.approx(1.0, rel=1e-9)
+
+
+def test_prelim_robust_is_the_posterior_design_of_the_prelim_fit(runs):
+    from oed.design.sequential import posterior_next
+    study_path, out = runs
+    study = load_study(study_path)
+    names = study.model.names
+    exp = Experiment.from_study(study)
+    sub = pd.read_csv(out[1] / "subjects.csv")
+    inp = pd.read_csv(out[1] / "inputs.csv")
+    seed = study.trials.seed
+    row = sub.iloc[0]
+    assert row["prelim_robust_K"] == 3 and row["prelim_robust_cover"] == 2
+    theta_hat = row[[f"theta_hat_{n}" for n in names]].to_numpy(float)
+    s1, s2 = (int(v) for v in np.random.SeedSequence([seed, 0, 2]).generate_state(2))
+    u, _, info = posterior_next(exp, theta_hat, [inp["prbs"].to_numpy()] * int(
+        row["prelim_fitted"]), "expected", 2, s1, (2, s2, 1.0),
+        start=inp["robust_expected"].to_numpy())
+    np.testing.assert_allclose(_input(out[1], "prelim_robust", 0), u, rtol=0, atol=1e-12)
+    s = json.loads((out[1] / "summary.json").read_text())
+    assert list(s["designs"]) == list(DESIGNS)
+    for d, v in s["designs"].items():
+        w = v["worst_usable_subject"]
+        per = pd.read_csv(out[1] / "per_subject.csv")
+        g = per[(per["design"] == d) & ~per["clean_past_stops"]]
+        assert w["subjects_usable"] == len(g)
+        if len(g):
+            assert w["trace_F"] == pytest.approx(g["trace_F_at_truth"].min())

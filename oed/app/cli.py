@@ -121,7 +121,8 @@ def cmd_sequential(a) -> None:
 
 def cmd_population(a) -> None:
     s = stages.run_population_stage(a.study, a.subjects, a.trials, a.prelim_trials, a.workers,
-                                    a.seed, a.out, root=a.results, progress=not a.no_progress)
+                                    a.seed, a.out, root=a.results, progress=not a.no_progress,
+                                    route_cover=a.route_cover)
     print(json_text({k: s[k] for k in ("settings", "checks")}), end="")
     print(text.population_text(s))
 
@@ -258,8 +259,9 @@ def _add_sequential(sub) -> None:
 
 
 def _add_population(sub) -> None:
-    s = _stage(sub, "population", "compare the PRBS, the local and the robust designs on "
-                                  "virtual subjects drawn from the study's prior", cmd_population)
+    s = _stage(sub, "population", "compare the PRBS, PRTS, multisine, the local and the robust "
+                                  "designs and the prelim-then-robust route on virtual "
+                                  "subjects drawn from the study's prior", cmd_population)
     s.add_argument("--subjects", type=_int_range("--subjects", 1, 1000), default=50,
                    help="virtual subjects, 1..1000 (default 50)")
     s.add_argument("--trials", type=_int_range("--trials", 1, 100), default=4,
@@ -268,6 +270,9 @@ def _add_population(sub) -> None:
                    help="PRBS trials of each subject's prelim session, 1..20 (default 3)")
     s.add_argument("--seed", type=_int_range("--seed", 0, 2 ** 32 - 1), default=None,
                    help="the population's seed (default: trials.seed; not the prior's)")
+    s.add_argument("--route-cover", type=_int_range("--route-cover", 0, 1000), default=None,
+                   help="safety samples of each subject's posterior cover in the prelim_robust "
+                        "route, 0..1000 (default: the study's prior.safety.samples; 0: none)")
     s.add_argument("--workers", type=_workers, default=None, help=_WORKERS_HELP)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", default=None, help="default results/STUDY/population")

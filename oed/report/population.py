@@ -10,7 +10,6 @@ import numpy as np
 import pandas as pd
 
 from oed.report.style import DESIGN_COLORS, DESIGN_LABELS, STUDY_DPI
-from oed.studies.population import DESIGNS
 
 __all__ = ["population_figures", "criterion_figure", "errors_figure", "population_readme"]
 
@@ -28,16 +27,19 @@ def population_figures(per_subject: pd.DataFrame, names, summary: dict, crit_pat
 
 
 def criterion_figure(per_subject: pd.DataFrame, summary: dict, path) -> None:
-    """criterion.png: trace F at each subject's truth per design (box plot, log scale) and
-    the subjects each design takes past the stops (noise-free, and in a noisy trial)."""
+    """criterion.png: trace F at each subject's truth per design (box plot, log scale, with
+    the worst usable subject's), the subjects each design takes past the stops (noise-free,
+    and in a noisy trial) and the median RMS relative error of the noisy trials' fits."""
 
     from matplotlib.figure import Figure
 
-    labels, colors = DESIGN_LABELS, DESIGN_COLORS
+    labels = DESIGN_LABELS
     s = summary["designs"]
+    DESIGNS = list(s)
+    colors = [DESIGN_COLORS[d] for d in DESIGNS]
     n_sub = s[DESIGNS[0]]["subjects"]
-    fig = Figure(figsize=(11, 4.2))
-    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.6, 1]})
+    fig = Figure(figsize=(16, 4.8))
+    ax1, ax2, ax3 = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.6, 1, 1]})
     data = [per_subject.loc[per_subject["design"] == d, "trace_F_at_truth"].to_numpy()
             for d in DESIGNS]
     bp = ax1.boxplot(data, whis=(0, 100), patch_artist=True, widths=0.6)
@@ -53,12 +55,16 @@ def criterion_figure(per_subject: pd.DataFrame, summary: dict, path) -> None:
             ax1.plot(xs[past], v[past], "x", ms=4, color="firebrick", alpha=0.8,
                      label=None if labelled else "subject past the stops (noise-free)")
             labelled = True
-    if labelled:
-        ax1.legend(fontsize=7, loc="upper right")
     ax1.set_yscale("log")
+    for k, d in enumerate(DESIGNS):
+        w = s[d]["worst_usable_subject"]["trace_F"]
+        if w is not None:
+            ax1.plot([k + 0.7, k + 1.3], [w, w], "-", color="k", lw=1.5,
+                     label=None if k else "worst usable subject")
+    ax1.legend(fontsize=7, loc="upper right")
     ax1.set_xticks(range(1, len(DESIGNS) + 1),
                    [f"{labels[d]}\n{s[d]['subjects_past_stops_clean']}/{n_sub} past stops"
-                    for d in DESIGNS], fontsize=8)
+                    for d in DESIGNS], fontsize=7, rotation=30, ha="right")
     ax1.set(ylabel="trace F at the subject's true θ (log)",
             title=f"information over {n_sub} subjects (whiskers: min-max)")
     x = np.arange(len(DESIGNS))
@@ -74,6 +80,13 @@ def criterion_figure(per_subject: pd.DataFrame, summary: dict, path) -> None:
     ax2.set(ylabel="subjects taken past the stops", ylim=(0, n_sub * 1.08),
             title="safety")
     ax2.legend(fontsize=8)
+    med = [s[d]["rms_relmse_median"] for d in DESIGNS]
+    ax3.bar(x, med, 0.6, color=colors)
+    for xi, m in enumerate(med):
+        ax3.text(xi, m, f"{m:.3g}", ha="center", va="bottom", fontsize=7)
+    ax3.set_xticks(x, [labels[d] for d in DESIGNS], rotation=30, ha="right", fontsize=8)
+    ax3.set(ylabel="median over subjects of the RMS relative error",
+            title="estimation error (noisy trials)")
     fig.tight_layout()
     fig.savefig(path, dpi=STUDY_DPI)
 
@@ -84,7 +97,11 @@ def errors_figure(per_subject: pd.DataFrame, names, path) -> None:
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
-    labels, colors = DESIGN_LABELS, DESIGN_COLORS
+    from oed.studies.population import designs_of
+
+    labels = DESIGN_LABELS
+    DESIGNS = designs_of(per_subject["design"].unique())
+    colors = [DESIGN_COLORS[d] for d in DESIGNS]
     p = len(names)
     cols = 4
     rows = -(-p // cols)
@@ -113,8 +130,16 @@ def errors_figure(per_subject: pd.DataFrame, names, path) -> None:
     fig.savefig(path, dpi=STUDY_DPI)
 
 
+def _worst_usable(v: dict) -> str:
+    w = v["worst_usable_subject"]
+    if w["criterion"] is None:
+        return "none usable | -"
+    return f"{w['trace_F']:.4g} | {w['criterion']:.4g} ({w['subjects_usable']} usable)"
+
+
 def population_readme(summary: dict, names, command: str) -> str:
     s = summary["designs"]
+    DESIGNS = list(s)
     st = summary["settings"]
     lines = [f"# Population comparison of {st['study']}", "",
              f"`{command}`: {st['subjects']} virtual subjects (CV {st['cv']}, seed "
@@ -122,14 +147,19 @@ def population_readme(summary: dict, names, command: str) -> str:
              f"the nominal), {st['trials']} noisy trials per subject and input (fits started "
              f"at the subject's theta_hat); wall time {st['wall_seconds']:.0f} s with "
              f"{st['workers']} worker(s).", "",
+             "Usable: a subject the design keeps inside the stops (noise-free); the worst "
+             "usable subject's trace F is the smallest and its criterion the largest over them.",
+             "",
              "| design | trace F at truth: median | min | subjects past stops (noise-free) "
-             "| subjects with a noisy trial past stops | median over subjects of RMS relative "
-             "error |", "|---|---|---|---|---|---|"]
+             "| subjects with a noisy trial past stops | worst usable subject: trace F | its "
+             f"criterion {st['criterion']} | median over subjects of RMS relative error |",
+             "|---|---|---|---|---|---|---|---|"]
     for d in DESIGNS:
         v = s[d]
         lines.append(f"| {d} | {v['trace_F']['median']:.4g} | {v['trace_F']['min']:.4g} | "
                      f"{v['subjects_past_stops_clean']} | "
-                     f"{v['subjects_with_trial_past_stops']} | {v['rms_relmse_median']:.3g} |")
+                     f"{v['subjects_with_trial_past_stops']} | {_worst_usable(v)} | "
+                     f"{v['rms_relmse_median']:.3g} |")
     lines += ["", "Relative MSE per parameter, mean over subjects of mean over trials of "
               "(estimate / truth - 1)^2:", "",
               "| design | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
@@ -146,11 +176,10 @@ def population_readme(summary: dict, names, command: str) -> str:
               f"{a['robust_worst_case']:.4g}, local nominal {a['local_nominal']:.4g}, local "
               f"theta_hat {a['local_theta_hat']:.4g}; J = {st['criterion']} criterion, lower "
               "is better)",
-              f"* no subject past the stops under either robust design: "
-              f"**{'holds' if b['holds'] else 'does not hold'}** (expected: "
-              f"{b['robust_expected']['clean']} noise-free, {b['robust_expected']['noisy_trials']}"
-              f" with a noisy trial; worst case: {b['robust_worst_case']['clean']} / "
-              f"{b['robust_worst_case']['noisy_trials']})",
+              f"* no subject past the stops under any robust design: "
+              f"**{'holds' if b['holds'] else 'does not hold'}** ("
+              + "; ".join(f"{k}: {b[k]['clean']} noise-free, {b[k]['noisy_trials']} with a "
+                          "noisy trial" for k in b if k != "holds") + ")",
               f"* the same comparison when a subject taken past the stops (noise-free) gets "
               f"no usable trial: **{'holds' if u['holds'] else 'does not hold'}** (worst J: "
               + ", ".join(f"{k.replace('_', ' ')} " + ("none usable" if u[k] is None else

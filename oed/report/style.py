@@ -62,10 +62,15 @@ ESTIMATOR_STYLE = {"linear": {"hatch": "////", "alpha": 0.25,
                    "pem": {"hatch": "..", "alpha": 0.7, "label": "prediction error (pem)"}}
 
 #: the population comparison's designs (oed.studies.population.DESIGNS): labels, colours
-DESIGN_LABELS = {"prbs": "PRBS", "local_nominal": "local @ nominal",
+DESIGN_LABELS = {"prbs": "PRBS", "prts": "PRTS", "multisine": "multisine",
+                 "local_nominal": "local @ nominal",
                  "local_theta_hat": "local @ own θ̂", "robust_expected": "robust expected",
-                 "robust_worst_case": "robust worst case"}
-DESIGN_COLORS = ["0.6", "tab:blue", "tab:cyan", "tab:green", "tab:red"]
+                 "robust_worst_case": "robust worst case",
+                 "prelim_robust": "prelim, then robust @ posterior"}
+DESIGN_COLORS = {"prbs": "0.6", "prts": "tab:olive", "multisine": "tab:brown",
+                 "local_nominal": "tab:blue", "local_theta_hat": "tab:cyan",
+                 "robust_expected": "tab:green", "robust_worst_case": "tab:red",
+                 "prelim_robust": "tab:purple"}
 
 #: axis labels of the sequential redesign's metrics ({crit}: the criterion's name)
 SEQUENTIAL_LABELS = {"criterion_at_truth": "criterion {crit} at the truth (lower is better)",

@@ -2,16 +2,31 @@
 
 On ``n`` virtual subjects drawn from the study's prior population
 (the model's population, or :func:`oed.population.draws.draw_subjects` with the prior's
-CV, with a seed of their own, distinct from the prior samples' seed), five inputs are
+CV, with a seed of their own, distinct from the prior samples' seed), eight inputs are
 compared:
 
 * ``prbs``              -- the study's baseline PRBS;
+* ``prts``, ``multisine`` -- the lab baselines of the study (``lab_baselines``,
+  :func:`oed.design.baselines.lab_signals`), each at its largest feasible amplitude at the
+  nominal (as the design stage scores them);
 * ``local_nominal``     -- the local design at the model's nominal (one u* for everyone);
 * ``local_theta_hat``   -- the local design at each subject's own theta_hat, from a short
   per-subject preliminary session: ``prelim_trials`` PRBS trials fitted jointly with the
   study's estimator, started at the nominal;
 * ``robust_expected``, ``robust_worst_case`` -- the robust designs over the prior's K
-  samples (and the nominal, ``design.robust.include_design_theta``), :mod:`oed.design.robust`.
+  samples (and the nominal, ``design.robust.include_design_theta``), :mod:`oed.design.robust`,
+  kept inside the limits for the prior's safety cover (``prior.safety``);
+* ``prelim_robust``     -- the lab's route "a short PRBS session, then ``oed next --robust``":
+  per subject, the prelim session's joint fit gives theta_hat and its posterior
+  N(ln|theta_hat|, F_post^-1) (F_post: the prelim trials' information at theta_hat plus the
+  lab prior's), and the next input is the expected-mode design over K = ``prior.samples``
+  posterior samples and theta_hat, kept inside the limits for ``route_cover`` further
+  posterior draws (:func:`oed.design.sequential.posterior_next`), each sample's criterion on
+  its own total information.
+
+The per-subject designs (``local_theta_hat``, ``prelim_robust``) start from the shared
+design of their kind (``local_nominal``, ``robust_expected``), scaled into the subject's
+limits, with the study's design settings otherwise.
 
 Per subject and input:
 
@@ -25,8 +40,9 @@ Per subject and input:
   ``hit_stops``.  The trial ``j`` of subject ``i`` has the same noise under every input
   (common random numbers), so the inputs differ only by the input.
 
-Seeds: subject ``i``'s prelim trial ``k`` uses ``SeedSequence([seed, i, 0, k])`` and its
-trial ``j`` ``SeedSequence([seed, i, 1, j])``; every fit has a fixed start set.  Each
+Seeds: subject ``i``'s prelim trial ``k`` uses ``SeedSequence([seed, i, 0, k])``, its
+trial ``j`` ``SeedSequence([seed, i, 1, j])`` and its posterior samples and cover the two
+words of ``SeedSequence([seed, i, 2])``; every fit and design has a fixed start set.  Each
 subject is one task, so the results are the same bit for bit for any number of worker
 processes.
 
@@ -42,26 +58,34 @@ import pandas as pd
 
 from oed.identification.estimator import estimator_for
 from oed.design import SCPOptions, build_problem, prbs_starts, run_multistart, successive_qp
+from oed.design.baselines import lab_signals
 from oed.design.problem import InfeasibleStartError
 from oed.design.robust import feasible_start
+from oed.design.scaled import scaled_baseline
+from oed.design.sequential import posterior_next
 from oed.errors import ConfigError
 from oed.experiment.information import criterion as make_criterion
 from oed.population.draws import draw
 from oed.experiment.setup import Experiment
 from oed.experiment.subject import VirtualSubject
 from oed.parallel import default_workers, digest, parse_workers, run_tasks
+from oed.population.draws import PopulationError
 from oed.population.prior import population_name, prior_samples
 from oed.design.safety import prior_safety_cover, robust_design
 
-__all__ = ["DESIGNS", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
+__all__ = ["DESIGNS", "PER_SUBJECT", "designs_of", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
            "check_population_args", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
            "evaluate_subject", "run_population", "summarize", "population_tables",
            "population_summary"]
 
 log = logging.getLogger(__name__)
 
-#: The compared inputs, in the order of the tables and figures
-DESIGNS = ("prbs", "local_nominal", "local_theta_hat", "robust_expected", "robust_worst_case")
+#: The compared inputs, in the order of the tables and figures (``prts`` and ``multisine``
+#: only when the study has them in ``lab_baselines``)
+DESIGNS = ("prbs", "prts", "multisine", "local_nominal", "local_theta_hat", "robust_expected",
+           "robust_worst_case", "prelim_robust")
+#: The inputs designed per subject (the others are shared by every subject)
+PER_SUBJECT = ("local_theta_hat", "prelim_robust")
 MAX_SUBJECTS, MAX_TRIALS, MAX_PRELIM = 1000, 100, 20
 
 
@@ -113,6 +137,12 @@ def check_population_args(study, subjects: int, trials: int, prelim_trials: int,
     return int(seed)
 
 
+def designs_of(names) -> list:
+    """The designs among ``names``, in the order of :data:`DESIGNS`."""
+    names = set(names)
+    return [d for d in DESIGNS if d in names]
+
+
 def population_subjects(study, n: int, seed: int) -> np.ndarray:
     """The ``n`` virtual subjects (n, p): draws of the prior's population with ``seed``."""
     return draw(study.model, n, seed, study.prior.cv or None)
@@ -162,7 +192,7 @@ def _design_info(res) -> dict:
             "seconds": float(res.seconds), "ratio": float(res.ratio)}
 
 
-def local_design(exp, theta, solver=None, workers: int = 1):
+def local_design(exp, theta, solver=None, workers: int = 1, start=None):
     """The local design of the study at ``theta`` (the study's design settings and starts).
 
     Parameters
@@ -171,6 +201,8 @@ def local_design(exp, theta, solver=None, workers: int = 1):
     theta : (p,) the design theta (stable)
     solver : override of design.solver
     workers : processes of the multistart (1: in this process)
+    start : (N,) or None: one start (scaled into the limits at ``theta`` if it passes one)
+        instead of the study's PRBS multistart
 
     Returns
     -------
@@ -182,15 +214,18 @@ def local_design(exp, theta, solver=None, workers: int = 1):
     study = exp.study
     prob = build_problem(exp.maps.at(theta), study.design, exp.baseline(),
                          source=str(study.source))
-    prob = feasible_start(prob)
-    starts = prbs_starts(prob, study.prbs, study.design.multistart)
+    prob = feasible_start(prob if start is None else prob.with_start(start))
+    starts = prbs_starts(prob, study.prbs, study.design.multistart) if start is None else \
+        [("shared design" if np.array_equal(prob.u0, start) else "shared design, scaled",
+          prob.u0.copy())]
     res = run_multistart(prob, successive_qp, SCPOptions.from_config(study.design, solver),
                          starts, workers=workers)
     return res.u, _design_info(res)
 
 
 def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, dict]:
-    """The inputs every subject gets: PRBS, local at the nominal, robust expected and worst case.
+    """The inputs every subject gets: PRBS, the lab baselines (PRTS, multisine), local at
+    the nominal, robust expected and worst case.
 
     Returns
     -------
@@ -204,6 +239,12 @@ def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, 
     inputs["local_nominal"], info["local_nominal"] = local_design(exp, nominal, solver, workers)
     thetas, desc = prior_samples(study, nominal)
     local = build_problem(exp.maps.at(nominal), study.design, u_prbs, source=str(study.source))
+    for name, sig in lab_signals(study).items():
+        sc = scaled_baseline(local, sig)
+        inputs[name] = sc["u"]
+        info[name] = {"status": "lab baseline at its largest feasible amplitude at the nominal",
+                      "alpha": float(sc["alpha"]), "binding": sc["binding"],
+                      "amplitude": float(np.max(np.abs(sc["u"])))}
     cover, cover_desc = prior_safety_cover(study, local)
     for mode in ("expected", "worst_case"):
         cres = robust_design(local, exp.maps, thetas, mode,
@@ -299,8 +340,61 @@ def _evaluate_design(c: dict, subject, at_true, index: int, d: str, u, theta_tru
     return row, fits
 
 
+def _prelim(c: dict, subject, u_prbs, index: int, seed: int, prelim_trials: int) -> tuple:
+    """The prelim session: PRBS trials, one joint fit from the nominal.
+
+    Returns (theta_hat (the nominal if the fit is unusable), fitted trials, the fit or None,
+    whether theta_hat is the fit's)."""
+    study, exp, est = c["study"], c["exp"], c["est"]
+    ys = [subject.simulate(u_prbs, seed=np.random.SeedSequence([seed, index, 0, k])).y
+          for k in range(prelim_trials)]
+    ys = [y for y in ys if np.all(np.isfinite(y))]      # a subject who fell gives no data
+    pre = est.fit(np.array([u_prbs] * len(ys)), np.array(ys), theta0=study.model.nominal,
+                  multistarts=study.trials.multistarts, seed=0) if ys else None
+    theta_hat = pre.theta if pre is not None else np.full(len(study.model.names), np.nan)
+    hat_ok = bool(np.all(np.isfinite(theta_hat)) and exp.model.is_stable(theta_hat))
+    if not hat_ok:
+        theta_hat = study.model.nominal.copy()
+    return theta_hat, ys, pre, hat_ok
+
+
+def _route_design(c: dict, theta_hat, n_fitted: int, inputs: dict, index: int, seed: int,
+                  route_cover, solver) -> tuple:
+    """``prelim_robust``: the design robust over the prelim fit's posterior (started from
+    the shared robust expected design); (u, info).  Falls back to the shared robust
+    expected design (status says why) without a fitted prelim trial or when the posterior
+    or its design cannot be had."""
+    study, exp = c["study"], c["exp"]
+    u_shared = inputs["robust_expected"]
+    if not n_fitted:
+        return u_shared, {"status": "no prelim trial fitted; the shared robust expected "
+                                    "design is used", "iterations": 0, "K": 0}
+    s_samples, s_cover = (int(v) for v in
+                          np.random.SeedSequence([seed, index, 2]).generate_state(2))
+    prior = study.prior
+    K = prior.samples or 10
+    sc = prior.safety
+    M = (sc.samples if sc is not None else 0) if route_cover is None else int(route_cover)
+    safety = (M, s_cover, sc.level if sc is not None else 1.0) if M else None
+    rb = study.design.robust
+    try:
+        u, cres, info = posterior_next(exp, theta_hat, [inputs["prbs"]] * n_fitted, "expected",
+                                       K, s_samples, safety, solver=solver, start=u_shared,
+                                       include_design_theta=rb is None or
+                                       rb.include_design_theta)
+    except (PopulationError, InfeasibleStartError) as exc:
+        return u_shared, {"status": f"{exc}; the shared robust expected design is used",
+                          "iterations": 0, "K": 0}
+    res = cres.result
+    cov = info.get("safety", {})
+    return u, {"status": res.status, "iterations": int(res.iterations), "K": info["K"],
+               "cover": M, "cover_rounds": int(cov.get("rounds", 0)),
+               "cover_violated_kept": int(cov.get("violated_kept", 0)),
+               "posterior_log_std_max": float(max(info["log_std"].values()))}
+
+
 def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
-                     trials: int, prelim_trials: int, solver=None) -> dict:
+                     trials: int, prelim_trials: int, solver=None, route_cover=None) -> dict:
     """Everything the comparison measures on one virtual subject.
 
     Parameters
@@ -308,43 +402,42 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     study : the loaded study (:class:`oed.app.config.StudyConfig`)
     index : the subject's index i (its seeds are ``(seed, i, ...)``)
     theta_true : (p,) the subject
-    inputs : {design name: (N,)} the shared inputs (every name of :data:`DESIGNS` but
-        ``local_theta_hat``, which is designed here)
+    inputs : {design name: (N,)} the shared inputs (every design but :data:`PER_SUBJECT`,
+        which are designed here)
     seed : the population seed
     trials : noisy trials per input; prelim_trials : PRBS trials of the prelim session
+    route_cover : safety samples of ``prelim_robust``'s posterior cover (None: the
+        study's ``prior.safety.samples``; 0: none)
 
     Returns
     -------
     dict with ``subject`` (one subjects.csv row), ``rows`` (one per_subject.csv row per
     design, without the summary columns), ``trials`` (one trials.csv row per fit) and
-    ``u_theta_hat`` (N,)
+    ``u_theta_hat``, ``u_prelim_robust`` (N,)
     """
     c = _context(study)
-    study, exp, est = c["study"], c["exp"], c["est"]
+    study, exp = c["study"], c["exp"]
     names = study.model.names
     theta_true = np.asarray(theta_true, dtype=float)
     t0 = time.perf_counter()
     subject = VirtualSubject.from_study(study, theta_true)
     u_prbs = inputs["prbs"]
-    # the prelim session: PRBS trials, one joint fit from the nominal
-    ys = [subject.simulate(u_prbs, seed=np.random.SeedSequence([seed, index, 0, k])).y
-          for k in range(prelim_trials)]
-    ys = [y for y in ys if np.all(np.isfinite(y))]      # a subject who fell gives no data
-    pre = est.fit(np.array([u_prbs] * len(ys)), np.array(ys), theta0=study.model.nominal,
-                  multistarts=study.trials.multistarts, seed=0) if ys else None
-    theta_hat = pre.theta if pre is not None else np.full(len(names), np.nan)
-    hat_ok = bool(np.all(np.isfinite(theta_hat)) and exp.model.is_stable(theta_hat))
-    if not hat_ok:
-        theta_hat = study.model.nominal.copy()
+    theta_hat, ys, pre, hat_ok = _prelim(c, subject, u_prbs, index, seed, prelim_trials)
+    t1 = time.perf_counter()
     try:
-        u_hat, dinfo = local_design(exp, theta_hat, solver, workers=1)
-    except InfeasibleStartError as exc:      # no feasible scaling of the PRBS at theta_hat
+        u_hat, dinfo = local_design(exp, theta_hat, solver, workers=1,
+                                    start=inputs["local_nominal"])
+    except InfeasibleStartError as exc:      # no feasible scaling of the start at theta_hat
         u_hat, dinfo = u_prbs, {"status": f"infeasible start ({exc}); the PRBS is used",
                                 "iterations": 0, "seconds": 0.0, "ratio": 1.0}
-    all_inputs = {**inputs, "local_theta_hat": u_hat}
+    t2 = time.perf_counter()
+    u_route, rinfo = _route_design(c, theta_hat, len(ys) if hat_ok else 0, inputs, index,
+                                   seed, route_cover, solver)
+    t3 = time.perf_counter()
+    all_inputs = {**inputs, "local_theta_hat": u_hat, "prelim_robust": u_route}
     at_true = exp.maps.at(theta_true)
     rows, fits = [], []
-    for d in DESIGNS:
+    for d in designs_of(all_inputs):
         row, design_fits = _evaluate_design(c, subject, at_true, index, d, all_inputs[d],
                                             theta_true, theta_hat, seed, trials)
         rows.append(row)
@@ -354,14 +447,19 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
            "prelim_trials": prelim_trials, "prelim_fitted": len(ys),
            "prelim_converged": bool(pre is not None and pre.converged),
            "theta_hat_used": bool(hat_ok),
-           "local_design_status": dinfo["status"], "local_design_ratio": dinfo["ratio"]}
-    log.info("subject %d evaluated in %.1f s", index, time.perf_counter() - t0)
-    return {"subject": sub, "rows": rows, "trials": fits, "u_theta_hat": np.asarray(u_hat)}
+           "local_design_status": dinfo["status"], "local_design_ratio": dinfo["ratio"],
+           "local_design_iterations": int(dinfo["iterations"]),
+           **{f"prelim_robust_{k}": v for k, v in rinfo.items()}}
+    log.info("subject %d evaluated in %.1f s (prelim %.1f, local design %.1f, robust route "
+             "%.1f, %d designs' trials %.1f)", index, time.perf_counter() - t0, t1 - t0,
+             t2 - t1, t3 - t2, len(rows), time.perf_counter() - t3)
+    return {"subject": sub, "rows": rows, "trials": fits, "u_theta_hat": np.asarray(u_hat),
+            "u_prelim_robust": np.asarray(u_route)}
 
 
 def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials: int,
                    prelim_trials: int, workers: int | None = None, progress: bool = True,
-                   solver=None) -> list:
+                   solver=None, route_cover=None) -> list:
     """:func:`evaluate_subject` of every subject, in subject order, on a process pool.
 
     ``workers`` = 1 runs here; otherwise a spawn pool with one BLAS thread per process.
@@ -371,17 +469,47 @@ def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials:
     workers = default_workers() if workers is None else parse_workers(workers)
     workers = max(1, min(workers, len(subjects)))
     shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
-    args = [(study, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver)
-            for i, th in enumerate(subjects)]
+    args = [(study, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver,
+             route_cover) for i, th in enumerate(subjects)]
     return run_tasks(evaluate_subject, args, workers, _init_worker, (study,),
                      desc="population", unit="subject", progress=progress)
 
 
 # ------------------------------------------------------------------ summary
+def _design_summary(g: pd.DataFrame, names) -> dict:
+    """One design's block of :func:`summarize` (``g``: its per_subject rows)."""
+    tr, J = g["trace_F_at_truth"].to_numpy(), g["criterion_at_truth"].to_numpy()
+    inside = ~g["clean_past_stops"].astype(bool).to_numpy()
+    return {
+        "subjects": int(len(g)),
+        "trace_F": {"median": float(np.median(tr)), "min": float(np.min(tr)),
+                    "q25": float(np.quantile(tr, 0.25)), "q75": float(np.quantile(tr, 0.75)),
+                    "max": float(np.max(tr))},
+        "criterion": {"median": float(np.median(J)), "worst": float(np.max(J)),
+                      "best": float(np.min(J))},
+        # the subjects the design keeps inside the stops (noise-free): their worst
+        "worst_usable_subject": {
+            "subjects_usable": int(inside.sum()),
+            "criterion": float(np.max(J[inside])) if inside.any() else None,
+            "trace_F": float(np.min(tr[inside])) if inside.any() else None},
+        "relmse_mean": {n: float(g[f"relmse_{n}"].mean()) for n in names},
+        "relmse_median": {n: float(g[f"relmse_{n}"].median()) for n in names},
+        "rms_relmse_median": float(g["rms_relmse"].median()),   # NaN skipped
+        "subjects_past_stops_clean": int(g["clean_past_stops"].sum()),
+        "subjects_with_trial_past_stops": int((g["trials_hit_stops"] > 0).sum()),
+        "trials_past_stops": int(g["trials_hit_stops"].sum()),
+        "trials": int(g["trials"].sum()),
+        "fits_converged": int(g["trials_converged"].sum()),
+        "trials_diverged": int(g["trials_diverged"].sum()),
+        "subjects_without_fitted_trial": int(g["rms_relmse"].isna().sum()),
+    }
+
+
 def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
-    """Per design: the criterion's distribution over the subjects, the relative MSE per
-    parameter (mean and median over the subjects) and the stop counts; and the two
-    checks of the robust designs (worst criterion, subjects kept inside the stops).
+    """Per design: the criterion's distribution over the subjects (and over the subjects it
+    keeps inside the stops), the relative MSE per parameter (mean and median over the
+    subjects) and the stop counts; and the checks of the robust designs (worst criterion,
+    subjects kept inside the stops).
 
     Parameters
     ----------
@@ -389,34 +517,15 @@ def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
     names : the estimated parameters
     criterion : the study's criterion name (T: J = -trace F)
     """
-    out = {}
-    for d in DESIGNS:
-        g = per_subject[per_subject["design"] == d]
-        tr, J = g["trace_F_at_truth"].to_numpy(), g["criterion_at_truth"].to_numpy()
-        out[d] = {
-            "subjects": int(len(g)),
-            "trace_F": {"median": float(np.median(tr)), "min": float(np.min(tr)),
-                        "q25": float(np.quantile(tr, 0.25)), "q75": float(np.quantile(tr, 0.75)),
-                        "max": float(np.max(tr))},
-            "criterion": {"median": float(np.median(J)), "worst": float(np.max(J)),
-                          "best": float(np.min(J))},
-            "relmse_mean": {n: float(g[f"relmse_{n}"].mean()) for n in names},
-            "relmse_median": {n: float(g[f"relmse_{n}"].median()) for n in names},
-            "rms_relmse_median": float(g["rms_relmse"].median()),   # NaN skipped
-            "subjects_past_stops_clean": int(g["clean_past_stops"].sum()),
-            "subjects_with_trial_past_stops": int((g["trials_hit_stops"] > 0).sum()),
-            "trials_past_stops": int(g["trials_hit_stops"].sum()),
-            "trials": int(g["trials"].sum()),
-            "fits_converged": int(g["trials_converged"].sum()),
-            "trials_diverged": int(g["trials_diverged"].sum()),
-            "subjects_without_fitted_trial": int(g["rms_relmse"].isna().sum()),
-        }
-    worst = {d: out[d]["criterion"]["worst"] for d in DESIGNS}
+    designs = designs_of(per_subject["design"].unique())
+    out = {d: _design_summary(per_subject[per_subject["design"] == d], names)
+           for d in designs}
+    worst = {d: out[d]["criterion"]["worst"] for d in designs}
     local_worst = min(worst["local_nominal"], worst["local_theta_hat"])
     # the lab's accounting: a trial that takes the seat past its stops is aborted and
     # carries no usable information (worst_usable None: some subject gets none)
     usable = {}
-    for d in DESIGNS:
+    for d in designs:
         g = per_subject[per_subject["design"] == d]
         inside = ~g["clean_past_stops"].astype(bool).to_numpy()
         out[d]["subjects_without_usable_trial"] = int((~inside).sum())
@@ -424,6 +533,7 @@ def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
             if inside.all() else None
         out[d]["criterion"]["worst_usable"] = usable[d]
     locals_usable = [usable[d] for d in ("local_nominal", "local_theta_hat")]
+    robust = [d for d in ("robust_expected", "robust_worst_case", "prelim_robust") if d in out]
     checks = {
         "worst_case_worst_criterion_at_least_local": {
             "holds": bool(worst["robust_worst_case"] <= local_worst),
@@ -443,10 +553,10 @@ def summarize(per_subject: pd.DataFrame, names, criterion: str) -> dict:
         "robust_designs_keep_population_inside_stops": {
             "holds": bool(all(out[d]["subjects_past_stops_clean"] == 0
                               and out[d]["subjects_with_trial_past_stops"] == 0
-                              for d in ("robust_expected", "robust_worst_case"))),
+                              for d in robust)),
             **{d: {"clean": out[d]["subjects_past_stops_clean"],
                    "noisy_trials": out[d]["subjects_with_trial_past_stops"]}
-               for d in ("robust_expected", "robust_worst_case")}},
+               for d in robust}},
     }
     return {"designs": out, "checks": checks}
 
@@ -457,9 +567,10 @@ def population_tables(study, exp, thetas: np.ndarray, inputs: dict, results: lis
     Returns
     -------
     tables : dict
-        ``{"subjects", "inputs", "inputs_theta_hat", "per_subject", "trials"}``: the
-        DataFrames of subjects.csv, inputs.csv (t in s and each shared design),
-        inputs_theta_hat.csv (each subject's local design at its theta_hat),
+        ``{"subjects", "inputs", "inputs_theta_hat", "inputs_prelim_robust", "per_subject",
+        "trials"}``: the DataFrames of subjects.csv, inputs.csv (t in s and each shared
+        design), inputs_theta_hat.csv (each subject's local design at its theta_hat),
+        inputs_prelim_robust.csv (each subject's design robust over its prelim posterior),
         per_subject.csv and trials.csv.
     summary : dict
         :func:`summarize` of per_subject, with the prior's ``coverage``.
@@ -471,13 +582,17 @@ def population_tables(study, exp, thetas: np.ndarray, inputs: dict, results: lis
     inp = pd.DataFrame({"t": times, **{d: inputs[d] for d in DESIGNS if d in inputs}})
     inp_hat = pd.DataFrame({"t": times, **{f"subject_{r['subject']['subject']}":
                                            r["u_theta_hat"] for r in results}})
+    inp_route = pd.DataFrame({"t": times, **{f"subject_{r['subject']['subject']}":
+                                             r["u_prelim_robust"] for r in results}})
     summ = summarize(per, study.model.names, study.design.criterion)
     sub["slowest_pole"] = [slowest_pole(exp.model, th) for th in thetas]
+    robust = [d for d in ("robust_expected", "robust_worst_case", "prelim_robust")
+              if d in summ["designs"]]
     summ["coverage"] = coverage(exp, thetas, {
         d: per.loc[per["design"] == d].sort_values("subject")["clean_past_stops"].to_numpy()
-        for d in ("robust_expected", "robust_worst_case")})
-    return {"subjects": sub, "inputs": inp, "inputs_theta_hat": inp_hat, "per_subject": per,
-            "trials": fits}, summ
+        for d in robust})
+    return {"subjects": sub, "inputs": inp, "inputs_theta_hat": inp_hat,
+            "inputs_prelim_robust": inp_route, "per_subject": per, "trials": fits}, summ
 
 
 def population_summary(study, study_path, settings: dict, info: dict, summ: dict,
@@ -502,6 +617,8 @@ def population_summary(study, study_path, settings: dict, info: dict, summ: dict
                      {"psd": study.motor.psd, "time_constant": study.motor.time_constant,
                       "per_sample_std": study.motor.std(study.T)}, "workers": st["workers"],
                      "fit_start": "the subject's theta_hat (its prelim joint fit)",
+                     "route_cover": st.get("route_cover") if st.get("route_cover") is not None
+                     else (study.prior.safety.samples if study.prior.safety else 0),
                      "wall_seconds": st["wall_seconds"],
                      "shared_design_seconds": st["shared_design_seconds"],
                      "command": st["command"]},

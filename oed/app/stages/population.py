@@ -11,7 +11,7 @@ from oed.files.formats import write_csv, write_json
 from oed.files.outputs import OutputSet, study_sources
 from oed.parallel import default_workers, parse_workers
 from oed.report.population import population_figures, population_readme
-from oed.studies.population import (DESIGNS, check_population_args, population_subjects,
+from oed.studies.population import (check_population_args, population_subjects,
                                     population_summary, population_tables, run_population,
                                     shared_designs)
 
@@ -20,13 +20,14 @@ __all__ = ["run_population_stage", "POPULATION_FILES"]
 log = logging.getLogger(__name__)
 
 #: The files of results/STUDY/population/
-POPULATION_FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv", "per_subject.csv",
-                    "trials.csv", "summary.json", "criterion.png", "errors.png", "README.md")
+POPULATION_FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv",
+                    "inputs_prelim_robust.csv", "per_subject.csv", "trials.csv", "summary.json", "criterion.png", "errors.png", "README.md")
 
 
 def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
                          prelim_trials: int = 3, workers=None, seed=None, out_dir=None,
-                         root="results", progress: bool = True, solver=None) -> dict:
+                         root="results", progress: bool = True, solver=None,
+                         route_cover=None) -> dict:
     """The population comparison of a study; writes results/STUDY/population/.
 
     Parameters
@@ -34,6 +35,8 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     study_path : the study YAML (with a drawn ``prior``)
     subjects : number of virtual subjects; trials : noisy trials per subject and input;
     prelim_trials : PRBS trials of each subject's prelim session
+    route_cover : safety samples of the ``prelim_robust`` route's posterior cover (default:
+        the study's ``prior.safety.samples``; 0: none)
     workers : processes (default $OED_WORKERS, else all cores)
     seed : the population's seed (default: ``trials.seed``; must differ from ``prior.seed``)
     out_dir : default results/STUDY/population
@@ -57,14 +60,16 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     inputs, info = shared_designs(exp, solver, workers)
     t_design = time.perf_counter() - t_design
     res = run_population(study, thetas, inputs, seed, trials, prelim_trials, workers,
-                         progress, solver)
+                         progress, solver, route_cover)
     tables, summ = population_tables(study, exp, thetas, inputs, res)
     wall = time.perf_counter() - t0
     command = (f"oed population {study_path} --subjects {subjects} --trials {trials} "
-               f"--prelim-trials {prelim_trials} --workers {workers}")
+               f"--prelim-trials {prelim_trials} --workers {workers}"
+               + ("" if route_cover is None else f" --route-cover {route_cover}"))
     settings = {"subjects": subjects, "trials": trials, "prelim_trials": prelim_trials,
                 "seed": seed, "workers": workers, "wall_seconds": wall,
-                "shared_design_seconds": t_design, "command": command}
+                "shared_design_seconds": t_design, "command": command,
+                "route_cover": route_cover}
     summary = population_summary(study, study_path, settings, info, summ, tables["subjects"])
     names = study.model.names
     with outset as s:
@@ -75,5 +80,5 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
                            s.path("errors.png"))
         s.path("README.md").write_text(population_readme(summary, names, command), encoding="utf-8")
     log.info("population: %d subjects x %d designs x %d trials in %.0f s -> %s", subjects,
-             len(DESIGNS), trials, wall, out)
+             len(summ["designs"]), trials, wall, out)
     return summary
