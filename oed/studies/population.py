@@ -619,6 +619,8 @@ def population_summary(study, study_path, settings: dict, info: dict, summ: dict
                      "fit_start": "the subject's theta_hat (its prelim joint fit)",
                      "route_cover": st.get("route_cover") if st.get("route_cover") is not None
                      else (study.prior.safety.samples if study.prior.safety else 0),
+                     "design_iterations": st.get("design_iterations",
+                                                 study.design.max_iterations),
                      "wall_seconds": st["wall_seconds"],
                      "shared_design_seconds": st["shared_design_seconds"],
                      "command": st["command"]},

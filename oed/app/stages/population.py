@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 
 from oed.app.config import load_study
 from oed.app.stages.common import output_dir
@@ -27,7 +28,7 @@ POPULATION_FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv",
 def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
                          prelim_trials: int = 3, workers=None, seed=None, out_dir=None,
                          root="results", progress: bool = True, solver=None,
-                         route_cover=None) -> dict:
+                         route_cover=None, design_iterations=None) -> dict:
     """The population comparison of a study; writes results/STUDY/population/.
 
     Parameters
@@ -37,6 +38,8 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     prelim_trials : PRBS trials of each subject's prelim session
     route_cover : safety samples of the ``prelim_robust`` route's posterior cover (default:
         the study's ``prior.safety.samples``; 0: none)
+    design_iterations : cap on every design run's iterations in the comparison (default:
+        the study's ``design.max_iterations``)
     workers : processes (default $OED_WORKERS, else all cores)
     seed : the population's seed (default: ``trials.seed``; must differ from ``prior.seed``)
     out_dir : default results/STUDY/population
@@ -48,6 +51,9 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     t0 = time.perf_counter()
     study = load_study(study_path)
     seed = check_population_args(study, subjects, trials, prelim_trials, seed)
+    if design_iterations is not None:
+        study = replace(study, design=replace(study.design,
+                                              max_iterations=int(design_iterations)))
     workers = default_workers() if workers is None else parse_workers(workers)
     out = output_dir(out_dir, study_path, root, "population")
     outset = OutputSet(out, POPULATION_FILES, "oed population",
@@ -65,11 +71,14 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     wall = time.perf_counter() - t0
     command = (f"oed population {study_path} --subjects {subjects} --trials {trials} "
                f"--prelim-trials {prelim_trials} --workers {workers}"
-               + ("" if route_cover is None else f" --route-cover {route_cover}"))
+               + ("" if route_cover is None else f" --route-cover {route_cover}")
+               + ("" if design_iterations is None else
+                  f" --design-iterations {design_iterations}"))
     settings = {"subjects": subjects, "trials": trials, "prelim_trials": prelim_trials,
                 "seed": seed, "workers": workers, "wall_seconds": wall,
                 "shared_design_seconds": t_design, "command": command,
-                "route_cover": route_cover}
+                "route_cover": route_cover,
+                "design_iterations": int(study.design.max_iterations)}
     summary = population_summary(study, study_path, settings, info, summ, tables["subjects"])
     names = study.model.names
     with outset as s:
