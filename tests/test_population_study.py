@@ -233,6 +233,7 @@ def test_prelim_robust_is_the_posterior_design_of_the_prelim_fit(runs):
     np.testing.assert_allclose(_input(out[1], "prelim_robust", 0), u, rtol=0, atol=1e-12)
     s = json.loads((out[1] / "summary.json").read_text())
     assert list(s["designs"]) == list(DESIGNS)
+    assert s["settings"]["route_cover"] == 2 and s["settings"]["design_iterations"] == 15
     for d, v in s["designs"].items():
         w = v["worst_usable_subject"]
         per = pd.read_csv(out[1] / "per_subject.csv")
@@ -240,3 +241,13 @@ def test_prelim_robust_is_the_posterior_design_of_the_prelim_fit(runs):
         assert w["subjects_usable"] == len(g)
         if len(g):
             assert w["trace_F"] == pytest.approx(g["trace_F_at_truth"].min())
+
+
+@pytest.mark.parametrize("flag", ["--design-iterations", "--subject-iterations",
+                                  "--route-cover"])
+def test_bad_caps_exit_2_with_one_line(tmp_path, capsys, flag):
+    study = _study(tmp_path)
+    assert main(["population", str(study), flag, "-1", "--no-progress",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and err.strip().count("\n") == 0

@@ -123,7 +123,8 @@ def cmd_population(a) -> None:
     s = stages.run_population_stage(a.study, a.subjects, a.trials, a.prelim_trials, a.workers,
                                     a.seed, a.out, root=a.results, progress=not a.no_progress,
                                     route_cover=a.route_cover,
-                                    design_iterations=a.design_iterations)
+                                    design_iterations=a.design_iterations,
+                                    subject_iterations=a.subject_iterations)
     print(json_text({k: s[k] for k in ("settings", "checks")}), end="")
     print(text.population_text(s))
 
@@ -275,8 +276,13 @@ def _add_population(sub) -> None:
                    help="safety samples of each subject's posterior cover in the prelim_robust "
                         "route, 0..1000 (default: the study's prior.safety.samples; 0: none)")
     s.add_argument("--design-iterations", type=_int_range("--design-iterations", 1, 1000),
-                   default=None, help="cap on the iterations of every design run of the "
-                                      "comparison, 1..1000 (default: design.max_iterations)")
+                   default=None, help="cap on the iterations of the shared design runs "
+                                      "of the comparison, 1..1000 (default: "
+                                      "design.max_iterations)")
+    s.add_argument("--subject-iterations", type=_int_range("--subject-iterations", 1, 1000),
+                   default=None, help="cap on the iterations of the per-subject designs "
+                                      "(started from the shared ones), 1..1000 (default: "
+                                      "as --design-iterations)")
     s.add_argument("--workers", type=_workers, default=None, help=_WORKERS_HELP)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", default=None, help="default results/STUDY/population")

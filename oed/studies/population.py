@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -192,7 +193,8 @@ def _design_info(res) -> dict:
             "seconds": float(res.seconds), "ratio": float(res.ratio)}
 
 
-def local_design(exp, theta, solver=None, workers: int = 1, start=None):
+def local_design(exp, theta, solver=None, workers: int = 1, start=None,
+                 max_iterations: int | None = None):
     """The local design of the study at ``theta`` (the study's design settings and starts).
 
     Parameters
@@ -203,6 +205,7 @@ def local_design(exp, theta, solver=None, workers: int = 1, start=None):
     workers : processes of the multistart (1: in this process)
     start : (N,) or None: one start (scaled into the limits at ``theta`` if it passes one)
         instead of the study's PRBS multistart
+    max_iterations : override of ``design.max_iterations``
 
     Returns
     -------
@@ -218,8 +221,10 @@ def local_design(exp, theta, solver=None, workers: int = 1, start=None):
     starts = prbs_starts(prob, study.prbs, study.design.multistart) if start is None else \
         [("shared design" if np.array_equal(prob.u0, start) else "shared design, scaled",
           prob.u0.copy())]
-    res = run_multistart(prob, successive_qp, SCPOptions.from_config(study.design, solver),
-                         starts, workers=workers)
+    options = SCPOptions.from_config(study.design, solver)
+    if max_iterations is not None:
+        options = replace(options, max_iterations=int(max_iterations))
+    res = run_multistart(prob, successive_qp, options, starts, workers=workers)
     return res.u, _design_info(res)
 
 
@@ -359,7 +364,7 @@ def _prelim(c: dict, subject, u_prbs, index: int, seed: int, prelim_trials: int)
 
 
 def _route_design(c: dict, theta_hat, n_fitted: int, inputs: dict, index: int, seed: int,
-                  route_cover, solver) -> tuple:
+                  route_cover, solver, iterations) -> tuple:
     """``prelim_robust``: the design robust over the prelim fit's posterior (started from
     the shared robust expected design); (u, info).  Falls back to the shared robust
     expected design (status says why) without a fitted prelim trial or when the posterior
@@ -381,7 +386,7 @@ def _route_design(c: dict, theta_hat, n_fitted: int, inputs: dict, index: int, s
         u, cres, info = posterior_next(exp, theta_hat, [inputs["prbs"]] * n_fitted, "expected",
                                        K, s_samples, safety, solver=solver, start=u_shared,
                                        include_design_theta=rb is None or
-                                       rb.include_design_theta)
+                                       rb.include_design_theta, max_iterations=iterations)
     except (PopulationError, InfeasibleStartError) as exc:
         return u_shared, {"status": f"{exc}; the shared robust expected design is used",
                           "iterations": 0, "K": 0}
@@ -394,7 +399,8 @@ def _route_design(c: dict, theta_hat, n_fitted: int, inputs: dict, index: int, s
 
 
 def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
-                     trials: int, prelim_trials: int, solver=None, route_cover=None) -> dict:
+                     trials: int, prelim_trials: int, solver=None, route_cover=None,
+                     subject_iterations=None) -> dict:
     """Everything the comparison measures on one virtual subject.
 
     Parameters
@@ -408,6 +414,8 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     trials : noisy trials per input; prelim_trials : PRBS trials of the prelim session
     route_cover : safety samples of ``prelim_robust``'s posterior cover (None: the
         study's ``prior.safety.samples``; 0: none)
+    subject_iterations : cap on the per-subject designs' iterations (None: the study's
+        ``design.max_iterations``); they start from a shared design, near their optimum
 
     Returns
     -------
@@ -426,13 +434,14 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     t1 = time.perf_counter()
     try:
         u_hat, dinfo = local_design(exp, theta_hat, solver, workers=1,
-                                    start=inputs["local_nominal"])
+                                    start=inputs["local_nominal"],
+                                    max_iterations=subject_iterations)
     except InfeasibleStartError as exc:      # no feasible scaling of the start at theta_hat
         u_hat, dinfo = u_prbs, {"status": f"infeasible start ({exc}); the PRBS is used",
                                 "iterations": 0, "seconds": 0.0, "ratio": 1.0}
     t2 = time.perf_counter()
     u_route, rinfo = _route_design(c, theta_hat, len(ys) if hat_ok else 0, inputs, index,
-                                   seed, route_cover, solver)
+                                   seed, route_cover, solver, subject_iterations)
     t3 = time.perf_counter()
     all_inputs = {**inputs, "local_theta_hat": u_hat, "prelim_robust": u_route}
     at_true = exp.maps.at(theta_true)
@@ -459,7 +468,7 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
 
 def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials: int,
                    prelim_trials: int, workers: int | None = None, progress: bool = True,
-                   solver=None, route_cover=None) -> list:
+                   solver=None, route_cover=None, subject_iterations=None) -> list:
     """:func:`evaluate_subject` of every subject, in subject order, on a process pool.
 
     ``workers`` = 1 runs here; otherwise a spawn pool with one BLAS thread per process.
@@ -470,7 +479,7 @@ def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials:
     workers = max(1, min(workers, len(subjects)))
     shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
     args = [(study, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver,
-             route_cover) for i, th in enumerate(subjects)]
+             route_cover, subject_iterations) for i, th in enumerate(subjects)]
     return run_tasks(evaluate_subject, args, workers, _init_worker, (study,),
                      desc="population", unit="subject", progress=progress)
 
@@ -621,6 +630,7 @@ def population_summary(study, study_path, settings: dict, info: dict, summ: dict
                      else (study.prior.safety.samples if study.prior.safety else 0),
                      "design_iterations": st.get("design_iterations",
                                                  study.design.max_iterations),
+                     "subject_iterations": st.get("subject_iterations"),
                      "wall_seconds": st["wall_seconds"],
                      "shared_design_seconds": st["shared_design_seconds"],
                      "command": st["command"]},

@@ -28,7 +28,8 @@ POPULATION_FILES = ("subjects.csv", "inputs.csv", "inputs_theta_hat.csv",
 def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
                          prelim_trials: int = 3, workers=None, seed=None, out_dir=None,
                          root="results", progress: bool = True, solver=None,
-                         route_cover=None, design_iterations=None) -> dict:
+                         route_cover=None, design_iterations=None,
+                         subject_iterations=None) -> dict:
     """The population comparison of a study; writes results/STUDY/population/.
 
     Parameters
@@ -40,6 +41,8 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
         the study's ``prior.safety.samples``; 0: none)
     design_iterations : cap on every design run's iterations in the comparison (default:
         the study's ``design.max_iterations``)
+    subject_iterations : cap on the per-subject designs' iterations, which start from the
+        shared designs (default: the same as the shared designs')
     workers : processes (default $OED_WORKERS, else all cores)
     seed : the population's seed (default: ``trials.seed``; must differ from ``prior.seed``)
     out_dir : default results/STUDY/population
@@ -66,19 +69,23 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     inputs, info = shared_designs(exp, solver, workers)
     t_design = time.perf_counter() - t_design
     res = run_population(study, thetas, inputs, seed, trials, prelim_trials, workers,
-                         progress, solver, route_cover)
+                         progress, solver, route_cover, subject_iterations)
     tables, summ = population_tables(study, exp, thetas, inputs, res)
     wall = time.perf_counter() - t0
     command = (f"oed population {study_path} --subjects {subjects} --trials {trials} "
                f"--prelim-trials {prelim_trials} --workers {workers}"
                + ("" if route_cover is None else f" --route-cover {route_cover}")
                + ("" if design_iterations is None else
-                  f" --design-iterations {design_iterations}"))
+                  f" --design-iterations {design_iterations}")
+               + ("" if subject_iterations is None else
+                  f" --subject-iterations {subject_iterations}"))
     settings = {"subjects": subjects, "trials": trials, "prelim_trials": prelim_trials,
                 "seed": seed, "workers": workers, "wall_seconds": wall,
                 "shared_design_seconds": t_design, "command": command,
                 "route_cover": route_cover,
-                "design_iterations": int(study.design.max_iterations)}
+                "design_iterations": int(study.design.max_iterations),
+                "subject_iterations": int(study.design.max_iterations
+                                          if subject_iterations is None else subject_iterations)}
     summary = population_summary(study, study_path, settings, info, summ, tables["subjects"])
     names = study.model.names
     with outset as s:
