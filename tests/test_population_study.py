@@ -247,7 +247,7 @@ def test_prelim_robust_is_the_posterior_design_of_the_prelim_fit(runs):
                                   "--route-cover"])
 def test_bad_caps_exit_2_with_one_line(tmp_path, capsys, flag):
     study = _study(tmp_path)
-    assert main(["population", str(study), flag, "-1", "--no-progress",
+    assert main(["population", str(study), flag, "1001", "--no-progress",
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert flag in err and err.strip().count("\n") == 0
