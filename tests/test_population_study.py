@@ -170,6 +170,9 @@ def test_stop_counts_against_an_independent_simulation(runs):
     (["--prelim-trials", "x"], "--prelim-trials: expected an integer in [1, 20]"),
     (["--workers", "0"], "--workers"),
     (["--seed", "3"], "--seed: value 3 equals the prior's seed"),
+    (["--design-iterations", "0"], "--design-iterations: expected an integer in [1, 1000]"),
+    (["--subject-iterations", "1001"], "--subject-iterations: expected an integer in [1, 1000]"),
+    (["--route-cover", "1001"], "--route-cover: expected an integer in [0, 1000]"),
 ])
 def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, args, needle):
     study = _study(tmp_path)
@@ -242,12 +245,3 @@ def test_prelim_robust_is_the_posterior_design_of_the_prelim_fit(runs):
         if len(g):
             assert w["trace_F"] == pytest.approx(g["trace_F_at_truth"].min())
 
-
-@pytest.mark.parametrize("flag", ["--design-iterations", "--subject-iterations",
-                                  "--route-cover"])
-def test_bad_caps_exit_2_with_one_line(tmp_path, capsys, flag):
-    study = _study(tmp_path)
-    assert main(["population", str(study), flag, "1001", "--no-progress",
-                 "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err
-    assert flag in err and err.strip().count("\n") == 0
