@@ -75,7 +75,7 @@ from oed.population.prior import population_name, prior_samples
 from oed.design.safety import prior_safety_cover, robust_design
 
 __all__ = ["DESIGNS", "PER_SUBJECT", "designs_of", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
-           "check_population_args", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
+           "check_population_args", "robust_mode_design", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
            "evaluate_subject", "run_population", "summarize", "population_tables",
            "population_summary"]
 
@@ -228,6 +228,37 @@ def local_design(exp, theta, solver=None, workers: int = 1, start=None,
     return res.u, _design_info(res)
 
 
+def robust_mode_design(study, mode: str, solver=None, exp=None, cover=None) -> tuple:
+    """The shared robust design of one mode over the prior's samples, kept inside the limits
+    for the prior's safety cover; (u (N,), info dict).
+
+    ``exp``: the study's Experiment (None: this process's, :func:`_context`); ``cover``:
+    the prior's ``(SafetyCover or None, description)`` (None: built here).
+    """
+    exp = _context(study)["exp"] if exp is None else exp
+    nominal = study.model.nominal
+    u_prbs = exp.baseline()
+    thetas, desc = prior_samples(study, nominal)
+    local = build_problem(exp.maps.at(nominal), study.design, u_prbs, source=str(study.source))
+    cover, cover_desc = prior_safety_cover(study, local) if cover is None else cover
+    cres = robust_design(local, exp.maps, thetas, mode,
+                         SCPOptions.from_config(study.design, solver),
+                         lambda p: prbs_starts(p, study.prbs, study.design.multistart),
+                         cover, workers=1)
+    res, prob = cres.result, cres.problem
+    rs = prob.summary(res.u)
+    alpha = float(np.max(np.abs(cres.first_start)) / max(np.max(np.abs(u_prbs)), 1e-300))
+    info = {**_design_info(res), "prior": desc, "K": int(len(thetas)),
+            "start_scale_of_prbs": alpha,
+            "J_mean": rs["J_mean"], "J_worst": rs["J_worst"],
+            "J_prbs_mean": rs["J_prbs_mean"], "J_prbs_worst": rs["J_prbs_worst"],
+            "design_seconds": float(cres.seconds),
+            "safety_cover": None if cover is None else {**cres.summary(), "cover": cover_desc}}
+    log.info("robust %s design over %d samples: %s, %d iterations", mode, len(thetas),
+             res.status, res.iterations)
+    return res.u, info
+
+
 def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, dict]:
     """The inputs every subject gets: PRBS, the lab baselines (PRTS, multisine), local at
     the nominal, robust expected and worst case.
@@ -242,7 +273,6 @@ def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, 
     u_prbs = exp.baseline()
     inputs, info = {"prbs": u_prbs}, {"prbs": {"status": "baseline"}}
     inputs["local_nominal"], info["local_nominal"] = local_design(exp, nominal, solver, workers)
-    thetas, desc = prior_samples(study, nominal)
     local = build_problem(exp.maps.at(nominal), study.design, u_prbs, source=str(study.source))
     for name, sig in lab_signals(study).items():
         sc = scaled_baseline(local, sig)
@@ -250,26 +280,18 @@ def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, 
         info[name] = {"status": "lab baseline at its largest feasible amplitude at the nominal",
                       "alpha": float(sc["alpha"]), "binding": sc["binding"],
                       "amplitude": float(np.max(np.abs(sc["u"])))}
-    cover, cover_desc = prior_safety_cover(study, local)
-    for mode in ("expected", "worst_case"):
-        cres = robust_design(local, exp.maps, thetas, mode,
-                             SCPOptions.from_config(study.design, solver),
-                             lambda p: prbs_starts(p, study.prbs, study.design.multistart),
-                             cover, workers=workers)
-        res, prob = cres.result, cres.problem
-        rs = prob.summary(res.u)
-        alpha = float(np.max(np.abs(cres.first_start)) / max(np.max(np.abs(u_prbs)), 1e-300))
-        info[f"robust_{mode}"] = {**_design_info(res), "prior": desc, "K": int(len(thetas)),
-                                  "start_scale_of_prbs": alpha,
-                                  "J_mean": rs["J_mean"], "J_worst": rs["J_worst"],
-                                  "J_prbs_mean": rs["J_prbs_mean"],
-                                  "J_prbs_worst": rs["J_prbs_worst"],
-                                  "design_seconds": float(cres.seconds),
-                                  "safety_cover": None if cover is None else
-                                  {**cres.summary(), "cover": cover_desc}}
-        inputs[f"robust_{mode}"] = res.u
-        log.info("robust %s design over %d samples: %s, %d iterations", mode, len(thetas),
-                 res.status, res.iterations)
+    modes = ("expected", "worst_case")
+    if workers is not None and workers > 1:
+        # the two modes side by side (each builds its own cover): a robust design's
+        # multistart often has a single feasible start and would leave a core idle
+        got = run_tasks(robust_mode_design, [(study, m, solver, None) for m in modes],
+                        min(int(workers), len(modes)), _init_worker, (study,),
+                        desc="robust designs", unit="design", progress=False)
+    else:
+        cover = prior_safety_cover(study, local)        # built once for both modes
+        got = [robust_mode_design(study, m, solver, exp, cover) for m in modes]
+    for mode, (u, minfo) in zip(modes, got):
+        inputs[f"robust_{mode}"], info[f"robust_{mode}"] = u, minfo
     return inputs, info
 
 
