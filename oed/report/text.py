@@ -108,12 +108,16 @@ def sequential_text(s: dict) -> str:
 
 def population_text(s: dict) -> str:
     """`oed population`: one line per design (trace F at the truth, the subjects past the
-    stops, the median RMS relative error), after the settings and checks (printed as JSON)."""
+    stops, the worst usable subject's trace F, the median RMS relative error), after the
+    settings and checks (printed as JSON)."""
     return "\n".join(
         f"{d:>18}: trace F at truth median {v['trace_F']['median']:.4g}, min "
         f"{v['trace_F']['min']:.4g}; past stops {v['subjects_past_stops_clean']} "
         f"(noise-free), {v['subjects_with_trial_past_stops']} (noisy trials) of "
-        f"{v['subjects']}; median RMS relative error {v['rms_relmse_median']:.3g}"
+        f"{v['subjects']}; worst usable subject's trace F "
+        + ("none" if v["worst_usable_subject"]["trace_F"] is None else
+           f"{v['worst_usable_subject']['trace_F']:.4g}")
+        + f"; median RMS relative error {v['rms_relmse_median']:.3g}"
         for d, v in s["designs"].items())
 
 
