@@ -171,7 +171,7 @@ def test_stop_counts_against_an_independent_simulation(runs):
     (["--workers", "0"], "--workers"),
     (["--seed", "3"], "--seed: value 3 equals the prior's seed"),
     (["--design-iterations", "0"], "--design-iterations: expected an integer in [1, 1000]"),
-    (["--subject-iterations", "1001"], "--subject-iterations: expected an integer in [1, 1000]"),
+    (["--restart-iterations", "1001"], "--restart-iterations: expected an integer in [1, 1000]"),
     (["--route-cover", "1001"], "--route-cover: expected an integer in [0, 1000]"),
 ])
 def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, args, needle):

@@ -124,7 +124,7 @@ def cmd_population(a) -> None:
                                     a.seed, a.out, root=a.results, progress=not a.no_progress,
                                     route_cover=a.route_cover,
                                     design_iterations=a.design_iterations,
-                                    subject_iterations=a.subject_iterations)
+                                    restart_iterations=a.restart_iterations)
     print(json_text({k: s[k] for k in ("settings", "checks")}), end="")
     print(text.population_text(s))
 
@@ -279,9 +279,10 @@ def _add_population(sub) -> None:
                    default=None, help="cap on the iterations of the shared design runs "
                                       "of the comparison, 1..1000 (default: "
                                       "design.max_iterations)")
-    s.add_argument("--subject-iterations", type=_int_range("--subject-iterations", 1, 1000),
-                   default=None, help="cap on the iterations of the per-subject designs "
-                                      "(started from the shared ones), 1..1000 (default: "
+    s.add_argument("--restart-iterations", type=_int_range("--restart-iterations", 1, 1000),
+                   default=None, help="cap on the iterations of the design runs that "
+                                      "start from another design (the per-subject designs, "
+                                      "the safety covers' later rounds), 1..1000 (default: "
                                       "as --design-iterations)")
     s.add_argument("--workers", type=_workers, default=None, help=_WORKERS_HELP)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")

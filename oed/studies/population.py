@@ -72,7 +72,8 @@ from oed.experiment.subject import VirtualSubject
 from oed.parallel import default_workers, digest, parse_workers, run_tasks
 from oed.population.draws import PopulationError
 from oed.population.prior import population_name, prior_samples
-from oed.design.safety import prior_safety_cover, robust_design
+from oed.design.robust import build_robust_problem
+from oed.design.safety import covered_design, prior_safety_cover, robust_design
 
 __all__ = ["DESIGNS", "PER_SUBJECT", "designs_of", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
            "check_population_args", "robust_mode_design", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
@@ -228,12 +229,15 @@ def local_design(exp, theta, solver=None, workers: int = 1, start=None,
     return res.u, _design_info(res)
 
 
-def robust_mode_design(study, mode: str, solver=None, exp=None, cover=None) -> tuple:
+def robust_mode_design(study, mode: str, solver=None, exp=None, cover=None,
+                       restart_iterations=None) -> tuple:
     """The shared robust design of one mode over the prior's samples, kept inside the limits
     for the prior's safety cover; (u (N,), info dict).
 
     ``exp``: the study's Experiment (None: this process's, :func:`_context`); ``cover``:
-    the prior's ``(SafetyCover or None, description)`` (None: built here).
+    the prior's ``(SafetyCover or None, description)`` (None: built here);
+    ``restart_iterations``: cap on the cover's later rounds, which restart from the
+    previous design (None: ``design.max_iterations``).
     """
     exp = _context(study)["exp"] if exp is None else exp
     nominal = study.model.nominal
@@ -241,10 +245,24 @@ def robust_mode_design(study, mode: str, solver=None, exp=None, cover=None) -> t
     thetas, desc = prior_samples(study, nominal)
     local = build_problem(exp.maps.at(nominal), study.design, u_prbs, source=str(study.source))
     cover, cover_desc = prior_safety_cover(study, local) if cover is None else cover
-    cres = robust_design(local, exp.maps, thetas, mode,
-                         SCPOptions.from_config(study.design, solver),
-                         lambda p: prbs_starts(p, study.prbs, study.design.multistart),
-                         cover, workers=1)
+    options = SCPOptions.from_config(study.design, solver)
+    later = options if restart_iterations is None else \
+        replace(options, max_iterations=int(restart_iterations))
+
+    def build(indices, start):
+        base = local if start is None else local.with_start(start)
+        extra = [(cover.thetas[i], cover.outputs[i]) for i in indices]
+        return build_robust_problem(base, exp.maps, thetas, mode, constraint_samples=extra)
+
+    def run(problem, first):
+        st = prbs_starts(problem, study.prbs, study.design.multistart) if first else \
+            [("previous design, scaled", problem.u0.copy())]
+        return run_multistart(problem, successive_qp, options if first else later, st,
+                              workers=1)
+
+    cres = covered_design(build, run, cover) if cover is not None else robust_design(
+        local, exp.maps, thetas, mode, options,
+        lambda p: prbs_starts(p, study.prbs, study.design.multistart), None, workers=1)
     res, prob = cres.result, cres.problem
     rs = prob.summary(res.u)
     alpha = float(np.max(np.abs(cres.first_start)) / max(np.max(np.abs(u_prbs)), 1e-300))
@@ -259,9 +277,12 @@ def robust_mode_design(study, mode: str, solver=None, exp=None, cover=None) -> t
     return res.u, info
 
 
-def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, dict]:
+def shared_designs(exp, solver=None, workers: int | None = None,
+                   restart_iterations=None) -> tuple[dict, dict]:
     """The inputs every subject gets: PRBS, the lab baselines (PRTS, multisine), local at
     the nominal, robust expected and worst case.
+
+    ``restart_iterations``: cap on the safety cover's later rounds (None: the study's).
 
     Returns
     -------
@@ -284,12 +305,14 @@ def shared_designs(exp, solver=None, workers: int | None = None) -> tuple[dict, 
     if workers is not None and workers > 1:
         # the two modes side by side (each builds its own cover): a robust design's
         # multistart often has a single feasible start and would leave a core idle
-        got = run_tasks(robust_mode_design, [(study, m, solver, None) for m in modes],
+        got = run_tasks(robust_mode_design, [(study, m, solver, None, None,
+                                              restart_iterations) for m in modes],
                         min(int(workers), len(modes)), _init_worker, (study,),
                         desc="robust designs", unit="design", progress=False)
     else:
         cover = prior_safety_cover(study, local)        # built once for both modes
-        got = [robust_mode_design(study, m, solver, exp, cover) for m in modes]
+        got = [robust_mode_design(study, m, solver, exp, cover, restart_iterations)
+               for m in modes]
     for mode, (u, minfo) in zip(modes, got):
         inputs[f"robust_{mode}"], info[f"robust_{mode}"] = u, minfo
     return inputs, info
@@ -422,7 +445,7 @@ def _route_design(c: dict, theta_hat, n_fitted: int, inputs: dict, index: int, s
 
 def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
                      trials: int, prelim_trials: int, solver=None, route_cover=None,
-                     subject_iterations=None) -> dict:
+                     restart_iterations=None) -> dict:
     """Everything the comparison measures on one virtual subject.
 
     Parameters
@@ -436,7 +459,7 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     trials : noisy trials per input; prelim_trials : PRBS trials of the prelim session
     route_cover : safety samples of ``prelim_robust``'s posterior cover (None: the
         study's ``prior.safety.samples``; 0: none)
-    subject_iterations : cap on the per-subject designs' iterations (None: the study's
+    restart_iterations : cap on the per-subject designs' iterations (None: the study's
         ``design.max_iterations``); they start from a shared design, near their optimum
 
     Returns
@@ -457,13 +480,13 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     try:
         u_hat, dinfo = local_design(exp, theta_hat, solver, workers=1,
                                     start=inputs["local_nominal"],
-                                    max_iterations=subject_iterations)
+                                    max_iterations=restart_iterations)
     except InfeasibleStartError as exc:      # no feasible scaling of the start at theta_hat
         u_hat, dinfo = u_prbs, {"status": f"infeasible start ({exc}); the PRBS is used",
                                 "iterations": 0, "seconds": 0.0, "ratio": 1.0}
     t2 = time.perf_counter()
     u_route, rinfo = _route_design(c, theta_hat, len(ys) if hat_ok else 0, inputs, index,
-                                   seed, route_cover, solver, subject_iterations)
+                                   seed, route_cover, solver, restart_iterations)
     t3 = time.perf_counter()
     all_inputs = {**inputs, "local_theta_hat": u_hat, "prelim_robust": u_route}
     at_true = exp.maps.at(theta_true)
@@ -490,7 +513,7 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
 
 def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials: int,
                    prelim_trials: int, workers: int | None = None, progress: bool = True,
-                   solver=None, route_cover=None, subject_iterations=None) -> list:
+                   solver=None, route_cover=None, restart_iterations=None) -> list:
     """:func:`evaluate_subject` of every subject, in subject order, on a process pool.
 
     ``workers`` = 1 runs here; otherwise a spawn pool with one BLAS thread per process.
@@ -501,7 +524,7 @@ def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials:
     workers = max(1, min(workers, len(subjects)))
     shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
     args = [(study, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver,
-             route_cover, subject_iterations) for i, th in enumerate(subjects)]
+             route_cover, restart_iterations) for i, th in enumerate(subjects)]
     return run_tasks(evaluate_subject, args, workers, _init_worker, (study,),
                      desc="population", unit="subject", progress=progress)
 
@@ -652,7 +675,7 @@ def population_summary(study, study_path, settings: dict, info: dict, summ: dict
                      else (study.prior.safety.samples if study.prior.safety else 0),
                      "design_iterations": st.get("design_iterations",
                                                  study.design.max_iterations),
-                     "subject_iterations": st.get("subject_iterations"),
+                     "restart_iterations": st.get("restart_iterations"),
                      "wall_seconds": st["wall_seconds"],
                      "shared_design_seconds": st["shared_design_seconds"],
                      "command": st["command"]},

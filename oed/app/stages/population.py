@@ -29,7 +29,7 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
                          prelim_trials: int = 3, workers=None, seed=None, out_dir=None,
                          root="results", progress: bool = True, solver=None,
                          route_cover=None, design_iterations=None,
-                         subject_iterations=None) -> dict:
+                         restart_iterations=None) -> dict:
     """The population comparison of a study; writes results/STUDY/population/.
 
     Parameters
@@ -41,8 +41,9 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
         the study's ``prior.safety.samples``; 0: none)
     design_iterations : cap on every design run's iterations in the comparison (default:
         the study's ``design.max_iterations``)
-    subject_iterations : cap on the per-subject designs' iterations, which start from the
-        shared designs (default: the same as the shared designs')
+    restart_iterations : cap on the iterations of the design runs that start from another
+        design: the per-subject designs (from the shared ones) and the safety covers' later
+        rounds (from the round before); default: as ``design_iterations``
     workers : processes (default $OED_WORKERS, else all cores)
     seed : the population's seed (default: ``trials.seed``; must differ from ``prior.seed``)
     out_dir : default results/STUDY/population
@@ -66,10 +67,10 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
         exp.predictor()                    # compile (or load) once, before the workers
     thetas = population_subjects(study, subjects, seed)
     t_design = time.perf_counter()
-    inputs, info = shared_designs(exp, solver, workers)
+    inputs, info = shared_designs(exp, solver, workers, restart_iterations)
     t_design = time.perf_counter() - t_design
     res = run_population(study, thetas, inputs, seed, trials, prelim_trials, workers,
-                         progress, solver, route_cover, subject_iterations)
+                         progress, solver, route_cover, restart_iterations)
     tables, summ = population_tables(study, exp, thetas, inputs, res)
     wall = time.perf_counter() - t0
     command = (f"oed population {study_path} --subjects {subjects} --trials {trials} "
@@ -77,15 +78,15 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
                + ("" if route_cover is None else f" --route-cover {route_cover}")
                + ("" if design_iterations is None else
                   f" --design-iterations {design_iterations}")
-               + ("" if subject_iterations is None else
-                  f" --subject-iterations {subject_iterations}"))
+               + ("" if restart_iterations is None else
+                  f" --restart-iterations {restart_iterations}"))
     settings = {"subjects": subjects, "trials": trials, "prelim_trials": prelim_trials,
                 "seed": seed, "workers": workers, "wall_seconds": wall,
                 "shared_design_seconds": t_design, "command": command,
                 "route_cover": route_cover,
                 "design_iterations": int(study.design.max_iterations),
-                "subject_iterations": int(study.design.max_iterations
-                                          if subject_iterations is None else subject_iterations)}
+                "restart_iterations": int(study.design.max_iterations
+                                          if restart_iterations is None else restart_iterations)}
     summary = population_summary(study, study_path, settings, info, summ, tables["subjects"])
     names = study.model.names
     with outset as s:
