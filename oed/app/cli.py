@@ -121,13 +121,17 @@ def cmd_sequential(a) -> None:
 
 def cmd_population(a) -> None:
     s = stages.run_population_stage(a.study, a.subjects, a.trials, a.prelim_trials, a.workers,
-                                    a.seed, a.out, root=a.results, progress=not a.no_progress)
+                                    a.seed, a.out, root=a.results, progress=not a.no_progress,
+                                    route_cover=a.route_cover,
+                                    design_iterations=a.design_iterations,
+                                    restart_iterations=a.restart_iterations)
     print(json_text({k: s[k] for k in ("settings", "checks")}), end="")
     print(text.population_text(s))
 
 
 def cmd_next(a) -> None:
-    _print_json(stages.run_next(a.study, a.data, a.criterion, a.out, a.theta, root=a.results))
+    _print_json(stages.run_next(a.study, a.data, a.criterion, a.out, a.theta, root=a.results,
+                                robust=a.robust))
 
 
 def cmd_schema(a) -> None:
@@ -231,6 +235,11 @@ def _add_fit_and_next(sub) -> None:
                    help="criterion of the design (default: the study's)")
     s.add_argument("--theta", default=None, help="start of the fit: " + _THETA_HELP +
                    " (default: prelim/theta_hat.json if present)")
+    s.add_argument("--robust", nargs="?", const="expected", default=None,
+                   choices=("expected", "worst_case"),
+                   help="design robustly over the joint fit's posterior (its K = prior.samples "
+                        "samples, kept inside the limits for prior.safety's posterior draws): "
+                        "expected (the default mode) or worst_case")
     s.add_argument("--out", default=None, help="default results/STUDY/next")
 
 
@@ -252,8 +261,9 @@ def _add_sequential(sub) -> None:
 
 
 def _add_population(sub) -> None:
-    s = _stage(sub, "population", "compare the PRBS, the local and the robust designs on "
-                                  "virtual subjects drawn from the study's prior", cmd_population)
+    s = _stage(sub, "population", "compare the PRBS, PRTS, multisine, the local and the robust "
+                                  "designs and the prelim-then-robust route on virtual "
+                                  "subjects drawn from the study's prior", cmd_population)
     s.add_argument("--subjects", type=_int_range("--subjects", 1, 1000), default=50,
                    help="virtual subjects, 1..1000 (default 50)")
     s.add_argument("--trials", type=_int_range("--trials", 1, 100), default=4,
@@ -262,6 +272,18 @@ def _add_population(sub) -> None:
                    help="PRBS trials of each subject's prelim session, 1..20 (default 3)")
     s.add_argument("--seed", type=_int_range("--seed", 0, 2 ** 32 - 1), default=None,
                    help="the population's seed (default: trials.seed; not the prior's)")
+    s.add_argument("--route-cover", type=_int_range("--route-cover", 0, 1000), default=None,
+                   help="safety samples of each subject's posterior cover in the prelim_robust "
+                        "route, 0..1000 (default: the study's prior.safety.samples; 0: none)")
+    s.add_argument("--design-iterations", type=_int_range("--design-iterations", 1, 1000),
+                   default=None, help="cap on the iterations of the shared design runs "
+                                      "of the comparison, 1..1000 (default: "
+                                      "design.max_iterations)")
+    s.add_argument("--restart-iterations", type=_int_range("--restart-iterations", 1, 1000),
+                   default=None, help="cap on the iterations of the design runs that "
+                                      "start from another design (the per-subject designs, "
+                                      "the safety covers' later rounds), 1..1000 (default: "
+                                      "as --design-iterations)")
     s.add_argument("--workers", type=_workers, default=None, help=_WORKERS_HELP)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", default=None, help="default results/STUDY/population")
