@@ -317,3 +317,23 @@ def test_a_subject_of_the_population_gets_its_own_measured_prior(tmp_path):
     # the spreads are the residuals' (1 cm is a little more of 1.6 m than of 1.78 m)
     np.testing.assert_allclose(own.std, st.lab_prior.std, rtol=5e-3)
     assert np.all(own.std > st.lab_prior.std)
+
+
+def test_population_subjects_get_the_prior_of_their_own_stature():
+    """`oed population` on the reference study: each subject's drawn stature, and the
+    subject's context (fits, designs, criterion) with the prior of that stature."""
+    from oed.experiment.setup import Experiment
+    from oed.studies.population import (_subject_context, population_quantities,
+                                        population_subjects)
+    st = load_study(STUDY)
+    q = population_quantities(st, 3, 2015)
+    d = draw_population(st.model, 3, 2015)
+    np.testing.assert_array_equal(population_subjects(st, 3, 2015), d.theta)
+    assert [x["H"] for x in q] == list(np.exp(d.log_quantities[:, 0]))
+    exp = Experiment.from_study(st)
+    c = _subject_context({"study": st, "exp": exp, "est": None}, q[1])
+    pr = c["study"].lab_prior
+    assert pr.median[pr.names.index("l2")] == pytest.approx(0.17143 * q[1]["H"])
+    assert c["exp"].maps is exp.maps and c["exp"].study is c["study"]
+    assert c["est"] is not None and c["est"].prior is pr
+    assert _subject_context({"study": st, "exp": exp, "est": None}, None)["est"] is None

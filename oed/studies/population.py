@@ -63,10 +63,10 @@ from oed.design.baselines import lab_signals
 from oed.design.problem import InfeasibleStartError
 from oed.design.robust import feasible_start
 from oed.design.scaled import scaled_baseline
-from oed.design.sequential import posterior_next
+from oed.design.sequential import lab_information, posterior_next
 from oed.errors import ConfigError
 from oed.experiment.information import criterion as make_criterion
-from oed.population.draws import draw
+from oed.population.draws import draw, draw_population
 from oed.experiment.setup import Experiment
 from oed.experiment.subject import VirtualSubject
 from oed.parallel import default_workers, digest, parse_workers, run_tasks
@@ -76,7 +76,8 @@ from oed.design.robust import build_robust_problem
 from oed.design.safety import covered_design, prior_safety_cover, robust_design
 
 __all__ = ["DESIGNS", "PER_SUBJECT", "designs_of", "MAX_SUBJECTS", "MAX_TRIALS", "MAX_PRELIM",
-           "check_population_args", "robust_mode_design", "population_subjects", "slowest_pole", "coverage", "local_design", "shared_designs",
+           "check_population_args", "robust_mode_design", "population_subjects",
+           "population_quantities", "slowest_pole", "coverage", "local_design", "shared_designs",
            "evaluate_subject", "run_population", "summarize", "population_tables",
            "population_summary"]
 
@@ -148,6 +149,28 @@ def designs_of(names) -> list:
 def population_subjects(study, n: int, seed: int) -> np.ndarray:
     """The ``n`` virtual subjects (n, p): draws of the prior's population with ``seed``."""
     return draw(study.model, n, seed, study.prior.cv or None)
+
+
+def population_quantities(study, n: int, seed: int) -> list:
+    """The drawn quantities ({name: value}, e.g. stature) of the ``n`` subjects of
+    :func:`population_subjects`; Nones for a population around the nominal (no quantity)."""
+    if study.prior.cv or study.model.population is None:
+        return [None] * n
+    d = draw_population(study.model, n, seed)
+    names = study.model.population.quantity_names
+    return [dict(zip(names, map(float, np.exp(lq)))) for lq in d.log_quantities]
+
+
+def _subject_context(c: dict, quantities) -> dict:
+    """The worker's context for one subject: with the study's ``lab_prior``, the prior of
+    the subject's own measured quantities (a lab measures every subject it meets)."""
+    spec = c["study"].lab_prior_spec
+    if spec is None or quantities is None:
+        return c
+    prior = spec.prior(c["study"].model, quantities, own=True)
+    study = replace(c["study"], lab_prior=prior)
+    exp = replace(c["exp"], study=study)             # the same maps and predictor
+    return {**c, "study": study, "exp": exp, "est": estimator_for(exp)}
 
 
 def slowest_pole(model, theta) -> float:
@@ -351,7 +374,7 @@ def _evaluate_design(c: dict, subject, at_true, index: int, d: str, u, theta_tru
     stops = dict(zip(subject.stop_outputs, subject.stops))
     noisy = [np.random.SeedSequence([seed, index, 1, j]) for j in range(trials)]
     fits = []
-    F = at_true.fim(u)
+    F = at_true.fim(u) + lab_information(study, theta_true)     # with the lab's prior
     clean, peak = subject.simulate_clean(u)
     past = bool(not np.all(np.isfinite(clean)) or np.any(peak > subject.stops))
     errs, hits, conv, fell = [], 0, 0, 0
@@ -445,7 +468,7 @@ def _route_design(c: dict, theta_hat, n_fitted: int, inputs: dict, index: int, s
 
 def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
                      trials: int, prelim_trials: int, solver=None, route_cover=None,
-                     restart_iterations=None) -> dict:
+                     restart_iterations=None, quantities=None) -> dict:
     """Everything the comparison measures on one virtual subject.
 
     Parameters
@@ -461,6 +484,9 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
         study's ``prior.safety.samples``; 0: none)
     restart_iterations : cap on the per-subject designs' iterations (None: the study's
         ``design.max_iterations``); they start from a shared design, near their optimum
+    quantities : {name: value} of the subject's drawn quantities (e.g. stature), or None;
+        with the study's ``lab_prior`` the subject's fits, designs and criterion use the
+        prior of its own measured quantities
 
     Returns
     -------
@@ -468,7 +494,7 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
     design, without the summary columns), ``trials`` (one trials.csv row per fit) and
     ``u_theta_hat``, ``u_prelim_robust`` (N,)
     """
-    c = _context(study)
+    c = _subject_context(_context(study), quantities)
     study, exp = c["study"], c["exp"]
     names = study.model.names
     theta_true = np.asarray(theta_true, dtype=float)
@@ -497,6 +523,7 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
         rows.append(row)
         fits += design_fits
     sub = {"subject": index, **{n: float(v) for n, v in zip(names, theta_true)},
+           **{f"quantity_{k}": float(v) for k, v in (quantities or {}).items()},
            **{f"theta_hat_{n}": float(v) for n, v in zip(names, theta_hat)},
            "prelim_trials": prelim_trials, "prelim_fitted": len(ys),
            "prelim_converged": bool(pre is not None and pre.converged),
@@ -513,8 +540,12 @@ def evaluate_subject(study, index: int, theta_true, inputs: dict, seed: int,
 
 def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials: int,
                    prelim_trials: int, workers: int | None = None, progress: bool = True,
-                   solver=None, route_cover=None, restart_iterations=None) -> list:
+                   solver=None, route_cover=None, restart_iterations=None,
+                   quantities=None) -> list:
     """:func:`evaluate_subject` of every subject, in subject order, on a process pool.
+
+    ``quantities``: per subject its drawn quantities (:func:`population_quantities`) or
+    None.
 
     ``workers`` = 1 runs here; otherwise a spawn pool with one BLAS thread per process.
     Each subject is one task with its own seeds, so the results do not depend on
@@ -523,8 +554,10 @@ def run_population(study, subjects: np.ndarray, inputs: dict, seed: int, trials:
     workers = default_workers() if workers is None else parse_workers(workers)
     workers = max(1, min(workers, len(subjects)))
     shared = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
+    quantities = [None] * len(subjects) if quantities is None else list(quantities)
     args = [(study, i, np.asarray(th, float), shared, seed, trials, prelim_trials, solver,
-             route_cover, restart_iterations) for i, th in enumerate(subjects)]
+             route_cover, restart_iterations, q) for i, (th, q) in
+            enumerate(zip(subjects, quantities))]
     return run_tasks(evaluate_subject, args, workers, _init_worker, (study,),
                      desc="population", unit="subject", progress=progress)
 

@@ -12,7 +12,8 @@ from oed.files.formats import write_csv, write_json
 from oed.files.outputs import OutputSet, study_sources
 from oed.parallel import default_workers, parse_workers
 from oed.report.population import population_figures, population_readme
-from oed.studies.population import (check_population_args, population_subjects,
+from oed.studies.population import (check_population_args, population_quantities,
+                                    population_subjects,
                                     population_summary, population_tables, run_population,
                                     shared_designs)
 
@@ -70,7 +71,8 @@ def run_population_stage(study_path, subjects: int = 50, trials: int = 4,
     inputs, info = shared_designs(exp, solver, workers, restart_iterations)
     t_design = time.perf_counter() - t_design
     res = run_population(study, thetas, inputs, seed, trials, prelim_trials, workers,
-                         progress, solver, route_cover, restart_iterations)
+                         progress, solver, route_cover, restart_iterations,
+                         population_quantities(study, subjects, seed))
     tables, summ = population_tables(study, exp, thetas, inputs, res)
     wall = time.perf_counter() - t0
     command = (f"oed population {study_path} --subjects {subjects} --trials {trials} "
