@@ -337,3 +337,35 @@ def test_population_subjects_get_the_prior_of_their_own_stature():
     assert c["exp"].maps is exp.maps and c["exp"].study is c["study"]
     assert c["est"] is not None and c["est"].prior is pr
     assert _subject_context({"study": st, "exp": exp, "est": None}, None)["est"] is None
+
+
+def test_population_criterion_at_the_truth_includes_the_subjects_prior():
+    """A design's criterion on a subject of the reference study's population is that of
+    F(u) + F_prior of the subject's own stature (and of F(u) alone without a lab prior)."""
+    from dataclasses import replace as dc_replace
+
+    from oed.experiment.information import criterion
+    from oed.experiment.setup import Experiment
+    from oed.experiment.subject import VirtualSubject
+    from oed.studies.population import (_evaluate_design, _subject_context,
+                                        population_quantities, population_subjects)
+    st = load_study(STUDY)
+    theta = population_subjects(st, 2, 2015)[1]
+    q = population_quantities(st, 2, 2015)[1]
+    exp = Experiment.from_study(st)
+    crit = criterion(st.design.criterion)
+    u = exp.baseline()
+    at = exp.maps.at(theta)
+    subject = VirtualSubject.from_study(st, theta)
+    for s, quant in ((st, q), (dc_replace(st, lab_prior=None, lab_prior_spec=None), None)):
+        c = _subject_context({"study": s, "exp": dc_replace(exp, study=s), "est": None,
+                              "crit": crit}, quant)
+        row, fits = _evaluate_design(c, subject, at, 1, "prbs", u, theta, theta, 2015, 0)
+        F = at.fim(u)
+        if quant is not None:
+            F = F + c["study"].lab_prior.fisher()
+            pr = c["study"].lab_prior
+            assert pr.median[pr.names.index("J1")] == pytest.approx(
+                0.14286 ** 2 * 40.0 * q["H"] ** 2, rel=1e-4)
+        assert row["criterion_at_truth"] == pytest.approx(float(crit.value(F)), rel=1e-12)
+        assert fits == []

@@ -374,7 +374,10 @@ def _evaluate_design(c: dict, subject, at_true, index: int, d: str, u, theta_tru
     stops = dict(zip(subject.stop_outputs, subject.stops))
     noisy = [np.random.SeedSequence([seed, index, 1, j]) for j in range(trials)]
     fits = []
-    F = at_true.fim(u) + lab_information(study, theta_true)     # with the lab's prior
+    F = at_true.fim(u)
+    F_lab = lab_information(study, theta_true)          # the lab's prior, if any
+    if F_lab is not None:
+        F = F + F_lab
     clean, peak = subject.simulate_clean(u)
     past = bool(not np.all(np.isfinite(clean)) or np.any(peak > subject.stops))
     errs, hits, conv, fell = [], 0, 0, 0
