@@ -50,7 +50,8 @@ import numpy as np
 from oed.model.closed_loop import ClosedLoopModel, build_model
 from oed.model.file import ModelConfig
 
-__all__ = ["draw_subjects", "draw_population", "draw", "PopulationDraw", "cv_vector",
+__all__ = ["draw_subjects", "draw_population", "draw", "rejection_draws", "PopulationDraw",
+           "cv_vector",
            "log_std", "PopulationError", "MAX_CV", "MAX_ATTEMPTS"]
 
 log = logging.getLogger(__name__)
@@ -219,6 +220,51 @@ class PopulationDraw:
 _BLOCK = 64
 
 
+def rejection_draws(rng, n: int, width: int, propose, lower, upper, stable, max_attempts: int,
+                    fail) -> tuple:
+    """Rejection sampling of ``n`` subjects in blocks of :data:`_BLOCK` attempts.
+
+    Each attempt consumes ``width`` standard normals of ``rng``, in order, so the
+    accepted subjects do not depend on the block size and the first k of n not on n.
+
+    Parameters
+    ----------
+    propose : callable ``Z (B, width) -> (theta (B, p), *extras)``: the candidates of a
+        block of normals (each extra, e.g. the drawn quantities, kept with its theta)
+    lower, upper : (p,) the box; a candidate outside it is rejected
+    stable : callable ``theta (p,) -> bool``; a candidate it refuses is rejected
+    max_attempts : rejected candidates in a row before :class:`PopulationError`
+    fail : callable ``(accepted so far, outside so far, unstable so far) -> str``: its
+        message
+
+    Returns
+    -------
+    (arrays, attempts, unstable, outside)
+        ``arrays``: the accepted theta (n, p) and each extra (n, ...), in proposal order.
+    """
+    kept, attempts, unstable, outside, run = [], 0, 0, 0, 0
+    while len(kept) < n:
+        block = propose(rng.standard_normal((_BLOCK, width)))
+        inbox = np.all((block[0] >= lower) & (block[0] <= upper), axis=1)
+        for k in range(_BLOCK):
+            attempts += 1
+            if not inbox[k]:
+                outside += 1
+                run += 1
+            elif not stable(block[0][k]):
+                unstable += 1
+                run += 1
+            else:
+                kept.append(tuple(a[k] for a in block))
+                run = 0
+                if len(kept) == n:
+                    break
+            if run >= max_attempts:
+                raise PopulationError(fail(len(kept), outside, unstable))
+    arrays = tuple(np.array([row[i] for row in kept]) for i in range(len(kept[0])))
+    return arrays, attempts, unstable, outside
+
+
 def draw_population(model_cfg, n: int, seed, *, max_attempts: int | None = None
                     ) -> PopulationDraw:
     """Draw ``n`` subjects from the model's ``population:`` section.
@@ -266,35 +312,22 @@ def draw_population(model_cfg, n: int, seed, *, max_attempts: int | None = None
     if max_attempts < 1:
         raise PopulationError(f"max_attempts must be >= 1, got {max_attempts!r}")
     cols = [list(pop.names).index(nm) for nm in cfg.names]
-    lo, hi = cfg.lower, cfg.upper
     q, P = len(pop.quantities), len(pop.names)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    theta, logq = np.empty((int(n), len(cols))), np.empty((int(n), q))
-    got = attempts = unstable = outside = run = 0
-    while got < n:
-        Z = rng.standard_normal((_BLOCK, q + P))
+
+    def propose(Z):
         lq = pop.log_quantities(Z[:, :q])
-        th = pop.theta(lq, Z[:, q:])[:, cols]
-        for k in range(_BLOCK):
-            attempts += 1
-            if not np.all((th[k] >= lo) & (th[k] <= hi)):
-                outside += 1
-                run += 1
-            elif not _stable_with_margin(model, th[k], pop.stability_margin):
-                unstable += 1
-                run += 1
-            else:
-                theta[got], logq[got] = th[k], lq[k]
-                got, run = got + 1, 0
-                if got == n:
-                    break
-            if run >= max_attempts:
-                raise PopulationError(
-                    f"{pop.source}: field 'population': subject {got + 1} of {n}: no draw in "
-                    f"the box with a closed loop faster than -{pop.stability_margin:g} 1/s in "
-                    f"{max_attempts} draws ({outside} outside the box, {unstable} too slow or "
-                    "unstable so far); widen the box, lower the spreads or the "
-                    "stability_margin")
+        return pop.theta(lq, Z[:, q:])[:, cols], lq
+
+    def fail(got, outside, unstable):
+        return (f"{pop.source}: field 'population': subject {got + 1} of {n}: no draw in "
+                f"the box with a closed loop faster than -{pop.stability_margin:g} 1/s in "
+                f"{max_attempts} draws ({outside} outside the box, {unstable} too slow or "
+                "unstable so far); widen the box, lower the spreads or the stability_margin")
+
+    (theta, logq), attempts, unstable, outside = rejection_draws(
+        rng, int(n), q + P, propose, cfg.lower, cfg.upper,
+        lambda th: _stable_with_margin(model, th, pop.stability_margin), max_attempts, fail)
     log.info("drew %d subject(s) of the population of model %r: %d of %d draws rejected "
              "(%.1f %%: %d too slow or unstable, %d outside the box)", n, cfg.name,
              attempts - n, attempts, 100.0 * (attempts - n) / attempts, unstable, outside)

@@ -27,15 +27,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from oed.model.closed_loop import ClosedLoopModel, build_model
-from oed.population.draws import MAX_ATTEMPTS, PopulationError
+from oed.population.draws import MAX_ATTEMPTS, PopulationError, rejection_draws
 
 __all__ = ["PosteriorDraw", "posterior_samples", "posterior_cov"]
 
 log = logging.getLogger(__name__)
-
-#: Attempts drawn together (the draws are the same for any block size)
-_BLOCK = 64
-
 
 @dataclass(frozen=True)
 class PosteriorDraw:
@@ -123,33 +119,17 @@ def posterior_samples(model_cfg, theta_hat, F_rel, n: int, seed, *,
         raise PopulationError(f"posterior: the information must be ({p}, {p}), got {R.shape}")
     max_attempts = MAX_ATTEMPTS if max_attempts is None else int(max_attempts)
     sign, mu = np.sign(theta_hat), np.log(np.abs(theta_hat))
-    lo, hi = cfg.lower, cfg.upper
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    out = np.empty((int(n), p))
-    got = attempts = unstable = outside = run = 0
-    while got < n:
-        Z = rng.standard_normal((_BLOCK, p))
-        th = sign * np.exp(mu + np.linalg.solve(R, Z.T).T)
-        inbox = np.all((th >= lo) & (th <= hi), axis=1)
-        for k in range(_BLOCK):
-            attempts += 1
-            if not inbox[k]:
-                outside += 1
-                run += 1
-            elif not model.is_stable(th[k]):
-                unstable += 1
-                run += 1
-            else:
-                out[got] = th[k]
-                got, run = got + 1, 0
-                if got == n:
-                    break
-            if run >= max_attempts:
-                raise PopulationError(
-                    f"posterior of model {cfg.name!r}: sample {got + 1} of {n}: no draw in the "
-                    f"box with a stable closed loop in {max_attempts} draws ({outside} outside "
-                    f"the box, {unstable} unstable so far); the recorded trials leave the "
-                    "parameters too uncertain for a posterior-robust design")
+
+    def fail(got, outside, unstable):
+        return (f"posterior of model {cfg.name!r}: sample {got + 1} of {n}: no draw in the "
+                f"box with a stable closed loop in {max_attempts} draws ({outside} outside "
+                f"the box, {unstable} unstable so far); the recorded trials leave the "
+                "parameters too uncertain for a posterior-robust design")
+
+    (out,), attempts, unstable, outside = rejection_draws(
+        rng, int(n), p, lambda Z: (sign * np.exp(mu + np.linalg.solve(R, Z.T).T),),
+        cfg.lower, cfg.upper, model.is_stable, max_attempts, fail)
     log_std = np.sqrt(np.diag(posterior_cov(F_rel)))
     log.info("posterior: %d sample(s), %d of %d draws rejected (%d unstable, %d outside the "
              "box)", n, attempts - n, attempts, unstable, outside)
