@@ -290,18 +290,25 @@ def test_study_errors_of_the_population_fields(tmp_path):
         d["lab_prior"] = {"measured": {"H": {"std": 0.01}}}
     p = _study_with(tmp_path, nominal_truth)
     _expect(p, "lab_prior.measured.H.value", "is missing", loader=load_study)
-    p = _study_with(tmp_path, lambda d: d.update(
-        lab_prior={"measured": {"Z": {"value": 1.0, "std": 0.01}}}))
-    _expect(p, "lab_prior.measured.Z", "unknown quantity", loader=load_study)
-    p = _study_with(tmp_path, lambda d: d.update(
-        lab_prior={"measured": {"H": {"value": 1.7, "std": 0.0}}}))
-    _expect(p, "lab_prior.measured.H.std", "outside the allowed range", loader=load_study)
-    p = _study_with(tmp_path, lambda d: d.update(
-        lab_prior={"values": {"K9": {"value": 1.0, "cv": 0.1}}}))
-    _expect(p, "lab_prior.values.K9", "not an estimated parameter", loader=load_study)
-    p = _study_with(tmp_path, lambda d: d.update(
-        lab_prior={"values": {"tau": {"value": 0.9, "cv": 0.1}}}))
-    _expect(p, "lab_prior.values.tau.value", "outside the allowed range", loader=load_study)
+
+
+BAD_LAB_PRIORS = [
+    ("unknown quantity", {"measured": {"Z": {"value": 1.0, "std": 0.01}}},
+     ["lab_prior.measured.Z", "unknown quantity"]),
+    ("zero std", {"measured": {"H": {"value": 1.7, "std": 0.0}}},
+     ["lab_prior.measured.H.std", "outside the allowed range"]),
+    ("unknown parameter", {"values": {"K9": {"value": 1.0, "cv": 0.1}}},
+     ["lab_prior.values.K9", "not an estimated parameter"]),
+    ("value outside the box", {"values": {"tau": {"value": 0.9, "cv": 0.1}}},
+     ["lab_prior.values.tau.value", "outside the allowed range"]),
+]
+
+
+@pytest.mark.parametrize("name,section,fragments", BAD_LAB_PRIORS,
+                         ids=[b[0] for b in BAD_LAB_PRIORS])
+def test_bad_lab_prior_names_file_and_field(tmp_path, name, section, fragments):
+    _expect(_study_with(tmp_path, lambda d: d.update(lab_prior=section)), *fragments,
+            loader=load_study)
 
 
 def test_a_subject_of_the_population_gets_its_own_measured_prior(tmp_path):
