@@ -128,16 +128,20 @@ def test_shipped_populations_reject_at_most_5_percent_and_keep_their_margin(path
 
 
 def test_held_parameters_and_a_restricted_study_model(seated):
-    """A study estimating a subset gets that subset of each drawn subject, and a held
-    parameter's own draw does not change the others'."""
+    """A study estimating a subset gets that subset of each accepted draw: every subject is
+    a candidate of the same stream of normals, in stream order, restricted to its columns,
+    and its quantities are that candidate's."""
     full = seated.config
     sub = full.restrict(["K1", "l2", "tau"])
-    d_full = draw_population(full, 3, 5, max_attempts=1000)
     d_sub = draw_population(sub, 3, 5, max_attempts=1000)
-    # the same normals: where both accept the same attempt the values agree
     assert d_sub.theta.shape == (3, 3)
-    if d_full.attempts == d_sub.attempts:
-        np.testing.assert_allclose(d_sub.theta, d_full.theta[:, [0, 8, 9]])
+    pop = full.population
+    Z = np.random.default_rng(5).standard_normal((d_sub.attempts, 3 + 11))
+    lq = pop.log_quantities(Z[:, :3])
+    cand = pop.theta(lq, Z[:, 3:])[:, [0, 8, 9]]
+    rows = [int(np.flatnonzero(np.all(cand == t, axis=1))[0]) for t in d_sub.theta]
+    assert rows == sorted(rows) and rows[-1] == d_sub.attempts - 1
+    np.testing.assert_array_equal(lq[rows], d_sub.log_quantities)
 
 
 # ------------------------------------------------------------------ the lab's prior
