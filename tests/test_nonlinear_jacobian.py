@@ -91,3 +91,25 @@ def test_limit_rows_follow_the_subject_better_than_the_linear_model(setup):
         err_lin = np.linalg.norm(G[name][k] - ref) / np.linalg.norm(ref)
         assert err_nl < 0.02 and err_nl < 0.25 * err_lin, (name, err_nl, err_lin)
     assert nl.jacobian_rows == 2 * ks.size
+
+
+def test_jacobian_engine_is_built_once_per_model_file(setup):
+    """The safety cover builds one closed loop per subject from the same model file; they
+    share one row-Jacobian engine (each build costs seconds), and the rows it gives a
+    subject are those of an engine built for that subject's own closed loop."""
+    from oed.design.nonlinear_limits import jacobian_engine
+    from oed.model.closed_loop import build_model
+    study, _, model, theta, u = setup
+    other = build_model(study.model)                 # a second closed loop, same file
+    assert other is not model and other.config is model.config
+    assert jacobian_engine(other, N, 0.1) is jacobian_engine(model, N, 0.1)
+    assert jacobian_engine(model, N + 1, 0.1) is not jacobian_engine(model, N, 0.1)
+    theta2 = theta * 1.05
+    nl = NonlinearOutputs(study.model, theta2, 0.1, {"a2": 0.26})   # from the file
+    st = nl.evaluate(u)
+    ks = np.array([3, 17, 30])
+    shared = nl.jacobian(u, st, {"a2": ks})["a2"]
+    own = NonlinearPredictor(nl.subject.model, N, 0.1, compile=False)
+    ref = own.input_jacobian_rows(theta2, u, np.full(ks.size, list(model.outputs).index("a2")),
+                                  ks)
+    np.testing.assert_allclose(shared, ref, rtol=1e-10, atol=1e-12)

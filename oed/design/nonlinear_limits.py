@@ -75,19 +75,22 @@ class NonlinearState:
     samples: dict | None = None
 
 
-#: one predictor per (closed loop, N, T): its compiled row-Jacobian function serves every
-#: theta (the design's, each robust sample's), so it is built and compiled once
+#: one predictor per (model file, N, T): its compiled row-Jacobian function serves every
+#: theta (the design's, each robust sample's, each safety-cover subject's), so it is built
+#: and compiled once, whichever of the closed loops built from that model file asks for it
 _ENGINES: dict = {}
 
 
 def jacobian_engine(model, N: int, T: float) -> NonlinearPredictor:
     """The :class:`~oed.experiment.predictor.NonlinearPredictor` that differentiates the
-    limited outputs of ``model`` (a ClosedLoopModel) at N samples of T s, built once."""
-    key = (id(model), int(N), float(T))
+    limited outputs of ``model`` (a ClosedLoopModel) at N samples of T s, built once per
+    model configuration (closed loops built from the same ModelConfig share it)."""
+    config = model.config
+    key = (id(config), int(N), float(T))
     hit = _ENGINES.get(key)
-    if hit is None or hit[0] is not model:
-        hit = (model, NonlinearPredictor(model, int(N), float(T), substeps=DEFAULT_SUBSTEPS,
-                                         compile=compile_default()))
+    if hit is None or hit[0] is not config:
+        hit = (config, NonlinearPredictor(model, int(N), float(T), substeps=DEFAULT_SUBSTEPS,
+                                          compile=compile_default()))
         _ENGINES[key] = hit
     return hit[1]
 
