@@ -67,11 +67,12 @@ $(OUT)/sequential/summary.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
 # PRTS and multisine, the local designs (nominal, each subject's theta_hat), the robust
 # designs and the prelim-then-robust route, 3 noisy trials per subject and design.
 # POP_FLAGS: the shared designs stop after 60 iterations and the runs that start from
-# another design (per-subject designs, the covers' later rounds) after 20, where the
-# criterion has settled to 0.5 % and 0.2 %; each subject's posterior cover has 20 draws
+# another design (per-subject designs, the covers' later rounds) after 10 (a subject's
+# criterion at its truth within 2 % of 20 iterations', at 0.72 of the time); each
+# subject's posterior cover has 20 draws
 SUBJECTS ?= 50
 POP_TRIALS ?= 3
-POP_FLAGS ?= --design-iterations 60 --restart-iterations 20 --route-cover 20
+POP_FLAGS ?= --design-iterations 60 --restart-iterations 10 --route-cover 20
 population: $(OUT)/population/summary.json
 $(OUT)/population/summary.json: $(STAMP) $(STUDY) $(MODEL) $(SRC)
 	MPLBACKEND=Agg $(OED) population $(STUDY) --subjects $(SUBJECTS) --trials $(POP_TRIALS) \
