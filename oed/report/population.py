@@ -141,8 +141,9 @@ def population_readme(summary: dict, names, command: str) -> str:
     s = summary["designs"]
     DESIGNS = list(s)
     st = summary["settings"]
+    drawn = f"CV {st['cv']}" if st.get("cv") else st.get("population", "the prior")
     lines = [f"# Population comparison of {st['study']}", "",
-             f"`{command}`: {st['subjects']} virtual subjects (CV {st['cv']}, seed "
+             f"`{command}`: {st['subjects']} virtual subjects ({drawn}, seed "
              f"{st['seed']}), {st['prelim_trials']} prelim PRBS trials each (joint fit from "
              f"the nominal), {st['trials']} noisy trials per subject and input (fits started "
              f"at the subject's theta_hat); wall time {st['wall_seconds']:.0f} s with "
