@@ -1,8 +1,9 @@
 # yaml-language-server: $schema=../schemas/study.schema.json
 # The paper's reproduction: the case study of Priess et al. 2015 (J. Dyn. Sys., Meas.,
-# Control), numbers pinned in shared/spec/study-priess2015.md, with the nominal subject and
-# no motor noise. Identical to studies/priess2015.yaml (the reference study) but for
-# trials.truth and trials.motor_noise, so that the paper's reproduction stays comparable.
+# Control; the numbers its supplement leaves open are stated in docs/seated-balance.md),
+# with the nominal subject and no motor noise. Identical to studies/priess2015.yaml (the
+# reference study) but for trials.truth and trials.motor_noise, so that the paper's
+# reproduction stays comparable.
 name: priess2015-nominal
 model: ../models/seated_balance.yaml
 experiment:

@@ -1,6 +1,6 @@
 """Output-error maximum-likelihood estimation of theta inside its box.
 
-Model and noise (shared/spec/seated-balance-model.md): for trial ``j`` with
+Model and noise (the seated-balance model, docs/seated-balance.md): for trial ``j`` with
 input ``u_j`` (N samples, x0 = 0) the measured angles are
 
     y_jk = yhat_k(theta; u_j) + e_jk,   e_jk ~ N(0, Sigma) i.i.d.,  k = 1..N,
