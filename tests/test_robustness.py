@@ -322,6 +322,14 @@ def _group(pgid: int) -> list:
     return out
 
 
+def _ignores(pid: int, sig) -> bool:
+    """Whether process ``pid`` ignores ``sig`` (its SigIgn mask in /proc)."""
+    for line in (Path("/proc") / str(pid) / "status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            return bool(int(line.split()[1], 16) >> (int(sig) - 1) & 1)
+    return False
+
+
 def _poll(predicate, timeout: float, step: float = 0.02) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -342,9 +350,13 @@ def test_trials_workers_end_with_their_parent(tmp_path, sig, status):
     command to end."""
     root = tmp_path / "res"
     legacy_design(root)
+    # the command as a shell starts it: SIGINT at its default, whatever disposition this
+    # test process inherited (an ignored SIGINT is inherited through exec, and Python then
+    # leaves Ctrl-C ignored, as it should for a job started with SIGINT ignored)
     p = subprocess.Popen([PYTHON, "-m", "oed", "trials", str(SMALL), "--results", str(root),
                           "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         cwd=REPO, start_new_session=True)
+                         cwd=REPO, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     delay = random.uniform(0.0, 1.5)
     try:
         # 2 workers + the resource tracker
@@ -352,6 +364,8 @@ def test_trials_workers_end_with_their_parent(tmp_path, sig, status):
         time.sleep(delay)
         kids = _children(p.pid)
         assert len(kids) >= 2, f"the pool did not start (rc {p.poll()})"
+        if sig == signal.SIGINT:
+            assert not _ignores(p.pid, sig), "the command ignores SIGINT"
         os.kill(p.pid, sig)
         p.wait(timeout=120)              # the command itself (TERM, INT: after its cleanup)
         ended = time.monotonic()
