@@ -1,4 +1,5 @@
 """Multistart of the design, and the design block's new study fields."""
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,108 @@ def test_design_fields_load(tmp_path):
 def test_bad_design_fields(tmp_path, field, value, pattern):
     with pytest.raises(ConfigError, match=r"bad\.yaml: " + pattern):
         load_study(_study_with(tmp_path, **{field: value}))
+
+
+# --------------------------------------------------------------------------- early stop
+class _Scripted:
+    """A stand-in for a design problem: ``with_start`` keeps the start's index."""
+
+    def __init__(self, index=None):
+        self.index = index
+
+    def with_start(self, u):
+        return _Scripted(int(u[0]))
+
+
+def _scripted_solve(curves, max_iterations):
+    """A solver whose J after iteration i is ``curves[start](i)``; it calls the monitor as
+    :func:`successive_qp` does and records where it stopped."""
+    from oed.design.scp import DesignResult
+
+    def solve(problem, options, monitor=None):
+        k, status, it = problem.index, "max_iterations", 0
+        if monitor is None:
+            def monitor(*_):
+                return None
+        monitor(0, curves[k](0), False)
+        for it in range(1, max_iterations + 1):
+            stop = monitor(it, curves[k](it), it == max_iterations)
+            if stop:
+                status = stop
+                break
+        J = curves[k](it)
+        return DesignResult(u=np.full(3, float(k)), J=J, J0=-1.0, trace_F=-J, trace_F0=1.0,
+                            iterations=it, seconds=0.0, status=status, solver="scripted",
+                            max_violation={"input": 0.0})
+    return solve
+
+
+@pytest.mark.parametrize("workers", [1, 3])
+def test_early_stop_gives_up_a_start_that_cannot_catch_up(workers):
+    m = 20
+    curves = [lambda i: -10.0 - i,            # start 0: the pace
+              lambda i: -5.0 - 0.1 * i,       # trails, slowly: given up at iteration 5
+              lambda i: -10.0 - 2.0 * i,      # ahead: never given up
+              lambda i: -10.0 - 2.0 * i]      # level with the best: may still beat it
+    opts = SCPOptions(max_iterations=m, optimality_tolerance=1e-6, early_stop=True)
+    starts = [(f"s{k}", np.full(3, float(k))) for k in range(4)]
+    res = run_multistart(_Scripted(), _scripted_solve(curves, m), opts, starts,
+                         workers=workers)
+    ms = res.multistart
+    # start 1 at iteration 5: J = -5.5, at most 0.1 x 15 = 1.5 to gain; start 0 is at -15
+    assert ms["iterations"] == [m, 5, m, m]
+    assert ms["status"] == ["max_iterations", "outpaced", "max_iterations", "max_iterations"]
+    assert ms["early_stop"] is True and ms["best"] == 2
+    # the projection is the largest recent decrease times the iterations left: a start
+    # that slows down is judged by its recent pace, not by its first steps
+    fast_then_slow = [lambda i: -10.0 - i,
+                      lambda i: -20.0 * min(i, 3) / 3 - 0.01 * max(i - 3, 0)]
+    res = run_multistart(_Scripted(), _scripted_solve(fast_then_slow, m), opts,
+                         starts[:2], workers=workers)
+    # iteration 5: decreases 6.67, 6.67, 6.67, 0.01, 0.01 -> still 6.67 x 15 to gain;
+    # iteration 8: the last five are 0.01 each, J = -20.05 - 0.15 > -18 - 18e-6 -> kept;
+    # start 0 passes it at iteration 11 (-21 < -20.08 - 0.09)
+    its = res.multistart["iterations"]
+    J1 = [fast_then_slow[1](i) for i in range(m + 1)]
+    stop = next(i for i in range(8, m + 1)
+                if J1[i] - 0.01 * (m - i) > (-10.0 - i) * (1 - 1e-6))
+    assert its == [m, stop] and res.multistart["status"][1] == "outpaced"
+
+
+def test_without_early_stop_every_start_runs_its_budget():
+    m = 12
+    curves = [lambda i: -10.0 - i, lambda i: -5.0 - 0.1 * i]
+    starts = [(f"s{k}", np.full(3, float(k))) for k in range(2)]
+    opts = SCPOptions(max_iterations=m, optimality_tolerance=1e-6)
+    res = run_multistart(_Scripted(), _scripted_solve(curves, m), opts, starts, workers=1)
+    assert res.multistart["iterations"] == [m, m] and res.multistart["early_stop"] is False
+
+
+@pytest.mark.slow
+def test_early_stop_is_independent_of_the_worker_count(setup):
+    study, problem = setup
+    starts = prbs_starts(problem, study.prbs, 3)
+    # a fixed step bound: the starts move slowly, the trailing ones are given up
+    opts = SCPOptions(max_iterations=30, adaptive_step=False, optimality_tolerance=1e-9,
+                      early_stop=True)
+    one = run_multistart(problem, successive_qp, opts, starts, workers=1)
+    two = run_multistart(problem, successive_qp, opts, starts, workers=2)
+    assert np.array_equal(one.u, two.u)
+    for key in ("ratios", "iterations", "status"):
+        assert one.multistart[key] == two.multistart[key]
+    assert one.multistart["status"][0] != "outpaced"
+    assert "outpaced" in one.multistart["status"]
+    plain = run_multistart(problem, successive_qp, replace(opts, early_stop=False), starts,
+                           workers=1)
+    # a start the rule keeps runs exactly as without it
+    for k, status in enumerate(one.multistart["status"]):
+        if status != "outpaced":
+            assert one.multistart["ratios"][k] == plain.multistart["ratios"][k]
+
+
+def test_early_stop_field_loads(tmp_path):
+    d = load_study(_study_with(tmp_path, multistart=3, multistart_early_stop=True)).design
+    assert d.multistart_early_stop is True and SCPOptions.from_config(d).early_stop is True
+    assert load_study(SMALL).design.multistart_early_stop is False
+    with pytest.raises(ConfigError, match=r"bad\.yaml: field 'design\.multistart_early_stop'"):
+        load_study(_study_with(tmp_path, multistart_early_stop="soon"))

@@ -119,6 +119,8 @@ class DesignConfig:
     nonlinear_check: bool = True
     #: robust design over the study's prior (oed.design.robust); None: the local design
     robust: "RobustConfig | None" = None
+    #: stop a start that cannot beat the starts before it (oed.design.multistart)
+    multistart_early_stop: bool = False
 
 
 @dataclass(frozen=True)
@@ -558,6 +560,8 @@ STUDY = Section("study", "oed study file", (
         _num("max_step_bound", "largest adaptive step bound (at most 2 input_limit)",
              "the input's unit", default=OPTIONAL, lo=0.0, lo_open=True),
         _int("multistart", "starts of the design", default=1, lo=1, hi=64),
+        _bool("multistart_early_stop", "stop a start that cannot beat the starts before it",
+              default=False),
         Field("output_margin", "any_of", "room kept inside the output limits",
               doc="one margin for every limited output, or {output: margin}; each less "
                   "than its limit", default=OPTIONAL,
@@ -753,13 +757,14 @@ def _design(d: Reader, N: int, criterion: str, b: Reader, amplitude: float,
     max_step = d.number("max_step_bound", default=min(max(4.0, step), 2.0 * input_limit),
                         lo=min(step, 2.0 * input_limit), hi=2.0 * input_limit, lo_open=False)
     starts = d.integer("multistart")
+    early = d.boolean("multistart_early_stop")
     margins = _output_margin(d, limits)
     nonlinear_check = d.boolean("nonlinear_check")
     robust = _robust(d) if d.has("robust") else None
     d.done()
     return DesignConfig(criterion, solver, input_limit, limits, beta, gamma, max_lag, step, stop,
                         maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts, margins,
-                        nonlinear_check, robust)
+                        nonlinear_check, robust, multistart_early_stop=early)
 
 
 def _trials(t: Reader, model: ModelConfig, full: ModelConfig) -> TrialsConfig:

@@ -12,10 +12,26 @@ the autocorrelation reference and as the denominator of the ratio.
 Each run is single-threaded and independent, so the best design (largest
 trace F ratio, ties to the lower start index) is the same for any number of
 worker processes; with more than one worker the runs are forked processes.
+
+Early stop (``early_stop=True``, a study's ``design.multistart_early_stop``):
+after each accepted iteration i >= :data:`PACE_WINDOW`, start k is compared
+with the starts before it *at the same iteration* (or at their last, if they
+stopped sooner): if even its largest recent decrease of J per iteration,
+kept up for every iteration its budget has left, would not take it below the
+best of them by ``optimality_tolerance`` (relative), it stops with status
+``outpaced``.  An earlier start's J only falls, so the comparison is with a
+value the best start has already reached.  Start 0 never stops early; start
+k waits, if need be, until the earlier starts have reached iteration i, so
+the decisions -- and every result -- are the same for any number of workers.
+The rule is a projection, not a bound: a start it stops could in principle
+have sped up again and won.  It pays where the starts outnumber the workers
+(a start that cannot win gives its core to the next); with a worker per
+start the wall time is the slowest useful start's either way.
 """
 from __future__ import annotations
 
 import logging
+import multiprocessing as mp
 import time
 
 import numpy as np
@@ -24,9 +40,17 @@ from oed.experiment.signals import prbs
 from oed.parallel import default_workers, fork_map
 from oed.design.problem import DesignProblem
 
-__all__ = ["prbs_starts", "run_multistart"]
+__all__ = ["prbs_starts", "run_multistart", "PACE_WINDOW"]
 
 log = logging.getLogger(__name__)
+
+#: Early stop: the accepted iterations whose decreases of J project a start's remaining
+#: gain (their largest, times the iterations its budget has left), and the first
+#: iteration at which a start may be stopped.
+PACE_WINDOW = 5
+
+#: Seconds between two looks of a start at the earlier starts' progress.
+_POLL = 0.002
 
 
 def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
@@ -60,8 +84,58 @@ def prbs_starts(problem: DesignProblem, prbs_config, count: int) -> list:
     return starts
 
 
+class _Pace:
+    """The starts' J after each accepted iteration, shared with forked workers.
+
+    Parameters
+    ----------
+    starts : int, number of starts
+    max_iterations : int, the budget of every start
+    tolerance : float, relative margin by which a start must be able to beat the best
+    """
+
+    def __init__(self, starts: int, max_iterations: int, tolerance: float):
+        self.n, self.m, self.tol = starts, int(max_iterations), float(tolerance)
+        # lock-free shared memory (fork inherits it): one writer per row
+        self.J = np.frombuffer(mp.RawArray("d", starts * (self.m + 1)), dtype=float)
+        self.J = self.J.reshape(starts, self.m + 1)
+        self.last = np.frombuffer(mp.RawArray("l", starts), dtype=np.int64)
+        self.done = np.frombuffer(mp.RawArray("b", starts), dtype=np.int8)
+        self.J[:] = np.nan
+        self.last[:] = -1
+
+    def monitor(self, k: int):
+        """The callback of start k: ``monitor(it, J, final) -> 'outpaced' or None``."""
+        def watch(it: int, J: float, final: bool = False):
+            if it > self.m:
+                return None
+            self.J[k, it] = J
+            self.last[k] = it               # written after its value
+            if final or k == 0 or it < PACE_WINDOW:
+                return None
+            while not all(self.done[j] or self.last[j] >= it for j in range(k)):
+                time.sleep(_POLL)
+            seen = [self.J[j, min(it, self.last[j])] for j in range(k) if self.last[j] >= 0]
+            if not seen:
+                return None
+            best = min(seen)
+            own = self.J[k, it - PACE_WINDOW:it + 1]
+            gain = max(float(np.max(own[:-1] - own[1:])), 0.0) * (self.m - it)
+            if J - gain > best - self.tol * abs(best):
+                log.info("multistart: start %d stopped at iteration %d: J %.6g, at most %.3g "
+                         "to gain in %d iterations, start(s) before it at %.6g", k, it, J,
+                         gain, self.m - it, best)
+                return "outpaced"
+            return None
+        return watch
+
+    def finished(self, k: int) -> None:
+        """Start k will publish no more iterations."""
+        self.done[k] = 1
+
+
 def run_multistart(problem: DesignProblem, solve, options, starts: list,
-                   workers: int | None = None):
+                   workers: int | None = None, early_stop: bool | None = None):
     """Run ``solve(problem_from_start, options)`` from every start; the best result, annotated.
 
     Parameters
@@ -70,18 +144,37 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
     solve : callable(DesignProblem, options) -> DesignResult (successive_qp or solve_qcqp)
     starts : list of (label, u (N,)) from :func:`prbs_starts`
     workers : processes (default :func:`oed.parallel.default_workers`); 1 runs here
+    early_stop : bool or None
+        Stop a start that cannot beat the starts before it (module docstring);
+        ``solve`` must take ``monitor=`` (:func:`.scp.successive_qp` does) and
+        ``options`` must have ``max_iterations`` and ``optimality_tolerance``.
+        None: ``options.early_stop`` (:class:`.scp.SCPOptions`; False for options
+        without it, e.g. Ipopt's).
 
     Returns
     -------
     DesignResult of the best start, with ``multistart`` = {starts, labels,
-    ratios, iterations, seconds, best, best_label, ratio_min, ratio_max,
-    spread, wall_seconds, workers}
+    ratios, iterations, seconds, status, max_violation, best, best_label,
+    ratio_min, ratio_max, spread, wall_seconds, workers, early_stop}
     """
     t0 = time.perf_counter()
     workers = default_workers() if workers is None else int(workers)
     workers = max(1, min(workers, len(starts)))
-    results = fork_map(lambda i: solve(problem.with_start(starts[i][1]), options),
-                       len(starts), workers)
+    if early_stop is None:
+        early_stop = bool(getattr(options, "early_stop", False))
+    if early_stop and len(starts) > 1:
+        pace = _Pace(len(starts), options.max_iterations, options.optimality_tolerance)
+
+        def run(i):
+            try:
+                return solve(problem.with_start(starts[i][1]), options, monitor=pace.monitor(i))
+            finally:
+                pace.finished(i)
+    else:
+        def run(i):
+            return solve(problem.with_start(starts[i][1]), options)
+    # tasks go to the workers in start order, so the starts a start waits for have begun
+    results = fork_map(run, len(starts), workers)
     ratios = [r.ratio for r in results]
     best = max(range(len(results)), key=lambda i: (ratios[i], -i))
     res = results[best]
@@ -92,7 +185,8 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
         "max_violation": [max(r.max_violation.values()) for r in results],
         "best": best, "best_label": starts[best][0], "ratio_min": min(ratios),
         "ratio_max": max(ratios), "spread": max(ratios) - min(ratios),
-        "wall_seconds": time.perf_counter() - t0, "workers": workers}
+        "wall_seconds": time.perf_counter() - t0, "workers": workers,
+        "early_stop": bool(early_stop)}
     log.info("multistart (%d starts, %d workers): ratios %s; best %s (%.4g), %.2f s",
              len(starts), workers, ", ".join(f"{x:.4g}" for x in ratios), starts[best][0],
              ratios[best], res.multistart["wall_seconds"])

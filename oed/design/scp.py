@@ -107,6 +107,8 @@ class SCPOptions:
         round-off never crosses a true limit (acceptance is checked exactly);
         None: the backend's own (see :data:`.qp.subproblem.QP_BACKENDS`)
     max_shrinks : halvings of the radius tried before giving up at an iterate
+    early_stop : in a multistart, stop a start that cannot beat the starts before it
+        (:func:`.multistart.run_multistart`); no effect on a single run
     """
 
     solver: str = "dual"
@@ -120,6 +122,7 @@ class SCPOptions:
     prox: float = 1e-3
     margin: float | None = None
     max_shrinks: int = 30
+    early_stop: bool = False
 
     def __post_init__(self):
         if self.stop_rule not in ("optimality", "relative_change"):
@@ -133,7 +136,8 @@ class SCPOptions:
                    stop_rule=design.stop_rule, stop_tolerance=design.stop_tolerance,
                    optimality_tolerance=design.optimality_tolerance,
                    adaptive_step=design.adaptive_step, max_step_bound=design.max_step_bound,
-                   max_iterations=design.max_iterations)
+                   max_iterations=design.max_iterations,
+                   early_stop=design.multistart_early_stop)
 
     @classmethod
     def paper(cls, **kw) -> "SCPOptions":
@@ -189,7 +193,8 @@ class DesignResult:
         """True only for the first-order optimality stop (status ``converged``): the
         criticality measure held to the tolerance, with the nonlinear loop's Jacobian on
         the rows near activity when the outputs are checked on it.  ``stalled``,
-        ``step_too_small`` and ``max_iterations`` are failures to converge."""
+        ``step_too_small`` and ``max_iterations`` are failures to converge, and
+        ``outpaced`` (a multistart's early stop) is a start given up."""
         return self.status == "converged"
 
     def summary(self) -> dict:
@@ -208,7 +213,7 @@ SOC_TRUST = 2.0
 
 
 def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
-                  progress=None) -> DesignResult:
+                  progress=None, monitor=None) -> DesignResult:
     """Run the successive convex QP from ``problem.u0``.
 
     Parameters
@@ -217,6 +222,10 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     options : SCPOptions
     progress : callable(row: dict, u: ndarray) or None
         Called after every accepted iterate with its history row and input.
+    monitor : callable(iteration: int, J: float, final: bool) -> str or None, or None
+        Called at the start (iteration 0) and after every accepted iterate
+        (``final``: the run stops there anyway); a string returned stops the
+        run with that status (the multistart's early stop, :mod:`.multistart`).
 
     Returns
     -------
@@ -224,7 +233,7 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     """
     opt = options or SCPOptions()
     with single_threaded_blas():
-        return _Run(problem, opt, progress).run()
+        return _Run(problem, opt, progress, monitor).run()
 
 
 @dataclass
@@ -311,11 +320,13 @@ class _Run:
     problem : DesignProblem
     opt : SCPOptions
     progress : callable(row, u) or None
+    monitor : callable(it, J, final) -> str or None, or None
     """
 
-    def __init__(self, problem: DesignProblem, opt: SCPOptions, progress):
+    def __init__(self, problem: DesignProblem, opt: SCPOptions, progress, monitor=None):
         problem.check_start()
         self.problem, self.opt, self.progress = problem, opt, progress
+        self.monitor = monitor
         self.cons = cons = problem.constraints
         self.t0 = time.perf_counter()
         u = problem.u0.copy()
@@ -350,6 +361,8 @@ class _Run:
     def run(self) -> DesignResult:
         """Iterate until a stop rule holds; the result at the last accepted iterate."""
         status, it = "max_iterations", 0
+        if self.monitor is not None:
+            self.monitor(0, self.x.J, False)
         for it in range(1, self.opt.max_iterations + 1):
             cand, radius, converged = self.iteration(it)
             if cand is None:
@@ -360,6 +373,9 @@ class _Run:
                 break
             rel = self.accept(it, cand, radius)
             stop = self.stop(rel, converged)
+            if self.monitor is not None:
+                final = stop is not None or it == self.opt.max_iterations
+                stop = self.monitor(it, self.x.J, final) or stop
             if stop is not None:
                 status = stop
                 break
