@@ -113,3 +113,22 @@ def test_jacobian_engine_is_built_once_per_model_file(setup):
     ref = own.input_jacobian_rows(theta2, u, np.full(ks.size, list(model.outputs).index("a2")),
                                   ks)
     np.testing.assert_allclose(shared, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_shifted_rows_keep_the_iterate_feasible_beyond_the_limit():
+    """A shift taken from a rejected candidate can put the modelled y at the iterate beyond
+    the limit; the row then may only not move outwards, so d = 0 stays feasible."""
+    from oed.design.constraints import OutputLimit
+
+    N = 6
+    G = np.tril(np.ones((N, N))) * 0.1
+    c = OutputLimit("a1", G, 0.24)
+    u = np.zeros(N)
+    shift = np.array([0.0, 0.2, -0.2404, 0.2403, 0.239, -0.1])
+    _, lo, hi = c.all_rows(u, 1.0, 0.0, shift=shift, tighten=1e-3)
+    assert np.all(lo <= 0.0) and np.all(hi >= 0.0)
+    # beyond the limit: the bound is the modelled value itself (no step outwards)
+    assert lo[2] == 0.0 and hi[3] == 0.0
+    # within the tightened limit: the tightened bound; between it and the limit: |y|
+    assert hi[1] == pytest.approx(0.24 - 1e-3 - 0.2)
+    assert hi[4] == 0.0

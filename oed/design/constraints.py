@@ -110,14 +110,16 @@ class OutputLimit:
         tighten : float >= 0
             Subtracted from the limit (output unit).  A row that the tightened
             limit would put beyond ``|y_i(u) + shift_i|`` keeps that value as its
-            bound (it must not move outwards), so that d = 0 stays feasible.
+            bound (it must not move outwards), so that d = 0 stays feasible -- also
+            where the shifted model puts y beyond the limit itself (a shift taken
+            from a rejected candidate can; the iterate itself was checked exactly).
         """
         y = self.values(u)
         if shift is not None:
             y = y + shift
         L = self.limit * (1.0 - margin)
         if tighten > 0.0:
-            L = np.maximum(L - tighten, np.minimum(np.abs(y), L))
+            L = np.maximum(L - tighten, np.abs(y))
         keep = np.abs(y) + radius * self._norm1 > L
         return self.G, np.where(keep, -L - y, -np.inf), np.where(keep, L - y, np.inf)
 

@@ -477,7 +477,7 @@ class _Run:
             # the rows aim at (1 - ROW_GAMMA) L less the back-off, the check accepts up to L;
             # a row already beyond that target may only not move outwards (d = 0 feasible)
             L = c.limit * (1.0 - self.margin)
-            L = np.maximum(L - x.backoff[c.name] - ROW_GAMMA * c.limit, np.minimum(np.abs(y), L))
+            L = np.maximum(L - x.backoff[c.name] - ROW_GAMMA * c.limit, np.abs(y))
             A[o:o + ks.size] = J
             lo[o:o + ks.size], hi[o:o + ks.size] = -L - y, L - y
             flo[offset[c.name] + ks], fhi[offset[c.name] + ks] = -np.inf, np.inf
