@@ -9,9 +9,10 @@ The design solvers run in two settings: ``paper`` (fixed step bound 0.5 Nm,
 stop on the relative change of J below E_stop = 1e-3, as in the paper) and
 ``default`` (the study's: optimality stop rule, adaptive step bound).  The
 growth exponent is the least-squares slope of log(time per iteration)
-against log N.  The ``ipopt`` section runs the reference study's design as
-``oed design`` does and the Ipopt baseline from the same starts, both on the
-nonlinear output limits, at the nominal and at the preliminary theta_hat.
+against log N.  The ``ipopt`` section runs the reference study's design with the
+T criterion (the QCQP baseline's) as ``oed design`` does and the Ipopt baseline
+from the same starts, both on the nonlinear output limits, at the nominal and
+at the preliminary theta_hat.
 
     python benchmarks/run.py [--quick] [--cap SECONDS] [--sizes N ...] [--only SECTION]
 """
@@ -32,17 +33,20 @@ ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "studies" / "priess2015.yaml"
 
 
-def study_for(N: int, tmpdir: Path) -> Path:
-    """The reference study at another length: max_lag = N/2, a PRBS register long enough."""
+def study_for(N: int, tmpdir: Path, criterion: str | None = None) -> Path:
+    """The reference study at another length: max_lag = N/2, a PRBS register long enough
+    (and another criterion, if given)."""
     data = yaml.safe_load(STUDY.read_text())
     data["name"] = f"bench{N}"
+    if criterion is not None:
+        data["information"]["criterion"] = criterion
     data["model"] = str(ROOT / "models" / "seated_balance.yaml")
     data["experiment"]["N"] = N
     clock = data["baseline"]["clock_period"]
     data["baseline"]["register_bits"] = max(data["baseline"]["register_bits"],
                                             math.ceil(math.log2(N / clock + 1)))
     data["design"]["autocorrelation"]["max_lag"] = N // 2
-    path = tmpdir / f"bench{N}.yaml"
+    path = tmpdir / f"bench{N}{criterion or ''}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -287,17 +291,19 @@ def _design_section(args, sizes: list, studies: dict) -> None:
 
 
 def _nonlinear_baseline_section(args) -> None:
-    """The successive QP against Ipopt on the same nonlinear-limit problem (reference study,
-    N = 300), at the nominal and at the preliminary theta_hat."""
+    """The successive QP against Ipopt on the same nonlinear-limit problem (the reference
+    study with the T criterion, the QCQP's, N = 300), at the nominal and at the
+    preliminary theta_hat."""
     print()
-    print(f"== successive QP vs Ipopt on the nonlinear output limits (reference study at "
-          f"N = {args.ipopt_n}, multistart as `oed design`; cap {args.ipopt_cap:g} s per "
-          f"theta) ==")
+    print(f"== successive QP vs Ipopt on the nonlinear output limits (reference study, T "
+          f"criterion, N = {args.ipopt_n}, multistart as `oed design`; cap "
+          f"{args.ipopt_cap:g} s per theta) ==")
     print(f"{'theta':>9} {'method':>6} {'wall(s)':>8} {'ratio':>7} {'iters per start':>16} "
           f"{'VS viol':>8}  status")
     theta_hat = ROOT / "results" / "priess2015" / "prelim" / "theta_hat.json"
     with tempfile.TemporaryDirectory() as tmp:
-        study = STUDY if args.ipopt_n == 300 else study_for(args.ipopt_n, Path(tmp))
+        # the QCQP baseline is the paper's T-optimal problem
+        study = study_for(args.ipopt_n, Path(tmp), criterion="T")
         for label, source in (("nominal", "nominal"), ("theta_hat", str(theta_hat))):
             r = run_sub(["nonlinear_baseline", str(study), source], args.ipopt_cap)
             _nonlinear_baseline_rows(label, r)
