@@ -1,6 +1,6 @@
 # yaml-language-server: $schema=../schemas/model.schema.json
 # Seated balance on a backdrivable robotic seat: the model of Priess et al. 2015 (Fig. 3),
-# with the conventions pinned in ../shared/spec/seated-balance-model.md.
+# with the conventions stated in docs/seated-balance.md.
 # Nominal values: physiologically plausible choices for a 75 kg, 1.75 m adult, not values
 # from the paper (which defers its numbers to an unpublished supplement): Winter-style
 # anthropometric tables (upper body above L4 about 0.55 of the body mass), standing-balance

@@ -1,6 +1,6 @@
 # yaml-language-server: $schema=../schemas/study.schema.json
 # The reference study: the case study of Priess et al. 2015 (J. Dyn. Sys., Meas., Control),
-# with the numbers its supplement holds pinned in shared/spec/study-priess2015.md, on a
+# with the numbers the paper leaves to its supplement as docs/seated-balance.md states them, on a
 # virtual subject who is not the prior and carries motor noise (trials.truth, noise.motor).
 # studies/priess2015-nominal.yaml is the paper's reproduction (nominal subject, no motor noise).
 name: priess2015
