@@ -95,7 +95,7 @@ class _Pace:
     """
 
     def __init__(self, starts: int, max_iterations: int, tolerance: float):
-        self.n, self.m, self.tol = starts, int(max_iterations), float(tolerance)
+        self.m, self.tol = int(max_iterations), float(tolerance)
         # lock-free shared memory (fork inherits it): one writer per row
         self.J = np.frombuffer(mp.RawArray("d", starts * (self.m + 1)), dtype=float)
         self.J = self.J.reshape(starts, self.m + 1)
