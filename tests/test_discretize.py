@@ -12,7 +12,8 @@ import pytest
 import scipy.linalg as sla
 from scipy.signal import cont2discrete
 
-from oed.experiment.discretize import balancing, expm, zoh, zoh_function
+from oed.experiment.discretize import (balancing, expm, expm_frechet, zoh, zoh_frechet,
+                                       zoh_function)
 
 T_SAMPLE = 0.1
 N_RANDOM = 50
@@ -128,6 +129,47 @@ def test_expm_derivative_is_exact(expm_mx):
         ref = M0 @ sla.expm(tv * M0)
         got = np.array(f(tv)).reshape(4, 4, order="F")
         assert rel_fro(got, ref) < 1e-12
+
+
+def test_numpy_expm_and_frechet_against_scipy():
+    """The numpy exponential with its Frechet derivatives against scipy's expm and
+    expm_frechet (Al-Mohy & Higham's algorithms), for matrices of several norms."""
+    rng = np.random.default_rng(7)
+    for s in (0.0, 1e-3, 0.1, 1, 3, 10, 30):
+        M = rng.standard_normal((11, 11)) * s
+        D = rng.standard_normal((3, 11, 11))
+        E, L = expm_frechet(M, D)
+        assert rel_fro(E, sla.expm(M)) < 1e-12
+        for i in range(3):
+            assert rel_fro(L[i], sla.expm_frechet(M, D[i], compute_expm=False)) < 1e-12
+        E0, L0 = expm_frechet(M)
+        assert L0 is None
+        np.testing.assert_array_equal(E0, E)        # the same numbers without directions
+
+
+def test_zoh_frechet_equals_casadi_ad(model, nominal_balance, random_points):
+    """zoh_frechet's maps and derivatives equal the CasADi expression zoh and its
+    forward-mode derivative (the same algorithm, differentiated by CasADi) to round-off."""
+    n = model.n_states
+    p = model.n_params
+    th = ca.MX.sym("theta", p)
+    A, B = model.ss(th)[:2]
+    Ad, Bd = zoh(A, B, T_SAMPLE, balance=nominal_balance)
+    ref = ca.Function("ref", [th], [Ad, Bd, ca.jacobian(ca.vec(Ad), th), ca.jacobian(Bd, th)])
+    ss = ca.Function("ss", [th], [A, B, ca.jacobian(ca.vec(A), th), ca.jacobian(B, th)])
+    for theta in random_points[:4]:
+        Ar, Br, dAr, dBr = (np.array(a) for a in ref(theta))
+        Am, Bm, dA, dB = (np.array(a) for a in ss(theta))
+        dA = dA.T.reshape(p, n, n).transpose(0, 2, 1)
+        dB = dB.T.reshape(p, n, 1)
+        E, G, dE, dG = zoh_frechet(Am, Bm, dA, dB, T_SAMPLE, balance=nominal_balance)
+        assert rel_fro(E, Ar) < 1e-12 and rel_fro(G, Br) < 1e-12
+        dEr = dAr.T.reshape(p, n, n).transpose(0, 2, 1)
+        for i in range(p):
+            scale = max(np.linalg.norm(dEr[i]), 1e-12 * np.linalg.norm(Ar))
+            assert np.linalg.norm(dE[i] - dEr[i]) <= 1e-10 * scale + 1e-14
+            assert np.linalg.norm(dG[i, :, 0] - dBr[:, i]) <= \
+                1e-10 * max(np.linalg.norm(dBr[:, i]), 1e-12 * np.linalg.norm(Br)) + 1e-14
 
 
 # --------------------------------------------------------------------------- expm: closed loop

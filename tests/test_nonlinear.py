@@ -59,6 +59,65 @@ def test_sensitivities_match_central_differences(seated, u_big):
             assert np.abs(fd - S[:, :, i]).max() <= 1e-6 * scale, model.config.names[i]
 
 
+def _casadi_forward_reference(model, P):
+    """The sampled trajectory and its theta-Jacobian by CasADi's own forward mode: the
+    scheme's step iterated by ``mapaccum``, the ZOH maps the CasADi expression
+    :func:`oed.experiment.discretize.zoh` of A(theta), B(theta), one ``jacobian`` of it all."""
+    import casadi as ca
+    from oed.experiment.discretize import balancing, zoh
+    th = ca.MX.sym("theta", P.p)
+    A, B = model.ss(th)[:2]
+    h = P.T / P.substeps
+    A0, B0, _, _ = model.matrices()
+    Eh, Gh = zoh(A, B, h, balance=balancing(A0, B0, h))
+    Eh2, Gh2 = zoh(A, B, 0.5 * h, balance=balancing(A0, B0, 0.5 * h))
+    U = ca.MX.sym("u", 1, P.N)
+    _, Y = P._step().mapaccum("ref", P.N)(ca.DM.zeros(P.n), U, th, Eh, Gh, Eh2, Gh2)
+    Ym = Y[P.measured, :]
+    return ca.Function("ref", [U, th], [Y, ca.jacobian(ca.vec(Ym), th)])
+
+
+def test_sensitivities_equal_casadi_forward_mode(seated, u_big):
+    """The chain rule written out per sample, with the exponentials' Frechet derivatives
+    in numpy, gives CasADi's forward-mode derivative of the whole trajectory (through
+    the CasADi matrix exponential) to round-off: the same derivative, computed apart."""
+    model, P = seated
+    ref = _casadi_forward_reference(model, P)
+    rng = np.random.default_rng(11)
+    th0 = model.config.nominal
+    for theta in (th0, th0 * np.exp(0.08 * rng.standard_normal(th0.size))):
+        Y, S = P.outputs_and_sensitivity(theta, u_big)                # (N, 2, p) d/dln theta
+        Yr, J = (np.array(a) for a in ref(u_big.reshape(1, -1), theta))
+        Sr = J.reshape(P.N, len(P.measured), P.p) * theta            # vec: sample-major
+        np.testing.assert_allclose(Y, Yr.T, rtol=0, atol=1e-12 * np.abs(Yr).max())
+        np.testing.assert_allclose(S, Sr, rtol=0, atol=1e-10 * np.abs(Sr).max())
+
+
+def test_matrix_derivatives_match_central_differences(seated):
+    """The ZOH maps' theta-derivatives (Frechet derivatives of the exponential, the full
+    step by the product rule) against central differences of the maps themselves."""
+    model, P = seated
+    n, p = P.n, P.p
+    theta = model.config.nominal * np.exp(0.05 * np.random.default_rng(4).standard_normal(p))
+    P._mats_cache = None
+    m, (DE, DG, DE2, DG2) = P._matrices(theta, derivatives=True)
+    h = 1e-6
+    for i in range(p):
+        up, dn = theta.copy(), theta.copy()
+        up[i] += h * theta[i]
+        dn[i] -= h * theta[i]
+        P._mats_cache = None
+        mu = P._matrices(up, derivatives=False)[0]
+        P._mats_cache = None
+        md = P._matrices(dn, derivatives=False)[0]
+        fd = (mu - md) / (2 * h * theta[i])
+        got = np.concatenate([DE[i * n:(i + 1) * n].ravel(order="F"), DG[:, i],
+                              DE2[i * n:(i + 1) * n].ravel(order="F"), DG2[:, i]])
+        scale = np.abs(got).max() + np.abs(m).max() / abs(theta[i])
+        assert np.abs(fd - got).max() <= 1e-7 * scale, model.config.names[i]
+    P._mats_cache = None
+
+
 def test_small_signal_limit_is_the_linear_maps(seated, u_big):
     """y_nl(eps u) / eps -> the maps' y(u); the seated loop's remainder is cubic."""
     model, P = seated
@@ -250,10 +309,13 @@ def test_matrix_cache_gives_the_uncached_results(seated, u_big):
             want = fresh.outputs_and_sensitivity(th, u_big)
             for a, b in zip(got, want):
                 np.testing.assert_array_equal(a, b)
-    # the matrices without their Jacobian are the same numbers as with it
-    m0 = np.array(P._mats0(th1)).ravel()
-    m, _ = (np.array(a) for a in P._mats(th1))
-    np.testing.assert_array_equal(m0, m.ravel())
+    # the matrices without their derivatives are the same numbers as with them
+    P._mats_cache = None
+    m0, d0 = P._matrices(th1, derivatives=False)
+    P._mats_cache = None
+    m, d = P._matrices(th1, derivatives=True)
+    assert d0 is None and len(d) == 4
+    np.testing.assert_array_equal(m0, m)
 
 
 def test_trajectory_in_blocks_equals_one_call(seated, u_big):

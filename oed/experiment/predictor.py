@@ -20,8 +20,8 @@ The Pade block's poles are fast (|s| = 146 1/s at the nominal of the seated
 model, 740 1/s at the box's short-delay corner), which would force an
 explicit scheme to steps of a millisecond.  The linear part is instead
 propagated exactly: with ``h = T / substeps`` and the zero-order-hold maps
-``E_t = exp(A t)``, ``G_t = int_0^t exp(A s) ds B`` (the differentiable
-:func:`oed.experiment.discretize.zoh`, evaluated once per theta for t = h and h / 2),
+``E_t = exp(A t)``, ``G_t = int_0^t exp(A s) ds B`` (evaluated once per theta for t = h / 2
+by :func:`oed.experiment.discretize.zoh_frechet`, and for t = h as their square),
 each substep is Lawson's integrating-factor RK4 (Lawson 1967; Hochbruck &
 Ostermann 2010, Acta Numerica, sec. 2.2) of the affine flow
 ``phi_t(x) = E_t x + G_t u``:
@@ -40,18 +40,25 @@ T = 0.1 s) keeps the integration error below 1e-6 rad against a 0.05 ms
 reference under the designed input (see the tests and
 ``benchmarks/run.py --only nonlinear``).
 
-Sensitivities ``dy_k / dtheta`` are CasADi's forward-mode algorithmic
-derivatives of the whole sampled trajectory (through the matrix exponentials
-and the ``mapaccum`` over the samples): exact for the scheme, and checked
-against finite differences in the tests.
+Sensitivities ``dy_k / dtheta`` are the forward sensitivities of the scheme, exact
+for it and checked against finite differences in the tests:
 
-Memory: the trajectory runs in blocks of at most :data:`MAX_BLOCK` samples, each block
+* the maps' theta-derivatives are the Frechet derivatives of the exponential in the
+  p parameter directions, computed with it (:func:`oed.experiment.discretize.expm_frechet`:
+  the Taylor scaling and squaring of :func:`oed.experiment.discretize.expm`,
+  differentiated by hand, in numpy: about 1 ms per theta for the seated model);
+* each sample carries ``[x, dx/dtheta]`` (n, 1 + p) through the scheme with the chain
+  rule written out as dense (n, p) products (:meth:`NonlinearPredictor._sensitivity_step`),
+  the remainder's and the outputs' derivatives by CasADi's forward mode in p directions
+  at once.  This costs a third of CasADi's forward mode through the whole trajectory
+  and the exponentials (15 ms instead of 49 ms for N = 300 and the seated model), for
+  the same numbers to round-off.
+
+Blocks: the trajectory runs in blocks of at most :data:`MAX_BLOCK` samples, each block
 one call of the same function, carrying the state and its sensitivity ``dx / dtheta``
-from block to block.  The forward derivatives of a ``mapaccum`` keep every
-intermediate of every sample of the call (about 75 kB per sample for the seated
-model), so one call over all N samples needed 1.5 GB of work space at N = 20000; in
-blocks it needs that of one block.  The blocks are the same chain rule, split: the
-results equal the one-call trajectory to round-off (the tests check it).
+from block to block, so that a call's work space and outputs stay those of one block
+at any N.  The blocks are the same chain rule, split: the results equal the one-call
+trajectory to round-off (the tests check it).
 
 Compiled code: the trajectory and its Jacobian are one CasADi function each,
 generated as C and compiled with the machine's C compiler once; the shared
@@ -75,7 +82,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from oed.experiment.discretize import balancing, zoh
+from oed.experiment.discretize import balancing, zoh_frechet
 from oed.fastcall import FastCall
 from oed.experiment.maps import _noise_whitener, output_groups
 from oed.model.closed_loop import ClosedLoopModel
@@ -86,7 +93,7 @@ log = logging.getLogger(__name__)
 
 #: Default substeps per sample period (see the module docstring).
 DEFAULT_SUBSTEPS = 2
-#: Most samples per call of the compiled trajectory (see "Memory" in the module docstring).
+#: Most samples per call of the compiled trajectory (see "Blocks" in the module docstring).
 MAX_BLOCK = 1000
 _CFLAGS = ["-O2", "-fPIC", "-shared", "-fno-math-errno"]
 
@@ -229,8 +236,7 @@ class NonlinearPredictor:
         self._jac = compiled(jac, compile)
         # the same functions, called on numpy buffers (no DM conversions, see oed.fastcall)
         self._fast = {k: FastCall(f) for k, f in (("sim", self._sim), ("jac", self._jac),
-                                                   ("mats", self._mats),
-                                                   ("mats0", self._mats0))}
+                                                   ("ss", self._ss))}
         self.build_seconds = time.perf_counter() - t0
         log.info("nonlinear predictor: N=%d (%d blocks of %d), %d substeps of %g s, built in "
                  "%.2f s", self.N, self.blocks, self.block, self.substeps,
@@ -262,31 +268,85 @@ class NonlinearPredictor:
             xk = lawson_rk4(lambda xx: g(xx, u, th), xk, u, h, Eh, Gh, Eh2, Gh2)
         return ca.Function("nl_step", [x, u, th, Eh, Gh, Eh2, Gh2], [xk, hy(xk, u, th)])
 
-    def _build(self):
-        """Three functions: the ZOH matrices of the substeps and their theta-Jacobian (CasADi
-        VM: a few dense matrix nodes), and one block of the trajectory without and with its
-        forward derivatives (to be compiled: only the sample loop, small C code).
+    def _sensitivity_step(self) -> ca.Function:
+        """One sample period with its forward sensitivities, the chain rule written out.
 
-        A block takes its start state and the matrices, ``w = [x0; theta; vec(Eh, Gh, Eh2,
-        Gh2)]``, and returns its outputs and end state; its sensitivities are p forward
-        directional derivatives seeded with ``[dx0 / dtheta; I_p; d vec(E, G) / d theta]``,
-        i.e. the chain rule through the exponentials and the previous blocks.
+        ``(X, u, theta, Eh, Gh, Eh2, Gh2, DEh, DGh, DEh2, DGh2) -> (X+, y+, dy+)`` with
+        ``X = [x, dx/dtheta]`` (n, 1 + p), ``DE = [dE/dtheta_1; ...; dE/dtheta_p]``
+        (n p, n) and ``DG = [dG/dtheta_1, ..., dG/dtheta_p]`` (n, p): each line of
+        :func:`lawson_rk4` carries its derivative, e.g. ``d(E x) = E dx + [dE_i x]_i``, and
+        the remainder's ``dg = g_x dxi + g_theta`` is CasADi's forward derivative of the SX
+        remainder in p directions at once.  Dense (n, p) matrix products instead of p
+        forward sweeps through the MX graph: the same derivative, three times faster.
+        """
+        m = self.model
+        n, p = self.n, self.p
+        xs, ts, us = ca.SX.sym("x", n), ca.SX.sym("theta", p), ca.SX.sym("u")
+        dxs = ca.SX.sym("dx", n, p)
+        A, B = (ca.substitute(M, m.theta, ts) for M in (m.A, m.B))
+        g = m.f(xs, us, 0, ts) - ca.mtimes(A, xs) - B * us
+        gdir = ca.Function("nl_remainder_fwd", [xs, us, ts, dxs],
+                           [g, ca.jtimes(g, ca.vertcat(xs, ts), ca.vertcat(dxs, ca.SX.eye(p)))])
+        y = m.h(xs, us, 0, ts)
+        ym = y[self.measured]
+        hdir = ca.Function("nl_output_fwd", [xs, us, ts, dxs],
+                           [y, ca.jtimes(ym, ca.vertcat(xs, ts), ca.vertcat(dxs, ca.SX.eye(p)))])
+        X, u, th = ca.MX.sym("X", n, 1 + p), ca.MX.sym("u"), ca.MX.sym("theta", p)
+        Eh, Eh2 = ca.MX.sym("Eh", n, n), ca.MX.sym("Eh2", n, n)
+        Gh, Gh2 = ca.MX.sym("Gh", n), ca.MX.sym("Gh2", n)
+        DE, DE2 = ca.MX.sym("DEh", n * p, n), ca.MX.sym("DEh2", n * p, n)
+        DG, DG2 = ca.MX.sym("DGh", n, p), ca.MX.sym("DGh2", n, p)
+        h = self.T / self.substeps
+
+        def each(D, v):                    # [dE_1 v, ..., dE_p v]: (n, p)
+            return ca.reshape(ca.mtimes(D, v), n, p)
+
+        def gg(xi, dxi):
+            return gdir(xi, u, th, dxi)
+
+        x, S = X[:, 0], X[:, 1:]
+        for _ in range(self.substeps):
+            xa = ca.mtimes(Eh2, x) + Gh2 * u
+            dxa = ca.mtimes(Eh2, S) + each(DE2, x) + DG2 * u
+            xb = ca.mtimes(Eh, x) + Gh * u
+            dxb = ca.mtimes(Eh, S) + each(DE, x) + DG * u
+            k1, dk1 = gg(x, S)
+            k2, dk2 = gg(xa + 0.5 * h * ca.mtimes(Eh2, k1),
+                         dxa + 0.5 * h * (ca.mtimes(Eh2, dk1) + each(DE2, k1)))
+            k3, dk3 = gg(xa + 0.5 * h * k2, dxa + 0.5 * h * dk2)
+            k4, dk4 = gg(xb + h * ca.mtimes(Eh2, k3),
+                         dxb + h * (ca.mtimes(Eh2, dk3) + each(DE2, k3)))
+            x_next = xb + h / 6.0 * (ca.mtimes(Eh, k1) + 2.0 * ca.mtimes(Eh2, k2 + k3) + k4)
+            S = dxb + h / 6.0 * (ca.mtimes(Eh, dk1) + each(DE, k1)
+                                 + 2.0 * (ca.mtimes(Eh2, dk2 + dk3) + each(DE2, k2 + k3))
+                                 + dk4)
+            x = x_next
+        yk, dyk = hdir(x, u, th, S)
+        return ca.Function("nl_sens_step", [X, u, th, Eh, Gh, Eh2, Gh2, DE, DG, DE2, DG2],
+                           [ca.horzcat(x, S), yk, dyk])
+
+    def _build(self):
+        """Two functions to compile: one block of the trajectory, without and with its
+        forward sensitivities (only the sample loop: small C code).
+
+        The trajectory takes its start state and the matrices, ``w = [x0; theta; vec(Eh,
+        Gh, Eh2, Gh2)]``, and returns its outputs and end state.  The sensitivities'
+        block takes the start state with its sensitivity ``[x0, dx0/dtheta]``, theta, the
+        matrices and their theta-derivatives (:meth:`_sensitivity_step`), and returns the
+        outputs, the measured outputs' sensitivities and the end state with its
+        sensitivity: the chain rule through the exponentials and the previous blocks.
+        The matrices themselves are numbers (:meth:`_matrices`).
         """
         m, n, p, K = self.model, self.n, self.p, self.block
         step = self._step()
         acc = step.mapaccum("nl_trajectory", K)
-        th = ca.MX.sym("theta", p)
-        A, B = m.ss(th)[:2]
-        h = self.T / self.substeps
+        # A(theta), B(theta) and their theta-Jacobians, for the ZOH maps (CasADi VM: small)
+        self._ss = ca.Function("nl_ss", [m.theta],
+                               [m.A, m.B, ca.jacobian(ca.vec(m.A), m.theta),
+                                ca.jacobian(m.B, m.theta)])
         A0, B0, _, _ = m.matrices()
-        Eh, Gh = zoh(A, B, h, balance=balancing(A0, B0, h))
-        Eh2, Gh2 = zoh(A, B, 0.5 * h, balance=balancing(A0, B0, 0.5 * h))
-        mats = ca.vertcat(ca.vec(Eh), Gh, ca.vec(Eh2), Gh2)
-        nm = mats.numel()
-        self._mats = ca.Function("nl_mats", [th], [mats, ca.jacobian(mats, th)],
-                                 ["theta"], ["m", "dm"])
-        # the matrices alone (a fifth of the cost: the trajectory needs no Jacobian of them)
-        self._mats0 = ca.Function("nl_mats0", [th], [mats], ["theta"], ["m"])
+        self._balance = balancing(A0, B0, 0.5 * self.T / self.substeps)
+        nm = 2 * (n * n + n)
         w = ca.MX.sym("w", n + p + nm)
         U = ca.MX.sym("u", 1, K)
         x0, tz, mz = w[:n], w[n:n + p], w[n + p:]
@@ -297,14 +357,13 @@ class NonlinearPredictor:
             parts.append(ca.reshape(mz[o:o + k], *shape))
             o += k
         X, Y = acc(x0, U, tz, *parts)                          # X, Y: (n, K), (ny, K)
-        xK = X[:, K - 1]
-        Ym = Y[self.measured, :]
-        seeds = ca.MX.sym("seeds", n + p + nm, p)
-        d = ca.jtimes(ca.vertcat(ca.vec(Ym), xK), w, seeds)    # vec column-major, then dxK
-        c = len(self.measured)
-        sim = ca.Function("nl_sim", [U, w], [Y, xK], ["u", "w"], ["y", "x"])
-        jac = ca.Function("nl_sim_jac", [U, w, seeds], [Y, d[:c * K, :], xK, d[c * K:, :]],
-                          ["u", "w", "seeds"], ["y", "dy", "x", "dx"])
+        sim = ca.Function("nl_sim", [U, w], [Y, X[:, K - 1]], ["u", "w"], ["y", "x"])
+        sens = self._sensitivity_step()
+        X0 = ca.MX.sym("X0", n, 1 + p)
+        args = [ca.MX.sym(sens.name_in(i), sens.sparsity_in(i)) for i in range(2, sens.n_in())]
+        XX, YY, DY = sens.mapaccum("nl_sens_trajectory", K)(X0, U, *args)
+        jac = ca.Function("nl_sens", [U, X0, *args], [YY, DY, XX[:, (K - 1) * (1 + p):]],
+                          ["u", "x0", *[a.name() for a in args]], ["y", "dy", "x"])
         return sim, jac
 
     def _padded(self, u):
@@ -324,18 +383,39 @@ class NonlinearPredictor:
         return theta, u
 
     def _matrices(self, theta, derivatives: bool):
-        """vec(Eh, Gh, Eh2, Gh2) at theta and, if asked, its theta-Jacobian; the last
-        theta's are kept (a fit evaluates the trajectory and then its Jacobian there)."""
+        """The ZOH maps of the substeps at theta, ``vec(Eh, Gh, Eh2, Gh2)``, and, if asked,
+        their theta-derivatives ``(DEh, DGh, DEh2, DGh2)`` in the layout of
+        :meth:`_sensitivity_step`; the last theta's are kept (a fit evaluates the
+        trajectory and then its Jacobian there).
+
+        Numbers, not CasADi: the half step's exponential and its Frechet derivatives in
+        the p parameter directions (:func:`oed.experiment.discretize.zoh_frechet`, the
+        algorithm of the CasADi expression, differentiated by hand), and the full step
+        as its square, ``E_h = E_(h/2)^2``, ``G_h = E_(h/2) G_(h/2) + G_(h/2)`` (the flow's
+        semigroup property), with the product rule for the derivatives.
+        """
         key = theta.tobytes()
         cached = self._mats_cache
         if cached is not None and cached[0] == key and (cached[2] is not None
                                                          or not derivatives):
             return cached[1], cached[2]
+        n, p = self.n, self.p
+        A, B, dA, dB = self._fast["ss"](theta)
         if derivatives:
-            mats, dmats = self._fast["mats"](theta)
+            dA = dA.T.reshape(p, n, n).transpose(0, 2, 1)      # (p, n, n) from vec columns
+            dB = dB.T.reshape(p, n, 1)
         else:
-            mats, dmats = self._fast["mats0"](theta)[0], None
-        mats = mats.ravel()
+            dA = dB = None
+        h2 = 0.5 * self.T / self.substeps
+        E2, G2, dE2, dG2 = zoh_frechet(A, B, dA, dB, h2, balance=self._balance)
+        E, G = E2 @ E2, E2 @ G2 + G2
+        mats = np.concatenate([E.ravel(order="F"), G.ravel(), E2.ravel(order="F"), G2.ravel()])
+        dmats = None
+        if derivatives:
+            dE = dE2 @ E2 + E2 @ dE2
+            dG = dE2 @ G2 + E2 @ dG2 + dG2
+            dmats = (dE.reshape(p * n, n), dG[:, :, 0].T, dE2.reshape(p * n, n),
+                     dG2[:, :, 0].T)
         self._mats_cache = (key, mats, dmats)
         return mats, dmats
 
@@ -358,15 +438,16 @@ class NonlinearPredictor:
         """
         theta, u = self._args(theta, u)
         mats, dmats = self._matrices(theta, derivatives=True)
-        c, K = len(self.measured), self.block
-        dz = np.vstack([np.eye(self.p), dmats])
-        x, dx = np.zeros(self.n), np.zeros((self.n, self.p))
+        c, K, n, p = len(self.measured), self.block, self.n, self.p
+        E, G = mats[:n * n].reshape(n, n, order="F"), mats[n * n:n * n + n]
+        E2 = mats[n * n + n:2 * n * n + n].reshape(n, n, order="F")
+        G2 = mats[2 * n * n + n:]
+        X = np.zeros((n, 1 + p))
         Y, S = [], []
         for ub in self._padded(u):
-            yb, dyb, x, dx = self._fast["jac"](ub, np.concatenate([x.ravel(), theta, mats]),
-                                               np.vstack([dx, dz]))
+            yb, dyb, X = self._fast["jac"](ub, X, theta, E, G, E2, G2, *dmats)
             Y.append(yb)
-            S.append(dyb.reshape(K, c, self.p))       # vec of (c, K): index j + c k
+            S.append(dyb.reshape(c, K, p).transpose(1, 0, 2))   # (c, K p): sample-major
         Y = np.hstack(Y)[:, :self.N].T
         S = np.concatenate(S)[:self.N]
         if self.scaling == "relative":
