@@ -91,8 +91,8 @@ def expm_frechet(M, D=None):
     squarings ``E <- E E`` carry ``L <- L E + E L``.  ``L`` is the exact derivative of the
     computed exponential in the direction D (s is piecewise constant), i.e. the Frechet
     derivative ``L(M, D) = d/de expm(M + e D)`` to round-off.  All directions at once:
-    about 1 ms for 11 x 11 and 11 directions, against 10 ms for CasADi's Jacobian of
-    :func:`expm`.
+    about 1 ms for 11 x 11 and 11 directions, against about 8 ms for CasADi's Jacobian
+    of :func:`expm` in its virtual machine.
 
     Parameters
     ----------

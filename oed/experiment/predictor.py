@@ -50,9 +50,9 @@ for it and checked against finite differences in the tests:
 * each sample carries ``[x, dx/dtheta]`` (n, 1 + p) through the scheme with the chain
   rule written out as dense (n, p) products (:meth:`NonlinearPredictor._sensitivity_step`),
   the remainder's and the outputs' derivatives by CasADi's forward mode in p directions
-  at once.  This costs a third of CasADi's forward mode through the whole trajectory
-  and the exponentials (15 ms instead of 49 ms for N = 300 and the seated model), for
-  the same numbers to round-off.
+  at once.  This costs 0.4 of CasADi's forward mode through the whole trajectory and
+  the exponentials (11 ms instead of 28 ms for N = 300 and the seated model, of which the
+  exponentials' derivatives 1.1 ms instead of 8.5 ms), for the same numbers to round-off.
 
 Blocks: the trajectory runs in blocks of at most :data:`MAX_BLOCK` samples, each block
 one call of the same function, carrying the state and its sensitivity ``dx / dtheta``
@@ -277,7 +277,7 @@ class NonlinearPredictor:
         :func:`lawson_rk4` carries its derivative, e.g. ``d(E x) = E dx + [dE_i x]_i``, and
         the remainder's ``dg = g_x dxi + g_theta`` is CasADi's forward derivative of the SX
         remainder in p directions at once.  Dense (n, p) matrix products instead of p
-        forward sweeps through the MX graph: the same derivative, three times faster.
+        forward sweeps through the MX graph: the same derivative, 1.7 times faster.
         """
         m = self.model
         n, p = self.n, self.p
