@@ -17,10 +17,12 @@ SRC    := $(shell find oed -name '*.py')
 # the whole chain: preliminary fit -> optimize -> simulated trials -> variance table
 all: model fim table
 
+# --no-compile: Python writes the bytecode of what it imports on first use, instead of pip
+# compiling every file of every dependency at install time (about a minute less)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet --no-compile -e '.[test]'
 	touch $(STAMP)
 
 # the tests (a few minutes); `make test-slow` runs the end-to-end ones (marked slow), CI both
@@ -33,7 +35,7 @@ test-slow: $(STAMP)
 # the documentation site (docs/, mkdocs.yml) into site/; the docs extra is installed once
 DOCS_STAMP := $(VENV)/.docs-installed
 $(DOCS_STAMP): pyproject.toml $(STAMP)
-	$(PY) -m pip install --quiet -e '.[docs]'
+	$(PY) -m pip install --quiet --no-compile -e '.[docs]'
 	touch $(DOCS_STAMP)
 
 docs: $(STAMP) $(DOCS_STAMP)
