@@ -243,6 +243,15 @@ class NonlinearPredictor:
                  self.T / self.substeps, self.build_seconds)
 
     # ------------------------------------------------------------------ CasADi
+    def _remainder(self):
+        """SX symbols ``x`` (n,), ``u``, ``theta`` (p,) and the loop's remainder
+        ``g = f(x, u, 0) - A x - B u`` and outputs ``y = h(x, u, 0)`` in them."""
+        m = self.model
+        xs, ts = ca.SX.sym("x", self.n), ca.SX.sym("theta", self.p)
+        us = ca.SX.sym("u")
+        A, B = (ca.substitute(M, m.theta, ts) for M in (m.A, m.B))
+        return xs, us, ts, m.f(xs, us, 0, ts) - ca.mtimes(A, xs) - B * us, m.h(xs, us, 0, ts)
+
     def _step(self) -> ca.Function:
         """One sample period: (x, u, theta, Eh, Gh, Eh2, Gh2) -> (x+, y+).
 
@@ -250,14 +259,10 @@ class NonlinearPredictor:
         that its derivatives call one generated derivative of g instead of inlining eight
         copies of it per sample: the compiled code stays small.
         """
-        m = self.model
         n, p = self.n, self.p
-        xs, ts = ca.SX.sym("x", n), ca.SX.sym("theta", p)
-        us = ca.SX.sym("u")
-        A, B = (ca.substitute(M, m.theta, ts) for M in (m.A, m.B))
-        g = ca.Function("nl_remainder", [xs, us, ts],
-                        [m.f(xs, us, 0, ts) - ca.mtimes(A, xs) - B * us])
-        hy = ca.Function("nl_output", [xs, us, ts], [m.h(xs, us, 0, ts)])
+        xs, us, ts, gx, yx = self._remainder()
+        g = ca.Function("nl_remainder", [xs, us, ts], [gx])
+        hy = ca.Function("nl_output", [xs, us, ts], [yx])
         x, th = ca.MX.sym("x", n), ca.MX.sym("theta", p)
         u = ca.MX.sym("u")
         Eh, Eh2 = ca.MX.sym("Eh", n, n), ca.MX.sym("Eh2", n, n)
@@ -279,15 +284,11 @@ class NonlinearPredictor:
         remainder in p directions at once.  Dense (n, p) matrix products instead of p
         forward sweeps through the MX graph: the same derivative, 1.7 times faster.
         """
-        m = self.model
         n, p = self.n, self.p
-        xs, ts, us = ca.SX.sym("x", n), ca.SX.sym("theta", p), ca.SX.sym("u")
+        xs, us, ts, g, y = self._remainder()
         dxs = ca.SX.sym("dx", n, p)
-        A, B = (ca.substitute(M, m.theta, ts) for M in (m.A, m.B))
-        g = m.f(xs, us, 0, ts) - ca.mtimes(A, xs) - B * us
         gdir = ca.Function("nl_remainder_fwd", [xs, us, ts, dxs],
                            [g, ca.jtimes(g, ca.vertcat(xs, ts), ca.vertcat(dxs, ca.SX.eye(p)))])
-        y = m.h(xs, us, 0, ts)
         ym = y[self.measured]
         hdir = ca.Function("nl_output_fwd", [xs, us, ts, dxs],
                            [y, ca.jtimes(ym, ca.vertcat(xs, ts), ca.vertcat(dxs, ca.SX.eye(p)))])
