@@ -239,11 +239,13 @@ def test_pem_estimator_is_the_study_default_and_needs_motor_noise(small_exp, stu
 
 def test_pem_on_diverging_data_is_a_non_converged_fit(small_exp, study):
     exp = small_exp
-    est = PEMEstimator(exp.maps, study.motor, exp.predictor(compile=False))
+    # 30 iterations (of the default 200) are enough to walk far into the box
+    est = PEMEstimator(exp.maps, study.motor, exp.predictor(compile=False), max_iterations=30)
     u = prbs(60, 6.0, 5, 6, 1)
     y = np.cumsum(np.ones((60, 2)), axis=0)                           # runs away
     fit = est.fit(u, y, theta0=study.model.nominal, multistarts=1)
-    assert np.all(np.isfinite(fit.theta))
+    assert np.all(np.isfinite(fit.theta)) and np.isfinite(fit.cost)
+    assert not fit.converged
     with pytest.raises(ValueError, match="non-finite"):
         est.fit(u, np.full((60, 2), np.nan), theta0=study.model.nominal, multistarts=1)
 

@@ -61,8 +61,20 @@ def _capture(study_path, iterations, radius=0.5, paper=False):
 
 
 @pytest.fixture(scope="module")
-def subproblems():
-    return _capture(SMALL, [1, 4, 8]) + _capture(REFERENCE, [6, 20], paper=True)
+def small_subproblems():
+    """The small study's subproblems (cheap to capture: the fast tests use these)."""
+    return _capture(SMALL, [1, 4, 8])
+
+
+@pytest.fixture(scope="module")
+def subproblems(small_subproblems):
+    """The small study's and the reference study's (20 iterations at N = 300 to capture)."""
+    return small_subproblems + _capture(REFERENCE, [6, 20], paper=True)
+
+
+def _qpoases_steps(subproblems):
+    return [SubproblemSolver(sp["N"], sp["A_fixed"], sp["m_var"], "qpoases").solve(*sp["args"])
+            for sp in subproblems]
 
 
 def _objective(args, d):
@@ -80,9 +92,13 @@ def _violation(sp, d):
 
 
 @pytest.fixture(scope="module")
+def small_reference_steps(small_subproblems):
+    return _qpoases_steps(small_subproblems)
+
+
+@pytest.fixture(scope="module")
 def reference_steps(subproblems):
-    return [SubproblemSolver(sp["N"], sp["A_fixed"], sp["m_var"], "qpoases").solve(*sp["args"])
-            for sp in subproblems]
+    return _qpoases_steps(subproblems)
 
 
 @pytest.mark.slow
@@ -119,27 +135,37 @@ def test_cg_backends_on_the_reference_a_criterion_subproblem():
         assert np.max(np.abs(d - ref)) < step_tol, solver
 
 
-def test_osqp_matches_qpoases(subproblems, reference_steps):
-    for sp, ref in zip(subproblems[:3], reference_steps[:3]):
+def test_osqp_matches_qpoases(small_subproblems, small_reference_steps):
+    for sp, ref in zip(small_subproblems, small_reference_steps):
         d = SubproblemSolver(sp["N"], sp["A_fixed"], sp["m_var"], "osqp").solve(*sp["args"])
         assert np.max(np.abs(d - ref)) < 1e-6, sp["name"]
 
 
-def test_some_subproblem_needs_rows(subproblems, reference_steps):
-    """The captured set is not trivial: the clipped step violates rows in most of them."""
+def _needing_rows(subproblems, steps):
+    """How many of the subproblems' steps differ from the clipped gradient step (> 1e-3)."""
     n = 0
-    for sp, ref in zip(subproblems, reference_steps):
+    for sp, ref in zip(subproblems, steps):
         g, rho, lbd, ubd = sp["args"][:4]
         n += np.max(np.abs(np.clip(-g / rho, lbd, ubd) - ref)) > 1e-3
-    assert n >= 3
+    return n
 
 
-def test_fallback_when_the_primary_fails(subproblems, reference_steps, monkeypatch):
+def test_some_subproblem_needs_rows(small_subproblems, small_reference_steps):
+    """The captured set is not trivial: the clipped step violates rows in most of them."""
+    assert _needing_rows(small_subproblems, small_reference_steps) >= 2
+
+
+@pytest.mark.slow
+def test_reference_subproblems_need_rows(subproblems, reference_steps):
+    assert _needing_rows(subproblems[3:], reference_steps[3:]) >= 1
+
+
+def test_fallback_when_the_primary_fails(small_subproblems, small_reference_steps, monkeypatch):
     """A failing primary ('dual') is retried with its fallback (DAQP); the step is unchanged."""
     def broken(*a, **k):
         raise DualQPFailure("forced")
     monkeypatch.setattr("oed.design.qp.subproblem.dual_active_set", broken)
-    sp, ref = subproblems[1], reference_steps[1]
+    sp, ref = small_subproblems[1], small_reference_steps[1]
     qp = SubproblemSolver(sp["N"], sp["A_fixed"], sp["m_var"], "dual")
     d = qp.solve(*sp["args"])
     assert qp.stats["fallbacks"] >= 1
