@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +91,17 @@ def model_json():
                        text=True, cwd=REPO, timeout=120)
     assert p.returncode == 0, p.stderr
     return strict_json(p.stdout)
+
+
+def test_cli_imports_neither_plotting_nor_scipy_statistics():
+    """The commands start without matplotlib, scipy.signal, scipy.stats or scipy.optimize
+    (together about 3 s of imports): the stages that need them import them."""
+    code = ("import sys, oed.app.cli; heavy = ('matplotlib', 'scipy.signal', 'scipy.stats', "
+            "'scipy.optimize'); print([m for m in heavy if m in sys.modules])")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]", p.stdout
 
 
 def test_console_script_model_json_layout(model_json):

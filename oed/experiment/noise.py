@@ -56,7 +56,6 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 import scipy.linalg as sla
-import scipy.signal as sps
 
 from oed.model.closed_loop import ClosedLoopModel, build_model
 
@@ -165,6 +164,8 @@ class MotorNoise:
         xi = np.asarray(xi, dtype=float)
         if a == 0.0:
             return s * xi
+        import scipy.signal as sps            # here: scipy.signal takes ~1 s to import
+
         c = math.sqrt(1.0 - a * a)
         x = xi.copy()
         x[0] = x[0] / c                       # w_0 = s xi_0: the stationary start

@@ -79,7 +79,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import qmc
 
 from oed.experiment.information import cramer_rao
 from oed.experiment.maps import ExperimentMaps
@@ -591,6 +590,8 @@ def start_points(z0, z_lower, z_upper, n_starts: int, seed: int = 0,
         raise ValueError(f"multistarts must be >= 1, got {n_starts}")
     Z = np.tile(z0, (n_starts, 1))
     if n_starts > 1:
+        from scipy.stats import qmc          # here: scipy.stats takes ~0.7 s to import
+
         q = qmc.Halton(d=z0.size, scramble=True, seed=seed).random(n_starts - 1)
         margin = 1e-3 * (z_upper - z_lower)
         Z[1:] = np.clip(z0 + spread * (2.0 * q - 1.0), z_lower + margin, z_upper - margin)

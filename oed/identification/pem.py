@@ -49,7 +49,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.optimize import minimize_scalar
 
 from oed.experiment.information import cramer_rao
 from oed.experiment.noise import MotorNoise, motor_factor, total_whitener
@@ -238,6 +237,8 @@ def motor_noise_ml(est: Estimator, theta, inputs, outputs, time_constant: float 
     def nll(rho):
         d = 1.0 + math.exp(rho) * mu
         return float(np.sum(rt2 / d) + m * np.sum(np.log(d)))
+
+    from scipy.optimize import minimize_scalar      # here: scipy.optimize takes ~0.4 s to import
 
     lo, hi = math.log(bracket[0]), math.log(bracket[1])
     opt = minimize_scalar(nll, bounds=(lo, hi), method="bounded",

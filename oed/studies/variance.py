@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 from oed.design.baselines import LABELS as label
 from oed.experiment.information import cramer_rao
 from oed.experiment.noise import (TotalWhitener, motor_output_covariance, noise_bounds,
@@ -68,6 +67,8 @@ def at_bound(values, lower, upper, rtol: float = AT_BOUND_RTOL) -> np.ndarray:
 
 def _var_ci(s2, n, level):
     a = 1.0 - level
+    from scipy import stats      # here, not at the top: scipy.stats takes ~0.7 s to import
+
     lo = (n - 1) * s2 / stats.chi2.ppf(1 - a / 2, n - 1)
     hi = (n - 1) * s2 / stats.chi2.ppf(a / 2, n - 1)
     return lo, hi
@@ -91,6 +92,8 @@ def _mse_ratio_ci(x_num, x_den, truth, level):
 
 def _ratio_ci(r, n_num, n_den, level):
     a = 1.0 - level
+    from scipy import stats
+
     lo = r / stats.f.ppf(1 - a / 2, n_num - 1, n_den - 1)
     hi = r / stats.f.ppf(a / 2, n_num - 1, n_den - 1)
     return lo, hi
@@ -227,6 +230,8 @@ def _bound_columns(row: dict, hits: dict, k: str, i: int) -> None:
 def _input_columns(row: dict, g: pd.DataFrame, k: str, name: str, i: int, crb_var: dict,
                    level: float, bounds: dict | None = None) -> None:
     """Mean, bias, MSE, variance with its interval and the CRB of one input, into ``row``."""
+    from scipy import stats
+
     x = g[name].to_numpy(dtype=float)
     n = x.size
     row[f"n_{k}"] = n

@@ -10,7 +10,6 @@ from oed.app.stages.common import (MAX_DESIGN_N, assumed_motor, design_files, de
 from oed.experiment.setup import Experiment
 from oed.files.formats import write_csv, write_input_csv, write_json
 from oed.files.outputs import OutputSet, study_sources
-from oed.report.figures import design_jobs, draw
 from oed.studies.design import design_study
 
 __all__ = ["run_design"]
@@ -59,6 +58,9 @@ def run_design(study_path, theta_spec=None, out_dir=None, solver=None, qcqp=None
         "noise": study.information_noise,
         "motor_noise": None if motor is None or study.information_noise != "total" else
         {"psd": motor.psd, "time_constant": motor.time_constant, "source": motor_source}}
+    # matplotlib is imported only by the stages that draw (about a second)
+    from oed.report.figures import design_jobs, draw
+
     with outset as s:
         write_input_csv(s.path("input.csv"), res.u, study.T, name)
         write_input_csv(s.path("baseline.csv"), run.u_prbs, study.T, name)

@@ -14,7 +14,6 @@ from oed.files.formats import DataError, write_csv, write_json, write_text
 from oed.files.outputs import OutputSet, check_output_file, study_sources, \
     verify_set
 from oed.reader import read_json
-from oed.report import figures as report
 from oed.report.text import results_readme, variance_markdown
 from oed.studies.noise_sweep import output_variances, remnant_fraction
 from oed.studies.variance import crb_variances, design_bounds, estimator_tables
@@ -49,6 +48,8 @@ def _inputs_figure(path, est, set_name: str, kind: str, truth, cfg, crb: dict,
     """table/inputs.png: every fit of the ``kind`` estimator in the set ``set_name`` per
     input, with the predicted +-1 sigma (the sandwich variance when the study simulates
     motor noise, else the Cramer-Rao variance) and the fits at a bound of the box."""
+    from oed.report import figures as report
+
     fits = est[(est["set"] == set_name) & (est["estimator"] == kind)]
     band, label = ((bound["sandwich"], "sandwich, with the motor noise") if bound.get("sandwich")
                    else (crb, "Cramér-Rao, with the motor noise" if kind == "pem"
@@ -109,6 +110,8 @@ def run_table(study_path, out_dir=None, root="results") -> dict:
     big = est[(est["set"] == big_set) & est["converged"].astype(bool)]
     primary = kinds[0]
     readme = _readme(root, study, md)
+    from oed.report import figures as report      # matplotlib: only for the stages that draw
+
     with outset as s:
         write_csv(s.path("variance.csv"), pd.concat([t.table for t in tables],
                                                     ignore_index=True))
