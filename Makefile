@@ -19,6 +19,10 @@ all: model fim table
 
 # --no-compile: Python writes the bytecode of what it imports on first use, instead of pip
 # compiling every file of every dependency at install time (about a minute less)
+# and it must be allowed to: where the environment sets PYTHONDONTWRITEBYTECODE, every command,
+# test worker and trial worker would compile pandas, scipy and matplotlib from source again
+# (about 3 s each; 4 s instead of 1 s for `oed model`)
+unexport PYTHONDONTWRITEBYTECODE
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
