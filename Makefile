@@ -48,6 +48,7 @@ docs: $(STAMP) $(DOCS_STAMP)
 bench: $(STAMP)
 	MPLBACKEND=Agg $(PY) benchmarks/run.py
 	$(PY) benchmarks/nonlinear_fit.py
+	$(PY) benchmarks/fit_convergence.py
 
 # the four inputs across motor-noise levels (0.3x, 1x, 3x the study's density and the one of
 # a 10 % remnant under the PRBS), NOISE_MC Monte-Carlo trials each: results/NAME/noise_sweep/
