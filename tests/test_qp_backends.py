@@ -150,14 +150,15 @@ def _needing_rows(subproblems, steps):
     return n
 
 
-def test_some_subproblem_needs_rows(small_subproblems, small_reference_steps):
-    """The captured set is not trivial: the clipped step violates rows in most of them."""
+def test_small_subproblems_need_rows(small_subproblems, small_reference_steps):
+    """The fast tests' set is not trivial: the clipped step violates rows in most of them."""
     assert _needing_rows(small_subproblems, small_reference_steps) >= 2
 
 
 @pytest.mark.slow
-def test_reference_subproblems_need_rows(subproblems, reference_steps):
-    assert _needing_rows(subproblems[3:], reference_steps[3:]) >= 1
+def test_some_subproblem_needs_rows(subproblems, reference_steps):
+    """The captured set is not trivial: the clipped step violates rows in most of them."""
+    assert _needing_rows(subproblems, reference_steps) >= 3
 
 
 def test_fallback_when_the_primary_fails(small_subproblems, small_reference_steps, monkeypatch):
