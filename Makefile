@@ -23,6 +23,7 @@ all: model fim table
 # test worker and trial worker would compile pandas, scipy and matplotlib from source again
 # (about 3 s each; 4 s instead of 1 s for `oed model`)
 unexport PYTHONDONTWRITEBYTECODE
+
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip

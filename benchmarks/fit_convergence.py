@@ -46,6 +46,10 @@ def relative_offset(prob, z, r, H, g) -> float:
     return float(np.sqrt(q / p) / np.sqrt(rest / (n - p)))
 
 
+def _spread(x) -> str:
+    return f"{statistics.median(x):.0f} median, {sum(x)} in all"
+
+
 def recording(est, log_rows: list):
     """``est.problem`` that records (z, r, H, g) at every Jacobian of the fit."""
     build = est.problem
@@ -120,10 +124,7 @@ def main() -> None:
             else:
                 stops.append(len(rows) - 1)
 
-        def spread(x):
-            return f"{statistics.median(x):.0f} median, {sum(x)} in all"
-
-        print(f"{name:>10} {len(its):>5} {spread(its):>22} {spread(stops):>22} "
+        print(f"{name:>10} {len(its):>5} {_spread(its):>22} {_spread(stops):>22} "
               f"{max(moved, default=0.0):>11.1e} {conv:>10} {reach:>9} "
               f"{statistics.median(secs):>6.2f}")
 
