@@ -91,7 +91,8 @@ def test_both_optimizers_agree_on_a_noisy_optimum(maps80, model_cfg, theta_true)
     u = prbs(80, 6.0, 3, 6, 1)
     rng = np.random.default_rng(11)
     Y = _outputs(maps80, theta_true, np.stack([u, u])) + SIGMA * rng.standard_normal((2, 80, 2))
-    a = fit(maps80, u, Y, theta0=model_cfg.nominal, multistarts=1, method="lm")
+    # the optimizers' own optimum: the statistical stop (tested below) is off
+    a = fit(maps80, u, Y, theta0=model_cfg.nominal, multistarts=1, method="lm", offset_tol=0.0)
     b = fit(maps80, u, Y, theta0=model_cfg.nominal, multistarts=1, method="trf")
     assert a.converged and b.converged
     np.testing.assert_allclose(a.theta, b.theta, rtol=1e-5)
@@ -99,6 +100,65 @@ def test_both_optimizers_agree_on_a_noisy_optimum(maps80, model_cfg, theta_true)
     # the noisy optimum is not the truth, and its cost is near (2 m N - p) / 2
     assert not np.allclose(a.theta, theta_true, rtol=1e-3)
     assert 0.5 * (320 - 11) * 0.7 < a.cost < 0.5 * (320 - 11) * 1.3
+
+
+def test_relative_offset_matches_the_projection_of_the_residual():
+    """Bates and Watts' offset from the normal equations against its definition: the
+    residual's projection onto the range of J (numpy's least squares), on the free
+    coordinates only."""
+    rng = np.random.default_rng(4)
+    n, p = 200, 5
+    J = rng.standard_normal((n, p)) * np.array([1.0, 10.0, 0.1, 3.0, 1e3])
+    r = rng.standard_normal(n) + J @ (1e-3 * rng.standard_normal(p))
+    free = np.array([True, True, False, True, True])
+    Jf = J[:, free]
+    proj = Jf @ np.linalg.lstsq(Jf, r, rcond=None)[0]
+    pf = int(free.sum())
+    want = np.sqrt(proj @ proj / pf) / np.sqrt((r - proj) @ (r - proj) / (n - pf))
+    got = estimate.relative_offset(J.T @ J, J.T @ r, float(r @ r), n, free)
+    assert got == pytest.approx(want, rel=1e-9)
+    assert estimate.relative_offset(J.T @ J, J.T @ r, float(r @ r), n, ~np.ones(p, bool)) == 0
+    # a residual in the range of J: no noise to measure the step against
+    r0 = J @ rng.standard_normal(p)
+    assert estimate.relative_offset(J.T @ J, J.T @ r0, float(r0 @ r0), n,
+                                    np.ones(p, bool)) > 1e6
+
+
+def test_offset_stop_ends_a_noisy_fit_early_within_its_promise(maps80, model_cfg, theta_true):
+    """On noisy data the relative-offset stop ends the fit (status 4) in fewer iterations
+    than the numerical stops, at a point whose offset is at most the tolerance and whose
+    distance from the exact optimum is a small fraction of the standard errors; the fit
+    is converged either way."""
+    u = prbs(80, 6.0, 3, 6, 1)
+    rng = np.random.default_rng(11)
+    Y = _outputs(maps80, theta_true, np.stack([u, u])) + SIGMA * rng.standard_normal((2, 80, 2))
+    est, exact = Estimator(maps80), Estimator(maps80, offset_tol=0.0)
+    a = est.fit(u, Y, theta0=model_cfg.nominal, multistarts=1)
+    b = exact.fit(u, Y, theta0=model_cfg.nominal, multistarts=1)
+    assert a.converged and b.converged
+    assert a.starts[0].status == 4 and "relative offset" in a.message
+    assert b.starts[0].status != 4
+    assert est.offset_tol == 1e-3 and a.offset <= est.offset_tol
+    assert a.n_iterations < b.n_iterations
+    z = np.log(a.theta / b.theta)                       # relative change of theta
+    se = np.sqrt(np.diag(np.linalg.inv(exact.fisher(b.theta, np.stack([u, u]),
+                                                    scaling="relative"))))
+    assert np.max(np.abs(z) / se) < 0.02
+    # the cost left is half the squared remaining step, q / 2 = p c^2 s^2 / 2 at offset c
+    # (a few times that: the Gauss-Newton model underestimates the remaining distance)
+    p, s2 = theta_true.size, 2.0 * b.cost / (a.n_residuals - theta_true.size)
+    assert b.cost - 1e-9 * b.cost <= a.cost <= b.cost + 5 * 0.5 * p * 1e-6 * s2
+    assert "offset" in a.diagnostics()
+
+
+def test_noise_free_fit_ignores_the_offset_stop(maps100, model_cfg, theta_true):
+    """Without noise the offset is never small (the residual lies in the range of J), so
+    the fit runs to the numerical stops and recovers theta as tightly as without it."""
+    u = prbs(100, 6.0, 5, 6, 1)
+    y = _outputs(maps100, theta_true, u)[0]
+    res = Estimator(maps100).fit(u, y, multistarts=1)
+    assert res.converged and res.starts[0].status != 4
+    np.testing.assert_allclose(res.theta, theta_true, rtol=1e-6)
 
 
 @pytest.mark.slow
