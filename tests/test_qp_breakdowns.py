@@ -94,6 +94,24 @@ def test_dual_names_overflowing_multipliers():
         dual_active_set(g, rho, l, u, A, b, mu0=np.full(A.shape[0], 1e308))
 
 
+def test_dual_newton_step_names_a_singular_system():
+    """The Newton system is factorized by LAPACK directly: a system that is not positive
+    definite (an overflowing row product) raises a named failure, never a NaN step; a
+    regular one is the solution of the regularized system."""
+    from oed.design.qp.dual import _newton_step
+    rng = np.random.default_rng(8)
+    A = rng.standard_normal((4, 12))
+    c = rng.standard_normal(4)
+    free, rows = np.ones(12, bool), np.ones(4, bool)
+    step = _newton_step(A, c, 0.5, free, rows)
+    M = A @ A.T / 0.5
+    M[np.diag_indices(4)] += max(1e-13 * np.trace(M) / 4, 1e-10 / 0.5)
+    np.testing.assert_allclose(step, np.linalg.solve(M, c), rtol=1e-12)
+    with pytest.raises(DualQPFailure, match="singular Newton system"), \
+            np.errstate(over="ignore", invalid="ignore"):
+        _newton_step(np.full((2, 3), 1e200), np.ones(2), 1.0, np.ones(3, bool), np.ones(2, bool))
+
+
 # ---------------------------------------------------------------- every backend
 def _one_row_qp(N=30, offset=0.1):
     """g, rho, lbd, ubd and one fixed row sum(d) / sqrt(N) >= sqrt(N) + offset - 1

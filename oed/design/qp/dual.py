@@ -39,7 +39,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 __all__ = ["DualQPFailure", "dual_active_set"]
 
@@ -199,13 +199,15 @@ def _newton_step(A, c, rho, free, rows):
     # rows scaled to unit norm: 1 / rho is the diagonal of a row with every
     # coordinate free; the floor keeps the system solvable when few are
     eps = max(1e-13 * float(np.trace(M)) / R.size, 1e-10 / rho)
-    M[np.diag_indices_from(M)] += eps
-    try:
-        cf = cho_factor(M, lower=True, check_finite=False)
-    except np.linalg.LinAlgError as exc:
-        raise DualQPFailure(f"singular Newton system of {R.size} rows") from exc
-    x = cho_solve(cf, c[R], check_finite=False)
-    x += cho_solve(cf, c[R] - M @ x, check_finite=False)     # one refinement
+    M.flat[::R.size + 1] += eps
+    # LAPACK's Cholesky directly (what scipy.linalg.cho_factor / cho_solve call, without
+    # their per-call checks: this runs tens of thousands of times in a design)
+    L, info = dpotrf(M, lower=1, clean=0)
+    if info != 0:
+        raise DualQPFailure(f"singular Newton system of {R.size} rows")
+    cR = c[R]
+    x, _ = dpotrs(L, cR, lower=1)
+    x += dpotrs(L, cR - M @ x, lower=1)[0]                  # one refinement
     if not np.all(np.isfinite(x)):
         raise DualQPFailure(f"singular Newton system of {R.size} rows (non-finite direction)")
     step[R] = x
