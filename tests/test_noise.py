@@ -16,7 +16,7 @@ from oed.experiment.maps import ExperimentMaps
 from oed.model.closed_loop import build_model
 from oed.experiment.noise import (fisher_total, motor_impulse_response, motor_output_covariance,
                        noise_bounds, raw_covariance, sandwich, sensor_covariance,
-                       total_output_covariance)
+                       square_root_factor, total_output_covariance)
 from oed.population.draws import draw_subjects
 from oed.experiment.signals import prbs
 from oed.experiment.subject import VirtualSubject
@@ -116,6 +116,29 @@ def test_sensor_and_total_covariance():
     with pytest.raises(ValueError, match="number of measured outputs"):
         total_output_covariance(0.003, 3)
     assert total_output_covariance(0.003, 3, c=2).shape == (6, 6)
+
+
+def test_square_root_factor_is_the_cholesky_factor_and_survives_ill_conditioning():
+    """The QR of the stacked square roots gives the Cholesky factor of
+    I (x) Sigma_sensor + G G^T; where that sum is too ill-conditioned for Cholesky (a
+    motor part ~1e17 times the sensor's), it still gives a lower-triangular factor with a
+    positive diagonal that reproduces the covariance to round-off of its norm."""
+    import scipy.linalg as sla
+    rng = np.random.default_rng(2)
+    N, c, k = 40, 2, 40
+    S = np.array([[2e-6, 5e-7], [5e-7, 1e-6]])
+    G = 1e-3 * rng.standard_normal((c * N, k))
+    Sig = total_output_covariance(S, N, G @ G.T)
+    L = square_root_factor(G, S, N)
+    np.testing.assert_allclose(L, np.linalg.cholesky(Sig), rtol=1e-9, atol=1e-12 * np.abs(L).max())
+    # a slow loop's response to strong motor noise: rank 8 < c N, ~1e17 x the sensor's
+    G = 1e5 * np.cumsum(rng.standard_normal((c * N, 8)), axis=0)
+    Sig = total_output_covariance(S, N, G @ G.T)
+    with pytest.raises(np.linalg.LinAlgError):
+        sla.cholesky(Sig, lower=True)
+    L = square_root_factor(G, S, N)
+    assert np.array_equal(L, np.tril(L)) and np.all(np.diag(L) > 0)
+    np.testing.assert_allclose(L @ L.T, Sig, rtol=0, atol=1e-13 * np.abs(Sig).max())
 
 
 def _dense_reference(S, sensor_cov, Sig):

@@ -62,7 +62,7 @@ from oed.model.closed_loop import ClosedLoopModel, build_model
 __all__ = ["MotorNoise", "motor_impulse_response", "motor_factor", "motor_output_covariance",
            "sensor_covariance", "total_output_covariance", "TotalWhitener", "total_whitener",
            "fisher_total", "sandwich", "raw_covariance", "NoiseBounds", "noise_bounds",
-           "stack_sensitivity", "MAX_TOTAL_ROWS"]
+           "stack_sensitivity", "square_root_factor", "MAX_TOTAL_ROWS"]
 
 #: Most stacked output rows (c N) of a full output covariance: Sigma_tot is a dense
 #: (c N, c N) matrix factored by Cholesky (128 MB and a few seconds at 4000 rows).
@@ -315,6 +315,9 @@ class TotalWhitener:
     ----------
     Sigma_tot : (c N, c N) positive definite
     c : int, measured outputs per sample
+    factor : (c N, c N) lower triangular with a positive diagonal, optional
+        ``L`` itself, when it is known (:func:`square_root_factor`); default the
+        Cholesky factor of Sigma_tot
 
     Attributes
     ----------
@@ -322,12 +325,17 @@ class TotalWhitener:
     logdet : log det Sigma_tot
     """
 
-    def __init__(self, Sigma_tot: np.ndarray, c: int):
+    def __init__(self, Sigma_tot: np.ndarray, c: int, factor=None):
         cN = Sigma_tot.shape[0]
         if cN % int(c) or Sigma_tot.shape != (cN, cN):
             raise ValueError(f"Sigma_tot {Sigma_tot.shape} does not fit {c} outputs per sample")
         self.c, self.N = int(c), cN // int(c)
-        self.L = sla.cholesky(Sigma_tot, lower=True, check_finite=True)
+        if factor is None:
+            self.L = sla.cholesky(Sigma_tot, lower=True, check_finite=True)
+        else:
+            self.L = np.asarray(factor, dtype=float)
+            if self.L.shape != (cN, cN):
+                raise ValueError(f"factor {self.L.shape} does not fit Sigma_tot {(cN, cN)}")
         self.logdet = 2.0 * float(np.sum(np.log(np.diag(self.L))))
 
     def _solve(self, X, trans: int) -> np.ndarray:
@@ -384,7 +392,51 @@ def total_whitener(model, theta, T: float, N: int, sensor, motor) -> TotalWhiten
                          f"the motor noise's information (information.noise: total) or "
                          f"information.noise: sensor")
     G = motor_factor(model, theta, T, N, motor)
-    return TotalWhitener(total_output_covariance(sensor, int(N), G @ G.T, c), c)
+    Sigma = total_output_covariance(sensor, int(N), G @ G.T, c)
+    try:
+        return TotalWhitener(Sigma, c)
+    except np.linalg.LinAlgError:
+        # G G^T dwarfs the sensor part (a strong motor noise through a slow loop): the
+        # Cholesky factorization of the sum breaks down in round-off; the QR of the
+        # stacked square roots gives the same factor, backward stably
+        log.info("the full output covariance is too ill-conditioned for a Cholesky "
+                 "factorization (motor noise %s through the loop at theta): factored by QR "
+                 "of its square roots", motor)
+        return TotalWhitener(Sigma, c, factor=square_root_factor(
+            G, sensor_covariance(sensor, c), int(N)))
+
+
+def square_root_factor(G, sensor_cov, N: int) -> np.ndarray:
+    """The lower Cholesky factor of ``I_N (x) Sigma_sensor + G G^T`` from its square roots.
+
+    ``[G, I_N (x) C] = L Q^T`` (an RQ factorization, computed as the QR of the transpose;
+    C C^T = Sigma_sensor), so ``L L^T = I_N (x) Sigma_sensor + G G^T`` with L lower
+    triangular; the diagonal is made positive. Householder QR is backward stable, so L is
+    the exact factor of a nearby covariance even where the sum's Cholesky factorization
+    breaks down in round-off (a condition number near 1 / eps).
+
+    Parameters
+    ----------
+    G : (c N, k) the motor noise's output factor (:func:`motor_factor`)
+    sensor_cov : (c, c) the per-sample sensor covariance, positive definite
+    N : int, samples
+
+    Returns
+    -------
+    ndarray (c N, c N), lower triangular with a positive diagonal
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> G = np.array([[1.0], [2.0]])
+    >>> L = square_root_factor(G, np.eye(1), 2)
+    >>> bool(np.allclose(L @ L.T, np.eye(2) + G @ G.T)), bool(L[0, 1] == 0.0)
+    (True, True)
+    """
+    C = np.linalg.cholesky(np.asarray(sensor_cov, dtype=float))
+    A = np.vstack([np.asarray(G, dtype=float).T, np.kron(np.eye(int(N)), C).T])
+    R = sla.qr(A, mode="r", check_finite=True)[0][:A.shape[1]]
+    return (R * np.sign(np.diag(R))[:, None]).T
 
 
 def sensor_covariance(sensor, c: int) -> np.ndarray:
