@@ -20,6 +20,10 @@ converged, and how far the stopped estimate lies from the exact optimum in stand
 errors of the optimum (``max_i |z_i - z_exact,i| / sqrt((F^-1)_ii)``, z = ln theta, F the
 estimator's posterior information at the optimum).
 
+A converged fit is a stationary point of its cost, not always the lowest one: each trial
+is also fitted from the virtual subject's truth, and ``local minima`` counts the fits
+whose cost lies more than 1e-3 above that fit's (the stop itself leaves about 1e-5).
+
     python benchmarks/fit_convergence.py [--study studies/priess2015.yaml]
         [--inputs prbs,optimal] [--trials 12] [--offset 1e-3]
 """
@@ -69,10 +73,10 @@ def main() -> None:
           f"input, started at {str(source).replace(str(ROOT) + '/', '')}; relative-offset "
           f"stop at {args.offset:g} against none ==")
     print(f"{'input':>10} {'fits':>5} {'iterations, stop':>22} {'iterations, none':>22} "
-          f"{'s/fit':>11} {'converged':>10} {'moved (SE)':>11}")
+          f"{'s/fit':>11} {'converged':>10} {'moved (SE)':>11} {'local minima':>13}")
     for name in args.inputs.split(","):
         u = inputs[name]
-        its, its0, secs, secs0, conv, conv0, moved = [], [], [], [], 0, 0, []
+        its, its0, secs, secs0, conv, conv0, moved, local = [], [], [], [], 0, 0, [], 0
         for i in range(args.trials):
             y = subject.simulate(u, seed=trial_seed(study.trials.seed, "trials", name,
                                                     "montecarlo", i)).y
@@ -83,6 +87,8 @@ def main() -> None:
                 b = exact.fit(u, y, theta0=theta0, multistarts=1, seed=i)
                 t2 = time.perf_counter()
                 F = exact.fisher(b.theta, u, scaling="relative")
+                truth = stopped.fit(u, y, theta0=study.theta_true, multistarts=1, seed=i)
+            local += bool(a.cost > truth.cost + 1e-3)
             se = np.sqrt(np.maximum(np.diag(np.linalg.pinv(F)), 1e-300))
             its.append(a.n_iterations)
             its0.append(b.n_iterations)
@@ -93,7 +99,7 @@ def main() -> None:
             moved.append(float(np.max(np.abs(np.log(a.theta / b.theta)) / se)))
         print(f"{name:>10} {len(its):>5} {_spread(its):>22} {_spread(its0):>22} "
               f"{statistics.median(secs):>5.2f}/{statistics.median(secs0):<5.2f} "
-              f"{conv:>4}/{conv0:<5} {max(moved):>11.1e}")
+              f"{conv:>4}/{conv0:<5} {max(moved):>11.1e} {local:>13}")
 
 
 if __name__ == "__main__":
