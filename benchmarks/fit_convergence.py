@@ -21,8 +21,10 @@ errors of the optimum (``max_i |z_i - z_exact,i| / sqrt((F^-1)_ii)``, z = ln the
 estimator's posterior information at the optimum).
 
 A converged fit is a stationary point of its cost, not always the lowest one: each trial
-is also fitted from the virtual subject's truth, and ``local minima`` counts the fits
-whose cost lies more than 1e-3 above that fit's (the stop itself leaves about 1e-5).
+is also fitted from the virtual subject's truth (for ``pem`` with the noise model held
+where the fit's holds it, at its start, so that both minimize the same cost), and
+``local minima`` counts the fits whose cost lies more than 1e-3 above that fit's (the
+stop itself leaves about 1e-5).
 
     python benchmarks/fit_convergence.py [--study studies/priess2015.yaml]
         [--inputs prbs,optimal] [--trials 12] [--offset 1e-3]
@@ -69,6 +71,8 @@ def main() -> None:
     subject = VirtualSubject.from_study(study, theta=study.theta_true)
     stopped = estimator_for(exp, study.estimator, offset_tol=args.offset)
     exact = estimator_for(exp, study.estimator, offset_tol=0.0)
+    same = {"noise_theta": theta0} if study.estimator == "pem" else {}
+    from_truth = estimator_for(exp, study.estimator, offset_tol=args.offset, **same)
     print(f"== {study.name}: {study.estimator} fits of {args.trials} Monte-Carlo trials per "
           f"input, started at {str(source).replace(str(ROOT) + '/', '')}; relative-offset "
           f"stop at {args.offset:g} against none ==")
@@ -87,7 +91,7 @@ def main() -> None:
                 b = exact.fit(u, y, theta0=theta0, multistarts=1, seed=i)
                 t2 = time.perf_counter()
                 F = exact.fisher(b.theta, u, scaling="relative")
-                truth = stopped.fit(u, y, theta0=study.theta_true, multistarts=1, seed=i)
+                truth = from_truth.fit(u, y, theta0=study.theta_true, multistarts=1, seed=i)
             local += bool(a.cost > truth.cost + 1e-3)
             se = np.sqrt(np.maximum(np.diag(np.linalg.pinv(F)), 1e-300))
             its.append(a.n_iterations)
