@@ -121,8 +121,9 @@ METHODS = ("lm", "trf")
 #: Default log half-width of the multistart perturbations (+-30 % in log space).
 DEFAULT_SPREAD = math.log(1.3)
 #: Default relative-offset stop: the remaining Gauss-Newton step is 0.1 % of the radius of
-#: the confidence region (on 48 Monte-Carlo fits of the reference study: 27 % fewer
-#: iterations than the numerical stops, the estimates within 1.4e-2 standard errors).
+#: the confidence region (on the reference study's 800 Monte-Carlo fits: 27 % fewer
+#: iterations than the numerical stops; 798 estimates within 3e-2 standard errors of where
+#: those end, two stopped on a plateau of the cost 1.4 and 1.8 away).
 DEFAULT_OFFSET_TOL = 1e-3
 
 
