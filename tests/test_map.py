@@ -67,7 +67,9 @@ def test_map_estimate_is_the_stacked_least_squares_solution(maps60, model_cfg, d
     cfg = model_cfg
     values = {cfg.names[i]: (cfg.nominal[i], 0.05) for i in WITH_PRIOR}
     prior = GaussianPrior.independent(cfg.names, values)
-    est = Estimator(maps60, prior=prior)
+    # the minimizer itself, to the reference's precision: the statistical stop (which ends
+    # a noisy fit a few thousandths of a standard error short of it) is off
+    est = Estimator(maps60, prior=prior, offset_tol=0.0)
     fit = est.fit(u, y, multistarts=1)
     assert fit.converged, fit.message
     ref_theta, ref_cost = _reference_map(maps60, cfg, u, y, values)
