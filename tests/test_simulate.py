@@ -256,3 +256,27 @@ def test_per_interval_peaks(subject, ref_input):
         y = np.abs(clean[:, subject.model.outputs.index(name)])
         assert np.all(pk[j] >= y - 1e-15)
         assert np.any(pk[j] > y + 1e-6)                  # it sees between the samples
+
+
+@pytest.mark.parametrize("theta", ["nominal", "drawn"])
+def test_compiled_subject_is_the_virtual_machine_to_the_bit(cfg, ref_input, theta, monkeypatch,
+                                                             tmp_path):
+    """``compile=True`` runs the sample function as C (-O0, no contraction): every trial,
+    clean output and interval peak equals the virtual machine's bit for bit, with motor
+    noise, for the nominal subject (integer delay) and a drawn one (fractional delay)."""
+    monkeypatch.setenv("OED_COMPILE", "1")
+    monkeypatch.setenv("OED_CACHE", str(tmp_path))
+    study = load_study(STUDY)
+    th = None if theta == "nominal" else study.theta_true
+    vm = VirtualSubject.from_study(study, theta=th, sigma=0.003, motor_noise=1.0)
+    fast = VirtualSubject.from_study(study, theta=th, sigma=0.003, motor_noise=1.0, compile=True)
+    rng = np.random.default_rng(5)
+    for k, u in enumerate([ref_input, 8.0 * np.tanh(rng.standard_normal(ref_input.size))]):
+        a, b = vm.simulate(u, seed=k), fast.simulate(u, seed=k)
+        assert np.array_equal(a.y, b.y) and np.array_equal(a.clean, b.clean)
+        assert np.array_equal(a.peak, b.peak)
+        pa = vm.simulate_clean(u, np.full(u.size, 0.5), per_interval=True)
+        pb = fast.simulate_clean(u, np.full(u.size, 0.5), per_interval=True)
+        assert np.array_equal(pa[0], pb[0]) and np.array_equal(pa[1], pb[1])
+    assert fast._fast.class_name() == "External"        # it did run compiled
+    assert vm._fast is None and vm._sample.class_name() == "SXFunction"

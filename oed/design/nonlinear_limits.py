@@ -126,6 +126,10 @@ class NonlinearOutputs:
         Sample time (s).
     limits : dict name -> float
         Effective output limits (``limit - margin``, in the output's unit).
+    compile : bool
+        Simulate with the virtual subject's compiled sample function (the same outputs
+        to the bit, about 2.7 times faster, after about a second's compilation per
+        theta; :class:`oed.experiment.subject.VirtualSubject`).
 
     Attributes
     ----------
@@ -134,9 +138,9 @@ class NonlinearOutputs:
     seconds : float, wall time spent in them (s)
     """
 
-    def __init__(self, model, theta, T: float, limits: dict):
+    def __init__(self, model, theta, T: float, limits: dict, compile: bool = False):
         t0 = time.perf_counter()
-        self.subject = VirtualSubject(model, theta, T, sigma=0.0)
+        self.subject = VirtualSubject(model, theta, T, sigma=0.0, compile=compile)
         outputs = list(self.subject.model.outputs)
         self.limits = {k: float(v) for k, v in limits.items()}
         self.index = {k: outputs.index(k) for k in self.limits}

@@ -186,7 +186,8 @@ class DesignProblem:
 
 
 def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None,
-                  source: str = "the study", nonlinear: bool | None = None) -> DesignProblem:
+                  source: str = "the study", nonlinear: bool | None = None,
+                  compile_check: bool = False) -> DesignProblem:
     """Assemble the constraints of a study's ``design`` block at ``maps_at``.
 
     Parameters
@@ -197,6 +198,9 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     source : the study file (named by the infeasible-start message)
     nonlinear : check the output limits on the nonlinear closed loop at
         ``maps_at.theta`` (:mod:`.nonlinear_limits`); None: ``design.nonlinear_check``
+    compile_check : run that check's simulations compiled (the same design, faster where
+        a run simulates a hundred candidates or more, after about a second's compilation
+        per theta; :class:`.nonlinear_limits.NonlinearOutputs`)
 
     Notes
     -----
@@ -218,7 +222,7 @@ def build_problem(maps_at: MapsAt, design, u0, criterion_name: str | None = None
     nl = None
     if nonlinear and outputs:
         nl = NonlinearOutputs(maps_at.maps.model, maps_at.theta, maps_at.maps.T,
-                              {c.name: c.limit for c in outputs})
+                              {c.name: c.limit for c in outputs}, compile=compile_check)
         log.info("output limits checked on the nonlinear closed loop (%s; built in %.2f s)",
                  ", ".join(f"{c.name} <= {c.limit:g}" for c in outputs), nl.build_seconds)
     return DesignProblem(maps_at, crit, cons, u0, str(source), nonlinear=nl,

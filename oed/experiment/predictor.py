@@ -113,8 +113,11 @@ def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
-def compiled(fun: ca.Function, enabled: bool = True) -> ca.Function:
+def compiled(fun: ca.Function, enabled: bool = True, flags=None) -> ca.Function:
     """``fun`` as compiled C, loaded from the cache (compiled and stored on a miss).
+
+    ``flags``: the compiler's flags (default ``-O2 -fPIC -shared -fno-math-errno``); they
+    are part of the cache key.
 
     Falls back to ``fun`` itself (CasADi's virtual machine) when ``enabled`` is
     false, no C compiler is found, or the compilation fails (logged).  The cache
@@ -124,6 +127,7 @@ def compiled(fun: ca.Function, enabled: bool = True) -> ca.Function:
     """
     if not enabled:
         return fun
+    flags = list(_CFLAGS if flags is None else flags)
     cc = _compiler()
     if cc is None:
         log.warning("no C compiler found: the nonlinear predictor runs in CasADi's virtual "
@@ -135,14 +139,14 @@ def compiled(fun: ca.Function, enabled: bool = True) -> ca.Function:
         cg.add(fun)
         cg.generate(tmp + os.sep)
         code = src.read_bytes()
-        key = hashlib.sha256(code + " ".join([cc, *_CFLAGS]).encode()).hexdigest()[:24]
+        key = hashlib.sha256(code + " ".join([cc, *flags]).encode()).hexdigest()[:24]
         lib = cache_dir() / f"{fun.name()}-{key}.so"
         if not lib.exists():
             t0 = time.perf_counter()
             lib.parent.mkdir(parents=True, exist_ok=True)
             part = lib.with_name(f"{lib.name}.{os.getpid()}.part")
             try:
-                subprocess.run([cc, *_CFLAGS, str(src), "-o", str(part), "-lm"], check=True,
+                subprocess.run([cc, *flags, str(src), "-o", str(part), "-lm"], check=True,
                                capture_output=True, text=True)
                 os.replace(part, lib)
             except (OSError, subprocess.CalledProcessError) as exc:

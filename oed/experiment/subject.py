@@ -47,7 +47,13 @@ Implementation: one CasADi SX function advances one sample period
 (``substeps`` RK4 steps unrolled, the delay line part of its state, theta
 folded in as constants); a trial of ``N`` samples is that function iterated
 by ``mapaccum`` (a compiled loop), built once per ``N`` and reused across
-trials.
+trials. With ``compile=True`` the sample function is generated as C and compiled
+once (``-O0``: about a second for the seated model, cached like the nonlinear
+predictor's libraries under ``$OED_CACHE``); a trial then takes about 8 ms instead of
+21 ms at N = 300. The C code performs the virtual machine's operations in its order
+(no contraction into fused multiply-adds), so the trials are the same to the bit; it
+pays for a subject simulated a hundred times or more (the trials stage, a design's
+checks), not for one simulated a few times.
 
 Motor noise, when on, is ``w(t) = w_k`` on ``[kT, (k+1)T)`` (in the unit of the
 model's motor-noise signal), added to that signal: ``w_k ~ N(0, motor_noise^2)``
@@ -71,11 +77,18 @@ import casadi as ca
 import numpy as np
 
 from oed.experiment.noise import MotorNoise
+from oed.experiment.predictor import compile_default, compiled
 from oed.model.closed_loop import ClosedLoopModel, build_model
 
 __all__ = ["VirtualSubject", "Trial", "choose_substeps"]
 
 log = logging.getLogger(__name__)
+
+#: Compiler flags of the sample function: no optimization (the unrolled function has tens
+#: of thousands of operations; -O0 compiles it in about a second, -O1 in about five for
+#: twice the speed) and no floating-point contraction, so the C code rounds exactly as the
+#: virtual machine does.
+SUBJECT_CFLAGS = ["-O0", "-fPIC", "-shared", "-ffp-contract=off"]
 
 _INT_TOL = 1e-9
 
@@ -208,6 +221,10 @@ class VirtualSubject:
         RK4 steps per sample; default :func:`choose_substeps` (T, taus, max_step).
     max_step : float
         Largest internal step when ``substeps`` is not given (s).
+    compile : bool
+        Run the sample function as compiled C (module docstring; unless
+        ``OED_COMPILE=0`` or no C compiler is found): the same trials, faster, after a
+        compilation of about a second per theta.
 
     Attributes
     ----------
@@ -222,7 +239,8 @@ class VirtualSubject:
     """
 
     def __init__(self, model_cfg, theta=None, T: float = 0.1, *, sigma=0.0,
-                 motor_noise: float = 0.0, substeps: int | None = None, max_step: float = 1e-3):
+                 motor_noise: float = 0.0, substeps: int | None = None, max_step: float = 1e-3,
+                 compile: bool = False):
         t0 = time.perf_counter()
         model = model_cfg if isinstance(model_cfg, ClosedLoopModel) else build_model(model_cfg)
         self.model = model
@@ -265,6 +283,8 @@ class VirtualSubject:
         self.nx = len(model.cut.states)
         self.n_state = self.nx + 4 * sum(self.history)
         self._sample = self._build_sample()
+        self.compile = bool(compile)
+        self._fast = None                   # the compiled sample function, on first use
         self._trials: dict[int, ca.Function] = {}
         self.build_seconds = time.perf_counter() - t0
         log.info("VirtualSubject: T=%g s, %d substeps (dt=%g s), tau=%s s = %s steps, "
@@ -408,7 +428,12 @@ class VirtualSubject:
     def _trial_function(self, N: int) -> ca.Function:
         f = self._trials.get(N)
         if f is None:
-            f = self._sample.mapaccum("virtual_subject_trial", N)
+            sample = self._sample
+            if self.compile:
+                if self._fast is None:
+                    self._fast = compiled(self._sample, compile_default(), SUBJECT_CFLAGS)
+                sample = self._fast
+            f = sample.mapaccum("virtual_subject_trial", N)
             self._trials[N] = f
         return f
 

@@ -71,7 +71,8 @@ def _make_context(study, theta_true, theta0, inputs: dict, multistarts: int,
     kinds = (study.estimator,) if estimators is None else tuple(estimators)
     return dict(
         study=study,
-        subject=VirtualSubject.from_study(study, theta=np.asarray(theta_true)),
+        # every worker simulates many trials of one subject: compiled (the same trials)
+        subject=VirtualSubject.from_study(study, theta=np.asarray(theta_true), compile=True),
         estimators={k: estimator_for(exp, k) for k in kinds},
         theta0=np.asarray(theta0), inputs={k: np.asarray(v) for k, v in inputs.items()},
         multistarts=multistarts, keep_data=keep_data)

@@ -158,7 +158,9 @@ def design_study(study, exp, theta, source, study_path, solver=None, qcqp=None) 
     at = exp.maps.at(theta)
     u_prbs = exp.baseline()
     check_start_information(at, u_prbs, study, study_path)
-    problem = build_problem(at, study.design, u_prbs, source=str(study_path))
+    # the design's starts check a hundred candidates or more on the virtual subject
+    problem = build_problem(at, study.design, u_prbs, source=str(study_path),
+                            compile_check=True)
     F_lab = lab_information(study, theta)
     if F_lab is not None:
         problem = informed_problem(problem, F_lab)
