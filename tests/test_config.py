@@ -399,6 +399,10 @@ BAD_STUDIES = [
      ["information.noise", "total"]),
     ("information noise unknown", lambda d: d["information"].update(noise="all"),
      ["information.noise"]),
+    ("offset stop negative", lambda d: d.setdefault("estimation", {}).update(offset_tol=-1e-3),
+     ["estimation.offset_tol", "0.1"]),
+    ("offset stop too loose", lambda d: d.setdefault("estimation", {}).update(offset_tol=0.5),
+     ["estimation.offset_tol", "0.1"]),
 ]
 
 
@@ -442,6 +446,22 @@ def test_study_defaults(tmp_path):
     assert s.scaling == "relative" and s.design.criterion == "T"
     assert s.design.max_lag == s.N // 2
     assert s.trials.seed == 2015
+
+
+def test_offset_stop_of_the_study_reaches_its_estimators(tmp_path):
+    """``estimation.offset_tol`` (default 1e-3, Bates and Watts' relative offset) is the
+    stop of every estimator the study builds; 0 leaves the numerical stops only."""
+    from oed.experiment.setup import Experiment
+    from oed.identification.estimator import DEFAULT_OFFSET_TOL, estimator_for
+    d = base_study()
+    s = load_study(write(tmp_path, d, "a.yaml"))
+    assert s.offset_tol == DEFAULT_OFFSET_TOL == 1e-3
+    d["estimation"] = {"offset_tol": 0}
+    s = load_study(write(tmp_path, d, "b.yaml"))
+    assert s.offset_tol == 0.0
+    exp = Experiment.from_study(s)
+    assert estimator_for(exp, "linear").offset_tol == 0.0
+    assert estimator_for(exp, "linear", offset_tol=1e-4).offset_tol == 1e-4
 
 
 def test_motor_noise_needs_a_signal(tmp_path):

@@ -302,6 +302,8 @@ class StudyConfig:
     compare_estimators: tuple = ()
     #: integrating-factor RK4 steps per sample of the nonlinear predictor
     substeps: int = 2
+    #: the fits' relative-offset stop (Bates and Watts); 0: the numerical stops only
+    offset_tol: float = 1e-3
     #: the prior a robust design averages or guards over (``prior:``); None: no prior
     prior: PriorConfig | None = None
     #: what the lab knows of the subject before the experiment (``lab_prior:``): a Gaussian
@@ -620,6 +622,10 @@ STUDY = Section("study", "oed study file", (
               choices=ESTIMATORS.names(), default=[]),
         _int("substeps", "RK4 steps per sample of the nonlinear predictor", default=2, lo=1,
              hi=64),
+        _num("offset_tol", "the fits' relative-offset stop",
+             doc="a fit stops, converged, once the remaining Gauss-Newton step is this "
+                 "fraction of its confidence region's radius (Bates and Watts); 0: only "
+                 "the numerical stops", default=1e-3, lo=0.0, hi=0.1),
     ), default={}),
     Field("prior", "any_of", "the prior of a robust design",
           doc="{cv, seed, samples} (a drawn population) or {file, samples}",
@@ -654,7 +660,7 @@ def load_study(path) -> StudyConfig:
     lab = _lab_baselines(r.sub("lab_baselines"), N, T)
     robot_rate = _robot(r.sub("robot"), T)
     recordings = _recordings(r.sub("recordings"), model, T)
-    estimator, compare, substeps = _estimation(r, motor is not None)
+    estimator, compare, substeps, offset_tol = _estimation(r, motor is not None)
     info_noise = info.choice("noise", default="total" if estimator == "pem" else "sensor")
     if info_noise == "total" and motor is None:
         info.fail("'total' needs motor noise (noise.motor or trials.motor_noise > 0); use "
@@ -671,6 +677,7 @@ def load_study(path) -> StudyConfig:
                        design=design, trials=trials, source=str(path), full_model=full,
                        lab_baselines=lab, robot_rate=robot_rate, recordings=recordings,
                        estimator=estimator, compare_estimators=compare, substeps=substeps,
+                       offset_tol=offset_tol,
                        prior=prior, motor=motor, information_noise=info_noise,
                        lab_prior=lab_prior, lab_prior_spec=lab_spec)
 
@@ -787,7 +794,8 @@ def _trials(t: Reader, model: ModelConfig, full: ModelConfig) -> TrialsConfig:
 
 
 def _estimation(r: Reader, has_motor: bool) -> tuple:
-    """``estimator`` and ``estimation``: (estimator, compared estimators, substeps); the
+    """``estimator`` and ``estimation``: (estimator, compared estimators, substeps,
+    offset_tol); the
     estimator defaults to 'pem' when the subject has motor noise, else 'nonlinear'."""
     estimator = r.choice("estimator", default="pem" if has_motor else "nonlinear")
     if estimator == "pem" and not has_motor:
@@ -801,8 +809,9 @@ def _estimation(r: Reader, has_motor: bool) -> tuple:
             es.fail(f"{k!r} is not allowed: list estimators other than the study's "
                     f"estimator {estimator!r}, from {allowed}", "compare")
     substeps = es.integer("substeps")
+    offset_tol = es.number("offset_tol")
     es.done()
-    return estimator, compare, substeps
+    return estimator, compare, substeps, offset_tol
 
 
 def _noise_sensor(nz: Reader, ex: Reader, model: ModelConfig, sigma: tuple) -> tuple:

@@ -893,7 +893,8 @@ def estimator_for(exp, kind: str | None = None, **options) -> Estimator:
     kind : 'nonlinear' (the nonlinear closed loop's predictor, :meth:`Experiment.predictor`)
         or 'linear' (the experiment maps); default: the study's ``estimation.estimator``
     options : passed to :class:`Estimator`; ``prior`` defaults to the study's
-        ``lab_prior`` (the fits are then maximum a posteriori)
+        ``lab_prior`` (the fits are then maximum a posteriori), ``offset_tol`` to its
+        ``estimation.offset_tol``
 
     Raises
     ------
@@ -902,6 +903,7 @@ def estimator_for(exp, kind: str | None = None, **options) -> Estimator:
     """
     kind = exp.study.estimator if kind is None else kind
     options.setdefault("prior", getattr(exp.study, "lab_prior", None))
+    options.setdefault("offset_tol", getattr(exp.study, "offset_tol", DEFAULT_OFFSET_TOL))
     try:
         make = ESTIMATORS[kind]
     except KeyError as exc:
