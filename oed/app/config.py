@@ -795,8 +795,8 @@ def _trials(t: Reader, model: ModelConfig, full: ModelConfig) -> TrialsConfig:
 
 def _estimation(r: Reader, has_motor: bool) -> tuple:
     """``estimator`` and ``estimation``: (estimator, compared estimators, substeps,
-    offset_tol); the
-    estimator defaults to 'pem' when the subject has motor noise, else 'nonlinear'."""
+    offset_tol); the estimator defaults to 'pem' when the subject has motor noise, else
+    'nonlinear'."""
     estimator = r.choice("estimator", default="pem" if has_motor else "nonlinear")
     if estimator == "pem" and not has_motor:
         r.fail("'pem' needs the subject's motor noise (noise.motor or trials.motor_noise > 0): "

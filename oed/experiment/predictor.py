@@ -130,8 +130,8 @@ def compiled(fun: ca.Function, enabled: bool = True, flags=None) -> ca.Function:
     flags = list(_CFLAGS if flags is None else flags)
     cc = _compiler()
     if cc is None:
-        log.warning("no C compiler found: the nonlinear predictor runs in CasADi's virtual "
-                    "machine (slower); set CC or install gcc")
+        log.warning("no C compiler found: %s runs in CasADi's virtual machine (slower); "
+                    "set CC or install gcc", fun.name())
         return fun
     with tempfile.TemporaryDirectory(prefix="oed-cg-") as tmp:
         src = Path(tmp) / f"{fun.name()}.c"
