@@ -191,24 +191,25 @@ def _farkas(mu, w, b, l, u, tol) -> None:
 def _newton_step(A, c, rho, free, rows):
     """Newton direction of the dual on ``rows`` (bool, m): (A_RF A_RF^T / rho) x = c_R."""
     step = np.zeros(c.size)
-    R = np.flatnonzero(rows)
+    R = np.nonzero(rows)[0]
     if not R.size:
         return step
-    ARF = A[np.ix_(R, np.flatnonzero(free))]
+    # the working rows' free columns (a gather: take, then compress, is the cheapest way)
+    ARF = A.take(R, axis=0).compress(free, axis=1)
     M = ARF @ ARF.T / rho
     # rows scaled to unit norm: 1 / rho is the diagonal of a row with every
     # coordinate free; the floor keeps the system solvable when few are
-    eps = max(1e-13 * float(np.trace(M)) / R.size, 1e-10 / rho)
+    eps = max(1e-13 * float(M.trace()) / R.size, 1e-10 / rho)
     M.flat[::R.size + 1] += eps
     # LAPACK's Cholesky directly (what scipy.linalg.cho_factor / cho_solve call, without
     # their per-call checks: this runs tens of thousands of times in a design)
     L, info = dpotrf(M, lower=1, clean=0)
     if info != 0:
         raise DualQPFailure(f"singular Newton system of {R.size} rows")
-    cR = c[R]
+    cR = c.take(R)
     x, _ = dpotrs(L, cR, lower=1)
     x += dpotrs(L, cR - M @ x, lower=1)[0]                  # one refinement
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise DualQPFailure(f"singular Newton system of {R.size} rows (non-finite direction)")
     step[R] = x
     return step
@@ -225,26 +226,31 @@ def _ray_maximum(z, l, u, dz, rho, slope0, a_max):
     """
     if slope0 <= 0.0:
         return 0.0
+    nz = dz != 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        t1 = np.where(dz != 0, (l - z) / dz, np.inf)
-        t2 = np.where(dz != 0, (u - z) / dz, np.inf)
+        t1 = np.where(nz, (l - z) / dz, np.inf)
+        t2 = np.where(nz, (u - z) / dz, np.inf)
     ta, tb = np.minimum(t1, t2), np.maximum(t1, t2)     # coordinate j free for a in (ta, tb)
     w = rho * dz * dz                                   # slope contribution while free
     # events: at ta the slope drops by w (if ta > 0), at tb it rises back by w
-    starts = np.where(ta > 0, ta, 0.0)
     ok = (tb > 0) & (w > 0) & np.isfinite(tb)
-    ev_t = np.concatenate([starts[ok & (ta > 0)], tb[ok]])
-    ev_w = np.concatenate([-w[ok & (ta > 0)], w[ok]])
+    enter = ok & (ta > 0)
+    ev_t = np.concatenate([ta[enter], tb[ok]])
+    ev_w = np.concatenate([-w[enter], w[ok]])
     slope0_ = -float(np.sum(w[ok & (ta <= 0)]))          # slope of phi' at a = 0+
+    if a_max < np.inf:
+        # only the events before a_max matter; dropping the others first sorts fewer
+        # (a stable sort of the kept ones is the same order)
+        keep = ev_t < a_max
+        ev_t, ev_w = ev_t[keep], ev_w[keep]
     order = np.argsort(ev_t, kind="stable")
     ev_t, ev_w = ev_t[order], ev_w[order]
-    keep = ev_t < a_max
-    ev_t, ev_w = ev_t[keep], ev_w[keep]
     # slope on [t_(k-1), t_k] is slopes[k]; values at the breakpoints by cumulative sums
     slopes = slope0_ + np.concatenate([[0.0], np.cumsum(ev_w)])
     knots = np.concatenate([[0.0], ev_t])
-    vals = slope0 + np.concatenate([[0.0], np.cumsum(slopes[:-1] * np.diff(knots))])
-    hit = np.flatnonzero(vals[1:] <= 0.0)
+    gaps = knots[1:] - knots[:-1]
+    vals = slope0 + np.concatenate([[0.0], np.cumsum(slopes[:-1] * gaps)])
+    hit = np.nonzero(vals[1:] <= 0.0)[0]
     if hit.size:
         k = int(hit[0])                      # root on [knots[k], knots[k + 1]]
         return float(knots[k] + vals[k] / -slopes[k]) if slopes[k] < 0 else float(knots[k])
