@@ -428,12 +428,14 @@ class _Run:
             x.qp_time += time.perf_counter() - tq
 
     # ------------------------------------------------------------------ rows near activity
-    def near_rows(self, u, state, first=None) -> dict:
+    def near_rows(self, u, state, first=None, known=None) -> dict:
         """The rows near activity at u and their input Jacobian on the nonlinear loop.
 
         Rows with ``|y_nl| >= NEAR_ACTIVE * limit`` (and the rows ``first``, name ->
         indices, that a rejected candidate violated), at most :data:`NEAR_ROWS`, nearest
-        their limits first.  Returns name -> (rows (K,), J (K, N)).
+        their limits first.  ``known``: name -> (rows, J) already differentiated at u
+        (with their secant updates); those rows keep their J, only the others are
+        differentiated.  Returns name -> (rows (K,), J (K, N)).
         """
         picks = []
         for c in self.live:
@@ -450,10 +452,21 @@ class _Run:
         for _, _, name, k in picks[:self.k_max]:
             rows.setdefault(name, []).append(k)
         rows = {n: np.array(sorted(v), dtype=int) for n, v in rows.items()}
-        J = self.nl.jacobian(u, state, rows) if rows else {}
-        for n in rows:
-            for i, k in enumerate(rows[n]):
-                if (n, int(k)) in self.x.corr:
+        known = known or {}
+        have = {n: np.isin(ks, known[n][0]) if n in known else np.zeros(ks.size, bool)
+                for n, ks in rows.items()}
+        todo = {n: ks[~have[n]] for n, ks in rows.items() if not have[n].all()}
+        fresh = self.nl.jacobian(u, state, todo) if todo else {}
+        J = {}
+        for n, ks in rows.items():
+            J[n] = np.empty((ks.size, u.size))
+            if n in fresh:
+                J[n][~have[n]] = fresh[n]
+            if have[n].any():
+                pos = {int(k): i for i, k in enumerate(known[n][0])}
+                J[n][have[n]] = known[n][1][[pos[int(k)] for k in ks[have[n]]]]
+            for i, k in enumerate(ks):
+                if not have[n][i] and (n, int(k)) in self.x.corr:
                     J[n][i] += self.x.corr[(n, int(k))]
         return {n: (rows[n], J[n]) for n in rows}
 
@@ -631,14 +644,8 @@ class _Run:
             if new.size:
                 first[c.name] = np.union1d(new, have)
         if first:
-            old = x.near
-            x.near = self.near_rows(x.u, x.nonlinear, first)
-            for name, (ks, J) in x.near.items():       # keep what the secant updates learnt
-                if name in old:
-                    pos = {int(k): i for i, k in enumerate(old[name][0])}
-                    for i, k in enumerate(ks):
-                        if int(k) in pos:
-                            J[i] = old[name][1][pos[int(k)]]
+            # the rows differentiated at u keep what the secant updates learnt
+            x.near = self.near_rows(x.u, x.nonlinear, first, known=x.near)
 
     def acceptable(self, cand: _Candidate, radius: float) -> bool:
         """Feasible (exactly), J not increased, and within the step bound."""
