@@ -145,3 +145,37 @@ def test_bad_output_margin(tmp_path, value, fragments):
     assert "\n" not in msg and str(path) in msg, msg
     for f in fragments:
         assert f in msg, (f, msg)
+
+
+def test_near_rows_reuse_known_jacobians_and_differentiate_only_new_rows(small):
+    """After a rejection the near-active set grows: the rows already differentiated at u
+    keep their (secant-updated) Jacobian, only the new rows are differentiated, and those
+    equal the nonlinear loop's Jacobian computed from scratch."""
+    from oed.design.scp import _Run
+
+    study, exp, at, _ = small
+    problem = build_problem(at, study.design, exp.baseline(), nonlinear=True)
+    run = _Run(problem, SCPOptions(), None)
+    u, state, nl = run.x.u, run.x.nonlinear, problem.nonlinear
+    name = "a1"
+    old_rows = np.array([10, 25, 40])
+    new_rows = np.array([15, 30])
+    scratch = run.near_rows(u, state, {name: np.union1d(old_rows, new_rows)})
+    rows, J_scratch = scratch[name]
+    assert set(old_rows) | set(new_rows) <= set(rows.tolist())
+    # what a secant update left on the old rows (a made-up correction, to tell them apart)
+    pos = {int(k): i for i, k in enumerate(rows)}
+    known_J = J_scratch[[pos[k] for k in old_rows]] + 1.0
+    before = nl.jacobian_rows
+    got = run.near_rows(u, state, {name: np.union1d(old_rows, new_rows)},
+                        known={name: (old_rows, known_J)})
+    differentiated = nl.jacobian_rows - before
+    rows2, J2 = got[name]
+    np.testing.assert_array_equal(rows2, rows)
+    for i, k in enumerate(rows2):
+        if k in old_rows:
+            np.testing.assert_array_equal(J2[i], known_J[list(old_rows).index(k)])
+        else:
+            np.testing.assert_array_equal(J2[i], J_scratch[i])
+    other = sum(r.size for n, (r, _) in got.items() if n != name)
+    assert differentiated == rows2.size - old_rows.size + other
