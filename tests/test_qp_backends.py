@@ -238,3 +238,5 @@ def test_ray_search_is_exact():
     a = dualqp._ray_maximum(z, l, u, dz, rho, slope0, np.inf)
     assert abs(dphi(a)) < 1e-10
     assert dualqp._ray_maximum(z, l, u, dz, rho, slope0, 0.5 * a) == 0.5 * a
+    # a cap beyond the root: the events past it are dropped, the root is the same
+    assert dualqp._ray_maximum(z, l, u, dz, rho, slope0, 1.5 * a) == a
