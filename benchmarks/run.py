@@ -5,7 +5,8 @@ Python and CasADi imports, and a run that exceeds its time cap is reported as
 such instead of stalling the benchmark; a solver that hits the cap at one N
 is not run at the larger ones.
 
-The design solvers run in two settings: ``paper`` (fixed step bound 0.5 Nm,
+The design solvers run on the reference study with the T criterion (the Ipopt
+QCQP baseline's) at the nominal theta, in two settings: ``paper`` (fixed step bound 0.5 Nm,
 stop on the relative change of J below E_stop = 1e-3, as in the paper) and
 ``default`` (the study's: optimality stop rule, adaptive step bound).  The
 growth exponent is the least-squares slope of log(time per iteration)
@@ -33,20 +34,26 @@ ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "studies" / "priess2015.yaml"
 
 
-def study_for(N: int, tmpdir: Path, criterion: str | None = None) -> Path:
+def study_for(N: int, tmpdir: Path, criterion: str | None = None,
+              noise: str | None = None) -> Path:
     """The reference study at another length: max_lag = N/2, a PRBS register long enough
-    (and another criterion, if given)."""
+    (and another criterion or ``information.noise``, if given)."""
     data = yaml.safe_load(STUDY.read_text())
     data["name"] = f"bench{N}"
     if criterion is not None:
         data["information"]["criterion"] = criterion
+    if noise is not None:
+        data["information"]["noise"] = noise
+        if noise == "sensor":
+            # the linear maps' information, with no motor-noise covariance to factor
+            data["estimator"] = "linear"
     data["model"] = str(ROOT / "models" / "seated_balance.yaml")
     data["experiment"]["N"] = N
     clock = data["baseline"]["clock_period"]
     data["baseline"]["register_bits"] = max(data["baseline"]["register_bits"],
                                             math.ceil(math.log2(N / clock + 1)))
     data["design"]["autocorrelation"]["max_lag"] = N // 2
-    path = tmpdir / f"bench{N}{criterion or ''}.yaml"
+    path = tmpdir / f"bench{N}{criterion or ''}{noise or ''}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -103,7 +110,8 @@ def worker_design(study_path: str, method: str, setting: str = "paper",
     study = load_study(study_path)
     exp = Experiment.from_study(study)
     at = exp.maps.at(study.model.nominal)
-    problem = build_problem(at, study.design, exp.baseline())
+    # the nonlinear check as `oed design` runs it (the virtual subject compiled)
+    problem = build_problem(at, study.design, exp.baseline(), compile_check=True)
     t_setup = time.perf_counter() - t0
     d = study.design
     if method == "ipopt":
@@ -148,7 +156,8 @@ def worker_nonlinear_baseline(study_path: str, theta_source: str) -> dict:
     else:
         est = json.loads(Path(theta_source).read_text())["theta"]
         theta = np.array([est[k] for k in study.model.names], dtype=float)
-    problem = build_problem(exp.maps.at(theta), study.design, exp.baseline())
+    problem = build_problem(exp.maps.at(theta), study.design, exp.baseline(),
+                            compile_check=True)
     starts = prbs_starts(problem, study.prbs, study.design.multistart)
     out = {"N": study.N, "setup": time.perf_counter() - t0, "starts": len(starts)}
     for name, solve, opts in (("scp", successive_qp, SCPOptions.from_config(study.design)),
@@ -214,14 +223,16 @@ def _maps_section(args, sizes: list, studies: dict) -> None:
 
 
 def _memory_section(args, studies: dict, tmp: Path) -> None:
-    """The peak memory of `oed fim` against N."""
+    """The peak memory of `oed fim` against N: the linear estimator's information with the
+    sensor noise (the full noise's factors a dense (2N, 2N) output covariance and stops at
+    N = 2000)."""
     mem_sizes = [300, 2000] if args.quick else [300, 2000, 5000, 10000, 20000]
     print()
-    print("== peak memory of `oed fim` against N (fresh process each; FFT products "
-          "above N = 1024) ==")
+    print("== peak memory of `oed fim` against N (the linear estimator, information.noise: "
+          "sensor; fresh process each; FFT products above N = 1024) ==")
     print(f"{'N':>6} {'seconds':>8} {'peak MB':>8}")
     for N in mem_sizes:
-        r = run_sub(["memory", str(studies.get(N) or study_for(N, tmp))], args.cap)
+        r = run_sub(["memory", str(study_for(N, tmp, noise="sensor"))], args.cap)
         if "error" in r:
             print(f"{N:>6} {r['error']}")
             continue
@@ -261,7 +272,8 @@ def _design_run(args, N: int, study: Path, method: str, setting: str, timed_out:
 def _design_section(args, sizes: list, studies: dict) -> None:
     """The input design's wall time per QP backend against N, its growth, the multistart."""
     print()
-    print(f"== input design (wall time incl. model build; cap {args.cap:g} s per run) ==")
+    print(f"== input design: the reference study, criterion T, nominal theta, one start "
+          f"(wall time incl. model build; cap {args.cap:g} s per run) ==")
     print(f"{'N':>6} {'method':>8} {'setting':>8} {'wall(s)':>8} {'setup':>7} {'iters':>6} "
           f"{'s/iter':>8} {'QP s':>7} {'ratio':>7} {'max viol':>9} {'fallb':>5}  status")
     runs = [(m, "paper") for m in ("dual", "highs", "daqp", "qpoases", "osqp")] + \
@@ -330,7 +342,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true", help="N = 150 and 300 only")
-    ap.add_argument("--cap", type=float, default=300.0, help="time cap per run (s)")
+    ap.add_argument("--cap", type=float, default=150.0, help="time cap per run (s)")
     ap.add_argument("--ipopt-cap", type=float, default=3600.0,
                     help="time cap of each theta of the `ipopt` section (s)")
     ap.add_argument("--ipopt-n", type=int, default=300,
@@ -359,7 +371,9 @@ def main() -> None:
         if args.only in (None, "memory"):
             _memory_section(args, studies, tmp)
         if args.only in (None, "design"):
-            _design_section(args, sizes, studies)
+            # the T criterion, so that the Ipopt QCQP (the paper's T-optimal problem)
+            # solves the same problem as the successive QP
+            _design_section(args, sizes, {N: study_for(N, tmp, criterion="T") for N in sizes})
         if args.only in (None, "ipopt"):
             _nonlinear_baseline_section(args)
 
