@@ -39,6 +39,7 @@ design:
   optimality_tolerance: 1.0e-6   # stop when the QP predicts < 1e-6 |J| at the 0.5 Nm bound
   stop_tolerance: 1.0e-3      # E_stop of stop_rule: relative_change
   adaptive_step: true         # double the bound after full steps (up to max_step_bound)
+  warm_start: linear          # first the design on the linear limits, scaled into the nonlinear ones
   max_step_bound: 4.0         # Nm
   multistart: 2               # the PRBS and a re-seeded PRBS, in parallel (best kept)
   output_margin: {a1: 0.02, a2: 0.02}   # rad: room below the stops on the nonlinear subject

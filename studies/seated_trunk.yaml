@@ -20,6 +20,7 @@ design:
   optimality_tolerance: 1.0e-6
   stop_tolerance: 1.0e-3
   adaptive_step: true
+  warm_start: linear
   max_step_bound: 4.0
   multistart: 2
   max_iterations: 200

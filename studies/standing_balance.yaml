@@ -20,6 +20,7 @@ design:
   optimality_tolerance: 1.0e-6
   stop_tolerance: 1.0e-3
   adaptive_step: true
+  warm_start: linear
   max_step_bound: 0.0175                     # half the input limit, as the reference (4 of 8 Nm)
   multistart: 2
   max_iterations: 200

@@ -79,7 +79,7 @@ def test_backends_reproduce_qpoases_in_the_paper_setting(paper_runs, solver):
 def test_optimality_stop_and_adaptive_step_go_further(small, paper_runs):
     """The default (adaptive bound, optimality stop) ends at a stationary point past the paper's stop."""
     problem = _problem(small)
-    res, iterates = _run(problem)
+    res, iterates = _run(problem, warm_start="none")
     _, paper, _ = paper_runs["dual"]
     assert res.status == "converged"
     assert res.optimality < 1e-6

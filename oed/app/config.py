@@ -121,6 +121,9 @@ class DesignConfig:
     robust: "RobustConfig | None" = None
     #: stop a start that cannot beat the starts before it (oed.design.multistart)
     multistart_early_stop: bool = False
+    #: 'linear': start from the design on the linear limits, scaled into the nonlinear
+    #: ones (oed.design.warm_start); 'none': from the PRBS starts as they are
+    warm_start: str = "none"
 
 
 @dataclass(frozen=True)
@@ -572,6 +575,8 @@ STUDY = Section("study", "oed study file", (
                               of=_num("margin", "margin", "the output's unit", lo=0.0)))),
         _bool("nonlinear_check", "enforce the limits on the nonlinear closed loop",
               default=True),
+        _choice("warm_start", "start from the design on the linear limits, scaled into the "
+                "nonlinear ones", ("none", "linear"), default="none"),
         Section("robust", "robust design over the study's prior", (
             _choice("mode", "robust mode", ROBUST_MODES.names()),
             _bool("include_design_theta", "the design theta is one more sample",
@@ -767,11 +772,12 @@ def _design(d: Reader, N: int, criterion: str, b: Reader, amplitude: float,
     early = d.boolean("multistart_early_stop")
     margins = _output_margin(d, limits)
     nonlinear_check = d.boolean("nonlinear_check")
+    warm = d.choice("warm_start")
     robust = _robust(d) if d.has("robust") else None
     d.done()
     return DesignConfig(criterion, solver, input_limit, limits, beta, gamma, max_lag, step, stop,
                         maxit, qcqp, stop_rule, opt_tol, adaptive, max_step, starts, margins,
-                        nonlinear_check, robust, multistart_early_stop=early)
+                        nonlinear_check, robust, multistart_early_stop=early, warm_start=warm)
 
 
 def _trials(t: Reader, model: ModelConfig, full: ModelConfig) -> TrialsConfig:

@@ -9,9 +9,10 @@ autocorrelation.  Starts that violate a constraint are skipped (in seed
 order), so the list is deterministic.  Every start keeps the study's PRBS as
 the autocorrelation reference and as the denominator of the ratio.
 
-Each run is single-threaded and independent, so the best design (largest
-trace F ratio, ties to the lower start index) is the same for any number of
-worker processes; with more than one worker the runs are forked processes.
+Each run is single-threaded and independent, so the best design (lowest
+criterion J -- for the T criterion the largest trace F ratio -- ties to the
+lower start index) is the same for any number of worker processes; with more
+than one worker the runs are forked processes.
 
 Early stop (``early_stop=True``, a study's ``design.multistart_early_stop``):
 after each accepted iteration i >= :data:`PACE_WINDOW`, start k is compared
@@ -153,8 +154,8 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
 
     Returns
     -------
-    DesignResult of the best start, with ``multistart`` = {starts, labels,
-    ratios, iterations, seconds, status, max_violation, best, best_label,
+    DesignResult of the best start (lowest J), with ``multistart`` = {starts, labels,
+    ratios, J, iterations, seconds, status, max_violation, best, best_label,
     ratio_min, ratio_max, spread, wall_seconds, workers, early_stop}
     """
     t0 = time.perf_counter()
@@ -176,10 +177,13 @@ def run_multistart(problem: DesignProblem, solve, options, starts: list,
     # tasks go to the workers in start order, so the starts a start waits for have begun
     results = fork_map(run, len(starts), workers)
     ratios = [r.ratio for r in results]
-    best = max(range(len(results)), key=lambda i: (ratios[i], -i))
+    # the best by the criterion the design minimizes (not by trace F: an A or D design
+    # may trade trace for spread)
+    best = min(range(len(results)), key=lambda i: (results[i].J, i))
     res = results[best]
     res.multistart = {
         "starts": len(starts), "labels": [s[0] for s in starts], "ratios": ratios,
+        "J": [r.J for r in results],
         "iterations": [r.iterations for r in results], "seconds": [r.seconds for r in results],
         "status": [r.status for r in results],
         "max_violation": [max(r.max_violation.values()) for r in results],

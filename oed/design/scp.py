@@ -53,12 +53,17 @@ At the iterate ``u_bar``:
    ``adaptive_step`` doubled after a full step (the bound was active, no
    rejection) up to ``max_step_bound`` and kept at the halved value after a
    rejection, so that far from a solution the run takes large steps.
+6. Warm start (``warm_start='linear'``, with the nonlinear check): the run
+   first solves the problem on the linear output limits and starts from that
+   design scaled into the nonlinear limits (:mod:`.warm_start`); the
+   iterations, history and stop rule above are those of the run on the
+   nonlinear limits, ``DesignResult.warm_start`` says what the warm start did.
 """
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -66,10 +71,14 @@ from oed.parallel import single_threaded_blas
 from oed.design.nonlinear_limits import ROW_GAMMA
 from oed.design.problem import DesignProblem, live_outputs
 from oed.design.qp.subproblem import QPFailure
+from oed.design.warm_start import linear_warm_start
 
 __all__ = ["SCPOptions", "DesignResult", "successive_qp"]
 
 log = logging.getLogger(__name__)
+
+#: The warm starts of :attr:`SCPOptions.warm_start`.
+WARM_STARTS = ("none", "linear")
 
 #: With the nonlinear check: stop as stalled when J moved by less than the optimality
 #: tolerance (relative) over this many accepted steps after the check rejected a candidate.
@@ -109,6 +118,8 @@ class SCPOptions:
     max_shrinks : halvings of the radius tried before giving up at an iterate
     early_stop : in a multistart, stop a start that cannot beat the starts before it
         (:func:`.multistart.run_multistart`); no effect on a single run
+    warm_start : 'linear' (with the nonlinear check: start from the design on the linear
+        output limits, scaled into the nonlinear ones, :mod:`.warm_start`) | 'none'
     """
 
     solver: str = "dual"
@@ -123,11 +134,15 @@ class SCPOptions:
     margin: float | None = None
     max_shrinks: int = 30
     early_stop: bool = False
+    warm_start: str = "linear"
 
     def __post_init__(self):
         if self.stop_rule not in ("optimality", "relative_change"):
             raise ValueError(f"unknown stop rule {self.stop_rule!r}; allowed: "
                              "['optimality', 'relative_change']")
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(f"unknown warm start {self.warm_start!r}; allowed: "
+                             f"{list(WARM_STARTS)}")
 
     @classmethod
     def from_config(cls, design, solver: str | None = None) -> "SCPOptions":
@@ -137,13 +152,14 @@ class SCPOptions:
                    optimality_tolerance=design.optimality_tolerance,
                    adaptive_step=design.adaptive_step, max_step_bound=design.max_step_bound,
                    max_iterations=design.max_iterations,
-                   early_stop=design.multistart_early_stop)
+                   early_stop=design.multistart_early_stop, warm_start=design.warm_start)
 
     @classmethod
     def paper(cls, **kw) -> "SCPOptions":
-        """The paper's setting: fixed step bound 0.5 Nm, relative-change stop E_stop = 1e-3."""
+        """The paper's setting: fixed step bound 0.5 Nm, relative-change stop E_stop = 1e-3,
+        from the start as given (no warm start)."""
         base = {"step_bound": 0.5, "stop_rule": "relative_change", "stop_tolerance": 1e-3,
-                "adaptive_step": False}
+                "adaptive_step": False, "warm_start": "none"}
         return cls(**{**base, **kw})
 
 
@@ -159,7 +175,9 @@ class DesignResult:
     ``outputs``: per limited output its limit, margin, linear and nonlinear
     peak (:meth:`.problem.DesignProblem.output_summary`); ``nonlinear``: the
     nonlinear check's counters (None without it), with ``jacobian_rows`` (rows
-    differentiated on the nonlinear loop) and ``jacobian_seconds``.
+    differentiated on the nonlinear loop) and ``jacobian_seconds``; ``warm_start``:
+    the summary of :func:`.warm_start.linear_warm_start` (None without a warm start).
+    ``seconds`` include the warm start's.
     """
 
     u: np.ndarray
@@ -183,6 +201,7 @@ class DesignResult:
     multistart: dict | None = None
     outputs: dict = field(default_factory=dict)
     nonlinear: dict | None = None
+    warm_start: dict | None = None
 
     @property
     def ratio(self) -> float:
@@ -232,8 +251,16 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     DesignResult
     """
     opt = options or SCPOptions()
+    t0 = time.perf_counter()
     with single_threaded_blas():
-        return _Run(problem, opt, progress, monitor).run()
+        warm = None
+        if opt.warm_start == "linear" and problem.nonlinear is not None:
+            problem.check_start()         # the start itself must be feasible, warm start or not
+            plain = replace(opt, warm_start="none")
+            problem, warm = linear_warm_start(problem, lambda p: _Run(p, plain, None).run())
+        res = _Run(problem, opt, progress, monitor, t0).run()
+    res.warm_start = warm
+    return res
 
 
 @dataclass
@@ -321,14 +348,16 @@ class _Run:
     opt : SCPOptions
     progress : callable(row, u) or None
     monitor : callable(it, J, final) -> str or None, or None
+    t0 : float or None, the ``time.perf_counter()`` the run's seconds count from (None: now)
     """
 
-    def __init__(self, problem: DesignProblem, opt: SCPOptions, progress, monitor=None):
+    def __init__(self, problem: DesignProblem, opt: SCPOptions, progress, monitor=None,
+                 t0=None):
         problem.check_start()
         self.problem, self.opt, self.progress = problem, opt, progress
         self.monitor = monitor
         self.cons = cons = problem.constraints
-        self.t0 = time.perf_counter()
+        self.t0 = time.perf_counter() if t0 is None else t0
         u = problem.u0.copy()
         J, g, F = problem.objective_and_gradient(u)
         self.J0, self.trF0 = problem.reference_values()
