@@ -170,3 +170,22 @@ def test_multistart_keeps_the_lowest_criterion(small):
     assert res.multistart["best"] == 1 and res.J == -7.0
     assert res.multistart["J"] == [-5.0, -7.0, -6.0]
     assert res.ratio == 1.5 < max(res.multistart["ratios"])
+
+
+def test_design_text_names_the_warm_start():
+    from oed.report.text import design_text
+
+    s = {"solver": "dual", "status": "converged", "iterations": 11, "seconds": 2.5,
+         "criterion": "T", "ratio": 1.79, "scaled_prbs": {"alpha": 1.06, "binding": "a1"},
+         "ratio_vs_scaled_prbs": 1.6, "max_violation": {"a1": 0.0}, "multistart": None,
+         "qcqp": None}
+    warm = {"used": True, "status": "converged", "iterations": 27, "seconds": 0.61,
+            "alpha": 0.98493, "J_start": -3.2e6, "J_scaled": -5.4e6}
+    out = design_text({**s, "warm_start": warm})
+    assert ("warm start: the design on the linear limits (converged after 27 iterations, "
+            "0.61 s) x 0.9849, J -3.2e+06 -> -5.4e+06") in out
+    assert "no better than the start" in design_text({**s, "warm_start": {**warm,
+                                                                          "used": False}})
+    assert "outside the linear limits" in design_text(
+        {**s, "warm_start": {**warm, "used": False, "status": "start_outside_linear_limits"}})
+    assert "warm start" not in design_text({**s, "warm_start": None})

@@ -94,6 +94,29 @@ def test_figure4_history_dataframe_and_no_limit(tmp_path, fig4_args):
     _assert_png(out)
 
 
+def test_figure4_says_where_a_warm_start_began(tmp_path, fig4_args):
+    """With a warm start, row 0 is the scaled linear design: the legend and the box say so."""
+    from matplotlib.figure import Figure
+
+    from oed.report.figures import _figure4_cost, _history_frame
+
+    warm = {"used": True, "alpha": 0.9841, "J_start": 0.5998, "iterations": 60}
+    texts = {}
+    for key, w in (("warm", warm), ("cold", None), ("unused", {**warm, "used": False})):
+        ax = Figure().subplots()
+        _figure4_cost(ax, _history_frame(fig4_args["history"]), None, w)
+        texts[key] = ([t.get_text() for t in ax.get_legend().get_texts()],
+                      " ".join(t.get_text() for t in ax.texts))
+    assert texts["warm"][0][0] == "warm start"
+    assert "after 60 on the linear limits" in texts["warm"][1]
+    assert "x 0.984 is the warm start; J = 0.5998 at the PRBS" in texts["warm"][1]
+    for key in ("cold", "unused"):
+        assert texts[key][0][0] == "start (PRBS)" and "linear limits" not in texts[key][1]
+    out = tmp_path / "fig4.png"
+    figure4(out_path=out, warm_start=warm, **fig4_args)
+    _assert_png(out)
+
+
 def test_figure4_single_history_row(tmp_path, fig4_args):
     fig4_args["history"] = fig4_args["history"][:1]
     out = tmp_path / "fig4.png"

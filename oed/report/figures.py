@@ -184,12 +184,17 @@ def _figure4_inputs(ax_u, t, u_opt, u_start, limit, input_name: str,
     ax_u.legend(**LEGEND_OUTSIDE)
 
 
-def _figure4_cost(ax_j, h: pd.DataFrame, multistart) -> None:
-    """Fig. 4, bottom: the cost J per iteration, with the trace F ratio (and the starts)."""
+def _figure4_cost(ax_j, h: pd.DataFrame, multistart, warm_start=None) -> None:
+    """Fig. 4, bottom: the cost J per iteration, with the trace F ratio (and the starts,
+    and the warm start the iterations began from)."""
     it, J, trF = h["iteration"].to_numpy(), h["J"].to_numpy(), h["trace_F"].to_numpy()
     ax_j.plot(it, J, "o-", color=COLORS["optimal"], ms=4, lw=1.0, mfc="white", mew=1.2)
     start_label = "start (PRBS)" if not multistart or not multistart.get("best") else \
         f"start ({multistart['best_label']})"
+    warm = warm_start if warm_start and warm_start.get("used") else None
+    origin = "the PRBS" if start_label == "start (PRBS)" else start_label[7:-1]
+    if warm is not None:
+        start_label = "warm start"
     ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label=start_label)
     ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label=r"final $u^\star$")
     t_opt = bool(np.allclose(J, -trF, rtol=1e-9, atol=0.0))
@@ -210,6 +215,10 @@ def _figure4_cost(ax_j, h: pd.DataFrame, multistart) -> None:
                   r"$\mathrm{tr}\,F(u^\star)\,/\,\mathrm{tr}\,F(\mathrm{PRBS})$"
                   f" = {ratio:.3g}\n"
                   f"{int(it[-1]) if float(it[-1]).is_integer() else it[-1]:g} iterations"
+                  + ("" if warm is None else
+                     f", after {warm['iterations']} on the linear limits\n(that design "
+                     f"x {warm['alpha']:.3f} is the warm start; J = {warm['J_start']:.4g} at "
+                     f"{origin})")
                   + extra,
                   transform=ax_j.transAxes, ha="right", va="top",
                   bbox={"boxstyle": "round,pad=0.35", "fc": "white", "ec": "0.7"})
@@ -217,7 +226,7 @@ def _figure4_cost(ax_j, h: pd.DataFrame, multistart) -> None:
 
 
 def figure4(t, u_opt, u_start, history, out_path, input_limit=None, multistart=None, *,
-            input_name: str = "u", input_unit: str = "Nm") -> Path:
+            input_name: str = "u", input_unit: str = "Nm", warm_start=None) -> Path:
     """Fig. 4 of the paper: the optimal input and the cost against the iteration.
 
     Parameters
@@ -245,6 +254,10 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None, multistart=N
     input_name, input_unit : str
         The model's input and its unit (the axis label; the seated-balance torque
         ``u`` in Nm by default).
+    warm_start : dict, optional
+        ``DesignResult.warm_start`` (keys ``used``, ``alpha``, ``J_start``,
+        ``iterations``): when used, row 0 of ``history`` is the scaled design on the
+        linear limits, and the legend and the box say so.
 
     Returns
     -------
@@ -270,7 +283,7 @@ def figure4(t, u_opt, u_start, history, out_path, input_limit=None, multistart=N
         ax_u, ax_j = fig.subplots(2, 1, gridspec_kw={"height_ratios": [3, 2]})
 
         _figure4_inputs(ax_u, t, u_opt, u_start, limit, input_name, input_unit)
-        _figure4_cost(ax_j, h, multistart)
+        _figure4_cost(ax_j, h, multistart, warm_start)
         fig.suptitle("Time-domain optimal input design (cf. Priess et al. 2015, Fig. 4)",
                      fontsize=12)
         return _save(fig, out_path)
@@ -1016,7 +1029,8 @@ def design_jobs(run, study, path) -> list:
     jobs = [
         (figure4, (t, res.u, u_prbs, run.history, path("figure4.png")),
          dict(input_limit=d.input_limit, multistart=res.multistart,
-              input_name=model.input_name, input_unit=model.input_unit)),
+              input_name=model.input_name, input_unit=model.input_unit,
+              warm_start=res.warm_start)),
         (figure5, (t + study.T, at.outputs(res.u), d.output_limits, lags,
                    autocorr(res.u, d.max_lag), autocorr(u_prbs, d.max_lag), d.beta,
                    path("figure5.png")),

@@ -55,6 +55,15 @@ def design_text(s: dict) -> str:
              f"(x{s['scaled_prbs']['alpha']:.3g}, bound by {s['scaled_prbs']['binding']}) "
              f"{s['ratio_vs_scaled_prbs']:.4g}",
              "max violation: " + ", ".join(f"{k} {v:.2g}" for k, v in s["max_violation"].items())]
+    w = s.get("warm_start")
+    if w and w.get("used"):
+        lines.append(f"warm start: the design on the linear limits ({w['status']} after "
+                     f"{w['iterations']} iterations, {w['seconds']:.2f} s) x {w['alpha']:.4g}, "
+                     f"J {w['J_start']:.4g} -> {w['J_scaled']:.4g}")
+    elif w:
+        lines.append("warm start: not used (" + (
+            "the start is outside the linear limits)" if w["status"] ==
+            "start_outside_linear_limits" else "the scaled design is no better than the start)"))
     if s.get("multistart") and s["multistart"]["starts"] > 1:
         ms = s["multistart"]
         lines.append(f"multistart: {ms['starts']} starts, ratios "
