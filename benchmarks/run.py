@@ -13,7 +13,10 @@ growth exponent is the least-squares slope of log(time per iteration)
 against log N.  The ``ipopt`` section runs the reference study's design with the
 T criterion (the QCQP baseline's) as ``oed design`` does and the Ipopt baseline
 from the same starts, both on the nonlinear output limits, at the nominal and
-at the preliminary theta_hat.
+at the preliminary theta_hat.  The ``warm`` section runs 8 PRBS starts of the
+reference study as ``oed design`` poses it (the A criterion at theta_hat, the
+lab prior) and of its T problem at the nominal, each with and without the
+linear warm start (:mod:`oed.design.warm_start`).
 
     python benchmarks/run.py [--quick] [--cap SECONDS] [--sizes N ...] [--only SECTION]
 """
@@ -172,6 +175,44 @@ def worker_nonlinear_baseline(study_path: str, theta_source: str) -> dict:
                      "best_violation": max(problem.violations(res.u).values()),
                      "nonlinear": res.nonlinear if name == "ipopt" else None}
     return out
+
+
+def worker_warm_start(study_path: str, theta_spec: str, starts: str = "8") -> dict:
+    """Each of ``starts`` PRBS starts of the study's design, as `oed design` poses it (its
+    theta -- 'nominal' or the prelim's theta_hat --, motor noise and lab prior), without
+    and with the linear warm start; one start after the other, in this process."""
+    from dataclasses import replace
+
+    from oed.app.config import load_study
+    from oed.app.stages.common import assumed_motor, design_theta
+    from oed.design import SCPOptions, build_problem, prbs_starts, successive_qp
+    from oed.design.sequential import informed_problem, lab_information
+    from oed.experiment.setup import Experiment
+
+    root = str(ROOT / "results")
+    study = load_study(study_path)
+    motor, _ = assumed_motor(study, study_path, root)
+    exp = Experiment.from_study(study, motor=motor)
+    theta, source = design_theta(study, study_path, None if theta_spec == "theta_hat"
+                                 else theta_spec, root)
+    problem = build_problem(exp.maps.at(theta), study.design, exp.baseline(),
+                            compile_check=True)
+    F_lab = lab_information(study, theta)
+    if F_lab is not None:
+        problem = informed_problem(problem, F_lab)
+    opts = SCPOptions.from_config(study.design)
+    problem.nonlinear.evaluate(problem.u0)          # the compiled check, built before timing
+    rows = []
+    for label, u0 in prbs_starts(problem, study.prbs, int(starts)):
+        row = {"label": label}
+        for name, warm in (("none", "none"), ("linear", "linear")):
+            res = successive_qp(problem.with_start(u0), replace(opts, warm_start=warm))
+            row[name] = {"seconds": res.seconds, "iterations": res.iterations,
+                         "status": res.status, "J": res.J, "ratio": res.ratio,
+                         "max_violation": max(res.max_violation.values()),
+                         "warm_iterations": (res.warm_start or {}).get("iterations")}
+        rows.append(row)
+    return {"criterion": study.design.criterion, "theta": source, "N": study.N, "rows": rows}
 
 
 def growth_exponent(points) -> float:
@@ -338,6 +379,42 @@ def _nonlinear_baseline_rows(label: str, r: dict) -> None:
     sys.stdout.flush()
 
 
+def _warm_start_section(args) -> None:
+    """8 starts of the reference design (A at theta_hat) and of its T problem at the
+    nominal, without and with the linear warm start."""
+    print()
+    print("== the linear warm start: 8 PRBS starts, each without and with it (reference "
+          "study as `oed design` poses it, and its T problem at the nominal; one process) ==")
+    print(f"{'problem':>12} {'start':>13} {'warm':>6} {'seconds':>8} {'iters':>5} "
+          f"{'(linear)':>8} {'J':>12} {'ratio':>7} {'viol':>6}  status")
+    with tempfile.TemporaryDirectory() as tmp:
+        cases = (("A theta_hat", STUDY, "theta_hat"),
+                 ("T nominal", study_for(300, Path(tmp), criterion="T"), "nominal"))
+        for name, study, theta in cases:
+            r = run_sub(["warm_start", str(study), theta, "8"], 40 * args.cap)
+            if "error" in r:
+                print(f"{name:>12} {r['error']}")
+                continue
+            for row in r["rows"]:
+                for warm in ("none", "linear"):
+                    q = row[warm]
+                    wi = "" if q["warm_iterations"] is None else str(q["warm_iterations"])
+                    print(f"{name:>12} {row['label']:>13} {warm:>6} {q['seconds']:8.2f} "
+                          f"{q['iterations']:5d} {wi:>8} {q['J']:12.6g} {q['ratio']:7.4f} "
+                          f"{q['max_violation']:6.2g}  {q['status']}")
+            for warm in ("none", "linear"):
+                qs = [row[warm] for row in r["rows"]]
+                n = len(qs)
+                conv = sum(q["status"] == "converged" for q in qs)
+                print(f"{name:>12} {'mean of ' + str(n):>13} {warm:>6} "
+                      f"{sum(q['seconds'] for q in qs) / n:8.2f} "
+                      f"{sum(q['iterations'] for q in qs) / n:5.1f} {'':>8} "
+                      f"{sum(q['J'] for q in qs) / n:12.6g} "
+                      f"{sum(q['ratio'] for q in qs) / n:7.4f} {'':>6}  {conv} of {n} converged; "
+                      f"best J {min(q['J'] for q in qs):.6g}")
+            sys.stdout.flush()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
@@ -348,13 +425,14 @@ def main() -> None:
     ap.add_argument("--ipopt-n", type=int, default=300,
                     help="samples of the `ipopt` section (300: the reference study itself)")
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="override the N list")
-    ap.add_argument("--only", choices=["maps", "memory", "design", "robust", "ipopt"],
+    ap.add_argument("--only", choices=["maps", "memory", "design", "robust", "ipopt", "warm"],
                     help="run one section only")
     args = ap.parse_args()
     if args.worker:
         kind, *rest = args.worker
         res = {"maps": worker_maps, "memory": worker_memory,
-               "nonlinear_baseline": worker_nonlinear_baseline}.get(kind, worker_design)(*rest)
+               "nonlinear_baseline": worker_nonlinear_baseline,
+               "warm_start": worker_warm_start}.get(kind, worker_design)(*rest)
         print(json.dumps(res))
         return
 
@@ -376,6 +454,8 @@ def main() -> None:
             _design_section(args, sizes, {N: study_for(N, tmp, criterion="T") for N in sizes})
         if args.only in (None, "ipopt"):
             _nonlinear_baseline_section(args)
+        if args.only in (None, "warm"):
+            _warm_start_section(args)
 
 
 if __name__ == "__main__":
