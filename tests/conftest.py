@@ -1,4 +1,5 @@
-"""Shared fixtures: the nominal model file, its closed loop and a few points of the box."""
+"""Shared fixtures: the nominal model file, its closed loop, a few points of the box, and the
+small design study with an independent nonlinear subject."""
 from __future__ import annotations
 
 import os
@@ -53,3 +54,18 @@ def stable_points(model_cfg, model):
         if np.linalg.eigvals(model.matrices(th)[0]).real.max() < -0.05:
             pts.append(th)
     return np.vstack(pts)
+
+
+@pytest.fixture(scope="module")
+def small_nonlinear():
+    """The small study of tests/data (N = 60): (study, experiment, maps at the nominal, an
+    independent noise-free nonlinear subject -- not the one inside the design)."""
+    from oed.app.config import load_study
+    from oed.experiment.setup import Experiment
+    from oed.experiment.subject import VirtualSubject
+
+    study = load_study(REPO / "tests" / "data" / "small.yaml")
+    exp = Experiment.from_study(study)
+    at = exp.maps.at(study.model.nominal)
+    subject = VirtualSubject(study.model, study.model.nominal, study.T, sigma=0.0)
+    return study, exp, at, subject

@@ -8,8 +8,6 @@ import yaml
 
 from oed.app.config import ConfigError, load_study
 from oed.design import SCPOptions, build_problem, prbs_starts, run_multistart, successive_qp
-from oed.experiment.setup import Experiment
-from oed.experiment.subject import VirtualSubject
 
 SMALL = Path(__file__).parent / "data" / "small.yaml"
 MODEL = Path(__file__).resolve().parents[1] / "models" / "seated_balance.yaml"
@@ -17,13 +15,8 @@ LIMITS = {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 60.0}
 
 
 @pytest.fixture(scope="module")
-def small():
-    study = load_study(SMALL)
-    exp = Experiment.from_study(study)
-    at = exp.maps.at(study.model.nominal)
-    # an independent nonlinear subject (not the one inside the design)
-    subject = VirtualSubject(study.model, study.model.nominal, study.T, sigma=0.0)
-    return study, exp, at, subject
+def small(small_nonlinear):
+    return small_nonlinear
 
 
 def _design(small, nonlinear, **design):
@@ -117,6 +110,16 @@ def _study(tmp_path, **design):
     p = tmp_path / "s.yaml"
     p.write_text(yaml.safe_dump(d))
     return p
+
+
+def test_warm_start_field(tmp_path):
+    assert load_study(_study(tmp_path)).design.warm_start == "none"     # the paper's algorithm
+    s = load_study(_study(tmp_path, warm_start="linear"))
+    assert s.design.warm_start == "linear"
+    assert SCPOptions.from_config(s.design).warm_start == "linear"
+    with pytest.raises(ConfigError, match=r"s\.yaml.*design\.warm_start.*'cold'.*"
+                                          r"\['linear', 'none'\]"):
+        load_study(_study(tmp_path, warm_start="cold"))
 
 
 def test_output_margin_field(tmp_path):

@@ -1,31 +1,21 @@
 """The linear warm start: the design on the linear limits, scaled into the nonlinear ones."""
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
-from oed.app.config import ConfigError, load_study
 from oed.design import (DesignResult, SCPOptions, build_problem, prbs_starts, run_multistart,
                         successive_qp)
 from oed.design.warm_start import BISECTIONS, linear_warm_start
-from oed.experiment.setup import Experiment
-from oed.experiment.subject import VirtualSubject
 
-SMALL = Path(__file__).parent / "data" / "small.yaml"
-MODEL = Path(__file__).resolve().parents[1] / "models" / "seated_balance.yaml"
 # u_h binds on the nonlinear subject: the linear design takes it past 24 Nm there
 LIMITS = {"a1": 0.26, "a2": 0.26, "delta": 0.5, "u_h": 24.0}
 PLAIN = SCPOptions(max_iterations=60, warm_start="none")
 
 
 @pytest.fixture(scope="module")
-def small():
-    study = load_study(SMALL)
-    exp = Experiment.from_study(study)
-    at = exp.maps.at(study.model.nominal)
-    subject = VirtualSubject(study.model, study.model.nominal, study.T, sigma=0.0)
+def small(small_nonlinear):
+    study, exp, at, subject = small_nonlinear
     problem = build_problem(at, replace(study.design, output_limits=LIMITS), exp.baseline(),
                             nonlinear=True)
     return study, exp, at, subject, problem
@@ -132,25 +122,6 @@ def test_options():
     with pytest.raises(ValueError, match=r"unknown warm start 'cold'; allowed: \['none', "
                                          r"'linear'\]"):
         SCPOptions(warm_start="cold")
-
-
-def _study(tmp_path, **design):
-    d = yaml.safe_load(SMALL.read_text())
-    d["model"] = str(MODEL)
-    d["design"].update(design)
-    p = tmp_path / "s.yaml"
-    p.write_text(yaml.safe_dump(d))
-    return p
-
-
-def test_study_field(tmp_path):
-    assert load_study(_study(tmp_path)).design.warm_start == "none"     # the paper's algorithm
-    s = load_study(_study(tmp_path, warm_start="linear"))
-    assert s.design.warm_start == "linear"
-    assert SCPOptions.from_config(s.design).warm_start == "linear"
-    with pytest.raises(ConfigError, match=r"s\.yaml.*design\.warm_start.*'cold'.*"
-                                          r"\['linear', 'none'\]"):
-        load_study(_study(tmp_path, warm_start="cold"))
 
 
 def test_multistart_keeps_the_lowest_criterion(small):
