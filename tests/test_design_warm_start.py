@@ -75,6 +75,10 @@ def test_warm_started_design_is_safe_and_reports_its_start(small):
     # the ratio is still against the PRBS
     assert res.trace_F0 == pytest.approx(np.trace(problem.fim(problem.u0)), rel=1e-12)
     assert res.summary()["warm_start"]["alpha"] == w["alpha"]
+    # one budget: at most half of it on the linear limits, the rest on the nonlinear ones
+    assert w["iterations"] <= PLAIN.max_iterations // 2
+    assert w["iterations"] + res.iterations <= PLAIN.max_iterations
+    assert res.settings["max_iterations"] == PLAIN.max_iterations
     # without the warm start the same problem runs from the PRBS itself
     cold = successive_qp(problem, PLAIN)
     assert cold.warm_start is None
@@ -106,6 +110,20 @@ def test_a_start_outside_the_linear_limits_is_kept(small):
     assert info["status"] == "start_outside_linear_limits" and not info["used"]
     res = successive_qp(problem, replace(PLAIN, warm_start="linear", max_iterations=3))
     assert res.warm_start["status"] == "start_outside_linear_limits"
+
+
+def test_the_budget_is_shared(small):
+    problem = small[4]
+    tight = replace(PLAIN, warm_start="linear", max_iterations=6)
+    res = successive_qp(problem, tight)
+    w = res.warm_start
+    assert w["iterations"] == 3 and w["status"] == "max_iterations"      # half of 6
+    assert res.iterations <= 3 and w["iterations"] + res.iterations <= 6
+    lin = successive_qp(replace(problem, nonlinear=None), replace(PLAIN, max_iterations=3))
+    assert w["ratio_linear"] == pytest.approx(lin.ratio, rel=1e-12)
+    # a budget of one iteration leaves none for a warm start
+    one = successive_qp(problem, replace(tight, max_iterations=1))
+    assert one.warm_start is None and one.iterations <= 1
 
 
 def test_linear_problems_have_no_warm_start(small):

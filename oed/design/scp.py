@@ -55,9 +55,11 @@ At the iterate ``u_bar``:
    rejection, so that far from a solution the run takes large steps.
 6. Warm start (``warm_start='linear'``, with the nonlinear check): the run
    first solves the problem on the linear output limits and starts from that
-   design scaled into the nonlinear limits (:mod:`.warm_start`); the
-   iterations, history and stop rule above are those of the run on the
-   nonlinear limits, ``DesignResult.warm_start`` says what the warm start did.
+   design scaled into the nonlinear limits (:mod:`.warm_start`).  The two share
+   ``max_iterations``: the linear run has at most half of it, the run on the
+   nonlinear limits the rest.  The iterations, history and stop rule above
+   are those of the run on the nonlinear limits; ``DesignResult.warm_start``
+   says what the warm start did.
 """
 from __future__ import annotations
 
@@ -119,7 +121,9 @@ class SCPOptions:
     early_stop : in a multistart, stop a start that cannot beat the starts before it
         (:func:`.multistart.run_multistart`); no effect on a single run
     warm_start : 'linear' (with the nonlinear check: start from the design on the linear
-        output limits, scaled into the nonlinear ones, :mod:`.warm_start`) | 'none'
+        output limits, scaled into the nonlinear ones, :mod:`.warm_start`; it takes at
+        most half of ``max_iterations``, the design on the nonlinear limits the rest)
+        | 'none'
     """
 
     solver: str = "dual"
@@ -253,13 +257,18 @@ def successive_qp(problem: DesignProblem, options: SCPOptions | None = None,
     opt = options or SCPOptions()
     t0 = time.perf_counter()
     with single_threaded_blas():
-        warm = None
-        if opt.warm_start == "linear" and problem.nonlinear is not None:
+        warm, run_opt = None, opt
+        if opt.warm_start == "linear" and problem.nonlinear is not None \
+                and opt.max_iterations >= 2:
             problem.check_start()         # the start itself must be feasible, warm start or not
-            plain = replace(opt, warm_start="none")
+            # one budget for the start: at most half of it on the linear limits, the rest
+            # on the nonlinear ones
+            plain = replace(opt, warm_start="none", max_iterations=opt.max_iterations // 2)
             problem, warm = linear_warm_start(problem, lambda p: _Run(p, plain, None).run())
-        res = _Run(problem, opt, progress, monitor, t0).run()
+            run_opt = replace(opt, max_iterations=opt.max_iterations - warm["iterations"])
+        res = _Run(problem, run_opt, progress, monitor, t0).run()
     res.warm_start = warm
+    res.settings = asdict(opt)
     return res
 
 
