@@ -7,6 +7,7 @@
 * :mod:`.scaled`        -- the largest feasible scaling of the PRBS (a fair second baseline)
 * :mod:`.qp.dual`       -- purpose-built exact QP solver (identity Hessian + box + few rows)
 * :mod:`.multistart`    -- the design from several feasible starts, in parallel, best kept
+* :mod:`.warm_start`    -- a start from the design on the linear limits, scaled into the nonlinear ones
 """
 from oed.design.problem import DesignProblem, InfeasibleStartError, build_problem
 from oed.design.scp import SCPOptions, DesignResult, successive_qp
