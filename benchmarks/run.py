@@ -185,9 +185,9 @@ def worker_warm_start(study_path: str, theta_spec: str, starts: str = "8") -> di
 
     from oed.app.config import load_study
     from oed.app.stages.common import assumed_motor, design_theta
-    from oed.design import SCPOptions, build_problem, prbs_starts, successive_qp
-    from oed.design.sequential import informed_problem, lab_information
+    from oed.design import SCPOptions, prbs_starts, successive_qp
     from oed.experiment.setup import Experiment
+    from oed.studies.design import design_problem
 
     root = str(ROOT / "results")
     study = load_study(study_path)
@@ -195,11 +195,7 @@ def worker_warm_start(study_path: str, theta_spec: str, starts: str = "8") -> di
     exp = Experiment.from_study(study, motor=motor)
     theta, source = design_theta(study, study_path, None if theta_spec == "theta_hat"
                                  else theta_spec, root)
-    problem = build_problem(exp.maps.at(theta), study.design, exp.baseline(),
-                            compile_check=True)
-    F_lab = lab_information(study, theta)
-    if F_lab is not None:
-        problem = informed_problem(problem, F_lab)
+    problem, _ = design_problem(study, exp.maps.at(theta), exp.baseline(), study_path)
     opts = SCPOptions.from_config(study.design)
     problem.nonlinear.evaluate(problem.u0)          # the compiled check, built before timing
     rows = []

@@ -20,7 +20,8 @@ from oed.design.safety import prior_safety_cover, robust_design
 from oed.design.sequential import informed_problem, lab_information, lab_prior_summary
 from oed.population.prior import prior_samples
 
-__all__ = ["DesignRun", "design_study", "check_start_information", "HISTORY_COLUMNS"]
+__all__ = ["DesignRun", "design_study", "design_problem", "check_start_information",
+           "HISTORY_COLUMNS"]
 
 #: The columns of design/history.csv (one row per accepted iterate).
 HISTORY_COLUMNS = ["iteration", "J", "trace_F", "step", "max_autocorr_violation", "seconds",
@@ -131,6 +132,32 @@ def _summary(run: DesignRun, study, study_path, theta, source, scaled, robust) -
     }
 
 
+def design_problem(study, at, u0, study_path):
+    """The local design problem of a study as ``oed design`` poses it.
+
+    The study's ``design`` block at the maps ``at`` from the start ``u0`` (the PRBS), the
+    output limits checked on the compiled virtual subject, and with the study's
+    ``lab_prior`` its information added (:func:`oed.design.sequential.informed_problem`).
+
+    Parameters
+    ----------
+    study : oed.app.config.StudyConfig
+    at : the experiment maps at the design theta (``exp.maps.at(theta)``)
+    u0 : (N,) the start input and reference (Nm)
+    study_path : the study file (named by the errors)
+
+    Returns
+    -------
+    (DesignProblem, F_lab (p, p) or None)
+    """
+    # the design's starts check a hundred candidates or more on the virtual subject
+    problem = build_problem(at, study.design, u0, source=str(study_path), compile_check=True)
+    F_lab = lab_information(study, at.theta)
+    if F_lab is not None:
+        problem = informed_problem(problem, F_lab)
+    return problem, F_lab
+
+
 def design_study(study, exp, theta, source, study_path, solver=None, qcqp=None) -> DesignRun:
     """Design the input of a study at ``theta`` and compare it with its baselines.
 
@@ -158,12 +185,7 @@ def design_study(study, exp, theta, source, study_path, solver=None, qcqp=None) 
     at = exp.maps.at(theta)
     u_prbs = exp.baseline()
     check_start_information(at, u_prbs, study, study_path)
-    # the design's starts check a hundred candidates or more on the virtual subject
-    problem = build_problem(at, study.design, u_prbs, source=str(study_path),
-                            compile_check=True)
-    F_lab = lab_information(study, theta)
-    if F_lab is not None:
-        problem = informed_problem(problem, F_lab)
+    problem, F_lab = design_problem(study, at, u_prbs, study_path)
     d = study.design
     robust = None
     starts = None
