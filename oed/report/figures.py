@@ -189,12 +189,11 @@ def _figure4_cost(ax_j, h: pd.DataFrame, multistart, warm_start=None) -> None:
     and the warm start the iterations began from)."""
     it, J, trF = h["iteration"].to_numpy(), h["J"].to_numpy(), h["trace_F"].to_numpy()
     ax_j.plot(it, J, "o-", color=COLORS["optimal"], ms=4, lw=1.0, mfc="white", mew=1.2)
-    start_label = "start (PRBS)" if not multistart or not multistart.get("best") else \
-        f"start ({multistart['best_label']})"
+    best = multistart["best_label"] if multistart and multistart.get("best") else None
+    origin = "the PRBS" if best is None else best          # the start the run began from
     warm = warm_start if warm_start and warm_start.get("used") else None
-    origin = "the PRBS" if start_label == "start (PRBS)" else start_label[7:-1]
-    if warm is not None:
-        start_label = "warm start"
+    start_label = "warm start" if warm is not None else \
+        "start (PRBS)" if best is None else f"start ({best})"
     ax_j.plot(it[:1], J[:1], "o", color=COLORS["prbs"], ms=6, label=start_label)
     ax_j.plot(it[-1:], J[-1:], "o", color=COLORS["optimal"], ms=6, label=r"final $u^\star$")
     t_opt = bool(np.allclose(J, -trF, rtol=1e-9, atol=0.0))
